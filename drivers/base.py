@@ -1,0 +1,89 @@
+"""Typed device interfaces that the run engine talks to (in the spirit of ophyd-async).
+
+Every driver speaks degrees and physical units; counts and registers stay inside it. Real and
+emulated hardware are reached through the same classes: an emulator is a device on the far side of
+a real port or socket, never a different code path.
+"""
+
+from __future__ import annotations
+
+from collections.abc import Mapping
+from dataclasses import dataclass
+from typing import Protocol, runtime_checkable
+
+
+@dataclass(frozen=True)
+class AxisState:
+    """One axis as read back: angle in degrees (sample frame), moving flag, hardware error bits."""
+
+    position_deg: float
+    moving: bool
+    hardware_error: int = 0
+
+
+@runtime_checkable
+class Goniometer(Protocol):
+    """The light arm (``light``, phi_i), the detector arm (``detector``, phi_r), the sample
+    ``tilt`` (plane theta) and optionally ``azimuth``. Angles in degrees, CONVENTIONS.md §1."""
+
+    axes: tuple[str, ...]
+
+    def check_move(self, targets: Mapping[str, float]) -> None:
+        """Raise :class:`drivers.errors.LimitError` if the move from the present position to
+        ``targets`` would break a soft limit or the arm separation anywhere along its path."""
+
+    def move(self, targets: Mapping[str, float], timeout_s: float | None = None) -> dict[str, float]:
+        """Start all axes together, wait for arrival, return the measured angles (degrees)."""
+
+    def positions(self) -> dict[str, float]:
+        """Present angles of all axes (degrees), read together."""
+
+    def stop(self) -> None:
+        """Emergency stop: halt motion where it is, torque stays on."""
+
+    def close(self) -> None: ...
+
+
+@dataclass(frozen=True)
+class LampStatus:
+    """Light source state: on, ready (warmed up and stable), output (fraction of full scale)."""
+
+    on: bool
+    ready: bool
+    output: float
+    interlock_open: bool = False
+    fault: bool = False
+
+
+@runtime_checkable
+class LightSource(Protocol):
+    def on(self, intensity: float = 1.0) -> None: ...
+
+    def off(self) -> None: ...
+
+    def wait_ready(self, timeout_s: float) -> LampStatus: ...
+
+    def status(self) -> LampStatus: ...
+
+    def close(self) -> None:
+        """Switch the lamp off and release the connection."""
+
+
+@dataclass(frozen=True)
+class Reading:
+    """A detector reading: mean signal (A), its standard deviation, samples averaged, and whether
+    any sample overflowed its range (an overflowed reading is never silently used)."""
+
+    value: float
+    std: float
+    n: int
+    overflow: bool = False
+
+
+@runtime_checkable
+class Detector(Protocol):
+    def configure(self, nplc: float | None = None, auto_range: bool = True) -> None: ...
+
+    def read(self, n_average: int = 1) -> Reading: ...
+
+    def close(self) -> None: ...
