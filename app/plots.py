@@ -1,0 +1,50 @@
+"""PNG figures for the command line (matplotlib, Agg backend: no display needed)."""
+
+from __future__ import annotations
+
+from pathlib import Path
+
+import matplotlib
+
+matplotlib.use("Agg")
+import matplotlib.pyplot as plt  # noqa: E402
+import numpy as np  # noqa: E402
+
+from estimation.profile import Profile  # noqa: E402
+
+
+def _heatmap(ax, phi, grid, title, label):
+    s = float(phi[1] - phi[0]) if phi.size > 1 else 1.0
+    ext = (phi[0] - s / 2, phi[-1] + s / 2, phi[0] - s / 2, phi[-1] + s / 2)
+    im = ax.imshow(
+        np.ma.masked_invalid(grid).T, origin="lower", extent=ext, cmap="magma", aspect="equal"
+    )
+    ax.set_xlabel("phi_i (deg)")
+    ax.set_ylabel("phi_r (deg)")
+    ax.set_title(title)
+    ax.figure.colorbar(im, ax=ax, label=label, shrink=0.85)
+
+
+def _profile(ax, profile: Profile, title="cross-section", occluders=None, **kw):
+    ax.plot(profile.x, profile.z, "-o", ms=2.5, lw=1.2, **kw)
+    if occluders is not None and len(occluders):
+        occ = np.asarray(occluders)
+        ax.plot(occ[:, 0], occ[:, 1], "x", color="crimson", ms=8, mew=2, label="occluders")
+    ax.set_aspect("equal", adjustable="datalim")
+    ax.set_xlabel("x")
+    ax.set_ylabel("z")
+    ax.set_title(title)
+
+
+def plot_forward(path: str | Path, profile: Profile, phi, grid, quantity: str) -> None:
+    """The profile and its V or BRDF heat map over (phi_i, phi_r)."""
+    fig, (a0, a1) = plt.subplots(1, 2, figsize=(11, 4.8), gridspec_kw={"width_ratios": [1, 1.1]})
+    _profile(a0, profile, f"cross-section ({profile.n_facets} facets)")
+    label = "V (length)" if quantity == "visible" else "f (1/rad)"
+    shown = grid if quantity == "visible" else np.log10(np.where(grid > 0, grid, np.nan))
+    if quantity != "visible":
+        label = "log10 f (1/rad)"
+    _heatmap(a1, np.asarray(phi), shown, f"{'visible measure V' if quantity == 'visible' else 'flatland BRDF'}", label)
+    fig.tight_layout()
+    fig.savefig(path, dpi=110)
+    plt.close(fig)
