@@ -16,9 +16,10 @@ from dataclasses import dataclass
 
 import numpy as np
 
-from estimation.grid import bin_index, grid_angles, half_vector_bin
+from estimation._kernels import grid_scatter
+from estimation.grid import grid_angles, half_vector_bin
 from estimation.profile import Profile
-from estimation.visibility import both_lit, both_unlit, lit_boundary
+from estimation.visibility import both_lit, lit_boundary
 
 #: Upper bound on elements of one (rows × facets) work block; bounds memory for large profiles.
 _BLOCK = 1 << 21
@@ -38,47 +39,22 @@ class Eq8Parts:
 
 def _accumulate(profile: Profile, step_deg: float, parts: bool):
     phi = grid_angles(step_deg)
-    g = phi.size
-    n = profile.n_facets
     c, right = lit_boundary(profile, phi)  # (G, N)
-    L = profile.lengths
-    alpha = profile.alpha_deg
-    k = np.arange(n)
-    names = ("V", "d", "dm_i", "dm_r", "dc") if parts else ("V",)
-    out = {name: np.zeros(g * g) for name in names}
-    rows = max(1, _BLOCK // max(n, 1))
-    for i0 in range(0, g, rows):
-        i1 = min(g, i0 + rows)
-        ii = np.arange(i0, i1)[:, None]  # (R, 1) phi_i indices (0-based)
-        j = bin_index(alpha[None, :], phi[ii], step_deg) - 1  # (R, N) 0-based phi_r index
-        ok = (j >= 0) & (j < g)
-        jj = np.where(ok, j, 0)
-        ci, ri = c[i0:i1], right[i0:i1, None]
-        cr, rr = c[jj, k[None, :]], right[jj]
-        flat = (ii * g + jj)[ok]
-        w = np.broadcast_to(L, ok.shape)[ok]
-        vis = both_lit(ci, ri, cr, rr)[ok]
-        out["V"] += np.bincount(flat, w * vis, minlength=g * g)
-        if parts:
-            fi = np.where(ri, 1.0 - ci, ci)[ok]
-            fr = np.where(rr, 1.0 - cr, cr)[ok]
-            out["d"] += np.bincount(flat, w, minlength=g * g)
-            out["dm_i"] += np.bincount(flat, w * (1.0 - fi), minlength=g * g)
-            out["dm_r"] += np.bincount(flat, w * (1.0 - fr), minlength=g * g)
-            out["dc"] += np.bincount(flat, w * both_unlit(ci, ri, cr, rr)[ok], minlength=g * g)
-    return phi, {name: a.reshape(g, g) for name, a in out.items()}
+    hbin = half_vector_bin(profile.alpha_deg, step_deg)
+    out = grid_scatter(np.ascontiguousarray(c.T), right, profile.lengths, hbin, parts)
+    return phi, out
 
 
 def visible_measure(profile: Profile, step_deg: float = 1.0) -> np.ndarray:
     """V(phi_i, phi_r) on the grid of step ``step_deg`` (degrees), shape (G, G), indexed
     [phi_i, phi_r] with phi = s, 2s, …; units: the profile's length unit. Eq. 2 / eq. 8."""
-    return _accumulate(profile, step_deg, parts=False)[1]["V"]
+    return _accumulate(profile, step_deg, parts=False)[1][0]
 
 
 def eq8_parts(profile: Profile, step_deg: float = 1.0) -> Eq8Parts:
     """V and its parts d, d_m(i,r), d_m(r,i), d_c of eq. 8, each computed on its own."""
     phi, out = _accumulate(profile, step_deg, parts=True)
-    return Eq8Parts(phi, out["V"], out["d"], out["dm_i"], out["dm_r"], out["dc"])
+    return Eq8Parts(phi, *out)
 
 
 def normal_distribution(profile: Profile, step_deg: float = 1.0) -> tuple[np.ndarray, np.ndarray]:

@@ -28,6 +28,10 @@ import numpy as np
 from estimation.profile import Profile
 
 
+#: Upper bound on the elements of one block of directions × vertices (bounds peak memory).
+_BLOCK = 1 << 20
+
+
 def lit_boundary(profile: Profile, phi_deg) -> tuple[np.ndarray, np.ndarray]:
     """The lit interval of every facet from every direction in ``phi_deg``.
 
@@ -45,38 +49,38 @@ def lit_boundary(profile: Profile, phi_deg) -> tuple[np.ndarray, np.ndarray]:
         True where the lit interval is [c, 1] (phi > 90°); otherwise it is [0, c].
     """
     phi = np.atleast_1d(np.asarray(phi_deg, dtype=float))
+    right = phi > 90.0
+    c = np.empty((phi.size, profile.n_facets))
+    rows = max(1, _BLOCK // (profile.n_facets + 1))
+    for side in (False, True):
+        idx = np.flatnonzero(right == side)
+        for b0 in range(0, idx.size, rows):
+            sel = idx[b0 : b0 + rows]
+            c[sel] = _boundary_block(profile, phi[sel], side)
+    return c, right
+
+
+def _boundary_block(profile: Profile, phi: np.ndarray, right: bool) -> np.ndarray:
+    """:func:`lit_boundary` for directions all on one side of the zenith."""
     rad = np.radians(phi)
     # Work relative to the first vertex: smaller magnitudes, smaller rounding in u differences.
     x = profile.x - profile.x[0]
     z = profile.z - profile.z[0]
     s, co = np.sin(rad)[:, None], np.cos(rad)[:, None]
-    u = x[None, :] * s - z[None, :] * co  # (G, N+1)
-    du = np.diff(u, axis=1)  # (G, N); > 0 where the facet faces phi
-    right = phi > 90.0
-    c = np.empty_like(du)
-
-    left_rows = ~right
-    if left_rows.any():
-        ul = u[left_rows]
-        horizon = np.minimum.accumulate(ul[:, ::-1], axis=1)[:, ::-1][:, 1:]  # min_{j>k} u_j
+    u = x[None, :] * s - z[None, :] * co  # (B, N+1)
+    du = np.diff(u, axis=1)  # > 0 where the facet faces phi
+    if not right:
+        horizon = np.minimum.accumulate(u[:, ::-1], axis=1)[:, ::-1][:, 1:]  # min_{j>k} u_j
         if profile.periodic:
-            wrap = ul.min(axis=1, keepdims=True) + profile.width * s[left_rows]
-            horizon = np.minimum(horizon, wrap)
-        d = du[left_rows]
-        with np.errstate(divide="ignore", invalid="ignore"):
-            frac = (horizon - ul[:, :-1]) / d
-        c[left_rows] = np.where(d > 0, np.clip(frac, 0.0, 1.0), 0.0)
-    if right.any():
-        ur = u[right]
-        horizon = np.maximum.accumulate(ur, axis=1)[:, :-1]  # max_{j<=k} u_j
+            horizon = np.minimum(horizon, u.min(axis=1, keepdims=True) + profile.width * s)
+    else:
+        horizon = np.maximum.accumulate(u, axis=1)[:, :-1]  # max_{j<=k} u_j
         if profile.periodic:
-            wrap = ur.max(axis=1, keepdims=True) - profile.width * s[right]
-            horizon = np.maximum(horizon, wrap)
-        d = du[right]
-        with np.errstate(divide="ignore", invalid="ignore"):
-            frac = (horizon - ur[:, :-1]) / d
-        c[right] = np.where(d > 0, np.clip(frac, 0.0, 1.0), 1.0)
-    return c, right
+            horizon = np.maximum(horizon, u.max(axis=1, keepdims=True) - profile.width * s)
+    with np.errstate(divide="ignore", invalid="ignore"):
+        frac = (horizon - u[:, :-1]) / du
+    np.clip(frac, 0.0, 1.0, out=frac)
+    return np.where(du > 0, frac, 1.0 if right else 0.0)
 
 
 def lit_fraction(c: np.ndarray, right: np.ndarray) -> np.ndarray:
@@ -91,17 +95,6 @@ def both_lit(c1, right1, c2, right2) -> np.ndarray:
     both_right = 1.0 - np.maximum(c1, c2)
     mixed12 = np.maximum(c1 - c2, 0.0)  # [0, c1] ∩ [c2, 1]
     mixed21 = np.maximum(c2 - c1, 0.0)  # [c1, 1] ∩ [0, c2]
-    return np.where(
-        right1, np.where(right2, both_right, mixed21), np.where(right2, mixed12, both_left)
-    )
-
-
-def both_unlit(c1, right1, c2, right2) -> np.ndarray:
-    """Fraction of a facet occluded from both directions: |I1ᶜ ∩ I2ᶜ|."""
-    both_left = 1.0 - np.maximum(c1, c2)  # (c1, 1] ∩ (c2, 1]
-    both_right = np.minimum(c1, c2)  # [0, c1) ∩ [0, c2)
-    mixed12 = np.maximum(c2 - c1, 0.0)  # (c1, 1] ∩ [0, c2)
-    mixed21 = np.maximum(c1 - c2, 0.0)  # [0, c1) ∩ (c2, 1]
     return np.where(
         right1, np.where(right2, both_right, mixed21), np.where(right2, mixed12, both_left)
     )

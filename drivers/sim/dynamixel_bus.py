@@ -394,7 +394,7 @@ class DynamixelBusEmulator:
             except ServoError as e:
                 data, err = bytes(length), e.code
             blocks.append(bytes((err | servo.error_byte(), servo.dxl_id)) + data)
-        total_len = 1 + sum(len(b) + 2 for b in blocks) + 2 - 2  # 0x55 + blocks with CRCs
+        total_len = 1 + sum(len(b) + 2 for b in blocks)  # 0x55, then each block and its CRC
         head = pk.HEADER + bytes((pk.BROADCAST_ID, total_len & 0xFF, total_len >> 8, pk.STATUS))
         packet = bytearray(head)
         for block in blocks:

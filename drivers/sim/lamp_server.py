@@ -1,4 +1,6 @@
-"""An emulated lamp controller: a real pymodbus TCP server on 127.0.0.1 (docs/drivers-lamp-detector.md).
+"""An emulated lamp controller: a real pymodbus TCP server on 127.0.0.1.
+
+Register map and behaviour: docs/drivers-lamp-detector.md.
 
 The server runs in a background thread with its own asyncio loop and serves one Modbus device
 built with the pymodbus 3.16 simulator classes (``SimDevice`` with four separate blocks: coils,
@@ -18,9 +20,11 @@ Physics (times in clock seconds, output as a fraction of full scale):
   write of 1 to the on coil answers Modbus exception 4 (device failure).
 
 Fast clock: nothing advances time by itself, so a driver polling for warm-up would wait forever.
-Each read of the status or output register while the lamp is warming up (on, not ready) advances
-the virtual clock by ``poll_advance_s`` (the poll period of a real driver). In ``real`` mode no
-request advances the clock: the warm-up takes wall time.
+Each read of an input register or discrete input while the lamp is still settling (on, and the
+warm-up factor short of 1 by more than ``settle_epsilon``, default 1e-4, i.e. for about
+9 warm-up time constants) advances the virtual clock by ``poll_advance_s`` (the poll period of a
+real driver). Once settled, reads are free, so a scan that reads the lamp at every point does not
+pay for it. In ``real`` mode no request advances the clock: the warm-up takes wall time.
 """
 
 from __future__ import annotations
@@ -81,7 +85,7 @@ DEFAULT_MAP = LampRegisterMap()
 
 @dataclass(frozen=True)
 class LampPhysics:
-    """Behaviour of the emulated lamp (times in clock seconds, levels as fractions of full scale)."""
+    """Behaviour of the emulated lamp (times: clock seconds; levels: fractions of full scale)."""
 
     warmup_tau_s: float = 20.0
     ready_tolerance: float = 0.01
@@ -89,6 +93,7 @@ class LampPhysics:
     drift_period_s: float = 900.0
     noise_std: float = 0.0005
     poll_advance_s: float = 0.5
+    settle_epsilon: float = 1e-4
     seed: int = 0
 
 
@@ -184,6 +189,10 @@ class LampControllerEmulator:
 
     def _ready(self, t: float) -> bool:
         return self._on and self._warm_factor(t) >= 1.0 - self.physics.ready_tolerance
+
+    def _settling(self, t: float) -> bool:
+        """On and the warm-up factor still short of 1 by more than ``settle_epsilon``."""
+        return self._on and self._warm_factor(t) < 1.0 - self.physics.settle_epsilon
 
     def _true_output(self, t: float) -> float:
         if not self._on:
@@ -305,7 +314,7 @@ class LampControllerEmulator:
                             self._setpoint_counts = int(v)
                 _put(registers, start_address, m.setpoint_register, self._setpoint_counts)
             elif func_code in _FC_INPUT or func_code in _FC_DISCRETE:
-                if self.clock.speed == "fast" and self._on and not self._ready(t):
+                if self.clock.speed == "fast" and self._settling(t):
                     self.clock.advance(self.physics.poll_advance_s)
                     t = self.clock.now()
                 word = self._status_word(t)

@@ -1,0 +1,259 @@
+"""Checks and the dry run of a plan, before any motion: pure functions of small dataclasses.
+
+- :func:`check_plan` — every point against the soft limits (per axis, degrees) and the arm
+  separation (|phi_i − phi_r| ≥ ``min_separation_deg``); unreachable points are *listed* with a
+  reason each, never dropped silently.
+- :func:`dry_run` — point count, reachable count, total motion per axis (degrees) and an ETA from
+  the servo motion model (drivers/motion.py): a move starts all axes together and lasts as long as
+  its slowest axis; each point then costs ``settle_s`` + ``integration_s``.
+
+Axis names follow drivers/base.py: ``light`` = phi_i, ``detector`` = phi_r, ``tilt`` = theta.
+"""
+
+from __future__ import annotations
+
+from collections.abc import Iterable, Mapping, Sequence
+from dataclasses import dataclass, field
+
+import numpy as np
+
+from app.plans.model import Plan, PlanPoint
+from drivers.motion import move_time, position_at
+
+#: Which axis carries which angle of a plan point.
+AXIS_OF = {"tilt": "theta_deg", "light": "phi_i_deg", "detector": "phi_r_deg"}
+AXES: tuple[str, ...] = ("tilt", "light", "detector")
+
+
+def _default_limits() -> dict[str, tuple[float, float]]:
+    return {"tilt": (0.0, 180.0), "light": (5.0, 175.0), "detector": (5.0, 175.0)}
+
+
+@dataclass(frozen=True)
+class Limits:
+    """Soft limits (degrees, inclusive) per axis and the minimum arm separation (degrees).
+
+    An axis missing from ``axes`` is unlimited.
+    """
+
+    axes: Mapping[str, tuple[float, float]] = field(default_factory=_default_limits)
+    min_separation_deg: float = 6.0
+
+
+@dataclass(frozen=True)
+class AxisMotion:
+    """Profile of one axis: velocity (deg/s) and acceleration (deg/s²), drivers/motion.py."""
+
+    velocity_deg_s: float
+    accel_deg_s2: float
+
+
+def _default_axis_motion() -> dict[str, AxisMotion]:
+    return {
+        "tilt": AxisMotion(30.0, 60.0),
+        "light": AxisMotion(60.0, 120.0),
+        "detector": AxisMotion(60.0, 120.0),
+    }
+
+
+@dataclass(frozen=True)
+class MotionParams:
+    """Motion model of the instrument for the ETA and the ordering.
+
+    ``settle_s``: wait after each move (s); ``integration_s``: detector time per point (s);
+    ``overhead_s``: any fixed per-point cost (bus round trips, lamp readback), s.
+    """
+
+    axes: Mapping[str, AxisMotion] = field(default_factory=_default_axis_motion)
+    settle_s: float = 0.2
+    integration_s: float = 0.1
+    overhead_s: float = 0.0
+
+    @property
+    def per_point_s(self) -> float:
+        return self.settle_s + self.integration_s + self.overhead_s
+
+
+def point_targets(p: PlanPoint) -> dict[str, float]:
+    """The axis targets (degrees) of a plan point."""
+    return {"tilt": p.theta_deg, "light": p.phi_i_deg, "detector": p.phi_r_deg}
+
+
+def point_reasons(p: PlanPoint, limits: Limits) -> list[str]:
+    """Why ``p`` cannot be measured (empty when it can)."""
+    reasons = []
+    for axis, value in point_targets(p).items():
+        lim = limits.axes.get(axis)
+        if lim is not None and not lim[0] <= value <= lim[1]:
+            reasons.append(
+                f"{axis} {value:g} deg outside soft limits [{lim[0]:g}, {lim[1]:g}]"
+            )
+    sep = abs(p.phi_i_deg - p.phi_r_deg)
+    if sep < limits.min_separation_deg:
+        reasons.append(
+            f"arm separation {sep:g} deg < minimum {limits.min_separation_deg:g} deg"
+        )
+    return reasons
+
+
+@dataclass(frozen=True)
+class PlanCheck:
+    """Result of :func:`check_plan`: reachable points and (point, reason) for the others."""
+
+    reachable: tuple[PlanPoint, ...]
+    unreachable: tuple[tuple[PlanPoint, str], ...]
+
+    @property
+    def total(self) -> int:
+        return len(self.reachable) + len(self.unreachable)
+
+
+def check_plan(points: Plan | Iterable[PlanPoint], limits: Limits) -> PlanCheck:
+    """Split a plan's points into reachable ones and unreachable ones with a reason each."""
+    pts = points.points if isinstance(points, Plan) else tuple(points)
+    ok, bad = [], []
+    for p in pts:
+        r = point_reasons(p, limits)
+        if r:
+            bad.append((p, "; ".join(r)))
+        else:
+            ok.append(p)
+    return PlanCheck(tuple(ok), tuple(bad))
+
+
+def coords(points: Sequence[PlanPoint]) -> np.ndarray:
+    """(n, 3) array of axis targets in :data:`AXES` order (tilt, light, detector), degrees."""
+    return np.array(
+        [(p.theta_deg, p.phi_i_deg, p.phi_r_deg) for p in points], dtype=float
+    ).reshape(-1, 3)
+
+
+def move_costs(a: np.ndarray, b: np.ndarray, motion: MotionParams) -> np.ndarray:
+    """Duration (s) of the moves a[k] → b[k] ((n, 3) arrays in :data:`AXES` order): the slowest
+    axis of each simultaneous move."""
+    a = np.atleast_2d(a)
+    b = np.atleast_2d(b)
+    t = np.zeros(np.broadcast_shapes(a.shape, b.shape)[:-1])
+    for j, axis in enumerate(AXES):
+        m = motion.axes.get(axis)
+        d = np.abs(b[..., j] - a[..., j])
+        if m is None:
+            continue
+        t = np.maximum(t, move_time(d, m.velocity_deg_s, m.accel_deg_s2))
+    return t
+
+
+def move_crosses(a: np.ndarray, b: np.ndarray, limits: Limits, motion: MotionParams,
+                 samples: int = 64) -> np.ndarray:
+    """True where the move a[k] → b[k] would bring the arms closer than the minimum separation
+    (or through each other) at some moment, following each arm's own trapezoidal profile."""
+    a = np.atleast_2d(a)
+    b = np.atleast_2d(b)
+    sep0 = a[:, 1] - a[:, 2]
+    sep1 = b[:, 1] - b[:, 2]
+    bad = (np.sign(sep0) != np.sign(sep1)) | (np.abs(sep1) < limits.min_separation_deg) | (
+        np.abs(sep0) < limits.min_separation_deg
+    )
+    ml, md = motion.axes.get("light"), motion.axes.get("detector")
+    if ml is None or md is None or ml == md:
+        return bad  # identical profiles: the separation changes monotonically along the move
+    for k in np.flatnonzero(~bad):
+        dl = b[k, 1] - a[k, 1]
+        dd = b[k, 2] - a[k, 2]
+        t_end = max(float(move_time(dl, ml.velocity_deg_s, ml.accel_deg_s2)),
+                    float(move_time(dd, md.velocity_deg_s, md.accel_deg_s2)))
+        t = np.linspace(0.0, t_end, samples)
+        light = a[k, 1] + position_at(t, dl, ml.velocity_deg_s, ml.accel_deg_s2)
+        det = a[k, 2] + position_at(t, dd, md.velocity_deg_s, md.accel_deg_s2)
+        sep = light - det
+        if np.any(np.sign(sep) != np.sign(sep0[k])) or np.any(
+            np.abs(sep) < limits.min_separation_deg - 1e-9
+        ):
+            bad[k] = True
+    return bad
+
+
+@dataclass(frozen=True)
+class DryRun:
+    """What a run of the plan in a given order would do, before any motion.
+
+    ``motion_deg``: total travel per axis (degrees); ``move_s``: total move time (s);
+    ``eta_s``: moves + per-point settle/integration/overhead (s); ``side_changes``: moves in the
+    route where the arms would have to pass each other (a goniometer whose arms cannot pass
+    refuses them: run each side as its own plan).
+    """
+
+    points: int
+    reachable: int
+    unreachable: tuple[tuple[PlanPoint, str], ...]
+    skipped: int
+    motion_deg: dict[str, float]
+    move_s: float
+    eta_s: float
+    side_changes: int
+
+    def summary(self) -> str:
+        motion = ", ".join(f"{k} {v:.0f} deg" for k, v in self.motion_deg.items())
+        text = (
+            f"{self.points} points, {self.reachable} reachable, {len(self.unreachable)} "
+            f"unreachable, {self.skipped} already done; motion: {motion}; "
+            f"ETA {format_duration(self.eta_s)}"
+        )
+        if self.side_changes:
+            text += f"; {self.side_changes} side change(s) where the arms must pass each other"
+        return text
+
+
+def route_time(route: Sequence[PlanPoint], motion: MotionParams,
+               start: Mapping[str, float] | None = None) -> tuple[float, dict[str, float]]:
+    """Total move time (s) and travel per axis (degrees) of visiting ``route`` in order,
+    starting from ``start`` (axis → degrees; default: the first point, i.e. no first move)."""
+    c = coords(route)
+    if len(c) == 0:
+        return 0.0, {a: 0.0 for a in AXES}
+    if start is not None:
+        first = np.array([start.get(a, c[0, j]) for j, a in enumerate(AXES)], dtype=float)
+        c = np.vstack([first, c])
+    d = np.abs(np.diff(c, axis=0))
+    t = float(move_costs(c[:-1], c[1:], motion).sum())
+    return t, {a: float(d[:, j].sum()) for j, a in enumerate(AXES)}
+
+
+def dry_run(plan: Plan, limits: Limits, motion: MotionParams, *,
+            order: Sequence[int] | None = None, skip: Iterable[int] = (),
+            start: Mapping[str, float] | None = None) -> DryRun:
+    """Dry run of ``plan``: the reachable points not in ``skip``, visited in ``order`` (plan
+    indices; default: the optimised order of :func:`app.ordering.order_points`)."""
+    from app.ordering import order_points
+
+    check = check_plan(plan, limits)
+    skip_set = set(skip)
+    todo = [p for p in check.reachable if p.index not in skip_set]
+    if order is None:
+        route = order_points(todo, motion, limits).points
+    else:
+        by_index = {p.index: p for p in todo}
+        route = [by_index[i] for i in order if i in by_index]
+    move_s, travel = route_time(route, motion, start)
+    c = coords(route)
+    crossings = int(move_crosses(c[:-1], c[1:], limits, motion).sum()) if len(c) > 1 else 0
+    return DryRun(
+        points=check.total,
+        reachable=len(check.reachable),
+        unreachable=check.unreachable,
+        skipped=len(check.reachable) - len(todo),
+        motion_deg=travel,
+        move_s=move_s,
+        eta_s=move_s + len(route) * motion.per_point_s,
+        side_changes=crossings,
+    )
+
+
+def format_duration(seconds: float) -> str:
+    """``1 h 02 min``, ``3 min 05 s`` or ``12.3 s``."""
+    s = float(seconds)
+    if s >= 3600:
+        return f"{int(s // 3600)} h {int(s % 3600 // 60):02d} min"
+    if s >= 60:
+        return f"{int(s // 60)} min {int(s % 60):02d} s"
+    return f"{s:.1f} s"
