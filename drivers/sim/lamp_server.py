@@ -38,6 +38,7 @@ from dataclasses import dataclass
 
 import numpy as np
 from pymodbus.constants import ExcCodes
+from pymodbus.framer import FramerType
 from pymodbus.server import ModbusTcpServer
 from pymodbus.simulator import DataType, SimData, SimDevice
 from pymodbus.simulator.simutils import SimUtils
@@ -100,6 +101,10 @@ class LampPhysics:
 class LampControllerEmulator:
     """A Modbus TCP lamp controller on 127.0.0.1 (see the module docstring).
 
+    ``framer="rtu"`` serves RTU frames over the TCP socket instead (an RS-485 line behind a
+    serial-to-Ethernet bridge): a pymodbus ``ModbusSerialClient("socket://host:port")`` talks to it,
+    which is how the driver's ``transport = "rtu"`` is tested without hardware.
+
     >>> with LampControllerEmulator(SimClock("fast")) as lamp:   # doctest: +SKIP
     ...     host, port = lamp.address
     """
@@ -112,7 +117,11 @@ class LampControllerEmulator:
         physics: LampPhysics | None = None,
         host: str = "127.0.0.1",
         port: int = 0,
+        framer: str = "socket",
     ) -> None:
+        if framer not in ("socket", "rtu"):
+            raise ValueError(f"framer must be 'socket' (Modbus TCP) or 'rtu', not {framer!r}")
+        self.framer = framer
         self.clock = clock
         self.map = register_map
         self.device_id = device_id
@@ -353,7 +362,8 @@ class LampControllerEmulator:
         return SimDevice(id=self.device_id, simdata=blocks, action=self._action)
 
     async def _serve(self) -> None:
-        server = ModbusTcpServer(self._device(), address=(self._host, self._port))
+        framer = FramerType.RTU if self.framer == "rtu" else FramerType.SOCKET
+        server = ModbusTcpServer(self._device(), address=(self._host, self._port), framer=framer)
         await server.serve_forever(background=True)
         if self._port == 0:
             self._port = server.transport.sockets[0].getsockname()[1]

@@ -25,9 +25,10 @@ the virtual world, in amps), plus Gaussian noise with variance
 ``B = 1 / (2 T)``, ``T = NPLC / line_frequency_hz`` the integration time), from a seeded numpy
 Generator. Each ``READ?`` advances the clock by ``T`` (fast mode: virtual time, no wall time; real
 mode: the reply comes ``T`` later). Ranges are the 6485 decades 2 nA … 20 mA; a reading above
-1.05 × range overflows. Auto range chooses the range from the previous reading, as a real
-auto-ranger only learns from a measurement: a step up in signal can give one overflowed reading,
-after which the range is right (the driver retries).
+1.05 × range overflows. Auto range picks the best range for the present current before the
+reading (the 6485 ranges internally). With ``autorange_lag=True`` it instead chooses the range
+from the previous reading, like a slow auto-ranger: a step up in signal then gives one overflowed
+reading, after which the range is right (the driver retries).
 
 Fault injection (thread-safe): :meth:`ScpiDetectorEmulator.inject_garbage`,
 :meth:`~ScpiDetectorEmulator.drop_replies`, :meth:`~ScpiDetectorEmulator.delay_replies`.
@@ -83,6 +84,7 @@ class DetectorEmulatorConfig:
     shot_noise: bool = True
     seed: int = 0
     zero_check_after_reset: bool = True
+    autorange_lag: bool = False
 
     def quiet(self) -> DetectorEmulatorConfig:
         """The same meter with every noise source off."""
@@ -96,6 +98,7 @@ class DetectorEmulatorConfig:
             shot_noise=False,
             seed=self.seed,
             zero_check_after_reset=self.zero_check_after_reset,
+            autorange_lag=self.autorange_lag,
         )
 
 
@@ -243,6 +246,11 @@ class ScpiDetectorEmulator:
         with self._lock:
             self._delay_n += n
             self._delay_s = seconds
+
+    def clear_faults(self) -> None:
+        """Cancel any pending injected faults."""
+        with self._lock:
+            self._garbage = self._drop = self._delay_n = 0
 
     # ----------------------------------------------------------------------------- lifecycle
     def start(self) -> str:
@@ -427,11 +435,13 @@ class ScpiDetectorEmulator:
         self.clock.advance(self.integration_time_s())
         c = self.config
         true = 0.0 if self._zero_check else c.gain * float(self.signal_fn()) + c.dark_a
-        value = true + self._rng.normal(0.0, 1.0) * self.noise_std(true)
+        if self._auto and not c.autorange_lag:
+            self._range = _best_range(true)
+        value = true + float(self._rng.normal()) * self.noise_std(true)
         status = 0
         if abs(value) > self._range * OVERRANGE:
             value, status = OVERFLOW_VALUE, STATUS_OVERFLOW
-            if self._auto:
+            if self._auto:  # up-range for the next reading
                 self._range = _best_range(true)
         elif self._auto:
             self._range = _best_range(value)

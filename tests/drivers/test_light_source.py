@@ -85,6 +85,7 @@ def test_config_rejects_unknown_key_and_bad_values():
         LampConfig.from_dict({"ready_bit": 16}, where="[lamp]")
     cfg = LampConfig.from_dict({"transport": "rtu", "serial_port": "/dev/ttyUSB0", "timeout_s": 2})
     assert cfg.timeout_s == 2.0 and cfg.endpoint == "rtu /dev/ttyUSB0@19200 id 1"
+    assert LampConfig.from_dict({"fault_reset_coil": -1}).fault_reset_coil is None
 
 
 def test_driver_defaults_match_emulator_map():
@@ -243,3 +244,38 @@ def test_close_switches_the_lamp_off(emulator, probe):
     assert not _coil(probe)
     assert not emulator.is_on
     src.close()  # idempotent
+
+
+def test_rtu_transport_over_a_socket_bridge(clock):
+    """transport = "rtu": pymodbus's serial client with RTU framing (via a socket:// URL)."""
+    with LampControllerEmulator(clock, framer="rtu") as emu:
+        host, port = emu.address
+        cfg = LampConfig.from_dict(
+            {"transport": "rtu", "serial_port": f"socket://{host}:{port}", **FAST}
+        )
+        src = ModbusLightSource(cfg)
+        src.connect()
+        try:
+            src.on(0.4)
+            assert emu.is_on and emu.setpoint == pytest.approx(0.4)
+            assert src.status().on
+        finally:
+            src.close()
+        assert not emu.is_on
+
+
+def test_real_clock_warm_up_takes_wall_time():
+    clock = SimClock("real")
+    physics = LampPhysics(warmup_tau_s=0.05, ready_tolerance=0.05, drift_amplitude=0.0,
+                          noise_std=0.0)  # fmt: skip
+    with LampControllerEmulator(clock, physics=physics) as emu:
+        src = ModbusLightSource(_config(emu, poll_interval_s=0.01, stability_window_s=0.05))
+        src.connect()
+        try:
+            t0 = time.monotonic()
+            src.on(1.0)
+            st = src.wait_ready(5.0)
+            assert st.ready and time.monotonic() - t0 >= 0.05 * 3.0  # ready at 95 %: 3 tau
+            assert emu.output() > 0.99
+        finally:
+            src.close()
