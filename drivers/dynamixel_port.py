@@ -192,7 +192,9 @@ class DynamixelBus:
         self.last_error[dxl_id] = error
         if error & 0x7F:
             text = describe_error(error)
-            log.error("%s: %s: %s: servo replied %s", self.device, self.label(dxl_id), request, text)
+            log.error(
+                "%s: %s: %s: servo replied %s", self.device, self.label(dxl_id), request, text
+            )
             raise DeviceError(
                 self.device, f"{self.label(dxl_id)}: {request}: servo replied {text}",
                 request=request, reply=f"error 0x{error:02X}",
@@ -203,7 +205,9 @@ class DynamixelBus:
     def ping(self, dxl_id: int) -> int:
         """Model number of ``dxl_id``."""
         req = "ping"
-        error, model = self._transact(dxl_id, req, lambda: _reorder(self.ph.ping(self.port, dxl_id)))
+        error, model = self._transact(
+            dxl_id, req, lambda: _reorder(self.ph.ping(self.port, dxl_id))
+        )
         self._check_error(dxl_id, req, error)
         return int(model)
 
@@ -254,6 +258,9 @@ class DynamixelBus:
             result = group.txRxPacket()
             if result == COMM_SUCCESS:
                 for dxl_id in ids:
+                    if group.errors.get(dxl_id, 0) & 0x7F == ERR_CRC:
+                        group.failed_id = dxl_id  # our request arrived damaged: send again
+                        return COMM_RX_CORRUPT, 0, None
                     if len(group.data_dict[dxl_id]) != length:
                         group.failed_id = dxl_id
                         if group.errors.get(dxl_id, 0) & 0x7F:

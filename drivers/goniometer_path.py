@@ -3,8 +3,10 @@
 Each axis runs its own rest-to-rest trapezoid (:mod:`drivers.motion`), all started together. The
 difference of two axes' angles is then piecewise quadratic in time, with breaks where either axis
 ends its acceleration, starts its deceleration or stops. Its extremes are at those breaks or at a
-vertex inside a piece, so evaluating :func:`drivers.motion.position_at` there gives the exact
-minimum and maximum of the difference over the whole move (no sampling error).
+vertex inside a piece, so evaluating the profile there gives the exact minimum and maximum of
+the difference over the whole move (no sampling error). :func:`trapezoid_position` is a scalar,
+pure-Python copy of :func:`drivers.motion.position_at` (the numpy version costs ~25 µs a call;
+the tests check that both agree).
 """
 
 from __future__ import annotations
@@ -12,7 +14,7 @@ from __future__ import annotations
 import math
 from dataclasses import dataclass
 
-from drivers.motion import move_time, position_at
+from drivers.motion import move_time
 
 
 @dataclass(frozen=True)
@@ -43,7 +45,35 @@ class AxisMove:
     def at(self, t: float) -> float:
         if self.end == self.start:
             return self.start
-        return self.start + float(position_at(t, self.end - self.start, self.velocity, self.accel))
+        return self.start + trapezoid_position(t, self.end - self.start, self.velocity, self.accel)
+
+
+def trapezoid_position(t: float, distance: float, velocity: float, accel: float) -> float:
+    """Signed displacement (deg) at ``t`` (s) of a rest-to-rest trapezoid over ``distance`` (deg)
+    with top ``velocity`` (deg/s) and ``accel`` (deg/s², ``inf`` = unlimited)."""
+    d = abs(distance)
+    sign = 1.0 if distance >= 0 else -1.0
+    if t <= 0.0 or d == 0.0:
+        return 0.0
+    if math.isinf(accel):
+        return sign * min(velocity * t, d)
+    v = velocity
+    if d < v * v / accel:
+        v = math.sqrt(d * accel)  # triangle
+        t_total = 2.0 * v / accel
+    else:
+        t_total = d / v + v / accel
+    if t >= t_total:
+        return sign * d
+    t_acc = v / accel
+    if t <= t_acc:
+        s = 0.5 * accel * t * t
+    elif t <= t_total - t_acc:
+        s = 0.5 * accel * t_acc * t_acc + v * (t - t_acc)
+    else:
+        td = t_total - t
+        s = d - 0.5 * accel * td * td
+    return sign * s
 
 
 def difference_range(a: AxisMove, b: AxisMove) -> tuple[float, float, float]:

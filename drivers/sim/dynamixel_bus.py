@@ -10,10 +10,11 @@ SYNC_WRITE, FAST_SYNC_READ, BULK_READ, BULK_WRITE. A packet with a bad CRC gets 
 when it is addressed to one servo, a status with the CRC error. Status Return Level is honoured.
 
 Fast clock: in ``fast`` mode motion takes no wall time. Each motion-status poll (a read that
-overlaps addresses 122–135: Moving, Moving Status, Present Velocity/Position) of servos that are
-moving advances the shared clock by ``max(1 ms, remaining/2, duration/4)`` of the longest running
-profile among the polled servos, capped at its end. A poller therefore sees any move finish in at
-most 3–4 polls, still passing intermediate positions. In ``real`` mode the clock is wall time.
+includes Moving (122) or Moving Status (123); reads of Present Position alone do not count) of
+servos that are moving advances the shared clock by half the duration of the longest running
+profile among the polled servos (at least 1 ms), capped at its end. A poller therefore sees any
+move finish on its second poll, after one intermediate (mid-move) answer, so an e-stop can still
+land mid-move. In ``real`` mode the clock is wall time.
 
 Faults (:class:`BusFaults`, ``emulator.faults``): corrupt, drop or delay the next N status
 packets; silence a servo (it never answers); per-servo hardware errors through
@@ -207,7 +208,9 @@ class DynamixelBusEmulator:
                     continue
                 for delay, reply in self.feed(data, self._parser):
                     if delay > 0.0 or pending:
-                        pending.append((time.monotonic() + delay, reply))
+                        # keep the wire order: nothing overtakes a late reply
+                        due_at = max([time.monotonic() + delay] + [d for d, _ in pending])
+                        pending.append((due_at, reply))
                     else:
                         self._write(reply)
 
@@ -266,8 +269,9 @@ class DynamixelBusEmulator:
         servo = self.servos.get(p.dxl_id)
         if servo is None:
             return []
+        reply = self._reply_level_ok(servo, inst)  # the level before this instruction applies
         status = self._single(servo, p)
-        if status is None or not self._reply_level_ok(servo, inst):
+        if status is None or not reply:
             return []
         return [(servo.dxl_id, status)]
 
@@ -319,7 +323,7 @@ class DynamixelBusEmulator:
         left, dur = max((s.remaining() for s in servos), default=(0.0, 0.0))
         if left <= 0.0:
             return
-        step = min(left, max(FAST_QUANTUM_S, left / 2.0, dur / 4.0))
+        step = min(left, max(FAST_QUANTUM_S, dur / 2.0))
         self.clock.advance(step)
 
     def _sync(self, p: pk.Packet) -> list[tuple[int, bytes]]:

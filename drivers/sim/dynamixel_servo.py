@@ -124,8 +124,9 @@ TABLE_END = 148
 EEPROM_END = 64
 #: Addresses whose value is computed from the motion state at read time.
 DYNAMIC_FIRST, DYNAMIC_END = 120, 144
-#: Reads overlapping these addresses are motion-status polls (they advance a fast clock).
-STATUS_FIRST, STATUS_END = 122, 136
+#: Reads overlapping these addresses (Moving, Moving Status) are motion-status polls: they
+#: advance a fast clock.
+STATUS_FIRST, STATUS_END = 122, 124
 _OPERATING_MODES = {0, 1, 3, 4, 5, 16}
 
 
