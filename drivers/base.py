@@ -32,7 +32,9 @@ class Goniometer(Protocol):
         """Raise :class:`drivers.errors.LimitError` if the move from the present position to
         ``targets`` would break a soft limit or the arm separation anywhere along its path."""
 
-    def move(self, targets: Mapping[str, float], timeout_s: float | None = None) -> dict[str, float]:
+    def move(
+        self, targets: Mapping[str, float], timeout_s: float | None = None
+    ) -> dict[str, float]:
         """Start all axes together, wait for arrival, return the measured angles (degrees)."""
 
     def positions(self) -> dict[str, float]:
