@@ -1,0 +1,434 @@
+"""The paper's estimator for one cross-section (§3.2–3.5), with a refinement stage beyond it.
+
+Pipeline on a (G, G) grid of V indexed [phi_i, phi_r] (NaN = not measured):
+
+1. main faces: d(h) = max V along each half vector (eq. 11)          — estimation.faces
+2. shadow lengths d_m = d(h) − V on usable samples (eq. 12), grazing lines L_n (eqs. 13–14),
+   their concurrency → occluding vertices (eqs. 15–16, §3.4.3)     — estimation.occluders
+3. join the faces so every occluder lies on the profile (§3.5)        — estimation.join
+4. confirm each join with the forward model; count the joins that reproduce V (ambiguity)
+5. refinement (beyond the paper): least squares on facet lengths and normals, started from the
+   paper's estimate, with an uncertainty for every vertex            — estimation.refine
+
+Lengths are in the unit of V. See docs/estimator.md.
+"""
+
+from __future__ import annotations
+
+import time
+from dataclasses import dataclass, field
+
+import numpy as np
+
+from estimation.errors import InputError
+from estimation.faces import HalfVectorLine, estimate_noise, half_vector_lines
+from estimation.forward import visible_measure
+from estimation.grid import check_step
+from estimation.join import JoinFace, search_joins, vertices_of
+from estimation.occluders import (
+    GrazingLine,
+    Occluder,
+    fit_occluder,
+    refine_alpha,
+    segment_runs,
+    successive_intersections,
+)
+from estimation.profile import Profile
+
+
+@dataclass
+class EstimateOptions:
+    """Knobs of the estimator. Noise levels default to an estimate from the data itself."""
+
+    noise_abs: float | None = None  # absolute noise of V (length unit)
+    noise_rel: float | None = None  # relative noise of V
+    refine: bool | None = None  # None: refine when the paper's estimate does not reproduce V
+    max_joins: int = 64
+    max_nodes: int = 100_000
+    uncertainty: bool = True
+
+
+@dataclass
+class FaceEstimate:
+    m: int
+    h_deg: float
+    alpha_deg: float
+    length: float
+    n_samples: int
+    occluders: list[Occluder] = field(default_factory=list)
+    alpha_refined: bool = False
+    right_hp: np.ndarray | None = None
+    left_hp: np.ndarray | None = None
+    partial: bool = False  # the maximum is reached at one sample only: maybe never fully seen
+
+
+@dataclass
+class Estimate:
+    profile: Profile | None
+    faces: list[FaceEstimate]
+    order: tuple[int, ...]
+    occluders_abs: np.ndarray  # (K, 2) occluding vertices in the profile's frame
+    joins_found: int
+    joins_reproducing: int
+    search_exhausted: bool
+    occluders_missed: int
+    residual_max: float
+    residual_rms: float
+    V_model: np.ndarray | None
+    noise: tuple[float, float]
+    missing_samples: int
+    total_samples: int
+    refined: bool
+    vertex_std: np.ndarray | None
+    timings: dict[str, float]
+    notes: list[str]
+
+    def report(self) -> dict:
+        """A JSON-ready summary (the REPORT.json of `microbrdf estimate`)."""
+        p = self.profile
+        return {
+            "facets_found": len(self.faces),
+            "residual_max": self.residual_max,
+            "residual_rms": self.residual_rms,
+            "residual_units": "units of the input",
+            "faces": [
+                {
+                    "h_deg": f.h_deg,
+                    "alpha_deg": f.alpha_deg,
+                    "alpha_refined_from_shadows": f.alpha_refined,
+                    "length": f.length,
+                    "samples": f.n_samples,
+                    "occluders": [
+                        {
+                            "side": o.side,
+                            "relative_to": "end vertex" if o.side == "right" else "start vertex",
+                            "position": [float(o.rel[0]), float(o.rel[1])],
+                            "lines": o.n_lines,
+                            "phi_range_deg": list(o.phi_range),
+                            "rms_line_distance": o.rms,
+                        }
+                        for o in f.occluders
+                    ],
+                }
+                for f in self.faces
+            ],
+            "occluding_vertices": self.occluders_abs.tolist(),
+            "join": {
+                "order": list(self.order),
+                "joins_satisfying_occluders": self.joins_found,
+                "joins_reproducing_brdf": self.joins_reproducing,
+                "ambiguous": self.joins_reproducing > 1,
+                "search_exhausted": self.search_exhausted,
+                "occluders_not_on_profile": self.occluders_missed,
+            },
+            "profile": None if p is None else {"x": p.x.tolist(), "z": p.z.tolist()},
+            "vertex_std": None if self.vertex_std is None else self.vertex_std.tolist(),
+            "refined": self.refined,
+            "noise_estimate": {"abs": self.noise[0], "rel": self.noise[1]},
+            "samples": {"measured": self.total_samples - self.missing_samples,
+                        "missing": self.missing_samples, "grid": self.total_samples},
+            "timings_s": self.timings,
+            "notes": self.notes,
+        }
+
+
+def _sigma_v(value, noise):
+    floor, rel = noise
+    return np.sqrt(floor**2 + (rel * np.asarray(value)) ** 2)
+
+
+def _face_length(line: HalfVectorLine, noise) -> float:
+    top = float(np.max(line.value))
+    if noise[0] == 0 and noise[1] == 0:
+        return top
+    # noisy: the maximum is biased upward; average the samples within the noise of the top
+    sig = float(_sigma_v(top, noise)) / np.sqrt(np.maximum(line.n_measurements.max(), 1))
+    plateau = line.value[line.value >= top - 2.5 * sig]
+    return float(np.mean(plateau))
+
+
+def _grazing_lines(line: HalfVectorLine, L: float, tol_sigma: float):
+    """Usable grazing lines of a face: same-side samples (certain) for each side, and
+    opposite-side samples read as right-side shadows (``either``, resolved by the join)."""
+    right, left, either = [], [], []
+    for a, b, v in zip(line.phi_a, line.phi_b, line.value, strict=True):
+        sigma = L - v
+        if sigma <= tol_sigma:
+            continue
+        if sigma >= L - tol_sigma:
+            continue
+        if b <= 90.0:
+            right.append(GrazingLine(float(a), float(sigma), True))
+        elif a >= 90.0:
+            left.append(GrazingLine(float(b), float(sigma), True))
+        else:
+            either.append(GrazingLine(float(a), float(sigma), True))
+    right.sort(key=lambda g: g.phi_deg)
+    left.sort(key=lambda g: -g.phi_deg)
+    either.sort(key=lambda g: g.phi_deg)
+    return right, left, either
+
+
+def _half_planes(line: HalfVectorLine, L: float, alpha: float, tol_sigma: float):
+    """(sin, cos, u_B) rows for the right and left half-plane constraints of a face
+    (estimation.join): certain grazing samples and the directions of fully lit pairs."""
+    right, left = [], []
+    for a, b, v in zip(line.phi_a, line.phi_b, line.value, strict=True):
+        sigma = L - v
+        if sigma >= L - tol_sigma:
+            continue
+        lit = sigma <= tol_sigma
+        s = 0.0 if lit else sigma
+        if b <= 90.0 or lit:
+            if a < 90.0:
+                right.append((a, s))
+        if a >= 90.0 or lit:
+            if b > 90.0:
+                left.append((b, s))
+    def rows(items, sign):
+        if not items:
+            return np.zeros((0, 3))
+        phi = np.radians([p for p, _ in items])
+        sig = np.array([q for _, q in items])
+        uB = sign * sig * np.cos(phi - np.radians(alpha))
+        return np.stack([np.sin(phi), np.cos(phi), uB], axis=1)
+    return rows(right, -1.0), rows(left, 1.0)
+
+
+def _run_occluder(run, alpha, side, tol, store):
+    q, res = fit_occluder(run, alpha, side)
+    phi = np.radians([g.phi_deg for g in run])
+    A = np.stack([np.sin(phi), -np.cos(phi)], 1)
+    rms = float(np.sqrt(np.mean(res**2)))
+    try:
+        cov = np.linalg.inv(A.T @ A)
+        std = float(np.sqrt(max(np.trace(cov), 0.0))) * max(rms, tol / 3)
+    except np.linalg.LinAlgError:
+        std = np.inf
+    phis = [g.phi_deg for g in run]
+    return Occluder(
+        side=side,
+        rel=q,
+        n_lines=len(run),
+        phi_range=(float(min(phis)), float(max(phis))),
+        rms=rms,
+        std=std,
+        intersections=successive_intersections(run, alpha, side) if store else [],
+    )
+
+
+def _occluders_for(lines_by_side, alpha, tol, store_intersections=True):
+    occ = []
+    for side, lines in lines_by_side.items():
+        if side == "either":
+            for run in segment_runs(lines, alpha, "right", tol):
+                o = _run_occluder(run, alpha, "right", tol, store_intersections)
+                h = 2 * alpha
+                mirrored = [GrazingLine(h - g.phi_deg, g.sigma, True) for g in run]
+                o.side = "either"
+                o.rel_alt = fit_occluder(mirrored, alpha, "left")[0]
+                occ.append(o)
+            continue
+        for run in segment_runs(lines, alpha, side, tol):
+            occ.append(_run_occluder(run, alpha, side, tol, store_intersections))
+    return occ
+
+
+def extract_faces(V: np.ndarray, step_deg: float, noise, top: float) -> list[FaceEstimate]:
+    """Steps 1–2: main faces and their occluders."""
+    lines = half_vector_lines(V, step_deg)
+    floor, rel = noise
+    exact = floor == 0 and rel == 0
+    threshold = 1e-9 * top if exact else max(6.0 * floor, 1e-3 * top)
+    faces = []
+    half_bin = step_deg / 4.0
+    for line in lines:
+        if line.value.size == 0 or np.max(line.value) <= threshold:
+            continue
+        L = _face_length(line, noise)
+        sig = float(_sigma_v(L, noise))
+        tol_sigma = 1e-9 * L if exact else 3.0 * sig
+        right, left, either = _grazing_lines(line, L, tol_sigma)
+        by_side = {"right": right, "left": left, "either": either}
+        base_tol = 1e-9 * max(top, L) if exact else 3.0 * sig
+        alpha = line.h_deg
+        # first pass with the bin centre: the normal may be anywhere in the bin
+        tol = base_tol + L * np.radians(half_bin)
+        occ = _occluders_for(by_side, alpha, tol, False)
+        refined = []
+        for o in occ:
+            if o.side == "either":
+                continue
+            run_lines = [g for g in by_side[o.side]
+                         if o.phi_range[0] <= g.phi_deg <= o.phi_range[1]]
+            a = refine_alpha(run_lines, o.side, line.h_deg, half_bin)
+            if a is not None:
+                refined.append((a, o.n_lines))
+        if refined:
+            w = np.array([n for _, n in refined], float)
+            alpha = float(np.sum([a for a, _ in refined] * w) / w.sum())
+        tol = base_tol + (0.0 if refined else L * np.radians(half_bin))
+        occ = _occluders_for(by_side, alpha, tol, True)
+        rhp, lhp = _half_planes(line, L, alpha, tol_sigma)
+        partial = exact and int(np.sum(line.value >= L - tol_sigma)) < 2
+        faces.append(
+            FaceEstimate(line.m, line.h_deg, alpha, L, int(line.value.size), occ, bool(refined),
+                         rhp, lhp, partial)
+        )
+    return faces
+
+
+def _vectors(faces):
+    a = np.radians([f.alpha_deg for f in faces])
+    L = np.array([f.length for f in faces])
+    return np.stack([L * np.sin(a), -L * np.cos(a)], axis=1)
+
+
+def _residual(Vm, V, mask):
+    r = (Vm - V)[mask]
+    return float(np.max(np.abs(r))) if r.size else 0.0, float(np.sqrt(np.mean(r**2)))
+
+
+def estimate_profile(V: np.ndarray, step_deg: float, options: EstimateOptions | None = None
+                     ) -> Estimate:
+    """Estimate a cross-section from V on the grid of step ``step_deg`` (degrees)."""
+    opts = options or EstimateOptions()
+    t0 = time.perf_counter()
+    g = check_step(step_deg)
+    V = np.asarray(V, dtype=float)
+    if V.shape != (g, g):
+        raise InputError(f"V has shape {V.shape}, the {step_deg:g}° grid needs ({g}, {g})")
+    mask = np.isfinite(V)
+    if not mask.any():
+        raise InputError("no measured sample")
+    top = float(np.nanmax(V))
+    if not top > 0:
+        raise InputError("every measured value is zero or negative")
+    notes: list[str] = []
+    auto = estimate_noise(V, half_vector_lines(V, step_deg))
+    noise = (
+        auto[0] if opts.noise_abs is None else opts.noise_abs,
+        auto[1] if opts.noise_rel is None else opts.noise_rel,
+    )
+    if noise[0] < 1e-12 * top:
+        noise = (0.0, noise[1])
+    if noise[1] < 1e-10:
+        noise = (noise[0], 0.0)
+    exact = noise == (0.0, 0.0)
+    timings = {}
+    faces = extract_faces(V, step_deg, noise, top)
+    timings["faces_and_occluders"] = time.perf_counter() - t0
+    missing = int(g * g - mask.sum())
+    if not faces:
+        raise InputError("no main face: every half vector is below the noise")
+
+    vectors = _vectors(faces)
+    scale = float(np.sum([f.length for f in faces]))
+    half_bin = np.radians(step_deg / 4.0)
+    jfaces = []
+    for f, w in zip(faces, vectors, strict=True):
+        chain = len(faces) * (float(_sigma_v(f.length, noise)) * 3 + (0 if f.alpha_refined else
+                                                                     f.length * half_bin))
+        jfaces.append(
+            JoinFace(
+                vector=w,
+                right=tuple(o.rel for o in f.occluders if o.side == "right"),
+                left=tuple(o.rel for o in f.occluders if o.side == "left"),
+                either=tuple((o.rel, o.rel_alt) for o in f.occluders if o.side == "either"),
+                right_hp=f.right_hp,
+                left_hp=f.left_hp,
+                partial=f.partial,
+                tol=max(1e-7 * scale, 3 * max((o.std for o in f.occluders), default=0.0))
+                + chain,
+            )
+        )
+    t1 = time.perf_counter()
+    n_occ = sum(len(f.occluders) for f in faces)
+    result = None
+    misses = 0
+    for misses in range(0, n_occ + 1):
+        result = search_joins(jfaces, opts.max_joins, opts.max_nodes, allow_misses=misses)
+        if result.orders:
+            break
+    if misses:
+        notes.append(f"{misses} occluding vertex/vertices lie on no join of the main faces "
+                     "(a facet the light never reaches, or noise)")
+    timings["join_search"] = time.perf_counter() - t1
+
+    t2 = time.perf_counter()
+    sig_all = _sigma_v(np.where(mask, V, 0.0), noise)[mask]
+    tol_max = 1e-6 * top if exact else 4.0 * float(np.max(sig_all))
+    best = None
+    reproducing = 0
+    for order, ext in zip(result.orders, result.extensions, strict=True):
+        verts = vertices_of(order, vectors, ext)
+        prof = Profile(verts[:, 0], verts[:, 1])
+        Vm = visible_measure(prof, step_deg)
+        rmax, rrms = _residual(Vm, V, mask)
+        ok = rmax <= tol_max if exact else rrms <= 1.5 * float(np.sqrt(np.mean(sig_all**2)))
+        reproducing += ok
+        if best is None or rrms < best[2]:
+            best = (order, prof, rrms, rmax, Vm, ext)
+    timings["confirm"] = time.perf_counter() - t2
+    order, prof, rrms, rmax, Vm, ext = best
+    for k, dk in enumerate(ext):
+        faces[k].length += dk
+    refined = False
+    vstd = None
+    need_refine = opts.refine if opts.refine is not None else (rmax > tol_max or not exact)
+    if need_refine:
+        from estimation.refine import refine_profile
+
+        t3 = time.perf_counter()
+        fit = refine_profile(V, step_deg, [faces[k] for k in order], noise,
+                             uncertainty=opts.uncertainty)
+        if fit.rms < rrms:
+            prof, Vm = fit.profile, fit.V_model
+            rmax, rrms = _residual(Vm, V, mask)
+            refined = True
+            vstd = fit.vertex_std
+            for k, f in enumerate(order):
+                faces[f].length = float(fit.lengths[k])
+                faces[f].alpha_deg = float(fit.alphas[k])
+        timings["refine"] = time.perf_counter() - t3
+    occ_abs = _absolute_occluders(faces, order, prof)
+    timings["total"] = time.perf_counter() - t0
+    if reproducing > 1:
+        notes.append(f"{reproducing} joins reproduce V: the BRDF does not decide between them")
+    return Estimate(
+        profile=prof,
+        faces=faces,
+        order=tuple(order),
+        occluders_abs=occ_abs,
+        joins_found=len(result.orders),
+        joins_reproducing=int(reproducing),
+        search_exhausted=result.exhausted,
+        occluders_missed=misses,
+        residual_max=rmax,
+        residual_rms=rrms,
+        V_model=Vm,
+        noise=noise,
+        missing_samples=missing,
+        total_samples=g * g,
+        refined=refined,
+        vertex_std=vstd,
+        timings=timings,
+        notes=notes,
+    )
+
+
+def _absolute_occluders(faces, order, prof: Profile) -> np.ndarray:
+    pts = []
+    for pos, f in enumerate(order):
+        start = np.array([prof.x[pos], prof.z[pos]])
+        end = np.array([prof.x[pos + 1], prof.z[pos + 1]])
+        for o in faces[f].occluders:
+            if o.side == "either":
+                a, b = end + o.rel, start + o.rel_alt
+                verts = np.stack([prof.x, prof.z], 1)
+                da = np.min(np.hypot(*(verts - a).T))
+                db = np.min(np.hypot(*(verts - b).T))
+                pts.append(a if da <= db else b)
+            else:
+                pts.append((end if o.side == "right" else start) + o.rel)
+    return np.array(pts).reshape(-1, 2)

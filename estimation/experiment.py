@@ -1,0 +1,158 @@
+"""The paper's experiment (§4): random cross-sections → V → estimate → compare.
+
+Generator (docs/experiments.md): n facets, n uniform in [n_min, n_max]; normals drawn without
+replacement from the half-vector grid h = m·s/2 inside [alpha_min, alpha_max] (one facet per
+normal, as the paper's method assumes, and on the grid so that a normal is knowable from its bin);
+lengths uniform in [0.5, 1.5]; facets joined in the drawn order from (0, 0).
+
+Outcomes per section: *recovered* (same number of vertices, every vertex within ``vertex_tol`` of
+the width after translating both to start at (0, 0)); *BRDF reproduced* (max |V_est − V| within
+``brdf_tol`` of max V over the measured samples); *determined* (every facet fully visible for
+some grid pair, and exactly one join of the true facets satisfies the occluders and reproduces V).
+"""
+
+from __future__ import annotations
+
+import time
+from dataclasses import dataclass
+
+import numpy as np
+
+from estimation.estimator import EstimateOptions, estimate_profile
+from estimation.forward import visible_measure
+from estimation.grid import grid_angles
+from estimation.profile import Profile
+from estimation.visibility import both_lit, lit_boundary
+
+
+@dataclass(frozen=True)
+class GeneratorSettings:
+    n_min: int = 3
+    n_max: int = 8
+    alpha_min: float = 15.0
+    alpha_max: float = 165.0
+    length_min: float = 0.5
+    length_max: float = 1.5
+
+
+def random_section(rng: np.random.Generator, step_deg: float, gen=GeneratorSettings()) -> Profile:
+    """One random cross-section of the generator above."""
+    n = int(rng.integers(gen.n_min, gen.n_max + 1))
+    m_lo = int(np.ceil(2 * gen.alpha_min / step_deg))
+    m_hi = int(np.floor(2 * gen.alpha_max / step_deg))
+    m = rng.choice(np.arange(m_lo, m_hi + 1), size=n, replace=False)
+    alpha = np.radians(m * step_deg / 2.0)
+    L = rng.uniform(gen.length_min, gen.length_max, n)
+    w = np.stack([L * np.sin(alpha), -L * np.cos(alpha)], axis=1)
+    v = np.vstack([[0.0, 0.0], np.cumsum(w, axis=0)])
+    return Profile(v[:, 0], v[:, 1])
+
+
+def instrument_mask(step_deg: float, min_separation: float = 6.0, lo: float = 5.0,
+                    hi: float = 175.0) -> np.ndarray:
+    """Pairs a two-arm goniometer can measure: |phi_i − phi_r| >= 6°, both in [5°, 175°]."""
+    phi = grid_angles(step_deg)
+    pi, pr = np.meshgrid(phi, phi, indexing="ij")
+    return (np.abs(pi - pr) >= min_separation) & (pi >= lo) & (pi <= hi) & (pr >= lo) & (pr <= hi)
+
+
+def fully_visible(profile: Profile, step_deg: float) -> np.ndarray:
+    """Per facet: is it entirely lit and seen for some grid pair of its bin?"""
+    phi = grid_angles(step_deg)
+    c, right = lit_boundary(profile, phi)
+    m = np.floor(2 * profile.alpha_deg / step_deg + 0.5 + 1e-9).astype(int)
+    out = np.zeros(profile.n_facets, bool)
+    g = phi.size
+    for k in range(profile.n_facets):
+        i = np.arange(g)
+        j = m[k] - i - 2
+        ok = (j >= 0) & (j < g)
+        i, j = i[ok], j[ok]
+        frac = both_lit(c[i, k], right[i], c[j, k], right[j])
+        out[k] = bool(np.any(frac >= 1 - 1e-9))
+    return out
+
+
+@dataclass
+class SectionOutcome:
+    n_facets: int
+    recovered: bool
+    reproduced: bool
+    determined: bool
+    residual_max: float
+    seconds: float
+    ambiguous: bool
+    error: str = ""
+
+
+def run_section(profile: Profile, step_deg: float, noise=(0.0, 0.0), instrument=False,
+                rng=None, vertex_tol=1e-6, brdf_tol=1e-6) -> SectionOutcome:
+    V = visible_measure(profile, step_deg)
+    top = V.max()
+    data = V.copy()
+    if noise != (0.0, 0.0):
+        rel, ab = noise
+        data = V * (1 + rel * rng.standard_normal(V.shape)) + ab * top * rng.standard_normal(
+            V.shape
+        )
+    if instrument:
+        data[~instrument_mask(step_deg)] = np.nan
+    t = time.perf_counter()
+    try:
+        est = estimate_profile(data, step_deg, EstimateOptions(
+            noise_rel=None if noise == (0.0, 0.0) else noise[0],
+            noise_abs=None if noise == (0.0, 0.0) else noise[1] * top))
+    except Exception as exc:  # an estimator failure is an outcome of the experiment
+        return SectionOutcome(profile.n_facets, False, False, False, np.inf,
+                              time.perf_counter() - t, False, f"{type(exc).__name__}: {exc}")
+    dt = time.perf_counter() - t
+    truth = np.stack([profile.x - profile.x[0], profile.z - profile.z[0]], 1)
+    ep = est.profile
+    got = np.stack([ep.x - ep.x[0], ep.z - ep.z[0]], 1)
+    recovered = got.shape == truth.shape and float(np.max(np.abs(got - truth))) <= (
+        vertex_tol * profile.width
+    )
+    mask = np.isfinite(data)
+    Vm = visible_measure(ep, step_deg)
+    res = float(np.max(np.abs(Vm - V)[mask]))
+    reproduced = res <= brdf_tol * top
+    determined = bool(fully_visible(profile, step_deg).all()) and _unique_true_join(
+        profile, V, step_deg
+    )
+    return SectionOutcome(profile.n_facets, recovered, reproduced, determined, res, dt,
+                          est.joins_reproducing > 1)
+
+
+def _unique_true_join(profile: Profile, V: np.ndarray, step_deg: float) -> bool:
+    """Exactly one order of the true facets satisfies the occluders found in V and reproduces
+    V. Uses the estimator's own occluder extraction on the exact V, with the true facets."""
+    from estimation.estimator import extract_faces
+    from estimation.join import JoinFace, search_joins, vertices_of
+
+    faces = extract_faces(V, step_deg, (0.0, 0.0), float(V.max()))
+    m_true = np.floor(2 * profile.alpha_deg / step_deg + 0.5 + 1e-9).astype(int)
+    if len(set(m_true)) != profile.n_facets:
+        return False
+    by_m = {f.m: f for f in faces}
+    vectors = np.stack([profile.dx, profile.dz], 1)
+    scale = profile.lengths.sum()
+    jf = []
+    for k in range(profile.n_facets):
+        f = by_m.get(int(m_true[k]))
+        occ = f.occluders if f else []
+        jf.append(JoinFace(vectors[k],
+                           tuple(o.rel for o in occ if o.side == "right"),
+                           tuple(o.rel for o in occ if o.side == "left"),
+                           1e-6 * scale,
+                           tuple((o.rel, o.rel_alt) for o in occ if o.side == "either"),
+                           f.right_hp if f else None, f.left_hp if f else None))
+    res = search_joins(jf, max_joins=64, max_nodes=200_000)
+    if not res.exhausted:
+        return False
+    count = 0
+    for order in res.orders:
+        v = vertices_of(order, vectors)
+        Vm = visible_measure(Profile(v[:, 0], v[:, 1]), step_deg)
+        if np.max(np.abs(Vm - V)) <= 1e-6 * V.max():
+            count += 1
+    return count == 1

@@ -1,0 +1,94 @@
+"""Step 1 of the estimator (paper §3.3): main faces from the maxima of V along half vectors.
+
+A sample (phi_i, phi_r) of the grid of step s belongs to half-vector bin m with
+phi_i + phi_r = m·s (h = m·s/2). By eq. 10 occlusion only removes length, so the length of
+facets with normal h is d(h) = max V over the bin's samples (eq. 11). Each bin with d(h) above
+the noise gives one main face of normal h and length d(h) (the paper's assumption: one facet per
+normal).
+
+Reciprocity V(i, r) = V(r, i) lets the two measurements of an unordered pair be averaged, which
+halves the noise variance where both exist.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+import numpy as np
+
+
+@dataclass(frozen=True)
+class HalfVectorLine:
+    """The samples of one half-vector bin, as unordered pairs phi_a < phi_b (degrees).
+
+    ``value`` is the (reciprocity-averaged) V of each pair; NaN pairs are left out. The pair
+    phi_a = phi_b (retro-reflection) is kept with phi_a == phi_b.
+    """
+
+    m: int
+    h_deg: float
+    phi_a: np.ndarray
+    phi_b: np.ndarray
+    value: np.ndarray
+    n_measurements: np.ndarray  # 1 or 2 (both orders measured)
+
+
+def half_vector_lines(V: np.ndarray, step_deg: float) -> list[HalfVectorLine]:
+    """Split a (G, G) grid [phi_i, phi_r] (NaN = missing) into its half-vector lines."""
+    g = V.shape[0]
+    both = np.stack([V, V.T])
+    n_meas = np.sum(np.isfinite(both), axis=0)
+    total = np.nansum(both, axis=0)
+    with np.errstate(invalid="ignore", divide="ignore"):
+        sym = np.where(n_meas > 0, total / np.maximum(n_meas, 1), np.nan)
+    ii, jj = np.triu_indices(g)  # i <= j: phi_a <= phi_b
+    keep = np.isfinite(sym[ii, jj])
+    ii, jj = ii[keep], jj[keep]
+    m = ii + jj + 2
+    order = np.lexsort((ii, m))
+    ii, jj, m = ii[order], jj[order], m[order]
+    lines = []
+    if m.size == 0:
+        return lines
+    cuts = np.flatnonzero(np.diff(m)) + 1
+    for seg in np.split(np.arange(m.size), cuts):
+        a, b = ii[seg], jj[seg]
+        lines.append(
+            HalfVectorLine(
+                m=int(m[seg[0]]),
+                h_deg=m[seg[0]] * step_deg / 2.0,
+                phi_a=(a + 1) * step_deg,
+                phi_b=(b + 1) * step_deg,
+                value=sym[a, b],
+                n_measurements=n_meas[a, b],
+            )
+        )
+    return lines
+
+
+def estimate_noise(V: np.ndarray, lines: list[HalfVectorLine]) -> tuple[float, float]:
+    """Estimate (absolute floor, relative) noise of V from the data itself.
+
+    The floor comes from the bins whose maximum is small (no facet: V should be 0 there), as a
+    robust standard deviation (1.4826 × MAD about 0). The relative part from the scatter of the
+    top of each main face's plateau around its median. Both are 0 for exact data.
+    """
+    finite = V[np.isfinite(V)]
+    if finite.size == 0:
+        return 0.0, 0.0
+    top = float(np.max(np.abs(finite)))
+    maxima = np.array([np.max(line.value) for line in lines]) if lines else np.zeros(1)
+    empty = [line.value for line in lines if np.max(line.value) < 0.02 * top]
+    floor = 0.0
+    if empty:
+        vals = np.concatenate(empty)
+        floor = 1.4826 * float(np.median(np.abs(vals)))
+    rel = []
+    for line, mx in zip(lines, maxima, strict=True):
+        if mx < 0.2 * top or line.value.size < 6:
+            continue
+        plateau = line.value[line.value > mx - 0.05 * mx]
+        if plateau.size >= 4:
+            med = np.median(plateau)
+            rel.append(1.4826 * np.median(np.abs(plateau - med)) / med)
+    return floor, float(np.median(rel)) if rel else 0.0

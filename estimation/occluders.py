@@ -1,0 +1,155 @@
+"""Step 2 of the estimator (paper §3.4): occluding vertices from grazing lines.
+
+Frame: a main face of normal angle alpha and length L runs from its start vertex v_s to its end
+vertex v_e = v_s + L·e with e = (sin alpha, −cos alpha) (CONVENTIONS.md §2).
+
+Which end a shadow sits at (docs/estimator.md §2): light from phi < 90° comes from the right, so
+the lit part of a face is [0, c] and the shadow, of length σ, touches the END vertex; from
+phi > 90° the shadow touches the START vertex. The shadow boundary is then
+B = v_e − σ·e (right) or B = v_s + σ·e (left), and the ray grazing the occluder passes through B
+with direction d = (cos phi, sin phi): the paper's line L_n (eqs. 13–14, re-derived in our angles).
+
+For an occluder q (relative to the anchor vertex) the perpendicular distance to line n is
+
+    r_n = q_x sin phi_n − q_z cos phi_n ± σ_n cos(phi_n − alpha)     (+ right, − left)
+
+so lines from one occluder are concurrent (r_n = 0): the successive intersections of the paper
+(eqs. 15–16) coincide. We fit q by least squares over a run of lines, which is the paper's
+cluster of intersections made robust to noise, and segment the lines (sorted by phi) into runs
+that share one occluder; a change of occluder starts a new run. Runs need at least three lines
+(two intersections, the paper's "two or more points", §3.4.3).
+
+Which samples may be used (eq. 12 needs d_m(r, i) = 0 for the other direction): with both
+directions on one side of the zenith, the lit intervals are anchored at the same end and the
+intersection is the smaller one, so the shadow of the more grazing direction explains the whole
+loss (d_m(r,i) − d_c = 0): those samples are always used. With the directions on opposite sides,
+the two shadows sit at opposite ends and cannot be told apart from one number; such a sample is
+not decided by its own line: a shadow at the end vertex cast from phi_a and one at the start vertex
+cast from phi_b = 2h − phi_a are mirror images of each other across the face's perpendicular
+bisector, so a run of such lines is concurrent under both readings — at q on the right and at its
+mirror image on the left. Such runs become "either" occluders and the join decides which vertex
+exists (eq. 12's condition d_m(r, i) = 0 then holds for the reading that the join confirms). Fully lit (σ ≈ 0) and fully dark (σ ≈ L) samples carry no boundary and are skipped.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass, field
+
+import numpy as np
+
+
+@dataclass(frozen=True)
+class GrazingLine:
+    phi_deg: float  # the shadowing direction
+    sigma: float  # shadow length on the face
+    certain: bool  # same-side sample (True) or opposite-side candidate (False)
+
+
+@dataclass
+class Occluder:
+    """An occluding vertex of a main face, relative to its anchor vertex (end for ``right``,
+    start for ``left``), with the lines that fixed it and its fit quality."""
+
+    side: str  # "right", "left", or "either" (an opposite-side run: q on the right or its mirror)
+    rel: np.ndarray
+    n_lines: int
+    phi_range: tuple[float, float]
+    rms: float
+    std: float = 0.0
+    intersections: list[tuple[float, float]] = field(default_factory=list)
+    rel_alt: np.ndarray | None = None  # for "either": the mirror occluder, relative to the start
+
+
+def line_rows(lines, alpha_deg: float, side: str) -> tuple[np.ndarray, np.ndarray]:
+    """Design matrix A and right side y with A @ q = y ⇔ all lines through q."""
+    phi = np.radians([ln.phi_deg for ln in lines])
+    sig = np.array([ln.sigma for ln in lines])
+    a = np.radians(alpha_deg)
+    A = np.stack([np.sin(phi), -np.cos(phi)], axis=1)
+    sign = 1.0 if side == "right" else -1.0
+    y = -sign * sig * np.cos(phi - a)
+    return A, y
+
+
+def fit_occluder(lines, alpha_deg: float, side: str) -> tuple[np.ndarray, np.ndarray]:
+    """Least-squares occluder position for a run of lines; returns (q, residuals)."""
+    A, y = line_rows(lines, alpha_deg, side)
+    q, *_ = np.linalg.lstsq(A, y, rcond=None)
+    return q, A @ q - y
+
+
+def successive_intersections(lines, alpha_deg: float, side: str) -> list[tuple[float, float]]:
+    """The paper's eqs. 15–16: intersection of L_n and L_{n+1} (relative to the anchor)."""
+    A, y = line_rows(lines, alpha_deg, side)
+    out = []
+    for n in range(len(lines) - 1):
+        M = A[n : n + 2]
+        det = np.linalg.det(M)
+        if abs(det) < 1e-12:
+            continue
+        out.append(tuple(np.linalg.solve(M, y[n : n + 2])))
+    return out
+
+
+def refine_alpha(lines, side: str, alpha0_deg: float, half_width_deg: float) -> float | None:
+    """Joint fit of (q, alpha) to one concurrent run: the homogeneous system
+    [sin φ, −cos φ, ±σ cos φ, ±σ sin φ] · [q_x, q_z, cos α, sin α] = 0 (null vector by SVD).
+    Returns the refined alpha if it lies in the face's bin, else None. Needs >= 4 lines."""
+    if len(lines) < 4:
+        return None
+    phi = np.radians([ln.phi_deg for ln in lines])
+    sig = np.array([ln.sigma for ln in lines])
+    sign = 1.0 if side == "right" else -1.0
+    M = np.stack([np.sin(phi), -np.cos(phi), sign * sig * np.cos(phi), sign * sig * np.sin(phi)], 1)
+    scale = np.abs(M).max(axis=0)
+    scale[scale == 0] = 1.0
+    _, sv, vt = np.linalg.svd(M / scale)
+    if sv[-2] < 1e-8 * sv[0]:
+        return None  # the null space is not one-dimensional: alpha is not fixed by these lines
+    v = vt[-1] / scale
+    ca, sa = v[2], v[3]
+    if np.hypot(ca, sa) == 0:
+        return None
+    alpha = np.degrees(np.arctan2(sa, ca)) % 360.0
+    if alpha > 180:
+        alpha -= 180.0  # the null vector's sign is arbitrary
+    if abs(alpha - alpha0_deg) <= half_width_deg * 1.05:
+        return float(alpha)
+    return None
+
+
+def segment_runs(lines, alpha_deg: float, side: str, tol: float, min_lines: int = 3):
+    """Split lines (sorted by phi) into maximal runs through one occluder (residual <= tol).
+
+    Greedy: grow a run while the least-squares occluder keeps every line within ``tol``;
+    uncertain (opposite-side) lines that do not fit are dropped rather than ending the run.
+    Returns a list of runs, each a list of lines, of at least ``min_lines`` lines.
+    """
+    runs = []
+    current: list[GrazingLine] = []
+    for ln in lines:
+        trial = current + [ln]
+        if len(trial) < 3:
+            current = trial
+            continue
+        _, res = fit_occluder(trial, alpha_deg, side)
+        if np.max(np.abs(res)) <= tol:
+            current = trial
+            continue
+        if not ln.certain:
+            continue
+        if len(current) >= min_lines:
+            runs.append(current)
+            # start the next run at the last line that did not fit; keep its predecessor too,
+            # since the horizon vertex can change between two samples
+            current = [ln]
+        else:
+            current = (current[1:] if current else []) + [ln]
+            # drop uncertain lines from the head: they only counted while they fit
+            while current and not current[0].certain and len(current) > 1:
+                current = current[1:]
+    if len(current) >= min_lines:
+        _, res = fit_occluder(current, alpha_deg, side)
+        if np.max(np.abs(res)) <= tol:
+            runs.append(current)
+    return runs

@@ -1,0 +1,102 @@
+"""Refinement (beyond the paper): least squares on the facets of a joined cross-section.
+
+Started from the paper's estimate (the join's order, lengths d(h) and normals), the lengths L_k
+and normal angles alpha_k are adjusted to minimise Σ w_n (V_model − V_data)² over the measured
+samples, with scipy.optimize.least_squares (trust-region reflective). The normals stay inside
+their half-vector bins, [h − s/4, h + s/4] (a facet that left its bin would change which samples
+it feeds, a jump the local model cannot see). Weights w_n = 1/σ_n² from the noise model
+σ_n² = floor² + (rel·V)². The vertices are v_0 = (0, 0), v_{k+1} = v_k + L_k (sin α_k, −cos α_k).
+
+Uncertainty: the covariance of the parameters is s²(JᵀJ)⁻¹ at the solution (s² the reduced
+chi-square, or 1 when the weights are absolute), propagated linearly to the vertices.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+import numpy as np
+from scipy.optimize import least_squares
+
+from estimation.forward import visible_measure
+from estimation.profile import Profile
+
+
+@dataclass
+class RefineResult:
+    profile: Profile
+    lengths: np.ndarray
+    alphas: np.ndarray
+    V_model: np.ndarray
+    rms: float
+    vertex_std: np.ndarray | None
+    success: bool
+    nfev: int
+
+
+def _vertices(L, alpha_deg):
+    a = np.radians(alpha_deg)
+    w = np.stack([L * np.sin(a), -L * np.cos(a)], axis=1)
+    return np.vstack([[0.0, 0.0], np.cumsum(w, axis=0)])
+
+
+def _vertex_jacobian(L, alpha_deg):
+    """d(vertices)/d(L, alpha) as an ((n+1)·2, 2n) matrix (alpha in degrees)."""
+    n = L.size
+    a = np.radians(alpha_deg)
+    J = np.zeros((n + 1, 2, 2 * n))
+    for k in range(n):
+        dL = np.array([np.sin(a[k]), -np.cos(a[k])])
+        da = L[k] * np.array([np.cos(a[k]), np.sin(a[k])]) * np.pi / 180.0
+        J[k + 1 :, :, k] = dL
+        J[k + 1 :, :, n + k] = da
+    return J.reshape((n + 1) * 2, 2 * n)
+
+
+def refine_profile(V, step_deg, faces, noise, uncertainty=True, max_nfev=60) -> RefineResult:
+    """Refine the facets ``faces`` (in join order; objects with ``length``, ``alpha_deg`` and
+    ``h_deg``) against the grid ``V`` (NaN = not measured)."""
+    mask = np.isfinite(V)
+    data = V[mask]
+    floor, rel = noise
+    top = float(np.nanmax(V))
+    sigma = np.sqrt(floor**2 + (rel * np.abs(data)) ** 2 + (1e-6 * top) ** 2)
+    n = len(faces)
+    L0 = np.array([f.length for f in faces], float)
+    a0 = np.array([f.alpha_deg for f in faces], float)
+    h = np.array([f.h_deg for f in faces], float)
+    half = step_deg / 4.0
+    eps = 1e-7 * step_deg
+    lo = np.concatenate([np.full(n, 1e-9 * L0.sum()), h - half + eps])
+    hi = np.concatenate([np.full(n, np.inf), h + half - eps])
+    x0 = np.clip(np.concatenate([L0, a0]), lo, hi)
+
+    def model(p):
+        v = _vertices(p[:n], p[n:])
+        return visible_measure(Profile(v[:, 0], v[:, 1]), step_deg)
+
+    def residual(p):
+        return (model(p)[mask] - data) / sigma
+
+    diff = np.concatenate([np.full(n, 1e-6 * L0.mean()), np.full(n, 1e-4 * step_deg)])
+    fit = least_squares(residual, x0, bounds=(lo, hi), x_scale="jac", diff_step=diff / np.maximum(
+        np.abs(x0), 1e-12), max_nfev=max_nfev, method="trf")
+    p = fit.x
+    v = _vertices(p[:n], p[n:])
+    prof = Profile(v[:, 0], v[:, 1])
+    Vm = visible_measure(prof, step_deg)
+    r = (Vm[mask] - data)
+    vstd = None
+    if uncertainty:
+        J = fit.jac
+        dof = max(data.size - 2 * n, 1)
+        chi2 = float(np.sum(fit.fun**2)) / dof
+        try:
+            cov = np.linalg.pinv(J.T @ J) * (chi2 if floor == 0 and rel == 0 else max(chi2, 1.0))
+            Jv = _vertex_jacobian(p[:n], p[n:])
+            cv = Jv @ cov @ Jv.T
+            vstd = np.sqrt(np.clip(np.diag(cv), 0, None)).reshape(n + 1, 2)
+        except np.linalg.LinAlgError:
+            vstd = None
+    return RefineResult(prof, p[:n], p[n:], Vm, float(np.sqrt(np.mean(r**2))), vstd,
+                        bool(fit.success), int(fit.nfev))
