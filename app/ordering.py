@@ -122,8 +122,15 @@ class _Cost:
         return worst
 
 
-def _improve(tour: list[int], cost: _Cost, xyz: np.ndarray, motion: MotionParams,
-             fixed_start: bool, k: int = 8, max_rounds: int = 4) -> list[int]:
+def _improve(
+    tour: list[int],
+    cost: _Cost,
+    xyz: np.ndarray,
+    motion: MotionParams,
+    fixed_start: bool,
+    k: int = 8,
+    max_rounds: int = 4,
+) -> list[int]:
     """2-opt and or-opt (one point relocated) on an open path, over k-nearest candidates."""
     n = len(tour)
     if n < 4:
@@ -206,9 +213,14 @@ def _improve(tour: list[int], cost: _Cost, xyz: np.ndarray, motion: MotionParams
     return tour
 
 
-def order_points(points: Sequence[PlanPoint], motion: MotionParams,
-                 limits: Limits | None = None, *, start: Mapping[str, float] | None = None,
-                 improve: bool = True) -> Ordering:
+def order_points(
+    points: Sequence[PlanPoint],
+    motion: MotionParams,
+    limits: Limits | None = None,
+    *,
+    start: Mapping[str, float] | None = None,
+    improve: bool = True,
+) -> Ordering:
     """An ordering of ``points`` that keeps the arms from passing each other within a side and
     minimises total move time; ``start`` (axis → degrees) is where the arms are before the run."""
     limits = limits or Limits()

@@ -69,7 +69,8 @@ def main() -> None:
     t_exact = best_time(lambda: visible_measure(p, step), repeat=20)
     print(
         f"brute-force ray caster at {samples} samples/facet (error <= {target:.2e}, "
-        f"seen {worst:.2e}): {t_brute:.2f} s for the 5° grid of 20 facets; exact {t_exact * 1e3:.3f} ms; "
+        f"seen {worst:.2e}): {t_brute:.2f} s for the 5° grid of 20 facets; "
+        f"exact {t_exact * 1e3:.3f} ms; "
         f"ratio {t_brute / t_exact:,.0f}x"
     )
 

@@ -46,6 +46,7 @@ class EstimateOptions:
     max_joins: int = 64
     max_nodes: int = 100_000
     uncertainty: bool = True
+    time_budget_s: float = 20.0  # for the join search and the refinement together
 
 
 @dataclass
@@ -125,8 +126,11 @@ class Estimate:
             "vertex_std": None if self.vertex_std is None else self.vertex_std.tolist(),
             "refined": self.refined,
             "noise_estimate": {"abs": self.noise[0], "rel": self.noise[1]},
-            "samples": {"measured": self.total_samples - self.missing_samples,
-                        "missing": self.missing_samples, "grid": self.total_samples},
+            "samples": {
+                "measured": self.total_samples - self.missing_samples,
+                "missing": self.missing_samples,
+                "grid": self.total_samples,
+            },
             "timings_s": self.timings,
             "notes": self.notes,
         }
@@ -185,6 +189,7 @@ def _half_planes(line: HalfVectorLine, L: float, alpha: float, tol_sigma: float)
         if a >= 90.0 or lit:
             if b > 90.0:
                 left.append((b, s))
+
     def rows(items, sign):
         if not items:
             return np.zeros((0, 3))
@@ -192,6 +197,7 @@ def _half_planes(line: HalfVectorLine, L: float, alpha: float, tol_sigma: float)
         sig = np.array([q for _, q in items])
         uB = sign * sig * np.cos(phi - np.radians(alpha))
         return np.stack([np.sin(phi), np.cos(phi), uB], axis=1)
+
     return rows(right, -1.0), rows(left, 1.0)
 
 
@@ -259,8 +265,9 @@ def extract_faces(V: np.ndarray, step_deg: float, noise, top: float) -> list[Fac
         for o in occ:
             if o.side == "either":
                 continue
-            run_lines = [g for g in by_side[o.side]
-                         if o.phi_range[0] <= g.phi_deg <= o.phi_range[1]]
+            run_lines = [
+                g for g in by_side[o.side] if o.phi_range[0] <= g.phi_deg <= o.phi_range[1]
+            ]
             a = refine_alpha(run_lines, o.side, line.h_deg, half_bin)
             if a is not None:
                 refined.append((a, o.n_lines))
@@ -272,8 +279,18 @@ def extract_faces(V: np.ndarray, step_deg: float, noise, top: float) -> list[Fac
         rhp, lhp = _half_planes(line, L, alpha, tol_sigma)
         partial = exact and int(np.sum(line.value >= L - tol_sigma)) < 2
         faces.append(
-            FaceEstimate(line.m, line.h_deg, alpha, L, int(line.value.size), occ, bool(refined),
-                         rhp, lhp, partial)
+            FaceEstimate(
+                line.m,
+                line.h_deg,
+                alpha,
+                L,
+                int(line.value.size),
+                occ,
+                bool(refined),
+                rhp,
+                lhp,
+                partial,
+            )
         )
     return faces
 
@@ -289,8 +306,9 @@ def _residual(Vm, V, mask):
     return float(np.max(np.abs(r))) if r.size else 0.0, float(np.sqrt(np.mean(r**2)))
 
 
-def estimate_profile(V: np.ndarray, step_deg: float, options: EstimateOptions | None = None
-                     ) -> Estimate:
+def estimate_profile(
+    V: np.ndarray, step_deg: float, options: EstimateOptions | None = None
+) -> Estimate:
     """Estimate a cross-section from V on the grid of step ``step_deg`` (degrees)."""
     opts = options or EstimateOptions()
     t0 = time.perf_counter()
@@ -327,8 +345,9 @@ def estimate_profile(V: np.ndarray, step_deg: float, options: EstimateOptions | 
     half_bin = np.radians(step_deg / 4.0)
     jfaces = []
     for f, w in zip(faces, vectors, strict=True):
-        chain = len(faces) * (float(_sigma_v(f.length, noise)) * 3 + (0 if f.alpha_refined else
-                                                                     f.length * half_bin))
+        chain = len(faces) * (
+            float(_sigma_v(f.length, noise)) * 3 + (0 if f.alpha_refined else f.length * half_bin)
+        )
         jfaces.append(
             JoinFace(
                 vector=w,
@@ -338,21 +357,33 @@ def estimate_profile(V: np.ndarray, step_deg: float, options: EstimateOptions | 
                 right_hp=f.right_hp,
                 left_hp=f.left_hp,
                 partial=f.partial,
-                tol=max(1e-7 * scale, 3 * max((o.std for o in f.occluders), default=0.0))
-                + chain,
+                tol=max(1e-7 * scale, 3 * max((o.std for o in f.occluders), default=0.0)) + chain,
             )
         )
     t1 = time.perf_counter()
     n_occ = sum(len(f.occluders) for f in faces)
     result = None
     misses = 0
+    deadline = t1 + 0.6 * opts.time_budget_s
     for misses in range(0, n_occ + 1):
-        result = search_joins(jfaces, opts.max_joins, opts.max_nodes, allow_misses=misses)
-        if result.orders:
+        result = search_joins(
+            jfaces, opts.max_joins, opts.max_nodes, allow_misses=misses, deadline=deadline
+        )
+        if result.orders or time.perf_counter() > deadline:
             break
+    if not result.orders:
+        # nothing satisfies the occluders within the budget: fall back to the faces by normal
+        # angle (a convex-like arrangement), which the refinement then adjusts
+        result.orders = [tuple(np.argsort([-f.alpha_deg for f in faces]))]
+        result.extensions = [tuple(0.0 for _ in faces)]
+        notes.append(
+            "the join search found no order within its budget; faces were joined by normal angle"
+        )
     if misses:
-        notes.append(f"{misses} occluding vertex/vertices lie on no join of the main faces "
-                     "(a facet the light never reaches, or noise)")
+        notes.append(
+            f"{misses} occluding vertex/vertices lie on no join of the main faces "
+            "(a facet the light never reaches, or noise)"
+        )
     timings["join_search"] = time.perf_counter() - t1
 
     t2 = time.perf_counter()
@@ -380,8 +411,14 @@ def estimate_profile(V: np.ndarray, step_deg: float, options: EstimateOptions | 
         from estimation.refine import refine_profile
 
         t3 = time.perf_counter()
-        fit = refine_profile(V, step_deg, [faces[k] for k in order], noise,
-                             uncertainty=opts.uncertainty)
+        fit = refine_profile(
+            V,
+            step_deg,
+            [faces[k] for k in order],
+            noise,
+            uncertainty=opts.uncertainty,
+            deadline=t0 + opts.time_budget_s,
+        )
         if fit.rms < rrms:
             prof, Vm = fit.profile, fit.V_model
             rmax, rrms = _residual(Vm, V, mask)

@@ -48,8 +48,9 @@ def random_section(rng: np.random.Generator, step_deg: float, gen=GeneratorSetti
     return Profile(v[:, 0], v[:, 1])
 
 
-def instrument_mask(step_deg: float, min_separation: float = 6.0, lo: float = 5.0,
-                    hi: float = 175.0) -> np.ndarray:
+def instrument_mask(
+    step_deg: float, min_separation: float = 6.0, lo: float = 5.0, hi: float = 175.0
+) -> np.ndarray:
     """Pairs a two-arm goniometer can measure: |phi_i − phi_r| >= 6°, both in [5°, 175°]."""
     phi = grid_angles(step_deg)
     pi, pr = np.meshgrid(phi, phi, indexing="ij")
@@ -85,8 +86,15 @@ class SectionOutcome:
     error: str = ""
 
 
-def run_section(profile: Profile, step_deg: float, noise=(0.0, 0.0), instrument=False,
-                rng=None, vertex_tol=1e-6, brdf_tol=1e-6) -> SectionOutcome:
+def run_section(
+    profile: Profile,
+    step_deg: float,
+    noise=(0.0, 0.0),
+    instrument=False,
+    rng=None,
+    vertex_tol=1e-6,
+    brdf_tol=1e-6,
+) -> SectionOutcome:
     V = visible_measure(profile, step_deg)
     top = V.max()
     data = V.copy()
@@ -99,12 +107,25 @@ def run_section(profile: Profile, step_deg: float, noise=(0.0, 0.0), instrument=
         data[~instrument_mask(step_deg)] = np.nan
     t = time.perf_counter()
     try:
-        est = estimate_profile(data, step_deg, EstimateOptions(
-            noise_rel=None if noise == (0.0, 0.0) else noise[0],
-            noise_abs=None if noise == (0.0, 0.0) else noise[1] * top))
+        est = estimate_profile(
+            data,
+            step_deg,
+            EstimateOptions(
+                noise_rel=None if noise == (0.0, 0.0) else noise[0],
+                noise_abs=None if noise == (0.0, 0.0) else noise[1] * top,
+            ),
+        )
     except Exception as exc:  # an estimator failure is an outcome of the experiment
-        return SectionOutcome(profile.n_facets, False, False, False, np.inf,
-                              time.perf_counter() - t, False, f"{type(exc).__name__}: {exc}")
+        return SectionOutcome(
+            profile.n_facets,
+            False,
+            False,
+            False,
+            np.inf,
+            time.perf_counter() - t,
+            False,
+            f"{type(exc).__name__}: {exc}",
+        )
     dt = time.perf_counter() - t
     truth = np.stack([profile.x - profile.x[0], profile.z - profile.z[0]], 1)
     ep = est.profile
@@ -119,8 +140,9 @@ def run_section(profile: Profile, step_deg: float, noise=(0.0, 0.0), instrument=
     determined = bool(fully_visible(profile, step_deg).all()) and _unique_true_join(
         profile, V, step_deg
     )
-    return SectionOutcome(profile.n_facets, recovered, reproduced, determined, res, dt,
-                          est.joins_reproducing > 1)
+    return SectionOutcome(
+        profile.n_facets, recovered, reproduced, determined, res, dt, est.joins_reproducing > 1
+    )
 
 
 def _unique_true_join(profile: Profile, V: np.ndarray, step_deg: float) -> bool:
@@ -140,12 +162,17 @@ def _unique_true_join(profile: Profile, V: np.ndarray, step_deg: float) -> bool:
     for k in range(profile.n_facets):
         f = by_m.get(int(m_true[k]))
         occ = f.occluders if f else []
-        jf.append(JoinFace(vectors[k],
-                           tuple(o.rel for o in occ if o.side == "right"),
-                           tuple(o.rel for o in occ if o.side == "left"),
-                           1e-6 * scale,
-                           tuple((o.rel, o.rel_alt) for o in occ if o.side == "either"),
-                           f.right_hp if f else None, f.left_hp if f else None))
+        jf.append(
+            JoinFace(
+                vectors[k],
+                tuple(o.rel for o in occ if o.side == "right"),
+                tuple(o.rel for o in occ if o.side == "left"),
+                1e-6 * scale,
+                tuple((o.rel, o.rel_alt) for o in occ if o.side == "either"),
+                f.right_hp if f else None,
+                f.left_hp if f else None,
+            )
+        )
     res = search_joins(jf, max_joins=64, max_nodes=200_000)
     if not res.exhausted:
         return False

@@ -29,6 +29,7 @@ O(n!·n²·D); a node budget bounds it and the result says when it was hit.
 
 from __future__ import annotations
 
+import time
 from dataclasses import dataclass, field
 
 import numpy as np
@@ -73,202 +74,239 @@ def _near(points: np.ndarray, target: np.ndarray, tol: float) -> bool:
     return bool(np.min(np.hypot(points[:, 0] - target[0], points[:, 1] - target[1])) <= tol)
 
 
+@dataclass
+class _State:
+    """The search's state after a prefix of placements (immutable by convention: copied)."""
+
+    order: tuple[int, ...]
+    delta: tuple[float | None, ...]
+    hidden: tuple[str | None, ...]
+    pts: np.ndarray  # (t+1, 2) vertex positions, relative to their group's origin
+    grp: np.ndarray  # (t+1,) rigid group of each vertex (a new group after an open face)
+    H: np.ndarray  # (K, 4) right half-planes: sin, cos, u_B absolute, group
+    H_tol: np.ndarray  # (K,)
+    pend: tuple[tuple[float, float, float, int], ...]  # pending right occluders (x, z, tol, grp)
+    misses: int
+    open_t: int | None
+
+
+def _empty_state() -> _State:
+    return _State(
+        (), (), (), np.zeros((1, 2)), np.zeros(1, int), np.zeros((0, 4)), np.zeros(0), (), 0, None
+    )
+
+
+def _place(
+    st: _State, faces, unit, length, f: int, d: float | None, side: str | None, allow: int
+) -> _State | None:
+    """Place face f after the prefix of ``st``; None if a constraint breaks (or too many
+    misses). ``d`` is the face's extension δ (None: end hidden, left open), ``side`` where the
+    hidden part is ("start", "end" or None)."""
+    face = faces[f]
+    t = len(st.order)
+    S = st.pts[t]
+    g = int(st.grp[t])
+    e = unit[f]
+    misses = st.misses
+    earlier = st.pts[:t][st.grp[:t] == g]
+    la = S + (d or 0.0) * e if side == "start" else S
+    if face.left_hp is not None and face.left_hp.size and earlier.size:
+        if _hp_violated(earlier, la, face.left_hp, face.tol, right=False):
+            return None
+    for q in face.left:
+        if not _near(earlier, la + q, face.tol):
+            misses += 1
+    if misses > allow:
+        return None
+    if d is None:  # open: the end starts a new rigid group at its own origin
+        end, g_end = np.zeros(2), g + 1
+        open_t = t
+    else:
+        end, g_end = S + (length[f] + d) * e, g
+        open_t = st.open_t
+    ra = end - (d or 0.0) * e if side == "end" else end
+    # the new vertex against the half-planes and pending occluders of its group
+    H, H_tol = st.H, st.H_tol
+    if H.shape[0]:
+        sel = H[:, 3] == g_end
+        if sel.any():
+            u = end[0] * H[sel, 0] - end[1] * H[sel, 1]
+            if np.any(u < H[sel, 2] - H_tol[sel]):
+                return None
+    pend = []
+    for x, z, tol, pg in st.pend:
+        if pg == g_end:
+            if np.hypot(end[0] - x, end[1] - z) <= tol:
+                continue
+            if end[0] > x + tol:
+                misses += 1
+                continue
+        pend.append((x, z, tol, pg))
+    if misses > allow:
+        return None
+    if d is not None:
+        for q in face.right:
+            pend.append((ra[0] + q[0], ra[1] + q[1], face.tol, g_end))
+        for q_r, q_l in face.either:
+            if not _near(earlier, la + q_l, face.tol):
+                pend.append((ra[0] + q_r[0], ra[1] + q_r[1], face.tol, g_end))
+        if face.right_hp is not None and face.right_hp.size:
+            hp = face.right_hp
+            uB = hp[:, 2] + ra[0] * hp[:, 0] - ra[1] * hp[:, 1]
+            rows = np.column_stack([hp[:, 0], hp[:, 1], uB, np.full(len(hp), g_end)])
+            H = np.vstack([H, rows])
+            H_tol = np.concatenate([H_tol, np.full(len(hp), face.tol)])
+    return _State(
+        st.order + (f,),
+        st.delta + (d,),
+        st.hidden + (side,),
+        np.vstack([st.pts, end]),
+        np.append(st.grp, g_end),
+        H,
+        H_tol,
+        tuple(pend),
+        misses,
+        open_t,
+    )
+
+
+def _replay(faces, unit, length, order, delta, hidden, allow) -> _State | None:
+    """Rebuild the state of a prefix whose extensions are all known (after an open face closes)."""
+    st = _empty_state()
+    for f, d, side in zip(order, delta, hidden, strict=True):
+        st = _place(st, faces, unit, length, f, d, side, allow)
+        if st is None:
+            return None
+    return st
+
+
+def _try_close(st: _State, faces, unit, length) -> float | None:
+    """δ of the open face from one of its right occluders meeting the newest vertex."""
+    t_open = st.open_t
+    f = st.order[t_open]
+    S = st.pts[t_open]
+    off = st.pts[-1]
+    if st.grp[-1] != st.grp[t_open] + 1:
+        return None
+    e = unit[f]
+    for q in (*faces[f].right, *(qr for qr, _ in faces[f].either)):
+        r = S + length[f] * e + q - off - S
+        along = float(r @ e)
+        perp = abs(float(r[0] * e[1] - r[1] * e[0]))
+        dlt = along - length[f]
+        if perp <= faces[f].tol and dlt >= -faces[f].tol:
+            return max(dlt, 0.0)
+    return None
+
+
 def search_joins(
     faces: list[JoinFace],
     max_joins: int = 256,
     max_nodes: int = 200_000,
     allow_misses: int = 0,
+    deadline: float | None = None,
 ) -> JoinResult:
     """All orders of ``faces`` (up to ``max_joins``) in which every occluder lies on a vertex and
-    no vertex rises above a grazing ray, allowing up to ``allow_misses`` unmet occluders."""
+    no vertex rises above a grazing ray, allowing up to ``allow_misses`` unmet occluders.
+    ``deadline`` (time.perf_counter() value) stops the search like the node budget does."""
     n = len(faces)
     unit = [f.vector / np.hypot(*f.vector) for f in faces]
     length = [float(np.hypot(*f.vector)) for f in faces]
     out = JoinResult([], [], 0, True)
-    state = {"nodes": 0, "stop": False}
+    nodes = 0
+    stop = False
 
-    # per placed position t: face index, start S, delta (None while open), hidden side
-    order: list[int] = []
-    start: list[np.ndarray] = []
-    delta: list[float | None] = []
-    hidden: list[str | None] = []
+    def closed(st: _State, t_open: int, d_open: float) -> _State | None:
+        delta = list(st.delta)
+        delta[t_open] = d_open
+        return _replay(faces, unit, length, st.order, delta, st.hidden, allow_misses)
 
-    def geometry():
-        """Vertex positions and their rigid group (a group after each open face)."""
-        pts = [np.zeros(2)]
-        grp = [0]
-        g = 0
-        for t, f in enumerate(order):
-            S = pts[-1]
-            if delta[t] is None:
-                g += 1
-                pts.append(np.zeros(2))  # the open face's end: origin of the next group
-            else:
-                pts.append(S + (length[f] + delta[t]) * unit[f])
-            grp.append(g)
-        return np.array(pts), np.array(grp)
-
-    def anchors(t, pts):
-        f = order[t]
-        S = pts[t]
-        d = delta[t] or 0.0
-        E = pts[t + 1]
-        right_anchor = E - d * unit[f] if hidden[t] == "end" else E
-        left_anchor = S + d * unit[f] if hidden[t] == "start" else S
-        return left_anchor, right_anchor
-
-    def validate(final: bool) -> int | None:
-        """Misses of the current prefix, or None if it breaks a hard constraint."""
-        pts, grp = geometry()
-        misses = 0
-        last = len(order)
-        for t, f in enumerate(order):
-            face = faces[f]
-            la, ra = anchors(t, pts)
-            g_left, g_right = grp[t], grp[t + 1]
-            left_pts = pts[:t][grp[:t] == g_left]
-            right_pts = pts[t + 2 : last + 1][grp[t + 2 : last + 1] == g_right]
-            right_open = bool(np.any(grp[t + 2 : last + 1] != g_right)) or not final
-            frontier_x = right_pts[-1, 0] if right_pts.size else ra[0]
-            if _hp_violated(left_pts, la, face.left_hp, face.tol, right=False):
-                return None
-            if _hp_violated(right_pts, ra, face.right_hp, face.tol, right=True):
-                return None
-            for q in face.left:
-                if not _near(left_pts, la + q, face.tol):
-                    misses += 1
-            for q in face.right:
-                target = ra + q
-                if _near(right_pts, target, face.tol):
-                    continue
-                still = right_open and not (
-                    grp[last] == g_right and frontier_x > target[0] + face.tol
-                )
-                if not still:
-                    misses += 1
-            for q_r, q_l in face.either:
-                if _near(left_pts, la + q_l, face.tol) or _near(right_pts, ra + q_r, face.tol):
-                    continue
-                target = ra + q_r
-                still = right_open and not (
-                    grp[last] == g_right and frontier_x > target[0] + face.tol
-                )
-                if not still:
-                    misses += 1
-            if misses > allow_misses:
-                return None
-        return misses
-
-    def try_close(t_open: int) -> float | None:
-        """δ of the open face at t_open from one of its right occluders meeting a later vertex."""
-        f = order[t_open]
-        pts, grp = geometry()
-        S = pts[t_open]
-        g = grp[t_open + 1]
-        later = pts[t_open + 1 :][grp[t_open + 1 :] == g]  # offsets from the unknown end
-        e = unit[f]
-        for q in (*faces[f].right, *(qr for qr, _ in faces[f].either)):
-            target = S + length[f] * e + q  # absolute: independent of δ (hidden end)
-            for off in later:
-                r = target - off - S
-                along = float(r @ e)
-                perp = abs(float(r[0] * e[1] - r[1] * e[0]))
-                dlt = along - length[f]
-                if perp <= faces[f].tol and dlt >= -faces[f].tol:
-                    return max(dlt, 0.0)
-        return None
-
-    def dfs():
-        if state["stop"]:
+    def finish(st: _State):
+        nonlocal stop
+        if st.open_t is not None:  # an end-hidden face never pinned keeps its measured length
+            st = closed(st, st.open_t, 0.0)
+            if st is None:
+                return
+        m = st.misses + len(st.pend)
+        if m > allow_misses:
             return
-        if len(order) == n:
-            still_open = [t for t, d in enumerate(delta) if d is None]
-            for t in still_open:  # an end-hidden face never pinned keeps its measured length
-                delta[t] = 0.0
-            m = validate(final=True)
-            for t in still_open:
-                delta[t] = None
-            if m is not None:
-                out.orders.append(tuple(order))
-                ext = [0.0] * n
-                for t, f in enumerate(order):
-                    ext[f] = float(delta[t] or 0.0)
-                out.extensions.append(tuple(ext))
-                out.misses.append(m)
-                if len(out.orders) >= max_joins:
-                    state["stop"] = True
+        ext = [0.0] * n
+        for f, d in zip(st.order, st.delta, strict=True):
+            ext[f] = float(d or 0.0)
+        out.orders.append(st.order)
+        out.extensions.append(tuple(ext))
+        out.misses.append(m)
+        if len(out.orders) >= max_joins:
+            stop = True
+
+    def dfs(st: _State):
+        nonlocal nodes, stop
+        if stop:
             return
-        open_t = next((t for t, d in enumerate(delta) if d is None), None)
+        if len(st.order) == n:
+            finish(st)
+            return
+        t = len(st.order)
         for f in range(n):
-            if f in order:
+            if f in st.order:
                 continue
-            state["nodes"] += 1
-            if state["nodes"] > max_nodes:
-                state["stop"] = True
+            nodes += 1
+            if nodes > max_nodes or (
+                deadline is not None and nodes % 128 == 0 and time.perf_counter() > deadline
+            ):
+                stop = True
                 out.exhausted = False
                 return
             face = faces[f]
-            options: list[tuple[float | None, str | None]] = [(0.0, None)]
-            if face.partial and open_t is None:
-                options = [(0.0, None), (None, "end")]
-                pts, grp = geometry()
-                S = pts[-1]
-                known = pts[:-1][grp[:-1] == grp[-1]]
+            options: list[tuple[float | None, str | None, tuple[int, float] | None]] = [
+                (0.0, None, None)
+            ]
+            if face.partial and st.open_t is None:
+                options.append((None, "end", None))
+                S = st.pts[t]
+                known = st.pts[:t][st.grp[:t] == st.grp[t]]
                 for q in face.left:
                     for P in known:
                         r = P - S - q
                         along = float(r @ unit[f])
                         perp = abs(float(r[0] * unit[f][1] - r[1] * unit[f][0]))
                         if perp <= face.tol and along >= -face.tol:
-                            options.append((max(along, 0.0), "start"))
-            groove = []  # (δ of the open face before, δ of this one): a hidden groove bottom
-            if face.partial and open_t is not None and open_t == len(order) - 1:
-                groove = _groove_options(faces, order, delta, unit, length, f, geometry)
-                options = [(0.0, None)] + [(db, "start") for _, db in groove]
-            for k_opt, (d, side) in enumerate(options):
-                order.append(f)
-                start.append(np.zeros(2))
-                delta.append(d)
-                hidden.append(side)
-                closed_here = None
-                if groove and k_opt > 0:
-                    delta[open_t] = groove[k_opt - 1][0]
-                    closed_here = open_t
-                elif open_t is not None:
-                    c = try_close(open_t)
-                    if c is not None:
-                        delta[open_t] = c
-                        closed_here = open_t
-                elif d is None:
-                    c = try_close(len(order) - 1)
-                    if c is not None:
-                        delta[-1] = c
-                        closed_here = len(order) - 1
-                if validate(final=False) is not None:
-                    dfs()
-                if closed_here is not None:
-                    delta[closed_here] = None
-                order.pop()
-                start.pop()
-                delta.pop()
-                hidden.pop()
-                if state["stop"]:
+                            options.append((max(along, 0.0), "start", None))
+            elif face.partial and st.open_t == t - 1:
+                for da, df in _groove_options(faces, st, unit, length, f):
+                    options.append((df, "start", (st.open_t, da)))
+            for d, side, merge in options:
+                if merge is not None:
+                    base = closed(st, merge[0], merge[1])
+                    nxt = (
+                        None
+                        if base is None
+                        else _place(base, faces, unit, length, f, d, side, allow_misses)
+                    )
+                else:
+                    nxt = _place(st, faces, unit, length, f, d, side, allow_misses)
+                    if nxt is not None and nxt.open_t is not None and nxt.open_t < t:
+                        c = _try_close(nxt, faces, unit, length)
+                        if c is not None:
+                            nxt = closed(nxt, nxt.open_t, c)
+                if nxt is not None:
+                    dfs(nxt)
+                if stop:
                     return
 
-    dfs()
-    out.nodes = state["nodes"]
+    dfs(_empty_state())
+    out.nodes = nodes
     return out
 
 
-def _groove_options(faces, order, delta, unit, length, f, geometry):
+def _groove_options(faces, st: _State, unit, length, f):
     """A partial face f placed right after an open (end-hidden) face a: both extend to a common
     hidden vertex E = S_a + (L_a + δ_a) e_a. A left occluder q of f (shifted by δ_f) meeting a
     known vertex P gives P = E + δ_f e_f + q, two linear equations for (δ_a, δ_f)."""
-    t_a = len(order) - 1
-    a = order[t_a]
-    pts, grp = geometry()
-    S_a = pts[t_a]
-    known = pts[: t_a + 1][grp[: t_a + 1] == grp[t_a]]
+    t_a = len(st.order) - 1
+    a = st.order[t_a]
+    S_a = st.pts[t_a]
+    known = st.pts[: t_a + 1][st.grp[: t_a + 1] == st.grp[t_a]]
     M = np.stack([unit[a], unit[f]], axis=1)
     if abs(np.linalg.det(M)) < 1e-9:
         return []

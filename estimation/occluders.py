@@ -28,7 +28,8 @@ not decided by its own line: a shadow at the end vertex cast from phi_a and one 
 cast from phi_b = 2h − phi_a are mirror images of each other across the face's perpendicular
 bisector, so a run of such lines is concurrent under both readings — at q on the right and at its
 mirror image on the left. Such runs become "either" occluders and the join decides which vertex
-exists (eq. 12's condition d_m(r, i) = 0 then holds for the reading that the join confirms). Fully lit (σ ≈ 0) and fully dark (σ ≈ L) samples carry no boundary and are skipped.
+exists (eq. 12's condition d_m(r, i) = 0 then holds for the reading that the join confirms).
+Fully lit (σ ≈ 0) and fully dark (σ ≈ L) samples carry no boundary and are skipped.
 """
 
 from __future__ import annotations

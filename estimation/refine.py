@@ -13,6 +13,7 @@ chi-square, or 1 when the weights are absolute), propagated linearly to the vert
 
 from __future__ import annotations
 
+import time
 from dataclasses import dataclass
 
 import numpy as np
@@ -53,7 +54,9 @@ def _vertex_jacobian(L, alpha_deg):
     return J.reshape((n + 1) * 2, 2 * n)
 
 
-def refine_profile(V, step_deg, faces, noise, uncertainty=True, max_nfev=60) -> RefineResult:
+def refine_profile(
+    V, step_deg, faces, noise, uncertainty=True, max_nfev=60, deadline: float | None = None
+) -> RefineResult:
     """Refine the facets ``faces`` (in join order; objects with ``length``, ``alpha_deg`` and
     ``h_deg``) against the grid ``V`` (NaN = not measured)."""
     mask = np.isfinite(V)
@@ -76,21 +79,34 @@ def refine_profile(V, step_deg, faces, noise, uncertainty=True, max_nfev=60) -> 
         return visible_measure(Profile(v[:, 0], v[:, 1]), step_deg)
 
     def residual(p):
+        if deadline is not None and time.perf_counter() > deadline:
+            raise _OutOfTime(p)
         return (model(p)[mask] - data) / sigma
 
     diff = np.concatenate([np.full(n, 1e-6 * L0.mean()), np.full(n, 1e-4 * step_deg)])
-    fit = least_squares(residual, x0, bounds=(lo, hi), x_scale="jac", diff_step=diff / np.maximum(
-        np.abs(x0), 1e-12), max_nfev=max_nfev, method="trf")
-    p = fit.x
+    try:
+        fit = least_squares(
+            residual,
+            x0,
+            bounds=(lo, hi),
+            x_scale="jac",
+            diff_step=diff / np.maximum(np.abs(x0), 1e-12),
+            max_nfev=max_nfev,
+            method="trf",
+        )
+        p, jac, fun, ok, nfev = fit.x, fit.jac, fit.fun, bool(fit.success), int(fit.nfev)
+    except _OutOfTime:
+        p, jac, fun, ok, nfev = x0, None, None, False, 0
+        uncertainty = False
     v = _vertices(p[:n], p[n:])
     prof = Profile(v[:, 0], v[:, 1])
     Vm = visible_measure(prof, step_deg)
-    r = (Vm[mask] - data)
+    r = Vm[mask] - data
     vstd = None
-    if uncertainty:
-        J = fit.jac
+    if uncertainty and jac is not None:
+        J = jac
         dof = max(data.size - 2 * n, 1)
-        chi2 = float(np.sum(fit.fun**2)) / dof
+        chi2 = float(np.sum(fun**2)) / dof
         try:
             cov = np.linalg.pinv(J.T @ J) * (chi2 if floor == 0 and rel == 0 else max(chi2, 1.0))
             Jv = _vertex_jacobian(p[:n], p[n:])
@@ -98,5 +114,8 @@ def refine_profile(V, step_deg, faces, noise, uncertainty=True, max_nfev=60) -> 
             vstd = np.sqrt(np.clip(np.diag(cv), 0, None)).reshape(n + 1, 2)
         except np.linalg.LinAlgError:
             vstd = None
-    return RefineResult(prof, p[:n], p[n:], Vm, float(np.sqrt(np.mean(r**2))), vstd,
-                        bool(fit.success), int(fit.nfev))
+    return RefineResult(prof, p[:n], p[n:], Vm, float(np.sqrt(np.mean(r**2))), vstd, ok, nfev)
+
+
+class _OutOfTime(Exception):
+    pass

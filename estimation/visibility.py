@@ -27,7 +27,6 @@ import numpy as np
 
 from estimation.profile import Profile
 
-
 #: Upper bound on the elements of one block of directions × vertices (bounds peak memory).
 _BLOCK = 1 << 20
 

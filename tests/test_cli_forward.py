@@ -36,8 +36,25 @@ def test_round_trip_brdf_and_plot(tmp_path):
     prof = write(tmp_path / "p.csv", "x,z\n0,0\n1,-1\n2,0\n")
     out = tmp_path / "f.csv"
     png = tmp_path / "f.png"
-    assert main(["forward", str(prof), "--out", str(out), "--step-deg", "5", "--quantity",
-                 "brdf", "--ior", "1.5", "--plot", str(png)]) == 0
+    assert (
+        main(
+            [
+                "forward",
+                str(prof),
+                "--out",
+                str(out),
+                "--step-deg",
+                "5",
+                "--quantity",
+                "brdf",
+                "--ior",
+                "1.5",
+                "--plot",
+                str(png),
+            ]
+        )
+        == 0
+    )
     t = read_brdf(out)
     V = visible_measure(Profile([0, 1, 2], [0, -1, 0]), 5.0)
     phi = grid_angles(5.0)
@@ -78,7 +95,9 @@ def test_bad_profiles_exit_2_with_one_line(tmp_path, case):
     prof = write(tmp_path / f"{case}.csv", text)
     r = subprocess.run(
         [sys.executable, "-m", "app", "forward", str(prof), "--out", str(tmp_path / "o.csv")],
-        capture_output=True, text=True, timeout=60,
+        capture_output=True,
+        text=True,
+        timeout=60,
     )
     assert r.returncode == 2
     lines = r.stderr.strip().splitlines()

@@ -18,7 +18,8 @@ from dataclasses import dataclass, field
 import numpy as np
 
 from app.plans.model import Plan, PlanPoint
-from drivers.motion import move_time, position_at
+from drivers.goniometer_path import AxisMove, difference_range
+from drivers.motion import move_time
 
 #: Which axis carries which angle of a plan point.
 AXIS_OF = {"tilt": "theta_deg", "light": "phi_i_deg", "detector": "phi_r_deg"}
@@ -85,14 +86,10 @@ def point_reasons(p: PlanPoint, limits: Limits) -> list[str]:
     for axis, value in point_targets(p).items():
         lim = limits.axes.get(axis)
         if lim is not None and not lim[0] <= value <= lim[1]:
-            reasons.append(
-                f"{axis} {value:g} deg outside soft limits [{lim[0]:g}, {lim[1]:g}]"
-            )
+            reasons.append(f"{axis} {value:g} deg outside soft limits [{lim[0]:g}, {lim[1]:g}]")
     sep = abs(p.phi_i_deg - p.phi_r_deg)
     if sep < limits.min_separation_deg:
-        reasons.append(
-            f"arm separation {sep:g} deg < minimum {limits.min_separation_deg:g} deg"
-        )
+        reasons.append(f"arm separation {sep:g} deg < minimum {limits.min_separation_deg:g} deg")
     return reasons
 
 
@@ -123,9 +120,9 @@ def check_plan(points: Plan | Iterable[PlanPoint], limits: Limits) -> PlanCheck:
 
 def coords(points: Sequence[PlanPoint]) -> np.ndarray:
     """(n, 3) array of axis targets in :data:`AXES` order (tilt, light, detector), degrees."""
-    return np.array(
-        [(p.theta_deg, p.phi_i_deg, p.phi_r_deg) for p in points], dtype=float
-    ).reshape(-1, 3)
+    return np.array([(p.theta_deg, p.phi_i_deg, p.phi_r_deg) for p in points], dtype=float).reshape(
+        -1, 3
+    )
 
 
 def move_costs(a: np.ndarray, b: np.ndarray, motion: MotionParams) -> np.ndarray:
@@ -143,32 +140,29 @@ def move_costs(a: np.ndarray, b: np.ndarray, motion: MotionParams) -> np.ndarray
     return t
 
 
-def move_crosses(a: np.ndarray, b: np.ndarray, limits: Limits, motion: MotionParams,
-                 samples: int = 64) -> np.ndarray:
-    """True where the move a[k] → b[k] would bring the arms closer than the minimum separation
-    (or through each other) at some moment, following each arm's own trapezoidal profile."""
+def move_crosses(a: np.ndarray, b: np.ndarray, limits: Limits, motion: MotionParams) -> np.ndarray:
+    """True where the move a[k] → b[k] ((n, 3) arrays, :data:`AXES` order) would bring the arms
+    closer than the minimum separation, or through each other, at some moment — each arm on its
+    own trapezoid, solved exactly (drivers/goniometer_path.py)."""
     a = np.atleast_2d(a)
     b = np.atleast_2d(b)
     sep0 = a[:, 1] - a[:, 2]
     sep1 = b[:, 1] - b[:, 2]
-    bad = (np.sign(sep0) != np.sign(sep1)) | (np.abs(sep1) < limits.min_separation_deg) | (
-        np.abs(sep0) < limits.min_separation_deg
+    bad = (
+        (np.sign(sep0) != np.sign(sep1))
+        | (np.abs(sep1) < limits.min_separation_deg)
+        | (np.abs(sep0) < limits.min_separation_deg)
     )
     ml, md = motion.axes.get("light"), motion.axes.get("detector")
     if ml is None or md is None or ml == md:
         return bad  # identical profiles: the separation changes monotonically along the move
     for k in np.flatnonzero(~bad):
-        dl = b[k, 1] - a[k, 1]
-        dd = b[k, 2] - a[k, 2]
-        t_end = max(float(move_time(dl, ml.velocity_deg_s, ml.accel_deg_s2)),
-                    float(move_time(dd, md.velocity_deg_s, md.accel_deg_s2)))
-        t = np.linspace(0.0, t_end, samples)
-        light = a[k, 1] + position_at(t, dl, ml.velocity_deg_s, ml.accel_deg_s2)
-        det = a[k, 2] + position_at(t, dd, md.velocity_deg_s, md.accel_deg_s2)
-        sep = light - det
-        if np.any(np.sign(sep) != np.sign(sep0[k])) or np.any(
-            np.abs(sep) < limits.min_separation_deg - 1e-9
-        ):
+        lo, hi, _ = difference_range(
+            AxisMove(float(a[k, 1]), float(b[k, 1]), ml.velocity_deg_s, ml.accel_deg_s2),
+            AxisMove(float(a[k, 2]), float(b[k, 2]), md.velocity_deg_s, md.accel_deg_s2),
+        )
+        m = limits.min_separation_deg - 1e-9
+        if not (lo >= m or hi <= -m):
             bad[k] = True
     return bad
 
@@ -204,8 +198,9 @@ class DryRun:
         return text
 
 
-def route_time(route: Sequence[PlanPoint], motion: MotionParams,
-               start: Mapping[str, float] | None = None) -> tuple[float, dict[str, float]]:
+def route_time(
+    route: Sequence[PlanPoint], motion: MotionParams, start: Mapping[str, float] | None = None
+) -> tuple[float, dict[str, float]]:
     """Total move time (s) and travel per axis (degrees) of visiting ``route`` in order,
     starting from ``start`` (axis → degrees; default: the first point, i.e. no first move)."""
     c = coords(route)
@@ -219,9 +214,15 @@ def route_time(route: Sequence[PlanPoint], motion: MotionParams,
     return t, {a: float(d[:, j].sum()) for j, a in enumerate(AXES)}
 
 
-def dry_run(plan: Plan, limits: Limits, motion: MotionParams, *,
-            order: Sequence[int] | None = None, skip: Iterable[int] = (),
-            start: Mapping[str, float] | None = None) -> DryRun:
+def dry_run(
+    plan: Plan,
+    limits: Limits,
+    motion: MotionParams,
+    *,
+    order: Sequence[int] | None = None,
+    skip: Iterable[int] = (),
+    start: Mapping[str, float] | None = None,
+) -> DryRun:
     """Dry run of ``plan``: the reachable points not in ``skip``, visited in ``order`` (plan
     indices; default: the optimised order of :func:`app.ordering.order_points`)."""
     from app.ordering import order_points
@@ -230,7 +231,7 @@ def dry_run(plan: Plan, limits: Limits, motion: MotionParams, *,
     skip_set = set(skip)
     todo = [p for p in check.reachable if p.index not in skip_set]
     if order is None:
-        route = order_points(todo, motion, limits).points
+        route = order_points(todo, motion, limits, start=start).points
     else:
         by_index = {p.index: p for p in todo}
         route = [by_index[i] for i in order if i in by_index]

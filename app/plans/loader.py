@@ -111,65 +111,82 @@ def plan_from_dict(data: dict[str, Any], source: str = "<plan>") -> Plan:
 def _sweep(raw: dict[str, Any], source: str, where: str) -> Sweep:
     kind = raw.get("kind")
     if kind == "half-vector":
-        _unknown(raw, {"kind", "theta_deg", "step_deg", "sides", "h_min_deg", "h_max_deg"}, source,
-                 where)
+        _unknown(
+            raw, {"kind", "theta_deg", "step_deg", "sides", "h_min_deg", "h_max_deg"}, source, where
+        )
         thetas = _thetas(raw, source, where)
         step = _number(raw, "step_deg", source, where, required=True)
         if not 0 < step < 90:
-            raise InputError(f"{source}: {where}.step_deg must be between 0 and 90 degrees, "
-                             f"not {step:g}")
+            raise InputError(
+                f"{source}: {where}.step_deg must be between 0 and 90 degrees, not {step:g}"
+            )
         sides = raw.get("sides", "lower")
         if sides not in SIDES:
-            raise InputError(f"{source}: {where}.sides must be one of {', '.join(SIDES)}, "
-                             f"not {sides!r}")
+            raise InputError(
+                f"{source}: {where}.sides must be one of {', '.join(SIDES)}, not {sides!r}"
+            )
         h_min = _number(raw, "h_min_deg", source, where, default=0.0)
         h_max = _number(raw, "h_max_deg", source, where, default=180.0)
         if h_min > h_max:
-            raise InputError(f"{source}: {where}.h_min_deg ({h_min:g}) is above h_max_deg "
-                             f"({h_max:g})")
+            raise InputError(
+                f"{source}: {where}.h_min_deg ({h_min:g}) is above h_max_deg ({h_max:g})"
+            )
         return HalfVectorSweep(thetas, step, sides, h_min, h_max)
     if kind == "grid":
         _unknown(raw, {"kind", "theta_deg", "phi_i_deg", "phi_r_deg"}, source, where)
         thetas = _thetas(raw, source, where)
-        return GridSweep(thetas, _phis(raw, "phi_i_deg", source, where),
-                         _phis(raw, "phi_r_deg", source, where))
+        return GridSweep(
+            thetas, _phis(raw, "phi_i_deg", source, where), _phis(raw, "phi_r_deg", source, where)
+        )
     if kind == "points":
         _unknown(raw, {"kind", "points"}, source, where)
         pts = raw.get("points")
         if not isinstance(pts, list) or not pts:
-            raise InputError(f"{source}: {where}.points must be a non-empty list of "
-                             f"[theta_deg, phi_i_deg, phi_r_deg]")
+            raise InputError(
+                f"{source}: {where}.points must be a non-empty list of "
+                f"[theta_deg, phi_i_deg, phi_r_deg]"
+            )
         out = []
         for j, p in enumerate(pts):
             key = f"{where}.points[{j}]"
-            if (not isinstance(p, list) or len(p) != 3
-                    or not all(_is_num(v) for v in p)):
-                raise InputError(f"{source}: {key} must be [theta_deg, phi_i_deg, phi_r_deg], "
-                                 f"not {p!r}")
+            if not isinstance(p, list) or len(p) != 3 or not all(_is_num(v) for v in p):
+                raise InputError(
+                    f"{source}: {key} must be [theta_deg, phi_i_deg, phi_r_deg], not {p!r}"
+                )
             t, pi, pr = (float(v) for v in p)
             _check_angle(t, source, f"{key} theta")
             _check_angle(pi, source, f"{key} phi_i")
             _check_angle(pr, source, f"{key} phi_r")
             out.append((t, pi, pr))
         return PointsSweep(tuple(out))
-    raise InputError(f"{source}: {where}.kind must be 'half-vector', 'grid' or 'points', "
-                     f"not {kind!r}")
+    raise InputError(
+        f"{source}: {where}.kind must be 'half-vector', 'grid' or 'points', not {kind!r}"
+    )
 
 
 def _unknown(raw: dict, known: set[str], source: str, where: str) -> None:
     extra = sorted(set(raw) - known)
     if extra:
         prefix = f"{where}." if where else ""
-        raise InputError(f"{source}: unknown key '{prefix}{extra[0]}' (expected one of "
-                         f"{', '.join(sorted(known))})")
+        raise InputError(
+            f"{source}: unknown key '{prefix}{extra[0]}' (expected one of "
+            f"{', '.join(sorted(known))})"
+        )
 
 
 def _is_num(v: Any) -> bool:
     return isinstance(v, int | float) and not isinstance(v, bool) and math.isfinite(v)
 
 
-def _number(raw: dict, key: str, source: str, where: str, *, required: bool = False,
-            default: float = math.nan) -> float:
+def _number(
+    raw: dict,
+    key: str,
+    source: str,
+    where: str,
+    *,
+    required: bool = False,
+    default: float = math.nan,
+) -> float:
     if key not in raw:
         if required:
             raise InputError(f"{source}: {where}.{key} is required")
@@ -209,8 +226,9 @@ def _phis(raw: dict, key: str, source: str, where: str) -> tuple[float, ...]:
         try:
             start, stop, step = (float(v[k]) for k in ("start", "stop", "step"))
         except KeyError as exc:
-            raise InputError(f"{source}: {full} range needs start, stop and step "
-                             f"(missing {exc.args[0]})") from None
+            raise InputError(
+                f"{source}: {full} range needs start, stop and step (missing {exc.args[0]})"
+            ) from None
         except (TypeError, ValueError):
             raise InputError(f"{source}: {full} start, stop and step must be numbers") from None
         if not step > 0 or stop < start:
@@ -220,8 +238,9 @@ def _phis(raw: dict, key: str, source: str, where: str) -> tuple[float, ...]:
     elif isinstance(v, list) and v and all(_is_num(x) for x in v):
         values = [float(x) for x in v]
     else:
-        raise InputError(f"{source}: {full} must be a list of degrees or "
-                         f"{{start, stop, step}}, not {v!r}")
+        raise InputError(
+            f"{source}: {full} must be a list of degrees or {{start, stop, step}}, not {v!r}"
+        )
     for x in values:
         _check_angle(x, source, full)
     if len(set(values)) != len(values):

@@ -217,7 +217,8 @@ class Plan:
 
 
 def paper_plan(step_deg: float = 1.0, theta_deg: float = 90.0, sides: Side = "lower") -> Plan:
-    """The built-in ``paper`` plan: one plane (theta = 90°), every half vector, step ``step_deg``."""
+    """The built-in ``paper`` plan: one plane (theta = 90°), every half vector, grid step
+    ``step_deg``, one side (phi_i < phi_r by default)."""
     return Plan(
         name="paper",
         sweeps=(HalfVectorSweep((float(theta_deg),), float(step_deg), sides),),

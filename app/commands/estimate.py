@@ -1,0 +1,121 @@
+"""``microbrdf estimate``: a cross-section from a measured in-plane BRDF (or V)."""
+
+from __future__ import annotations
+
+import argparse
+import json
+from pathlib import Path
+
+import numpy as np
+
+from estimation.brdf import brdf_factor
+from estimation.csvio import read_brdf, write_profile
+from estimation.errors import InputError
+from estimation.estimator import EstimateOptions, estimate_profile
+from estimation.fresnel import parse_index
+from estimation.grid import grid_angles
+
+
+def register(sub: argparse._SubParsersAction) -> None:
+    p = sub.add_parser(
+        "estimate",
+        help="estimate a cross-section of mirror facets from a BRDF",
+        description=(
+            "Estimate a cross-section whose visible measure reproduces the input (the paper's "
+            "method: d(h) from maxima, shadowed parts, occluding vertices, join; then a "
+            "least-squares refinement). The profile is translated to start at (0, 0); from a "
+            "physical BRDF it has unit width (CONVENTIONS.md §5)."
+        ),
+    )
+    p.add_argument("brdf", type=Path, help="in-plane BRDF CSV (phi_i_deg,phi_r_deg,value)")
+    p.add_argument("--out", type=Path, required=True, help="output profile CSV (x,z)")
+    p.add_argument("--report", type=Path, default=None, help="write a JSON report here")
+    p.add_argument("--plot", type=Path, default=None, help="write a PNG figure here")
+    p.add_argument(
+        "--quantity",
+        choices=("visible", "brdf"),
+        default="visible",
+        help="the input's value is V (default) or the flatland BRDF f in 1/rad",
+    )
+    p.add_argument("--ior", default=None, help="refractive index for --quantity brdf (F=1)")
+    p.add_argument(
+        "--noise",
+        nargs=2,
+        type=float,
+        metavar=("REL", "ABS"),
+        default=None,
+        help="noise of the input: relative, and absolute in the input's units "
+        "(default: estimated from the data)",
+    )
+    p.add_argument("--no-refine", action="store_true", help="stop at the paper's estimate")
+    p.add_argument(
+        "--time-budget", type=float, default=20.0, help="seconds for join search + refinement"
+    )
+    p.set_defaults(func=run)
+
+
+def run(args: argparse.Namespace) -> int:
+    table = read_brdf(args.brdf)
+    planes = table.planes
+    if planes.size > 1:
+        raise InputError(
+            f"{args.brdf}: {planes.size} planes (theta = "
+            f"{', '.join(f'{t:g}' for t in planes)}): a profile CSV holds one cross-section; "
+            "give one plane"
+        )
+    step = table.step_deg
+    grid = table.to_grid()
+    phi = grid_angles(step)
+    pi, pr = np.meshgrid(phi, phi, indexing="ij")
+    try:
+        n = parse_index(args.ior)
+    except ValueError:
+        raise InputError(f"--ior: {args.ior!r} is not a refractive index") from None
+    K = None
+    if args.quantity == "brdf":
+        K = brdf_factor(pi, pr, step, 1.0, n)  # f = K·V for unit width
+        grid = grid / K
+    noise_abs = noise_rel = None
+    if args.noise is not None:
+        noise_rel, noise_abs = args.noise
+        if noise_rel < 0 or noise_abs < 0:
+            raise InputError("--noise: REL and ABS must be >= 0")
+        if K is not None:
+            noise_abs = noise_abs / float(np.nanmedian(K[np.isfinite(grid)]))
+    opts = EstimateOptions(
+        noise_abs=noise_abs,
+        noise_rel=noise_rel,
+        refine=False if args.no_refine else None,
+        time_budget_s=args.time_budget,
+    )
+    try:
+        est = estimate_profile(grid, step, opts)
+    except InputError as exc:
+        raise InputError(f"{args.brdf}: {exc}") from None
+    prof = est.profile.normalised()
+    try:
+        write_profile(args.out, prof)
+    except OSError as exc:
+        raise InputError(f"{args.out}: cannot write ({exc.strerror})") from None
+    report = est.report()
+    if K is not None:
+        mask = np.isfinite(grid)
+        r = ((est.V_model - grid) * K)[mask]
+        report["residual_max"] = float(np.max(np.abs(r)))
+        report["residual_rms"] = float(np.sqrt(np.mean(r**2)))
+        report["residual_units"] = "1/rad (flatland BRDF)"
+        report["width"] = 1.0
+    report["input"] = {"file": str(args.brdf), "quantity": args.quantity, "step_deg": step}
+    if args.report:
+        args.report.write_text(json.dumps(report, indent=2) + "\n", encoding="utf-8")
+    if args.plot:
+        from app.plots import plot_estimate
+
+        plot_estimate(args.plot, prof, est.occluders_abs, phi, grid, est.V_model)
+    print(
+        f"{len(est.faces)} facets, {len(est.occluders_abs)} occluders, "
+        f"residual max {report['residual_max']:.3g} rms {report['residual_rms']:.3g}"
+        + (f"; {est.joins_reproducing} joins reproduce the input" if est.joins_reproducing > 1
+           else "")
+    )
+    return 0

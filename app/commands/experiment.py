@@ -1,0 +1,103 @@
+"""``microbrdf experiment``: the paper's experiment (§4) — random sections, V, estimate, compare."""
+
+from __future__ import annotations
+
+import argparse
+import time
+from concurrent.futures import ProcessPoolExecutor
+
+import numpy as np
+
+from estimation.errors import InputError
+from estimation.experiment import GeneratorSettings, random_section, run_section
+from estimation.grid import check_step
+
+
+def register(sub: argparse._SubParsersAction) -> None:
+    p = sub.add_parser(
+        "experiment",
+        help="reproduce the paper's experiment on random cross-sections",
+        description=(
+            "Generate random cross-sections (docs/experiments.md), compute V, estimate, and "
+            "print how many were recovered exactly, how many only reproduce the BRDF, and how "
+            "many are determined by their BRDF at all, by number of facets."
+        ),
+    )
+    p.add_argument("--sections", type=int, default=6000)
+    p.add_argument("--seed", type=int, default=0)
+    p.add_argument("--step-deg", type=float, default=1.0)
+    p.add_argument("--noise", nargs=2, type=float, metavar=("REL", "ABS"), default=None,
+                   help="multiplicative noise and a floor as a fraction of max V")
+    p.add_argument("--instrument", action="store_true",
+                   help="drop what a two-arm goniometer cannot measure (|phi_i-phi_r|<6°, "
+                   "phi outside 5°-175°)")
+    p.add_argument("--jobs", type=int, default=1)
+    p.add_argument("--min-facets", type=int, default=3)
+    p.add_argument("--max-facets", type=int, default=8)
+    p.set_defaults(func=run)
+
+
+def _one(job):
+    seed, step, noise, instrument, gen = job
+    rng = np.random.default_rng(seed)
+    profile = random_section(rng, step, gen)
+    tol_v = 1e-6 if noise == (0.0, 0.0) else 0.02
+    tol_b = 1e-6 if noise == (0.0, 0.0) else 0.05
+    return run_section(profile, step, noise, instrument, rng, vertex_tol=tol_v, brdf_tol=tol_b)
+
+
+def run(args: argparse.Namespace) -> int:
+    check_step(args.step_deg)
+    if args.sections < 1:
+        raise InputError("--sections must be at least 1")
+    if not 2 <= args.min_facets <= args.max_facets:
+        raise InputError("--min-facets/--max-facets: need 2 <= min <= max")
+    noise = (0.0, 0.0) if args.noise is None else tuple(args.noise)
+    gen = GeneratorSettings(n_min=args.min_facets, n_max=args.max_facets)
+    seeds = np.random.SeedSequence(args.seed).generate_state(args.sections)
+    jobs = [(int(s), args.step_deg, noise, args.instrument, gen) for s in seeds]
+    t0 = time.perf_counter()
+    try:
+        from rich.progress import track
+    except ImportError:  # pragma: no cover
+        def track(it, **_):
+            return it
+    if args.jobs > 1:
+        with ProcessPoolExecutor(args.jobs) as pool:
+            results = list(track(pool.map(_one, jobs, chunksize=8), total=len(jobs),
+                                 description="sections", transient=True))
+    else:
+        results = [_one(j) for j in track(jobs, description="sections", transient=True)]
+    elapsed = time.perf_counter() - t0
+    print_table(results, noise, args)
+    print(f"time {elapsed:.1f} s ({1e3 * elapsed / len(results):.1f} ms/section, "
+          f"{args.jobs} job(s))")
+    return 0
+
+
+def print_table(results, noise, args) -> None:
+    tol = "vertices to 1e-6 of the width, V to 1e-6 of max V" if noise == (0.0, 0.0) else (
+        "vertices to 2 % of the width, V to 5 % of max V")
+    print(f"{len(results)} sections, step {args.step_deg:g}°, noise {noise}, "
+          f"instrument gaps {'on' if args.instrument else 'off'} ({tol})")
+    head = ("facets", "sections", "recovered", "BRDF only", "neither", "determined",
+            "det. recovered", "errors")
+    print("  ".join(f"{h:>14}" for h in head))
+    ns = sorted({r.n_facets for r in results})
+    for n in [*ns, None]:
+        sel = [r for r in results if n is None or r.n_facets == n]
+        rec = sum(r.recovered for r in sel)
+        only = sum(r.reproduced and not r.recovered for r in sel)
+        neither = sum(not r.reproduced and not r.recovered for r in sel)
+        det = [r for r in sel if r.determined]
+        cells = ("all" if n is None else str(n), len(sel), _pct(rec, len(sel)),
+                 _pct(only, len(sel)), _pct(neither, len(sel)), _pct(len(det), len(sel)),
+                 _pct(sum(r.recovered for r in det), len(det)), sum(bool(r.error) for r in sel))
+        print("  ".join(f"{c:>14}" for c in cells))
+    allr = results
+    print(f"BRDF reproduced (recovered or not): "
+          f"{_pct(sum(r.reproduced for r in allr), len(allr))}; paper: 80.1 % recovered")
+
+
+def _pct(k: int, n: int) -> str:
+    return f"{k} ({100.0 * k / n:.1f}%)" if n else "0"

@@ -1,0 +1,555 @@
+"""The run engine: executes a plan on the devices in a worker thread and publishes documents.
+
+States: ``idle`` → ``running`` ⇄ ``paused`` → (``aborting``) → ``done`` | ``failed``.
+
+Per point: move (``Goniometer.move`` returns the measured angles), settle (``settle_s``), read
+(``Detector.read(n_average)``), dark subtraction (``dark_a``), lamp check, publish. Pause, resume
+and abort act at point boundaries (abort also cuts a settle wait or a pause short). Abort switches
+the lamp off and parks the arms; any device error is a *safe stop*: lamp off, motion halted
+(``Goniometer.stop``), no parking, and the stop document carries the one-line reason.
+
+Subscribers: ``critical`` ones (the session writer) get each document first; if one raises, the
+run stops safely (a point must never be lost), so every other subscriber that sees a point knows
+it is already stored. Other subscribers that raise are logged (Python logging and a ``log``
+document) and the run goes on.
+"""
+
+from __future__ import annotations
+
+import logging
+import math
+import os
+import re
+import threading
+import time
+import uuid
+from collections.abc import Callable, Iterable, Mapping, Sequence
+from dataclasses import dataclass, field, replace
+from typing import Any, Literal
+
+import numpy as np
+
+from app.documents import (
+    STATUS_OK,
+    STATUS_OVERFLOW,
+    Document,
+    EstimateDoc,
+    LogDoc,
+    PointDoc,
+    StartDoc,
+    StopDoc,
+)
+from app.ordering import order_points
+from app.plans.check import (
+    Limits,
+    MotionParams,
+    check_plan,
+    coords,
+    move_costs,
+    point_targets,
+)
+from app.plans.model import Plan, PlanPoint
+from drivers.base import Detector, Goniometer, LightSource
+from drivers.errors import DeviceError
+
+log = logging.getLogger(__name__)
+
+State = Literal["idle", "running", "paused", "aborting", "done", "failed"]
+Subscriber = Callable[[Document], Any]
+
+
+@dataclass(frozen=True)
+class RunSettings:
+    """How to run a plan.
+
+    ``settle_s``: wait after each move (s); ``n_average``: detector samples per point;
+    ``dark_a``: dark current subtracted (A); ``lamp_intensity``: lamp set point (fraction);
+    ``lamp_timeout_s``: warm-up limit (s); ``move_timeout_s``: per-move limit (s, None: driver's);
+    ``park``: axis → degrees to park the arms at on abort/finish (None: 20/160 deg, mirrored on
+    the upper side); ``skip``: plan indices already measured (resume); ``order``: plan indices
+    in visiting order (None: :func:`app.ordering.order_points`); ``sleep``: how to wait
+    ``settle_s`` (None: an interruptible wall-clock wait; a simulated clock's ``advance`` for
+    emulators); ``clock``: time stamps (epoch s).
+    """
+
+    settle_s: float = 0.2
+    n_average: int = 1
+    dark_a: float = 0.0
+    lamp_intensity: float = 1.0
+    lamp_timeout_s: float = 120.0
+    move_timeout_s: float | None = None
+    park: Mapping[str, float] | None = None
+    park_on_success: bool = True
+    skip: frozenset[int] = frozenset()
+    order: Sequence[int] | None = None
+    limits: Limits = field(default_factory=Limits)
+    motion: MotionParams = field(default_factory=MotionParams)
+    config_toml: str = ""
+    metadata: Mapping[str, Any] = field(default_factory=dict)
+    sleep: Callable[[float], None] | None = None
+    clock: Callable[[], float] = time.time
+
+
+@dataclass(frozen=True)
+class Progress:
+    """For a progress bar: points done this run of ``total`` to do, elapsed and ETA (s)."""
+
+    state: State
+    done: int
+    total: int
+    elapsed_s: float
+    eta_s: float
+
+
+_HDF5_OS_ERROR = re.compile(r"errno = (\d+), error message = '([^']*)'")
+
+
+def one_line(exc: BaseException, limit: int = 300) -> str:
+    """A one-line message for ``exc``: the OS error text for an errno, else its first line."""
+    errno = getattr(exc, "errno", None)
+    if isinstance(exc, OSError) and errno and not exc.strerror:
+        return f"{os.strerror(errno)} (errno {errno})"
+    m = _HDF5_OS_ERROR.search(str(exc))
+    if m:  # HDF5 wraps the OS error in a long multi-line message
+        return f"{m.group(2)} (errno {m.group(1)})"
+    text = " ".join(str(exc).split()) or type(exc).__name__
+    return text if len(text) <= limit else text[: limit - 1] + "…"
+
+
+class _Abort(Exception):
+    pass
+
+
+class _CriticalSubscriberError(Exception):
+    def __init__(self, name: str, exc: BaseException) -> None:
+        self.name = name
+        self.exc = exc
+        super().__init__(f"{name}: {exc}")
+
+
+class RunEngine:
+    """Run ``plan`` on the devices; see the module docstring."""
+
+    def __init__(
+        self,
+        goniometer: Goniometer,
+        lamp: LightSource,
+        detector: Detector,
+        plan: Plan,
+        settings: RunSettings | None = None,
+    ) -> None:
+        self.gonio = goniometer
+        self.lamp = lamp
+        self.detector = detector
+        self.plan = plan
+        self.settings = settings or RunSettings()
+        self.uid = uuid.uuid4().hex
+        self._state: State = "idle"
+        self._lock = threading.RLock()  # state
+        self._dispatch_lock = threading.RLock()  # document order
+        self._wake = threading.Condition(self._lock)
+        self._pause_requested = False
+        self._abort_reason: str | None = None
+        self._fatal: BaseException | None = None
+        self._seq = 0
+        self._subs: list[tuple[int, Subscriber, bool]] = []
+        self._next_token = 0
+        self._failed_subs: dict[int, int] = {}
+        self._thread: threading.Thread | None = None
+        self._route: list[PlanPoint] = []
+        self._remaining_model: np.ndarray = np.zeros(1)
+        self._done = 0
+        self._t_start = math.nan
+        self.stop_doc: StopDoc | None = None
+        self.subscriber_errors: list[str] = []
+
+    # ---------------------------------------------------------------- subscribers
+    def subscribe(self, callback: Subscriber, *, critical: bool = False) -> int:
+        """Add a consumer of documents; ``critical``: its failure stops the run. Returns a token."""
+        with self._dispatch_lock:
+            token = self._next_token
+            self._next_token += 1
+            self._subs.append((token, callback, critical))
+            # critical subscribers first, each group in subscription order
+            self._subs.sort(key=lambda s: (not s[2], s[0]))
+            return token
+
+    def unsubscribe(self, token: int) -> None:
+        with self._dispatch_lock:
+            self._subs = [s for s in self._subs if s[0] != token]
+
+    def publish_estimate(
+        self,
+        point_count: int,
+        theta_deg: float,
+        x: Iterable[float],
+        z: Iterable[float],
+        residual_rms: float = math.nan,
+    ) -> None:
+        """Put a live estimate into the stream (callable from any thread)."""
+        with self._dispatch_lock:
+            doc = EstimateDoc(
+                self.uid,
+                self._next_seq(),
+                self.settings.clock(),
+                int(point_count),
+                float(theta_deg),
+                tuple(map(float, x)),
+                tuple(map(float, z)),
+                float(residual_rms),
+            )
+            try:
+                self._dispatch(doc)
+            except _CriticalSubscriberError as exc:
+                with self._lock:
+                    self._fatal = exc
+                    self._wake.notify_all()
+
+    def _next_seq(self) -> int:
+        s = self._seq
+        self._seq += 1
+        return s
+
+    def _dispatch(self, doc: Document) -> None:
+        with self._dispatch_lock:
+            failures: list[str] = []
+            for token, cb, critical in list(self._subs):
+                try:
+                    cb(doc)
+                except Exception as exc:
+                    name = getattr(cb, "__qualname__", None) or type(cb).__name__
+                    if critical:
+                        raise _CriticalSubscriberError(name, exc) from exc
+                    log.exception("subscriber %s raised on a %s document", name, doc.kind)
+                    n = self._failed_subs.get(token, 0)
+                    self._failed_subs[token] = n + 1
+                    msg = f"subscriber {name} raised on a {doc.kind} document: {exc}"
+                    self.subscriber_errors.append(msg)
+                    if n == 0 and doc.kind != "log":
+                        failures.append(msg)
+            for msg in failures:
+                self._log(msg + " (further errors of it are not logged here)", "warning")
+
+    def _log(self, message: str, level: str = "info") -> None:
+        """Log to Python logging and the stream; a critical subscriber failing here stops the
+        run at the next point boundary."""
+        getattr(log, {"info": "info", "warning": "warning"}.get(level, "error"))(message)
+        with self._dispatch_lock:
+            try:
+                self._dispatch(
+                    LogDoc(self.uid, self._next_seq(), self.settings.clock(), message, level)
+                )
+            except _CriticalSubscriberError as exc:
+                with self._lock:
+                    if self._fatal is None:
+                        self._fatal = exc
+
+    # ---------------------------------------------------------------- control
+    @property
+    def state(self) -> State:
+        return self._state
+
+    def start(self) -> None:
+        """Start the run in a worker thread."""
+        with self._lock:
+            if self._state != "idle":
+                raise RuntimeError(f"the run engine is {self._state}, not idle")
+            self._state = "running"
+            self._thread = threading.Thread(target=self._worker, name="run-engine", daemon=True)
+            self._thread.start()
+
+    def run(self, timeout: float | None = None) -> StopDoc | None:
+        """Start and wait for the end (blocking); returns the stop document."""
+        self.start()
+        self.wait(timeout)
+        return self.stop_doc
+
+    def wait(self, timeout: float | None = None) -> State:
+        """Wait until the worker ends (or ``timeout`` s); returns the state."""
+        if self._thread is not None:
+            self._thread.join(timeout)
+        return self._state
+
+    def pause(self) -> None:
+        """Pause at the next point boundary."""
+        with self._lock:
+            if self._state in ("running", "paused"):
+                self._pause_requested = True
+
+    def resume(self) -> None:
+        """Continue after a pause."""
+        with self._lock:
+            self._pause_requested = False
+            if self._state == "paused":
+                self._state = "running"
+            self._wake.notify_all()
+
+    def abort(self, reason: str = "aborted by the user") -> None:
+        """Stop at the next point boundary: lamp off, arms parked, exit status ``aborted``."""
+        with self._lock:
+            if self._state in ("running", "paused"):
+                self._abort_reason = reason
+                self._state = "aborting"
+                self._wake.notify_all()
+
+    def progress(self) -> Progress:
+        """Done/total this run and the ETA (motion model, scaled by the pace so far)."""
+        with self._lock:
+            done, total = self._done, len(self._route)
+            elapsed = time.monotonic() - self._t_start if math.isfinite(self._t_start) else 0.0
+            if total == 0:
+                return Progress(self._state, done, total, elapsed, 0.0)
+            remaining = float(self._remaining_model[min(done, total)])
+            planned_so_far = float(self._remaining_model[0]) - remaining
+            pace = 1.0
+            if done >= 5 and planned_so_far > 0:
+                pace = min(max(elapsed / planned_so_far, 0.2), 5.0)
+            return Progress(self._state, done, total, elapsed, remaining * pace)
+
+    @property
+    def route(self) -> list[PlanPoint]:
+        """The points this run visits, in order (known once the worker has planned)."""
+        return list(self._route)
+
+    # ---------------------------------------------------------------- worker
+    def _checkpoint(self) -> None:
+        """At a point boundary: honour abort, fatal subscriber errors and pause."""
+        with self._lock:
+            while True:
+                if self._fatal is not None:
+                    raise self._fatal
+                if self._abort_reason is not None:
+                    raise _Abort(self._abort_reason)
+                if not self._pause_requested:
+                    if self._state == "paused":
+                        self._state = "running"
+                    return
+                if self._state != "paused":
+                    self._state = "paused"
+                    self._lock.release()
+                    try:
+                        self._log("paused")
+                    finally:
+                        self._lock.acquire()
+                self._wake.wait()
+                if not self._pause_requested and self._abort_reason is None:
+                    self._lock.release()
+                    try:
+                        self._log("resumed")
+                    finally:
+                        self._lock.acquire()
+
+    def _settle(self, seconds: float) -> None:
+        if seconds <= 0:
+            return
+        if self.settings.sleep is not None:
+            self.settings.sleep(seconds)
+            return
+        with self._lock:
+            self._wake.wait_for(lambda: self._abort_reason is not None, timeout=seconds)
+
+    def _plan_route(self) -> tuple[list[PlanPoint], int]:
+        s = self.settings
+        limits = s.limits
+        if "tilt" not in getattr(self.gonio, "axes", ("tilt",)):
+            limits = replace(limits, axes={**dict(limits.axes), "tilt": (90.0, 90.0)})
+        check = check_plan(self.plan, limits)
+        skip = set(s.skip)
+        todo = [p for p in check.reachable if p.index not in skip]
+        if s.order is not None:
+            by_index = {p.index: p for p in todo}
+            route = [by_index[i] for i in dict.fromkeys(s.order) if i in by_index]
+        else:
+            try:
+                start = self.gonio.positions()
+            except Exception:  # a position read failure shows up again at the first move
+                start = None
+            route = list(order_points(todo, s.motion, limits, start=start).points)
+        if check.unreachable:
+            first = "; ".join(
+                f"#{p.index} ({p.theta_deg:g}, {p.phi_i_deg:g}, {p.phi_r_deg:g}): {r}"
+                for p, r in check.unreachable[:3]
+            )
+            more = len(check.unreachable) - 3
+            self._log(
+                f"{len(check.unreachable)} unreachable points not measured: {first}"
+                + (f"; and {more} more (see /entry/plan/reason)" if more > 0 else ""),
+                "warning",
+            )
+        return route, len(check.reachable) - len(todo)
+
+    def _model_remaining(self, route: list[PlanPoint]) -> np.ndarray:
+        """Model seconds left before point k (k = 0..n)."""
+        n = len(route)
+        c = coords(route)
+        per = np.full(
+            n,
+            self.settings.motion.per_point_s
+            - self.settings.motion.settle_s
+            + self.settings.settle_s,
+        )
+        if n > 1:
+            per[1:] += move_costs(c[:-1], c[1:], self.settings.motion)
+        return np.concatenate([np.cumsum(per[::-1])[::-1], [0.0]])
+
+    def _worker(self) -> None:
+        s = self.settings
+        reason = ""
+        status = "success"
+        self._t_start = time.monotonic()
+        try:
+            route, skipped = self._plan_route()
+            with self._lock:
+                self._route = route
+                self._remaining_model = self._model_remaining(route)
+            self._dispatch(
+                StartDoc(
+                    self.uid,
+                    self._next_seq(),
+                    s.clock(),
+                    self.plan.name,
+                    self.plan.to_toml(),
+                    s.config_toml,
+                    dict(s.metadata),
+                    planned=len(self.plan),
+                    to_do=len(route),
+                    resumed=bool(s.skip),
+                )
+            )
+            if route:
+                self._checkpoint()
+                self.lamp.on(s.lamp_intensity)
+                lamp = self.lamp.wait_ready(s.lamp_timeout_s)
+                self._check_lamp(lamp, "after warm-up")
+                self._log(
+                    f"lamp ready, output {lamp.output:.3f}; {len(route)} points to measure"
+                    + (f", {skipped} already done" if skipped else "")
+                )
+            for p in route:
+                self._checkpoint()
+                self._measure(p)
+            with self._lock:
+                if self._fatal is not None:
+                    raise self._fatal
+            self._finish_devices(park=s.park_on_success)
+        except _Abort as exc:
+            status, reason = "aborted", str(exc)
+            self._finish_devices(park=True)
+        except _CriticalSubscriberError as exc:
+            status, reason = "failed", f"session writer failed ({exc.name}: {one_line(exc.exc)})"
+            self._safe_stop()
+        except DeviceError as exc:
+            status, reason = "failed", one_line(exc)
+            self._safe_stop()
+        except Exception as exc:  # a bug must still leave the instrument safe
+            log.exception("run engine error")
+            status, reason = "failed", f"internal error: {type(exc).__name__}: {one_line(exc)}"
+            self._safe_stop()
+        stop = StopDoc(self.uid, self._next_seq(), s.clock(), status, reason, self._done)
+        self.stop_doc = stop
+        try:
+            self._dispatch(stop)
+        except _CriticalSubscriberError as exc:
+            log.error("critical subscriber failed on the stop document: %s", exc)
+            if status == "success":
+                stop = replace(stop, exit_status="failed", reason=str(exc))
+                self.stop_doc = stop
+        with self._lock:
+            self._state = "done" if stop.exit_status in ("success", "aborted") else "failed"
+            self._wake.notify_all()
+
+    def _check_lamp(self, st, when: str) -> None:
+        if st.fault:
+            raise DeviceError("lamp", f"fault reported {when}")
+        if st.interlock_open:
+            raise DeviceError("lamp", f"interlock open {when}")
+        if not st.on:
+            raise DeviceError("lamp", f"off {when}")
+        if when == "after warm-up" and not st.ready:
+            raise DeviceError(
+                "lamp", f"not ready after warm-up ({self.settings.lamp_timeout_s:g} s)"
+            )
+
+    def _measure(self, p: PlanPoint) -> None:
+        s = self.settings
+        axes = tuple(getattr(self.gonio, "axes", ("tilt", "light", "detector")))
+        targets = {k: v for k, v in point_targets(p).items() if k in axes}
+        measured = self.gonio.move(targets, timeout_s=s.move_timeout_s)
+        missing = [k for k in targets if k not in measured]
+        if missing:
+            raise DeviceError("goniometer", f"move returned no measured angle for {missing}")
+        self._settle(s.settle_s)
+        reading = self.detector.read(s.n_average)
+        lamp = self.lamp.status()
+        self._check_lamp(lamp, f"at point #{p.index}")
+        commanded = {"tilt": p.theta_deg, "light": p.phi_i_deg, "detector": p.phi_r_deg}
+        meas = {
+            k: float(measured.get(k, commanded[k] if k not in axes else math.nan))
+            for k in commanded
+        }
+        doc = PointDoc(
+            self.uid,
+            self._next_seq(),
+            s.clock(),
+            p.index,
+            p.theta_deg,
+            commanded,
+            meas,
+            float(reading.value),
+            float(reading.std),
+            int(reading.n),
+            float(s.dark_a),
+            float(lamp.output),
+            STATUS_OVERFLOW if reading.overflow else STATUS_OK,
+        )
+        self._dispatch(doc)  # critical subscribers (the writer) first: stored before anyone sees it
+        with self._lock:
+            self._done += 1
+
+    def _park_targets(self) -> dict[str, float]:
+        if self.settings.park is not None:
+            return dict(self.settings.park)
+        try:
+            pos = self.gonio.positions()
+        except Exception:
+            pos = {}
+        upper = pos.get("light", 0.0) > pos.get("detector", 180.0)
+        return {"light": 160.0, "detector": 20.0} if upper else {"light": 20.0, "detector": 160.0}
+
+    def _finish_devices(self, park: bool) -> None:
+        """Normal end or abort: lamp off, then park the arms (errors logged, not raised)."""
+        try:
+            self.lamp.off()
+        except Exception as exc:
+            self._log(f"lamp off failed: {exc}", "error")
+            self._safe_stop()
+            return
+        if park:
+            try:
+                axes = getattr(self.gonio, "axes", ())
+                targets = {k: v for k, v in self._park_targets().items() if k in axes}
+                if targets:
+                    self.gonio.move(targets, timeout_s=self.settings.move_timeout_s)
+                    self._log(f"arms parked at {targets}")
+            except Exception as exc:
+                self._log(f"parking failed: {exc}", "error")
+                try:
+                    self.gonio.stop()
+                except Exception:
+                    pass
+
+    def _safe_stop(self) -> None:
+        """After a fault: lamp off and motion halted, each attempted whatever the other does."""
+        try:
+            self.lamp.off()
+        except Exception as exc:
+            log.error("lamp off failed during safe stop: %s", exc)
+            self.subscriber_errors.append(f"lamp off failed during safe stop: {exc}")
+        try:
+            self.gonio.stop()
+        except Exception as exc:
+            log.error("goniometer stop failed during safe stop: %s", exc)
+        try:
+            self._log("safe stop: lamp off, motion halted", "error")
+        except Exception:  # a critical subscriber may still be broken
+            pass

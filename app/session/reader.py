@@ -1,0 +1,375 @@
+"""Reading session files: :func:`read_session` (whole file, strict) and :class:`SessionTail`
+(follow a file while a writer appends, SWMR).
+
+Files are opened read-only with ``swmr=True``: that reads a file being written, and also one
+whose writer was killed (its consistency flags are still set, which refuses every other open).
+"""
+
+from __future__ import annotations
+
+import json
+import math
+import time
+from collections.abc import Iterator
+from dataclasses import dataclass, field
+from pathlib import Path
+from typing import Any
+
+import h5py
+import numpy as np
+
+from app.session.layout import FORMAT_VERSION, POINT_DTYPE, POINT_FIELDS
+from app.session.superblock import read_superblock
+from estimation.errors import InputError
+
+
+@dataclass
+class EstimateRecord:
+    """One stored live estimate: made after ``point_count`` points, plane ``theta_deg``."""
+
+    point_count: int
+    time: float
+    theta_deg: float
+    x: np.ndarray
+    z: np.ndarray
+    residual_rms: float
+
+
+@dataclass
+class Session:
+    """A session file's contents. ``points`` is a structured array of
+    :data:`app.session.layout.POINT_DTYPE` (one row a measured point, in measuring order);
+    ``planned`` holds the plan's points (index, theta, phi_i, phi_r, reachable, reason)."""
+
+    path: str
+    format_version: int
+    program_name: str = ""
+    program_version: str = ""
+    title: str = ""
+    start_time: str = ""
+    end_time: str = ""
+    exit_status: str = ""
+    exit_reason: str = ""
+    plan_name: str = ""
+    plan_toml: str = ""
+    config_toml: str = ""
+    step_deg: float = math.nan
+    thetas_deg: tuple[float, ...] = ()
+    metadata: dict[str, Any] = field(default_factory=dict)
+    sample: dict[str, Any] = field(default_factory=dict)
+    instrument_attrs: dict[str, Any] = field(default_factory=dict)
+    calibration: dict[str, dict[str, Any]] = field(default_factory=dict)
+    planned: dict[str, np.ndarray] = field(default_factory=dict)
+    points: np.ndarray = field(default_factory=lambda: np.empty(0, POINT_DTYPE))
+    log: list[tuple[float, str, str]] = field(default_factory=list)
+    estimates: list[EstimateRecord] = field(default_factory=list)
+    #: problems met while reading leniently (recovery); empty for a sound file
+    notes: list[str] = field(default_factory=list)
+
+    @property
+    def planned_count(self) -> int:
+        return len(self.planned.get("index", ()))
+
+    @property
+    def completed(self) -> np.ndarray:
+        """Sorted unique plan indices that have a stored point."""
+        return np.unique(self.points["plan_index"])
+
+    @property
+    def duplicates(self) -> int:
+        """Stored points whose plan index was already stored (0 in a sound session)."""
+        return int(len(self.points) - len(self.completed))
+
+    @property
+    def closed(self) -> bool:
+        """False when the writer is still writing or was killed (status still ``running``)."""
+        return self.exit_status not in ("", "running")
+
+
+def _text(v: Any) -> str:
+    if isinstance(v, np.ndarray):
+        v = v[()]
+    if isinstance(v, bytes | np.bytes_):
+        return bytes(v).decode("utf-8", "replace")
+    return str(v)
+
+
+def open_session_file(path: str | Path, swmr: bool | None = None) -> h5py.File:
+    """Open read-only; a file that HDF5 cannot open → InputError naming it. ``swmr`` None: as a
+    SWMR reader only if the file is open for writing (or its writer was killed), since a SWMR
+    reader retries checksum failures at length while a plain reader fails fast."""
+    p = Path(path)
+    if not p.exists():
+        raise InputError(f"{p}: session file not found")
+    if swmr is None:
+        try:
+            sb = read_superblock(p)
+        except OSError as exc:
+            raise InputError(f"{p}: cannot read session file ({exc.strerror or exc})") from None
+        swmr = sb is None or sb.flags != 0
+    try:
+        return h5py.File(p, "r", libver="latest", swmr=swmr)
+    except OSError as exc:
+        detail = str(exc).split("(", 1)[0].strip() or "unreadable"
+        size = p.stat().st_size
+        raise InputError(
+            f"{p}: not a readable session file ({detail}; {size} bytes): truncated or damaged? "
+            f"recover_session() / `microbrdf info` cannot read it as is"
+        ) from None
+
+
+def _check_not_truncated(p: Path) -> None:
+    """A file shorter than the end address in its superblock lost its tail."""
+    if not p.exists():
+        return
+    for attempt in range(2):
+        sb = read_superblock(p)
+        eof = sb.eof if sb is not None else None
+        size = p.stat().st_size
+        if eof is None or size >= eof:
+            return
+        if attempt == 0:
+            time.sleep(0.05)  # a live writer may be extending the file right now
+    raise InputError(
+        f"{p}: truncated session file ({size} of {eof} bytes); recover_session() copies every "
+        "readable point into a new file"
+    )
+
+
+def check_version(f: h5py.File, path: str | Path) -> int:
+    if "entry" not in f:
+        raise InputError(f"{path}: not a microbrdf session file (no /entry group)")
+    v = f["entry"].attrs.get("format_version", f.attrs.get("format_version"))
+    if v is None:
+        raise InputError(f"{path}: not a microbrdf session file (no format_version)")
+    v = int(v)
+    if v > FORMAT_VERSION:
+        raise InputError(
+            f"{path}: session format version {v} is newer than this program reads "
+            f"({FORMAT_VERSION}); upgrade microbrdf"
+        )
+    if v < 1:
+        raise InputError(f"{path}: invalid session format version {v}")
+    return v
+
+
+def read_session(path: str | Path) -> Session:
+    """Read a whole session; a damaged file → InputError naming it (see recover_session)."""
+    _check_not_truncated(Path(path))
+    f = open_session_file(path)
+    try:
+        version = check_version(f, path)
+        try:
+            return _read(f, str(path), version, lenient=False)
+        except InputError:
+            raise
+        except Exception as exc:  # h5py raises OSError/KeyError/ValueError on damage
+            raise InputError(
+                f"{path}: damaged session file ({type(exc).__name__}: "
+                f"{str(exc).splitlines()[0] if str(exc) else 'unreadable'}); "
+                "recover_session() copies every readable point into a new file"
+            ) from None
+    finally:
+        f.close()
+
+
+def _read(f: h5py.File, path: str, version: int, lenient: bool) -> Session:
+    s = Session(path=path, format_version=version)
+    e = f["entry"]
+
+    def get(fn, what: str, default=None):
+        if not lenient:
+            return fn()
+        try:
+            return fn()
+        except Exception as exc:
+            s.notes.append(f"{what}: {type(exc).__name__}: {exc}")
+            return default
+
+    s.program_name = get(lambda: _text(e["program_name"][()]), "program_name", "")
+    s.program_version = get(
+        lambda: _text(e["program_name"].attrs.get("version", "")), "program version", ""
+    )
+    s.title = get(lambda: _text(e["title"][()]), "title", "")
+    s.start_time = get(lambda: _text(e["start_time"][()]), "start_time", "")
+    s.end_time = get(lambda: _text(e["end_time"][()]), "end_time", "")
+    s.exit_status = get(lambda: _text(e["exit_status"][()]), "exit_status", "")
+    s.exit_reason = get(lambda: _text(e["exit_reason"][()]), "exit_reason", "")
+    s.metadata = get(
+        lambda: json.loads(_text(e["metadata"][()])) if "metadata" in e else {}, "metadata", {}
+    )
+    s.config_toml = get(lambda: _text(e["instrument/config"][()]), "instrument/config", "")
+    s.instrument_attrs = get(
+        lambda: {k: _py(v) for k, v in e["instrument"].attrs.items() if k != "NX_class"},
+        "instrument attrs",
+        {},
+    )
+    s.sample = get(lambda: {k: _py(v[()]) for k, v in e["sample"].items()}, "sample", {})
+    s.plan_name = get(lambda: _text(e["plan/name"][()]), "plan/name", "")
+    s.plan_toml = get(lambda: _text(e["plan/toml"][()]), "plan/toml", "")
+    s.step_deg = get(lambda: float(e["plan/step"][()]), "plan/step", math.nan)
+    s.thetas_deg = get(
+        lambda: tuple(float(t) for t in e["plan/theta_planes"][()]), "plan/theta_planes", ()
+    )
+
+    def planned():
+        g = e["plan"]
+        out = {k: g[k][()] for k in ("index", "theta", "phi_i", "phi_r", "reachable")}
+        out["reason"] = np.array([_text(r) for r in g["reason"][()]], dtype=object)
+        return out
+
+    s.planned = get(planned, "plan table", {})
+    s.calibration = get(lambda: _read_calibration(e["calibration"]), "calibration", {})
+    if lenient:
+        s.points = _read_points_lenient(e["data"], s)
+    else:
+        s.points = _read_points(e["data"])
+    s.log = get(lambda: _read_log(e["log"]), "log", [])
+    s.estimates = get(lambda: _read_estimates(e["estimates"]), "estimates", [])
+    return s
+
+
+def _py(v: Any) -> Any:
+    if isinstance(v, bytes | np.bytes_ | str):
+        return _text(v)
+    if isinstance(v, np.generic):
+        return v.item()
+    if isinstance(v, np.ndarray):
+        return v.tolist()
+    return v
+
+
+def _read_calibration(g: h5py.Group) -> dict[str, dict[str, Any]]:
+    out = {}
+    for name, sub in g.items():
+        out[name] = {
+            "attrs": {k: _py(v) for k, v in sub.attrs.items() if k != "NX_class"},
+            "arrays": {k: ds[()] for k, ds in sub.items()},
+        }
+    return out
+
+
+def _valid_rows(cols: dict[str, np.ndarray]) -> np.ndarray:
+    """Rows that were fully written (fill values mark a row the writer had not finished)."""
+    ok = cols["plan_index"] >= 0
+    for k in ("time", "signal", "phi_i", "phi_r"):
+        ok &= np.isfinite(cols[k])
+    ok &= cols["status"] >= 0
+    # zeros (a lost region of a truncated file read back padded) are no measurement either
+    ok &= (cols["time"] > 0) & (cols["n_average"] >= 1)
+    for k in ("phi_i", "phi_r"):
+        ok &= (cols[k] > 0) & (cols[k] < 180)
+    return ok
+
+
+def _assemble(cols: dict[str, np.ndarray]) -> np.ndarray:
+    n = min(len(c) for c in cols.values()) if cols else 0
+    cols = {k: v[:n] for k, v in cols.items()}
+    ok = _valid_rows(cols)
+    out = np.empty(int(ok.sum()), dtype=POINT_DTYPE)
+    for k in POINT_FIELDS:
+        out[k] = cols[k][ok]
+    return out
+
+
+def _read_points(g: h5py.Group) -> np.ndarray:
+    return _assemble({k: g[k][()] for k in POINT_FIELDS})
+
+
+def _read_points_lenient(g: h5py.Group, s: Session) -> np.ndarray:
+    """Read each field chunk by chunk; unreadable chunks become fill values (rows dropped)."""
+    cols: dict[str, np.ndarray] = {}
+    for k, (dtype, fill, _, _) in POINT_FIELDS.items():
+        try:
+            ds = g[k]
+            n = ds.shape[0]
+        except Exception as exc:
+            s.notes.append(f"data/{k}: {type(exc).__name__}: {exc}")
+            cols[k] = np.empty(0, dtype)
+            continue
+        arr = np.full(n, fill, dtype=dtype)
+        step = ds.chunks[0] if ds.chunks else n or 1
+        for a in range(0, n, step):
+            try:
+                arr[a : a + step] = ds[a : a + step]
+            except Exception as exc:
+                s.notes.append(f"data/{k}[{a}:{a + step}]: {type(exc).__name__}")
+        cols[k] = arr
+    pts = _assemble(cols)
+    if s.planned_count:
+        pts = pts[pts["plan_index"] < s.planned_count]
+    return pts
+
+
+def _read_log(g: h5py.Group) -> list[tuple[float, str, str]]:
+    t = g["time"][()]
+    lv = g["level"][()]
+    msg = g["message"][()]
+    n = min(len(t), len(lv), len(msg))
+    return [(float(t[i]), _text(lv[i]), _text(msg[i])) for i in range(n) if np.isfinite(t[i])]
+
+
+def _read_estimates(g: h5py.Group) -> list[EstimateRecord]:
+    cols = {
+        k: g[k][()] for k in ("point_count", "time", "theta", "offset", "length", "residual_rms")
+    }
+    x, z = g["x"][()], g["z"][()]
+    n = min(len(c) for c in cols.values())
+    out = []
+    for i in range(n):
+        o, ln = int(cols["offset"][i]), int(cols["length"][i])
+        if o < 0 or ln < 0 or o + ln > min(len(x), len(z)):
+            continue
+        out.append(
+            EstimateRecord(
+                int(cols["point_count"][i]),
+                float(cols["time"][i]),
+                float(cols["theta"][i]),
+                x[o : o + ln].copy(),
+                z[o : o + ln].copy(),
+                float(cols["residual_rms"][i]),
+            )
+        )
+    return out
+
+
+class SessionTail:
+    """Follow a session while it is written: ``poll()`` returns the points added since the last
+    call (SWMR ``refresh``). Close it (or use ``with``) when done."""
+
+    def __init__(self, path: str | Path) -> None:
+        self.path = str(path)
+        self._f = open_session_file(path, swmr=True)
+        check_version(self._f, path)
+        self._g = self._f["entry/data"]
+        self._ds = {k: self._g[k] for k in POINT_FIELDS}
+        self._n = 0
+
+    def poll(self) -> np.ndarray:
+        for ds in self._ds.values():
+            ds.refresh()
+        n = min(ds.shape[0] for ds in self._ds.values())
+        if n <= self._n:
+            return np.empty(0, POINT_DTYPE)
+        cols = {k: ds[self._n : n] for k, ds in self._ds.items()}
+        pts = _assemble(cols)
+        # a row may be extended but not yet filled: stop before the first incomplete row
+        ok = _valid_rows({k: c for k, c in cols.items()})
+        first_bad = int(np.argmin(ok)) if not ok.all() else len(ok)
+        self._n += first_bad
+        return pts[:first_bad]
+
+    def close(self) -> None:
+        self._f.close()
+
+    def __enter__(self) -> SessionTail:
+        return self
+
+    def __exit__(self, *exc: object) -> None:
+        self.close()
+
+
+def iter_points(session: Session) -> Iterator[dict[str, Any]]:
+    """The stored points as dicts (for replay into a document stream)."""
+    for row in session.points:
+        yield {k: row[k].item() for k in POINT_DTYPE.names}

@@ -1,0 +1,424 @@
+"""Writing session files: :class:`SessionWriter`, a critical subscriber of the run engine.
+
+Every group and dataset is created before SWMR mode starts (it forbids new objects); points,
+log lines and estimates are appended to resizable chunked datasets and the file is flushed after
+every point, before the engine shows the point to anyone else. A SWMR writer keeps the file
+consistent at every moment, so kill -9 leaves a file that opens with every flushed point.
+"""
+
+from __future__ import annotations
+
+import errno
+import json
+import os
+import shutil
+import time
+from collections.abc import Mapping
+from datetime import UTC, datetime
+from pathlib import Path
+from typing import Any
+
+import h5py
+import numpy as np
+
+from app import __version__
+from app.documents import Document, EstimateDoc, LogDoc, PointDoc, StartDoc, StopDoc
+from app.plans.check import Limits, point_reasons
+from app.plans.model import Plan
+from app.session.layout import (
+    LOG_LEN,
+    POINT_FIELDS,
+    REASON_LEN,
+    create_layout,
+    encode_fixed,
+)
+from app.session.reader import Session, read_session
+from estimation.errors import InputError
+
+_DEFAULT_LIMITS = Limits()
+
+#: Points are refused (a safe stop) when less than this is free on the session's disk.
+DEFAULT_MIN_FREE_BYTES = 32 * 1024 * 1024
+
+
+def iso_time(t: float | None = None) -> str:
+    """ISO 8601 local time with offset, seconds precision."""
+    t = time.time() if t is None else t
+    return datetime.fromtimestamp(t, tz=UTC).astimezone().isoformat(timespec="seconds")
+
+
+def planned_table(plan: Plan, limits: Limits | None) -> dict[str, np.ndarray]:
+    """The plan's points with reachability under ``limits`` (all reachable when None)."""
+    t = plan.table()
+    reasons = ["; ".join(point_reasons(p, limits)) if limits else "" for p in plan.points]
+    return {
+        "index": t["index"],
+        "theta": t["theta_deg"],
+        "phi_i": t["phi_i_deg"],
+        "phi_r": t["phi_r_deg"],
+        "reachable": np.array([not r for r in reasons], dtype=bool),
+        "reason": np.array(reasons, dtype=object),
+    }
+
+
+class SessionWriter:
+    """Appends a run's documents to a session file. Make one with :meth:`create` or
+    :meth:`resume`; subscribe it with ``engine.subscribe(writer, critical=True)``."""
+
+    def __init__(self, f: h5py.File, path: Path, completed: set[int], n_points: int) -> None:
+        self.f = f
+        self.path = path
+        self._completed = completed
+        self._n = n_points
+        e = f["entry"]
+        self._data = {k: e["data"][k] for k in POINT_FIELDS}
+        self._order = [k for k in POINT_FIELDS if k != "plan_index"] + ["plan_index"]
+        self._log = {k: e["log"][k] for k in ("time", "level", "message")}
+        self._est = {k: e["estimates"][k] for k in e["estimates"]}
+        self._status = e["exit_status"]
+        self._reason = e["exit_reason"]
+        self._end = e["end_time"]
+        self._n_log = self._log["time"].shape[0]
+        self._n_est = self._est["point_count"].shape[0]
+        self._n_xz = self._est["x"].shape[0]
+        self._closed = False
+        self.broken: BaseException | None = None
+        #: free bytes the disk must keep; below that, points are refused (OSError ENOSPC)
+        self.min_free_bytes = DEFAULT_MIN_FREE_BYTES
+
+    # ------------------------------------------------------------ construction
+    @classmethod
+    def create(
+        cls,
+        path: str | Path,
+        plan: Plan,
+        *,
+        limits: Limits | None = _DEFAULT_LIMITS,
+        config_toml: str = "",
+        instrument_attrs: Mapping[str, Any] | None = None,
+        sample: Mapping[str, Any] | None = None,
+        calibration: Mapping[str, Mapping[str, Any]] | None = None,
+        metadata: Mapping[str, Any] | None = None,
+        overwrite: bool = False,
+    ) -> SessionWriter:
+        """A new session file for ``plan``. An existing file is refused unless ``overwrite``.
+        ``limits`` decide the planned table's ``reachable``/``reason`` columns (None: all
+        marked reachable); ``calibration``: name → {"attrs": {...}, "arrays": {...}}."""
+        p = Path(path)
+        try:
+            f = h5py.File(p, "w" if overwrite else "w-", libver="latest")
+        except FileExistsError:
+            raise InputError(
+                f"{p}: session file exists (resume it or choose another name)"
+            ) from None
+        except OSError as exc:
+            if p.exists() and not overwrite:
+                raise InputError(
+                    f"{p}: session file exists (resume it or choose another name)"
+                ) from None
+            raise InputError(f"{p}: cannot create session file ({exc})") from None
+        try:
+            create_layout(
+                f,
+                program_version=__version__,
+                start_time=iso_time(),
+                plan_name=plan.name,
+                plan_toml=plan.to_toml(),
+                step_deg=plan.step_deg,
+                thetas_deg=np.array(plan.thetas_deg),
+                planned=planned_table(plan, limits),
+                config_toml=config_toml,
+                instrument_attrs=instrument_attrs,
+                sample=sample,
+                calibration=calibration,
+                metadata=metadata,
+            )
+            f.flush()
+        except Exception:
+            f.close()
+            raise
+        return cls(f, p, set(), 0)
+
+    @classmethod
+    def resume(cls, path: str | Path, plan: Plan) -> SessionWriter:
+        """Reopen ``path`` to add the points of ``plan`` still missing. The file is first
+        rewritten into a clean copy (a killed writer leaves flags that forbid appending) and
+        replaced atomically; the same plan is required."""
+        p = Path(path)
+        s = read_session(p)
+        mine = plan.table()
+        theirs = s.planned
+        same = (
+            len(mine) == s.planned_count
+            and np.array_equal(mine["index"], theirs["index"])
+            and np.allclose(mine["theta_deg"], theirs["theta"])
+            and np.allclose(mine["phi_i_deg"], theirs["phi_i"])
+            and np.allclose(mine["phi_r_deg"], theirs["phi_r"])
+        )
+        if not same:
+            raise InputError(
+                f"{p}: recorded with plan '{s.plan_name}' ({s.planned_count} points), which "
+                f"differs from plan '{plan.name}' ({len(mine)} points); cannot resume"
+            )
+        tmp = p.with_name(p.name + ".resume-tmp")
+        write_session(s, tmp, exit_status="running", exit_reason="")
+        os.replace(tmp, p)
+        f = h5py.File(p, "r+", libver="latest")
+        w = cls(f, p, set(int(i) for i in s.points["plan_index"]), len(s.points))
+        w._resumed_from = s
+        return w
+
+    # ------------------------------------------------------------ state
+    @property
+    def completed(self) -> frozenset[int]:
+        """Plan indices stored in the file."""
+        return frozenset(self._completed)
+
+    @property
+    def points_written(self) -> int:
+        return self._n
+
+    @property
+    def swmr(self) -> bool:
+        return bool(self.f.swmr_mode)
+
+    def start_swmr(self) -> None:
+        """Enter SWMR mode (no new objects after this); done on the start document."""
+        if not self.f.swmr_mode:
+            self.f.flush()
+            self.f.swmr_mode = True
+
+    # ------------------------------------------------------------ documents
+    def __call__(self, doc: Document) -> None:
+        if isinstance(doc, PointDoc):
+            self.write_point(doc)
+        elif isinstance(doc, LogDoc):
+            self.write_log(doc.time, doc.message, doc.level)
+        elif isinstance(doc, EstimateDoc):
+            self.write_estimate(doc)
+        elif isinstance(doc, StartDoc):
+            self._on_start(doc)
+        elif isinstance(doc, StopDoc):
+            self.finish(doc.exit_status, doc.reason, doc.time)
+
+    def _on_start(self, doc: StartDoc) -> None:
+        e = self.f["entry"]
+        if not self.f.swmr_mode:
+            if doc.config_toml and not doc.resumed:
+                inst = e["instrument"]
+                if not str(inst["config"].asstr()[()]):
+                    del inst["config"]
+                    inst.create_dataset("config", data=doc.config_toml).attrs["format"] = "toml"
+            if doc.metadata and not doc.resumed:
+                old = json.loads(e["metadata"].asstr()[()])
+                merged = {**dict(doc.metadata), **old}
+                del e["metadata"]
+                e.create_dataset("metadata", data=json.dumps(merged, default=str))
+                e["metadata"].attrs["format"] = "json"
+            self.start_swmr()
+        verb = "resumed" if doc.resumed or self._n else "started"
+        self.write_log(
+            doc.time,
+            f"run {doc.uid} {verb}: plan '{doc.plan_name}', "
+            f"{doc.planned} planned, {doc.to_do} to do",
+            "info",
+        )
+
+    def _check(self) -> None:
+        if self._closed:
+            raise RuntimeError(f"{self.path}: session writer is closed")
+        if self.broken is not None:
+            raise OSError(
+                f"{self.path}: session file unusable after an earlier write error ({self.broken})"
+            )
+
+    def _check_space(self) -> None:
+        """Refuse to write when the disk is nearly full: a clean stop with the status written
+        beats a failed write (after which HDF5 can no longer close the file properly)."""
+        if self.min_free_bytes <= 0:
+            return
+        try:
+            free = shutil.disk_usage(self.path.parent).free
+        except OSError:
+            return
+        if free < self.min_free_bytes:
+            raise OSError(
+                errno.ENOSPC,
+                f"disk nearly full: {free / 1e6:.1f} MB left, "
+                f"{self.min_free_bytes / 1e6:.0f} MB needed to go on",
+            )
+
+    def write_point(self, doc: PointDoc) -> None:
+        """Append one point and flush; raises OSError (e.g. disk full) — then stop the run."""
+        self._check()
+        self._check_space()
+        self.start_swmr()
+        row = {
+            "plan_index": doc.plan_index,
+            "theta": doc.theta_deg,
+            "phi_i": doc.commanded["light"],
+            "phi_r": doc.commanded["detector"],
+            "theta_measured": doc.measured.get("tilt", np.nan),
+            "phi_i_measured": doc.measured.get("light", np.nan),
+            "phi_r_measured": doc.measured.get("detector", np.nan),
+            "signal": doc.signal_a,
+            "signal_std": doc.std_a,
+            "n_average": doc.n,
+            "dark": doc.dark_a,
+            "lamp_output": doc.lamp_output,
+            "time": doc.time,
+            "status": doc.status,
+            "brdf": doc.brdf,
+            "V": doc.visible,
+        }
+        n = self._n
+        try:
+            for k in self._order:
+                ds = self._data[k]
+                ds.resize((n + 1,))
+                ds[n] = row[k]
+            self.f.flush()
+        except Exception as exc:
+            self.broken = exc
+            raise
+        self._n = n + 1
+        self._completed.add(int(doc.plan_index))
+
+    def write_log(self, t: float, message: str, level: str = "info") -> None:
+        """Append a log line (cut to 512 bytes); not flushed on its own (the next point or the
+        close flushes it)."""
+        self._check()
+        self.start_swmr()
+        n = self._n_log
+        try:
+            for k, v in (
+                ("level", encode_fixed(level, 8)),
+                ("message", encode_fixed(message, LOG_LEN)),
+                ("time", t),
+            ):
+                self._log[k].resize((n + 1,))
+                self._log[k][n] = v
+        except Exception as exc:
+            self.broken = exc
+            raise
+        self._n_log = n + 1
+
+    def write_estimate(self, doc: EstimateDoc) -> None:
+        """Append one live estimate (ragged x/z arrays + its point count) and flush."""
+        self._check()
+        self.start_swmr()
+        x = np.asarray(doc.x, dtype=float)
+        z = np.asarray(doc.z, dtype=float)
+        if x.shape != z.shape:
+            raise ValueError("estimate x and z differ in length")
+        m, k = self._n_xz, self._n_est
+        try:
+            for name, arr in (("x", x), ("z", z)):
+                self._est[name].resize((m + len(arr),))
+                self._est[name][m : m + len(arr)] = arr
+            vals = {
+                "point_count": doc.point_count,
+                "time": doc.time,
+                "theta": doc.theta_deg,
+                "offset": m,
+                "length": len(x),
+                "residual_rms": doc.residual_rms,
+            }
+            for name, v in vals.items():
+                self._est[name].resize((k + 1,))
+                self._est[name][k] = v
+            self.f.flush()
+        except Exception as exc:
+            self.broken = exc
+            raise
+        self._n_xz, self._n_est = m + len(x), k + 1
+
+    def finish(self, exit_status: str, reason: str = "", t: float | None = None) -> None:
+        """Record the exit status and reason and close (best effort after a write error)."""
+        if self._closed:
+            return
+        if self.broken is not None:  # writing more after a failed write only makes it worse
+            self.close()
+            return
+        try:
+            self._end[()] = np.bytes_(encode_fixed(iso_time(t), 40))
+            self._status[()] = np.bytes_(encode_fixed(exit_status, 16))
+            self._reason[()] = np.bytes_(encode_fixed(reason, REASON_LEN))
+            self.f.flush()
+        finally:
+            self.close()
+
+    def close(self) -> None:
+        if self._closed:
+            return
+        self._closed = True
+        try:
+            self.f.close()
+        except Exception:  # a broken file (disk full) still has its last flushed state
+            if self.broken is None:
+                raise
+
+
+def write_session(
+    s: Session, path: str | Path, *, exit_status: str | None = None, exit_reason: str | None = None
+) -> None:
+    """Write a whole :class:`Session` into a new, closed file at ``path`` (resume, recovery)."""
+    p = Path(path)
+    with h5py.File(p, "w", libver="latest") as f:
+        planned = s.planned or {k: np.empty(0) for k in ("index", "theta", "phi_i", "phi_r")}
+        create_layout(
+            f,
+            program_version=__version__,
+            start_time=s.start_time or iso_time(),
+            plan_name=s.plan_name,
+            plan_toml=s.plan_toml,
+            step_deg=s.step_deg,
+            thetas_deg=np.array(s.thetas_deg, dtype=float),
+            planned=planned,
+            config_toml=s.config_toml,
+            instrument_attrs=s.instrument_attrs,
+            sample=s.sample,
+            calibration=s.calibration,
+            metadata=s.metadata,
+        )
+        e = f["entry"]
+        if s.program_version:
+            e["program_name"].attrs["first_version"] = s.program_version
+        n = len(s.points)
+        for k in POINT_FIELDS:
+            ds = e["data"][k]
+            ds.resize((n,))
+            if n:
+                ds[:] = s.points[k]
+        if s.log:
+            t, lv, msg = zip(*s.log, strict=True)
+            for k, v in (
+                ("time", np.array(t, dtype=float)),
+                ("level", [encode_fixed(x, 8) for x in lv]),
+                ("message", [encode_fixed(x, LOG_LEN) for x in msg]),
+            ):
+                e["log"][k].resize((len(t),))
+                e["log"][k][:] = v
+        if s.estimates:
+            xs = np.concatenate([r.x for r in s.estimates])
+            zs = np.concatenate([r.z for r in s.estimates])
+            lengths = np.array([len(r.x) for r in s.estimates])
+            offsets = np.concatenate([[0], np.cumsum(lengths)[:-1]])
+            cols = {
+                "point_count": [r.point_count for r in s.estimates],
+                "time": [r.time for r in s.estimates],
+                "theta": [r.theta_deg for r in s.estimates],
+                "offset": offsets,
+                "length": lengths,
+                "residual_rms": [r.residual_rms for r in s.estimates],
+                "x": xs,
+                "z": zs,
+            }
+            for k, v in cols.items():
+                e["estimates"][k].resize((len(v),))
+                e["estimates"][k][:] = v
+        status = s.exit_status if exit_status is None else exit_status
+        reason = s.exit_reason if exit_reason is None else exit_reason
+        e["end_time"][()] = np.bytes_(encode_fixed(s.end_time, 40))
+        e["exit_status"][()] = np.bytes_(encode_fixed(status or "running", 16))
+        e["exit_reason"][()] = np.bytes_(encode_fixed(reason or "", REASON_LEN))

@@ -1,0 +1,53 @@
+"""Child process for the session tests: runs the engine with the in-test devices and a
+SessionWriter, printing ``stored <plan_index>`` after each point is stored (the writer is a
+critical subscriber, so a printed point has been written and flushed).
+
+    python -m tests.app.session_child PATH new|resume STEP_DEG SETTLE_S [FSIZE_LIMIT_BYTES]
+"""
+
+from __future__ import annotations
+
+import resource
+import signal
+import sys
+
+from app.documents import PointDoc
+from app.engine import RunEngine, RunSettings
+from app.plans import paper_plan
+from app.session import SessionWriter
+from tests.app.devices_for_tests import Det, Gonio, Lamp
+
+
+def main() -> int:
+    path, mode, step, settle = sys.argv[1], sys.argv[2], float(sys.argv[3]), float(sys.argv[4])
+    plan = paper_plan(step)
+    if mode == "new":
+        writer = SessionWriter.create(
+            path, plan, config_toml="[goniometer]\nport = 'sim'\n", sample={"name": "test mirror"}
+        )
+        skip = frozenset()
+    else:
+        writer = SessionWriter.resume(path, plan)
+        skip = writer.completed
+    if len(sys.argv) > 5:  # a small file-size limit: writes fail with EFBIG like a full disk
+        signal.signal(signal.SIGXFSZ, signal.SIG_IGN)
+        limit = int(sys.argv[5])
+        resource.setrlimit(resource.RLIMIT_FSIZE, (limit, limit))
+    gonio = Gonio()
+    eng = RunEngine(
+        gonio, Lamp(), Det(gonio), plan, RunSettings(settle_s=settle, skip=skip, dark_a=1e-10)
+    )
+
+    def report(doc):
+        if isinstance(doc, PointDoc):
+            print(f"stored {doc.plan_index}", flush=True)
+
+    eng.subscribe(writer, critical=True)
+    eng.subscribe(report)
+    stop = eng.run()
+    print(f"stop {stop.exit_status} {stop.reason}", flush=True)
+    return 0 if stop.exit_status == "success" else 1
+
+
+if __name__ == "__main__":
+    sys.exit(main())
