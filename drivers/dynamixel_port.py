@@ -14,6 +14,7 @@ Counts and registers live here and in :mod:`drivers.goniometer`; nothing above s
 from __future__ import annotations
 
 import logging
+import select
 import threading
 import time
 from collections.abc import Callable, Mapping, Sequence
@@ -69,6 +70,29 @@ def to_signed(value: int, size: int) -> int:
 def to_bytes(value: int, size: int) -> list[int]:
     """Little-endian bytes of ``value`` (signed values wrap)."""
     return list((value & ((1 << (8 * size)) - 1)).to_bytes(size, "little"))
+
+
+class WaitingPortHandler(PortHandler):
+    """``PortHandler`` whose reads wait for bytes (at most ``read_wait_s``) instead of spinning.
+
+    The SDK opens the port with ``timeout=0`` and calls ``readPort`` in a tight loop until a
+    reply is complete or its packet timeout (about 34 ms) has passed. That busy wait burns a core
+    and, inside one Python process, keeps other threads (a GUI, the bus emulator of the simulated
+    instrument) from the GIL, so their replies come late exactly when a reply is awaited. Here a
+    read blocks in the OS for at most ``read_wait_s`` (1 ms) for the bytes asked for, with the GIL
+    released. The SDK still checks its timeout after every read, so a timeout is seen at most
+    ``read_wait_s`` later than with the stock handler; a reply is taken as soon as it is in.
+    """
+
+    read_wait_s = 0.001
+
+    def readPort(self, length):  # noqa: N802 (SDK name)
+        data = self.ser.read(length)  # what is there now (the SDK's port has timeout 0)
+        fd = getattr(self.ser, "fd", None)
+        if len(data) < length and fd is not None:
+            select.select([fd], [], [], self.read_wait_s)
+            data += self.ser.read(length - len(data))
+        return data
 
 
 class _SyncRead(GroupSyncRead):

@@ -34,7 +34,7 @@ from typing import Any
 from dynamixel_sdk import PortHandler
 
 from drivers.base import AxisState
-from drivers.dynamixel_port import ERR_ALERT, DynamixelBus, to_signed
+from drivers.dynamixel_port import ERR_ALERT, DynamixelBus, WaitingPortHandler, to_signed
 from drivers.errors import DeviceError, DeviceTimeout, LimitError
 from drivers.goniometer_path import AxisMove, difference_range
 from drivers.motion import ACCEL_UNIT_DEG_S2, VELOCITY_UNIT_DEG_S
@@ -381,7 +381,8 @@ class DynamixelGoniometer:
     """The goniometer (:class:`drivers.base.Goniometer`) on a Dynamixel bus.
 
     ``port_handler``: an SDK ``PortHandler`` (or subclass) to use instead of
-    ``PortHandler(config.port)``. Call :meth:`connect` first (or use ``with``).
+    ``WaitingPortHandler(config.port)`` (the SDK's ``PortHandler`` without its busy wait,
+    :mod:`drivers.dynamixel_port`). Call :meth:`connect` first (or use ``with``).
     """
 
     def __init__(self, config: GoniometerConfig, port_handler: PortHandler | None = None) -> None:
@@ -389,7 +390,7 @@ class DynamixelGoniometer:
         self.axes: tuple[str, ...] = tuple(a.name for a in config.axes)
         self._cfg = {a.name: a for a in config.axes}
         self._ids = [a.servo_id for a in config.axes]
-        handler = port_handler if port_handler is not None else PortHandler(config.port)
+        handler = port_handler if port_handler is not None else WaitingPortHandler(config.port)
         self.bus = DynamixelBus(
             handler,
             device=DEVICE,

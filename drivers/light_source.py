@@ -350,9 +350,10 @@ class ModbusLightSource:
 
     def wait_ready(self, timeout_s: float) -> LampStatus:
         """Wait (wall time) until the ready bit is set AND the measured output has stayed within
-        ``stability_tolerance`` of its mean over ``stability_window_s`` (at least
-        ``stability_min_samples`` polls). Raises :class:`DeviceTimeout` after ``timeout_s``,
-        :class:`DeviceError` if the lamp is off, the interlock opens or a fault appears."""
+        ``stability_tolerance`` of its mean over ``stability_window_s`` and over at least
+        ``stability_min_samples`` polls (the window stretches to cover that many). Raises
+        :class:`DeviceTimeout` after ``timeout_s``, :class:`DeviceError` if the lamp is off, the
+        interlock opens or a fault appears."""
         c = self.config
         deadline = time.monotonic() + timeout_s
         window: list[tuple[float, float]] = []
@@ -364,8 +365,14 @@ class ModbusLightSource:
             now = time.monotonic()
             if st.ready:
                 window.append((now, st.output))
-                # Keep the newest sample at or before the window's start, so the span can reach it.
-                while len(window) > 1 and window[1][0] <= now - c.stability_window_s:
+                # Keep the newest sample at or before the window's start, so the span can reach
+                # it, and never fewer than stability_min_samples: when a poll takes longer than
+                # the window (a loaded machine, a slow link) the check spans the last few polls
+                # instead of never being met.
+                while (
+                    len(window) > c.stability_min_samples
+                    and window[1][0] <= now - c.stability_window_s
+                ):
                     window.pop(0)
                 values = [v for _, v in window]
                 span = now - window[0][0]

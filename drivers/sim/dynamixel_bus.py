@@ -72,6 +72,13 @@ class BusFaults:
             self._delay += n
             self._delay_s = ms / 1000.0
 
+    @property
+    def delays_left(self) -> int:
+        """How many of the status packets ordered late by :meth:`delay_replies` are still to
+        come (0: every one has been built and scheduled)."""
+        with self._lock:
+            return self._delay
+
     def silence(self, dxl_id: int, silent: bool = True) -> None:
         """A servo that hears everything but never answers (a broken data line)."""
         with self._lock:
@@ -206,13 +213,18 @@ class DynamixelBusEmulator:
                     data = os.read(master, 4096)
                 except OSError:
                     continue
+                # Replies due now go out in one write: each syscall gives up the GIL, and under
+                # load every re-acquisition can cost a switch interval (5 ms) of reply latency.
+                now_out = bytearray()
                 for delay, reply in self.feed(data, self._parser):
                     if delay > 0.0 or pending:
                         # keep the wire order: nothing overtakes a late reply
                         due_at = max([time.monotonic() + delay] + [d for d, _ in pending])
                         pending.append((due_at, reply))
                     else:
-                        self._write(reply)
+                        now_out += reply
+                if now_out:
+                    self._write(bytes(now_out))
 
     def _write(self, data: bytes) -> None:
         try:

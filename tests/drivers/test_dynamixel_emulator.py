@@ -14,9 +14,9 @@ from dynamixel_sdk import (
     GroupSyncRead,
     GroupSyncWrite,
     PacketHandler,
-    PortHandler,
 )
 
+from drivers.dynamixel_port import WaitingPortHandler
 from drivers.motion import ACCEL_UNIT_DEG_S2, VELOCITY_UNIT_DEG_S, move_time, position_at
 from drivers.sim.clock import SimClock
 from drivers.sim.dynamixel_bus import DynamixelBusEmulator
@@ -26,12 +26,25 @@ from drivers.sim.dynamixel_servo import HW_OVERLOAD
 ERR_RESULT_FAIL, ERR_DATA_LIMIT, ERR_ACCESS, ERR_DATA_LENGTH, ALERT = 1, 6, 7, 5, 0x80
 
 
+class _Adapter(WaitingPortHandler):
+    """The SDK's port with a 200 ms packet timeout instead of ~34 ms (a USB adapter with a long
+    latency timer), waiting for bytes instead of spinning (:class:`WaitingPortHandler`).
+
+    These tests check what the emulator answers, not how fast: on a loaded 2-core machine a reply
+    can take longer than 34 ms to be scheduled, and the stock timeout then reads as a missing
+    reply. Tests that expect a timeout still get one (200 ms later)."""
+
+    def setPacketTimeout(self, packet_length):  # noqa: N802 (SDK name)
+        super().setPacketTimeout(packet_length)
+        self.packet_timeout = 200.0  # ms
+
+
 @pytest.fixture
 def bus():
     """(emulator, port, packet handler) with three servos at 2048 on a fast clock."""
     emu = DynamixelBusEmulator([1, 2, 3], SimClock("fast"))
     emu.start()
-    port = PortHandler(emu.port)
+    port = _Adapter(emu.port)
     assert port.openPort() and port.setBaudRate(1_000_000)
     yield emu, port, PacketHandler(2.0)
     port.closePort()
@@ -221,8 +234,10 @@ def test_faults_corrupt_drop_and_late(bus):
     emu.faults.silence(2, False)
     assert ph.ping(port, 2)[1] == COMM_SUCCESS
     # a late reply arrives after the SDK gave up, and is taken for the next answer (the hazard
-    # the driver guards against with wait + clearPort)
-    emu.faults.delay_replies(1, ms=45.0)
+    # the driver guards against with wait + clearPort). With the 200 ms packet timeout, 300 ms
+    # late is past the first window and inside the second with ±100 ms to spare (the stock 34 ms
+    # timeout left a few ms, which a loaded machine misses).
+    emu.faults.delay_replies(1, ms=300.0)
     assert ph.read1ByteTxRx(port, 1, 65)[1] == COMM_RX_TIMEOUT  # LED, reply late
     value, result, _ = ph.read1ByteTxRx(port, 1, 7)  # ID (1): gets the stale LED reply (0)
     assert result == COMM_SUCCESS and value == 0
@@ -231,7 +246,7 @@ def test_faults_corrupt_drop_and_late(bus):
 def test_motion_in_real_time():
     emu = DynamixelBusEmulator([1], SimClock("real"))
     with emu:
-        port = PortHandler(emu.port)
+        port = _Adapter(emu.port)
         port.openPort()
         ph = PacketHandler(2.0)
         ph.write4ByteTxRx(port, 1, 108, 100)
@@ -241,11 +256,19 @@ def test_motion_in_real_time():
         expected = float(move_time(dist, 150 * VELOCITY_UNIT_DEG_S, 100 * ACCEL_UNIT_DEG_S2))
         t0 = time.monotonic()
         ph.write4ByteTxRx(port, 1, 116, 2648)
-        while ph.read1ByteTxRx(port, 1, 122)[0]:
+        while True:
+            moving, result, _ = ph.read1ByteTxRx(port, 1, 122)
+            assert result == COMM_SUCCESS
+            if not moving:
+                break
             time.sleep(0.001)
         elapsed = time.monotonic() - t0
         assert ph.read4ByteTxRx(port, 1, 132)[0] == 2648
-        assert abs(elapsed - expected) < 0.03
+        # The profile on the emulator's clock lasts exactly the model's time; in wall time the
+        # move cannot end sooner, and is seen within a poll or two: a few ms on a quiet machine,
+        # up to 0.15 s allowed for a loaded 2-core CI runner.
+        assert emu.servos[1].remaining() == (0.0, pytest.approx(expected, abs=1e-6))
+        assert expected - 1e-3 <= elapsed < expected + 0.15
         port.closePort()
 
 
@@ -260,6 +283,8 @@ def test_in_process_port_handler_runs_the_sdk_without_a_pty():
     while ph.read1ByteTxRx(port, 1, 122)[0]:
         pass
     assert ph.read4ByteTxRx(port, 1, 132)[0] == 1000
-    emu.faults.delay_replies(1, ms=60.0)
+    # 0.5 s late, far past the 34 ms timeout even if this thread is descheduled for a while
+    # (the SDK takes a reply that is in when it next looks); no wall time is spent on it
+    emu.faults.delay_replies(1, ms=500.0)
     assert ph.read4ByteTxRx(port, 1, 132)[1] == COMM_RX_TIMEOUT
     port.closePort()

@@ -237,15 +237,21 @@ def test_persistent_silence_gives_device_timeout_naming_the_axis(dxl_emulator_fa
 
 def test_late_reply_is_never_taken_as_a_fresh_answer(dxl_emulator_fast):
     emu = dxl_emulator_fast
-    g = DynamixelGoniometer(dxl_config(emu.port, retry_wait_s=0.05))
+    # The replies come 150 ms late, well after the SDK's 34 ms timeout; the driver waits 0.4 s
+    # before it clears the port and asks again. Both margins are wide (a loaded machine may
+    # delay the emulator's replies by tens of ms), and the late replies still land in the wait.
+    g = DynamixelGoniometer(dxl_config(emu.port, retry_wait_s=0.4))
     g.connect()
     try:
         assert g.positions()["light"] == pytest.approx(60.0, abs=DEG)
-        emu.faults.delay_replies(3, ms=60.0)  # all three replies of the next sync read
+        emu.faults.delay_replies(3, ms=150.0)  # all three replies of the next sync read
         result = {}
         reader = threading.Thread(target=lambda: result.update(g.positions()))
         reader.start()
-        time.sleep(0.01)  # the request is out; its (late) answer says 60°
+        deadline = time.monotonic() + 5.0
+        while emu.faults.delays_left and time.monotonic() < deadline:
+            time.sleep(0.001)
+        assert emu.faults.delays_left == 0  # the request is in; its (late) answer says 60°
         emu.servos[1].set_shaft_position(counts_for(g.config.axis("light"), 75.0))
         reader.join()
         assert result["light"] == pytest.approx(75.0, abs=DEG)
@@ -304,14 +310,22 @@ def test_reboot_in_extended_mode_keeps_the_turn_count():
 
 # ------------------------------------------------------------------ real time
 def test_move_time_matches_the_motion_model(dxl_emulator_real, gonio_real):
-    g = gonio_real
+    emu, g = dxl_emulator_real, gonio_real
     targets = {"light": 80.0, "detector": 140.0, "tilt": 5.0}
     expected = g.predict_move_time(targets)
     assert 0.15 < expected < 0.6
     t0 = time.monotonic()
     g.move(targets)
     elapsed = time.monotonic() - t0
-    assert abs(elapsed - expected) < 0.03
+    # The servos' own profiles (the emulator's clock) last exactly the predicted time ...
+    left, durations = zip(*(s.remaining() for s in emu.servos.values()), strict=True)
+    assert max(durations) == pytest.approx(expected, abs=1e-6) and max(left) == 0.0
+    # ... the move cannot be over sooner in wall time (the emulator runs in real time) ...
+    assert elapsed >= expected - 1e-3
+    # ... and the driver sees the arrival promptly (back-to-back polls around the predicted end):
+    # a few ms on a quiet machine; 0.15 s leaves room for a loaded 2-core CI runner, where one
+    # poll can wait tens of ms for the CPU.
+    assert elapsed - expected < 0.15
 
 
 def test_emergency_stop_halts_mid_move_with_torque_on(dxl_emulator_real, gonio_real):
@@ -326,11 +340,24 @@ def test_emergency_stop_halts_mid_move_with_torque_on(dxl_emulator_real, gonio_r
 
     mover = threading.Thread(target=run)
     mover.start()
-    time.sleep(0.12)
+    # Stop once the light arm is seen 4° under way (~0.12 s into its 0.45 s move), not after a
+    # fixed sleep: on a loaded machine the mover thread may start the move late.
+    light = emu.servos[1]
+    start = light.present_position()
+    deadline = time.monotonic() + 5.0
+    while abs(light.present_position() - start) < 4 / DEG and time.monotonic() < deadline:
+        time.sleep(0.002)
     g.stop()
-    mover.join(timeout=2.0)
+    mover.join(timeout=5.0)
+    assert not mover.is_alive()
     assert len(errors) == 1 and isinstance(errors[0], MoveAborted)
-    time.sleep(0.03)  # the halt itself may settle by a count
+    # Goal := Present lands a little after Present was read (one bus round trip, longer under
+    # load), so a servo may come back by the distance it ran meanwhile: wait (generously) until
+    # it reports Moving = 0, then it must hold exactly.
+    deadline = time.monotonic() + 5.0
+    while any(s.moving for s in g.read_states().values()):
+        assert time.monotonic() < deadline, "the arms did not come to rest after the stop"
+        time.sleep(0.005)
     held = g.positions()
     assert 30.0 + 1 < held["light"] < 60.0 - 1 and 120.0 + 1 < held["detector"] < 170.0 - 1
     time.sleep(0.1)

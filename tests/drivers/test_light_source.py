@@ -135,6 +135,22 @@ def test_warm_up_then_ready_and_stable(lamp, emulator, clock):
     assert st.output == pytest.approx(0.8, rel=0.01)
 
 
+def test_wait_ready_when_a_poll_takes_longer_than_the_window(emulator, clock):
+    """A window shorter than one poll (a loaded machine, a slow link; here 0 s) still needs
+    stability_min_samples stable polls, and is met: it used to shrink to one sample, never ready."""
+    src = ModbusLightSource(_config(emulator, stability_window_s=0.0))
+    src.connect()
+    try:
+        src.on(0.8)
+        st = src.wait_ready(timeout_s=10.0)
+        assert st.ready and st.on
+        # three polls (1 s of lamp clock apart) within 0.2 %: well past the ready bit's 3 tau
+        assert emulator.output() / 0.8 > 0.99
+        assert clock.now() > 5.0 * 3.0
+    finally:
+        src.close()
+
+
 def test_wait_ready_times_out(clock):
     slow = LampPhysics(warmup_tau_s=1e9, drift_amplitude=0.0, noise_std=0.0)
     with LampControllerEmulator(clock, physics=slow) as emu:

@@ -213,10 +213,17 @@ def test_lamp_detector_and_world_together():
                 assert det.read().value == 0.0  # lamp off
                 lamp.on(0.5)
                 lamp.wait_ready(10.0)
-                si, sr = math.sin(math.radians(50.0)), math.sin(math.radians(110.0))
-                expected = RESP * E0 * 0.25 * si * sr * math.radians(ACC) * lamp_emu.output()
                 assert lamp_emu.output() == pytest.approx(0.5, rel=0.01)
-                assert det.read().value == pytest.approx(expected, rel=1e-6)
+                # Ready and stable is not fully settled: the lamp may still creep up by ~1e-5
+                # per 20 ms of integration, and how far it is when wait_ready returns depends on
+                # how many (wall-time) polls fit the stability window, i.e. on the machine's
+                # load. So compare with the lamp output at the reading's own (clock) time: the
+                # reading advanced the shared clock, and nothing else has since.
+                value = det.read().value
+                lamp_then = lamp_emu.output()
+                si, sr = math.sin(math.radians(50.0)), math.sin(math.radians(110.0))
+                expected = RESP * E0 * 0.25 * si * sr * math.radians(ACC) * lamp_then
+                assert value == pytest.approx(expected, rel=1e-6)
             finally:
                 det.close()
                 lamp.close()
