@@ -23,7 +23,7 @@ import numpy as np
 from estimation.errors import InputError
 from estimation.faces import HalfVectorLine, estimate_noise, half_vector_lines
 from estimation.forward import visible_measure
-from estimation.grid import check_step
+from estimation.grid import check_step, half_vector_bin
 from estimation.join import JoinFace, search_joins, vertices_of
 from estimation.occluders import (
     GrazingLine,
@@ -371,11 +371,21 @@ def estimate_profile(
         )
         if result.orders or time.perf_counter() > deadline:
             break
+        if exact:
+            # a facet the light never reaches leaves a hole in the chain: allow fillers
+            result = search_joins(
+                jfaces, opts.max_joins, opts.max_nodes, allow_misses=misses, deadline=deadline,
+                max_gaps=2,
+            )
+            if result.orders:
+                break
     if not result.orders:
         # nothing satisfies the occluders within the budget: fall back to the faces by normal
         # angle (a convex-like arrangement), which the refinement then adjusts
-        result.orders = [tuple(np.argsort([-f.alpha_deg for f in faces]))]
+        order0 = tuple(int(k) for k in np.argsort([-f.alpha_deg for f in faces]))
+        result.orders = [order0]
         result.extensions = [tuple(0.0 for _ in faces)]
+        result.vertices = [vertices_of(order0, vectors)]
         notes.append(
             "the join search found no order within its budget; faces were joined by normal angle"
         )
@@ -391,8 +401,9 @@ def estimate_profile(
     tol_max = 1e-6 * top if exact else 4.0 * float(np.max(sig_all))
     best = None
     reproducing = 0
-    for order, ext in zip(result.orders, result.extensions, strict=True):
-        verts = vertices_of(order, vectors, ext)
+    for order, ext, verts in zip(
+        result.orders, result.extensions, result.vertices, strict=True
+    ):
         prof = Profile(verts[:, 0], verts[:, 1])
         Vm = visible_measure(prof, step_deg)
         rmax, rrms = _residual(Vm, V, mask)
@@ -407,7 +418,16 @@ def estimate_profile(
     refined = False
     vstd = None
     need_refine = opts.refine if opts.refine is not None else (rmax > tol_max or not exact)
-    if need_refine:
+    fillers = prof.n_facets > len(faces)
+    if fillers and rmax > tol_max:
+        prof, Vm = _relax_fillers(prof, faces, order, V, mask, step_deg)
+        rmax, rrms = _residual(Vm, V, mask)
+    if fillers:
+        notes.append(
+            f"{prof.n_facets - len(faces)} filler facet(s) where the light never reaches "
+            "(no main face shows them)"
+        )
+    if need_refine and not fillers:
         from estimation.refine import refine_profile
 
         t3 = time.perf_counter()
@@ -428,7 +448,7 @@ def estimate_profile(
                 faces[f].length = float(fit.lengths[k])
                 faces[f].alpha_deg = float(fit.alphas[k])
         timings["refine"] = time.perf_counter() - t3
-    occ_abs = _absolute_occluders(faces, order, prof)
+    occ_abs = _absolute_occluders(faces, order, prof, step_deg)
     timings["total"] = time.perf_counter() - t0
     if reproducing > 1:
         notes.append(f"{reproducing} joins reproduce V: the BRDF does not decide between them")
@@ -454,9 +474,60 @@ def estimate_profile(
     )
 
 
-def _absolute_occluders(faces, order, prof: Profile) -> np.ndarray:
+def _relax_fillers(prof: Profile, faces, order, V, mask, step_deg):
+    """Slide each vertex between a filler facet and a partial face along that face's line
+    (keeping its normal) to where the forward model best matches V: the extension of a face
+    into a region the light never reaches is not fixed by the occluders, only by V."""
+    pos = _facet_positions(faces, order, prof, step_deg)
+    carried = set(pos)
+    verts = np.stack([prof.x, prof.z], 1)
+    for k in range(prof.n_facets):
+        if k in carried:
+            continue
+        for neighbour, j in ((k - 1, k), (k + 1, k + 1)):  # (face index, shared vertex)
+            if neighbour not in carried or not (0 < j < len(verts) - 1 or len(verts) == 2):
+                continue
+            f = order[pos.index(neighbour)]
+            if not faces[f].partial:
+                continue
+            a = np.radians(faces[f].alpha_deg)
+            e = np.array([np.sin(a), -np.cos(a)])
+            lo = verts[j - 1, 0] if j > 0 else -np.inf
+            hi = verts[j + 1, 0] if j + 1 < len(verts) else np.inf
+            # t moves vertex j along e; keep x strictly between its neighbours
+            span = faces[f].length * 3
+            ts = np.linspace(-span, span, 121)
+            best = (np.inf, 0.0)
+            for t in ts:
+                x = verts[j, 0] + t * e[0]
+                if not (lo < x < hi):
+                    continue
+                trial = verts.copy()
+                trial[j] += t * e
+                Vt = visible_measure(Profile(trial[:, 0], trial[:, 1]), step_deg)
+                r = float(np.max(np.abs(Vt - V)[mask]))
+                if r < best[0]:
+                    best = (r, t)
+            verts[j] += best[1] * e
+    prof = Profile(verts[:, 0], verts[:, 1])
+    return prof, visible_measure(prof, step_deg)
+
+
+def _facet_positions(faces, order, prof: Profile, step_deg: float) -> list[int]:
+    """Index of the profile facet that carries each face of ``order`` (fillers are skipped)."""
+    bins = half_vector_bin(prof.alpha_deg, step_deg)
+    out, k = [], 0
+    for f in order:
+        while k < prof.n_facets and bins[k] != faces[f].m:
+            k += 1
+        out.append(min(k, prof.n_facets - 1))
+        k += 1
+    return out
+
+
+def _absolute_occluders(faces, order, prof: Profile, step_deg: float) -> np.ndarray:
     pts = []
-    for pos, f in enumerate(order):
+    for pos, f in zip(_facet_positions(faces, order, prof, step_deg), order, strict=True):
         start = np.array([prof.x[pos], prof.z[pos]])
         end = np.array([prof.x[pos + 1], prof.z[pos + 1]])
         for o in faces[f].occluders:

@@ -56,6 +56,7 @@ class JoinResult:
     nodes: int
     exhausted: bool  # False when the node budget stopped the search
     misses: list[int] = field(default_factory=list)
+    vertices: list[np.ndarray] = field(default_factory=list)  # each join's vertices (fillers too)
 
 
 def _hp_violated(points: np.ndarray, anchor: np.ndarray, hp: np.ndarray, tol: float, right: bool):
@@ -88,6 +89,8 @@ class _State:
     pend: tuple[tuple[float, float, float, int], ...]  # pending right occluders (x, z, tol, grp)
     misses: int
     open_t: int | None
+    starts: tuple[int, ...] = ()  # index in pts of each placed face's start vertex
+    gaps: tuple[tuple[float, float] | None, ...] = ()  # filler vector placed before each face
 
 
 def _empty_state() -> _State:
@@ -96,19 +99,59 @@ def _empty_state() -> _State:
     )
 
 
+def _vertex_ok(pt, g, H, H_tol, pend, misses):
+    """A new vertex against the half-planes and pending occluders of its group: returns the
+    remaining pending list and misses, or None if a half-plane is broken."""
+    if H.shape[0]:
+        sel = H[:, 3] == g
+        if sel.any():
+            u = pt[0] * H[sel, 0] - pt[1] * H[sel, 1]
+            if np.any(u < H[sel, 2] - H_tol[sel]):
+                return None
+    out = []
+    for x, z, tol, pg in pend:
+        if pg == g:
+            if np.hypot(pt[0] - x, pt[1] - z) <= tol:
+                continue
+            if pt[0] > x + tol:
+                misses += 1
+                continue
+        out.append((x, z, tol, pg))
+    return out, misses
+
+
 def _place(
-    st: _State, faces, unit, length, f: int, d: float | None, side: str | None, allow: int
+    st: _State,
+    faces,
+    unit,
+    length,
+    f: int,
+    d: float | None,
+    side: str | None,
+    allow: int,
+    gap=None,
 ) -> _State | None:
     """Place face f after the prefix of ``st``; None if a constraint breaks (or too many
     misses). ``d`` is the face's extension δ (None: end hidden, left open), ``side`` where the
-    hidden part is ("start", "end" or None)."""
+    hidden part is ("start", "end" or None); ``gap`` a filler facet's vector placed first (a
+    facet the light never reaches, which V cannot show)."""
     face = faces[f]
     t = len(st.order)
-    S = st.pts[t]
-    g = int(st.grp[t])
+    g = int(st.grp[-1])
     e = unit[f]
     misses = st.misses
-    earlier = st.pts[:t][st.grp[:t] == g]
+    pts, grp, pend0 = st.pts, st.grp, st.pend
+    if gap is not None:
+        G = pts[-1] + np.asarray(gap)
+        res = _vertex_ok(G, g, st.H, st.H_tol, pend0, misses)
+        if res is None:
+            return None
+        pend0, misses = res
+        pts = np.vstack([pts, G])
+        grp = np.append(grp, g)
+    S = pts[-1]
+    s_index = len(pts) - 1
+    earlier = pts[:-1][grp[:-1] == g]
     la = S + (d or 0.0) * e if side == "start" else S
     if face.left_hp is not None and face.left_hp.size and earlier.size:
         if _hp_violated(earlier, la, face.left_hp, face.tol, right=False):
@@ -125,23 +168,11 @@ def _place(
         end, g_end = S + (length[f] + d) * e, g
         open_t = st.open_t
     ra = end - (d or 0.0) * e if side == "end" else end
-    # the new vertex against the half-planes and pending occluders of its group
     H, H_tol = st.H, st.H_tol
-    if H.shape[0]:
-        sel = H[:, 3] == g_end
-        if sel.any():
-            u = end[0] * H[sel, 0] - end[1] * H[sel, 1]
-            if np.any(u < H[sel, 2] - H_tol[sel]):
-                return None
-    pend = []
-    for x, z, tol, pg in st.pend:
-        if pg == g_end:
-            if np.hypot(end[0] - x, end[1] - z) <= tol:
-                continue
-            if end[0] > x + tol:
-                misses += 1
-                continue
-        pend.append((x, z, tol, pg))
+    res = _vertex_ok(end, g_end, H, H_tol, pend0, misses)
+    if res is None:
+        return None
+    pend, misses = res
     if misses > allow:
         return None
     if d is not None:
@@ -160,21 +191,24 @@ def _place(
         st.order + (f,),
         st.delta + (d,),
         st.hidden + (side,),
-        np.vstack([st.pts, end]),
-        np.append(st.grp, g_end),
+        np.vstack([pts, end]),
+        np.append(grp, g_end),
         H,
         H_tol,
         tuple(pend),
         misses,
         open_t,
+        st.starts + (s_index,),
+        st.gaps + (None if gap is None else (float(gap[0]), float(gap[1])),),
     )
 
 
-def _replay(faces, unit, length, order, delta, hidden, allow) -> _State | None:
+def _replay(faces, unit, length, order, delta, hidden, allow, gaps=None) -> _State | None:
     """Rebuild the state of a prefix whose extensions are all known (after an open face closes)."""
     st = _empty_state()
-    for f, d, side in zip(order, delta, hidden, strict=True):
-        st = _place(st, faces, unit, length, f, d, side, allow)
+    gaps = gaps or (None,) * len(order)
+    for f, d, side, gp in zip(order, delta, hidden, gaps, strict=True):
+        st = _place(st, faces, unit, length, f, d, side, allow, gp)
         if st is None:
             return None
     return st
@@ -184,9 +218,9 @@ def _try_close(st: _State, faces, unit, length) -> float | None:
     """δ of the open face from one of its right occluders meeting the newest vertex."""
     t_open = st.open_t
     f = st.order[t_open]
-    S = st.pts[t_open]
+    S = st.pts[st.starts[t_open]]
     off = st.pts[-1]
-    if st.grp[-1] != st.grp[t_open] + 1:
+    if st.grp[-1] != st.grp[st.starts[t_open]] + 1:
         return None
     e = unit[f]
     for q in (*faces[f].right, *(qr for qr, _ in faces[f].either)):
@@ -205,10 +239,13 @@ def search_joins(
     max_nodes: int = 200_000,
     allow_misses: int = 0,
     deadline: float | None = None,
+    max_gaps: int = 0,
 ) -> JoinResult:
     """All orders of ``faces`` (up to ``max_joins``) in which every occluder lies on a vertex and
     no vertex rises above a grazing ray, allowing up to ``allow_misses`` unmet occluders.
-    ``deadline`` (time.perf_counter() value) stops the search like the node budget does."""
+    ``deadline`` (time.perf_counter() value) stops the search like the node budget does.
+    ``max_gaps`` allows that many filler facets (never lit, so absent from V) between faces, each
+    placed where a left occluder of the next face says its start must be."""
     n = len(faces)
     unit = [f.vector / np.hypot(*f.vector) for f in faces]
     length = [float(np.hypot(*f.vector)) for f in faces]
@@ -219,7 +256,7 @@ def search_joins(
     def closed(st: _State, t_open: int, d_open: float) -> _State | None:
         delta = list(st.delta)
         delta[t_open] = d_open
-        return _replay(faces, unit, length, st.order, delta, st.hidden, allow_misses)
+        return _replay(faces, unit, length, st.order, delta, st.hidden, allow_misses, st.gaps)
 
     def finish(st: _State):
         nonlocal stop
@@ -227,7 +264,17 @@ def search_joins(
             st = closed(st, st.open_t, 0.0)
             if st is None:
                 return
-        m = st.misses + len(st.pend)
+        pts = st.pts
+        pend = st.pend
+        if max_gaps and len(pend) == 1 and sum(gp is not None for gp in st.gaps) < max_gaps:
+            # a trailing filler: the profile ends at the last unmet right-side occluder
+            x, z, tol, g = pend[0]
+            if x > pts[-1, 0] + tol:
+                res = _vertex_ok(np.array([x, z]), g, st.H, st.H_tol, (), 0)
+                if res is not None:
+                    pts = np.vstack([pts, [x, z]])
+                    pend = ()
+        m = st.misses + len(pend)
         if m > allow_misses:
             return
         ext = [0.0] * n
@@ -235,6 +282,7 @@ def search_joins(
             ext[f] = float(d or 0.0)
         out.orders.append(st.order)
         out.extensions.append(tuple(ext))
+        out.vertices.append(pts.copy())
         out.misses.append(m)
         if len(out.orders) >= max_joins:
             stop = True
@@ -263,8 +311,8 @@ def search_joins(
             ]
             if face.partial and st.open_t is None:
                 options.append((None, "end", None))
-                S = st.pts[t]
-                known = st.pts[:t][st.grp[:t] == st.grp[t]]
+                S = st.pts[-1]
+                known = st.pts[:-1][st.grp[:-1] == st.grp[-1]]
                 for q in face.left:
                     for P in known:
                         r = P - S - q
@@ -275,8 +323,25 @@ def search_joins(
             elif face.partial and st.open_t == t - 1:
                 for da, df in _groove_options(faces, st, unit, length, f):
                     options.append((df, "start", (st.open_t, da)))
+            if max_gaps and t == 0 and face.left:
+                # a leading filler: the profile starts at this face's left occluder
+                for q in face.left:
+                    if -q[0] > face.tol:
+                        options.append((0.0, None, ("gap", -np.asarray(q))))
+            if max_gaps and t > 0 and st.open_t is None and face.left:
+                used = sum(gp is not None for gp in st.gaps)
+                if used < max_gaps:
+                    end = st.pts[-1]
+                    known = st.pts[:-1][st.grp[:-1] == st.grp[-1]]
+                    for q in face.left:
+                        for P in known:
+                            gvec = P - q - end
+                            if gvec[0] > face.tol:
+                                options.append((0.0, None, ("gap", gvec)))
             for d, side, merge in options:
-                if merge is not None:
+                if merge is not None and merge[0] == "gap":
+                    nxt = _place(st, faces, unit, length, f, d, side, allow_misses, merge[1])
+                elif merge is not None:
                     base = closed(st, merge[0], merge[1])
                     nxt = (
                         None
@@ -305,8 +370,9 @@ def _groove_options(faces, st: _State, unit, length, f):
     known vertex P gives P = E + δ_f e_f + q, two linear equations for (δ_a, δ_f)."""
     t_a = len(st.order) - 1
     a = st.order[t_a]
-    S_a = st.pts[t_a]
-    known = st.pts[: t_a + 1][st.grp[: t_a + 1] == st.grp[t_a]]
+    i_a = st.starts[t_a]
+    S_a = st.pts[i_a]
+    known = st.pts[: i_a + 1][st.grp[: i_a + 1] == st.grp[i_a]]
     M = np.stack([unit[a], unit[f]], axis=1)
     if abs(np.linalg.det(M)) < 1e-9:
         return []

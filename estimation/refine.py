@@ -59,8 +59,14 @@ def refine_profile(
 ) -> RefineResult:
     """Refine the facets ``faces`` (in join order; objects with ``length``, ``alpha_deg`` and
     ``h_deg``) against the grid ``V`` (NaN = not measured)."""
-    mask = np.isfinite(V)
+    g = V.shape[0]
+    ii, jj = np.indices(V.shape)
+    # only the samples of the faces' half-vector bins can change: a facet stays in its bin
+    bins = np.array([int(round(2 * f.h_deg / step_deg)) for f in faces])
+    in_bins = np.isin(ii + jj + 2, bins)
+    mask = np.isfinite(V) & in_bins
     data = V[mask]
+    del g
     floor, rel = noise
     top = float(np.nanmax(V))
     sigma = np.sqrt(floor**2 + (rel * np.abs(data)) ** 2 + (1e-6 * top) ** 2)
