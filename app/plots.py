@@ -59,22 +59,39 @@ def plot_forward(path: str | Path, profile: Profile, phi, grid, quantity: str) -
 def plot_estimate(path, profile: Profile, occluders, phi, V_in, V_est) -> None:
     """The estimated profile with its occluders, and the input vs the estimate's V."""
     fig, ax = plt.subplots(1, 3, figsize=(15, 4.6))
-    _profile(ax[0], profile, f"estimated cross-section ({profile.n_facets} facets)",
-             occluders=occluders - [0, 0] if len(occluders) else None)
+    _profile(
+        ax[0],
+        profile,
+        f"estimated cross-section ({profile.n_facets} facets)",
+        occluders=occluders - [0, 0] if len(occluders) else None,
+    )
     # draw facet normals
     mid_x = 0.5 * (profile.x[1:] + profile.x[:-1])
     mid_z = 0.5 * (profile.z[1:] + profile.z[:-1])
     nrm = np.stack([-np.diff(profile.z), np.diff(profile.x)], 1)
     nrm /= np.hypot(nrm[:, 0], nrm[:, 1])[:, None]
     scale = 0.15 * profile.width
-    ax[0].quiver(mid_x, mid_z, nrm[:, 0], nrm[:, 1], angles="xy", scale_units="xy",
-                 scale=1 / scale, width=0.004, color="gray")
+    ax[0].quiver(
+        mid_x,
+        mid_z,
+        nrm[:, 0],
+        nrm[:, 1],
+        angles="xy",
+        scale_units="xy",
+        scale=1 / scale,
+        width=0.004,
+        color="gray",
+    )
     vmax = np.nanmax(V_in)
     _heatmap(ax[1], np.asarray(phi), V_in, "input V", "V")
-    _heatmap(ax[2], np.asarray(phi), np.where(np.isfinite(V_in), V_est, np.nan) - V_in,
-             f"estimate − input (max |.| / max V = "
-             f"{np.nanmax(np.abs(np.where(np.isfinite(V_in), V_est - V_in, np.nan))) / vmax:.2g})",
-             "ΔV")
+    _heatmap(
+        ax[2],
+        np.asarray(phi),
+        np.where(np.isfinite(V_in), V_est, np.nan) - V_in,
+        f"estimate − input (max |.| / max V = "
+        f"{np.nanmax(np.abs(np.where(np.isfinite(V_in), V_est - V_in, np.nan))) / vmax:.2g})",
+        "ΔV",
+    )
     fig.tight_layout()
     fig.savefig(path, dpi=100)
     plt.close(fig)

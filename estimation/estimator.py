@@ -374,7 +374,11 @@ def estimate_profile(
         if exact:
             # a facet the light never reaches leaves a hole in the chain: allow fillers
             result = search_joins(
-                jfaces, opts.max_joins, opts.max_nodes, allow_misses=misses, deadline=deadline,
+                jfaces,
+                opts.max_joins,
+                opts.max_nodes,
+                allow_misses=misses,
+                deadline=deadline,
                 max_gaps=2,
             )
             if result.orders:
@@ -401,9 +405,7 @@ def estimate_profile(
     tol_max = 1e-6 * top if exact else 4.0 * float(np.max(sig_all))
     best = None
     reproducing = 0
-    for order, ext, verts in zip(
-        result.orders, result.extensions, result.vertices, strict=True
-    ):
+    for order, ext, verts in zip(result.orders, result.extensions, result.vertices, strict=True):
         prof = Profile(verts[:, 0], verts[:, 1])
         Vm = visible_measure(prof, step_deg)
         rmax, rrms = _residual(Vm, V, mask)

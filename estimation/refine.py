@@ -107,7 +107,8 @@ def refine_profile(
     v = _vertices(p[:n], p[n:])
     prof = Profile(v[:, 0], v[:, 1])
     Vm = visible_measure(prof, step_deg)
-    r = Vm[mask] - data
+    full = np.isfinite(V)
+    r = Vm[full] - V[full]  # over every measured sample, like the caller's residual
     vstd = None
     if uncertainty and jac is not None:
         J = jac

@@ -27,7 +27,9 @@ def register(sub: argparse._SubParsersAction) -> None:
             "physical BRDF it has unit width (CONVENTIONS.md §5)."
         ),
     )
-    p.add_argument("brdf", type=Path, help="in-plane BRDF CSV (phi_i_deg,phi_r_deg,value)")
+    p.add_argument(
+        "brdf", type=Path, help="in-plane BRDF CSV (phi_i_deg,phi_r_deg,value) or a session .h5"
+    )
     p.add_argument("--out", type=Path, required=True, help="output profile CSV (x,z)")
     p.add_argument("--report", type=Path, default=None, help="write a JSON report here")
     p.add_argument("--plot", type=Path, default=None, help="write a PNG figure here")
@@ -55,6 +57,10 @@ def register(sub: argparse._SubParsersAction) -> None:
 
 
 def run(args: argparse.Namespace) -> int:
+    from app.session_estimate import is_session_path, run_session
+
+    if is_session_path(args.brdf):
+        return run_session(args)
     table = read_brdf(args.brdf)
     planes = table.planes
     if planes.size > 1:
@@ -115,7 +121,10 @@ def run(args: argparse.Namespace) -> int:
     print(
         f"{len(est.faces)} facets, {len(est.occluders_abs)} occluders, "
         f"residual max {report['residual_max']:.3g} rms {report['residual_rms']:.3g}"
-        + (f"; {est.joins_reproducing} joins reproduce the input" if est.joins_reproducing > 1
-           else "")
+        + (
+            f"; {est.joins_reproducing} joins reproduce the input"
+            if est.joins_reproducing > 1
+            else ""
+        )
     )
     return 0

@@ -26,11 +26,20 @@ def register(sub: argparse._SubParsersAction) -> None:
     p.add_argument("--sections", type=int, default=6000)
     p.add_argument("--seed", type=int, default=0)
     p.add_argument("--step-deg", type=float, default=1.0)
-    p.add_argument("--noise", nargs=2, type=float, metavar=("REL", "ABS"), default=None,
-                   help="multiplicative noise and a floor as a fraction of max V")
-    p.add_argument("--instrument", action="store_true",
-                   help="drop what a two-arm goniometer cannot measure (|phi_i-phi_r|<6°, "
-                   "phi outside 5°-175°)")
+    p.add_argument(
+        "--noise",
+        nargs=2,
+        type=float,
+        metavar=("REL", "ABS"),
+        default=None,
+        help="multiplicative noise and a floor as a fraction of max V",
+    )
+    p.add_argument(
+        "--instrument",
+        action="store_true",
+        help="drop what a two-arm goniometer cannot measure (|phi_i-phi_r|<6°, "
+        "phi outside 5°-175°)",
+    )
     p.add_argument("--jobs", type=int, default=1)
     p.add_argument("--min-facets", type=int, default=3)
     p.add_argument("--max-facets", type=int, default=8)
@@ -60,28 +69,50 @@ def run(args: argparse.Namespace) -> int:
     try:
         from rich.progress import track
     except ImportError:  # pragma: no cover
+
         def track(it, **_):
             return it
+
     if args.jobs > 1:
         with ProcessPoolExecutor(args.jobs) as pool:
-            results = list(track(pool.map(_one, jobs, chunksize=8), total=len(jobs),
-                                 description="sections", transient=True))
+            results = list(
+                track(
+                    pool.map(_one, jobs, chunksize=8),
+                    total=len(jobs),
+                    description="sections",
+                    transient=True,
+                )
+            )
     else:
         results = [_one(j) for j in track(jobs, description="sections", transient=True)]
     elapsed = time.perf_counter() - t0
     print_table(results, noise, args)
-    print(f"time {elapsed:.1f} s ({1e3 * elapsed / len(results):.1f} ms/section, "
-          f"{args.jobs} job(s))")
+    print(
+        f"time {elapsed:.1f} s ({1e3 * elapsed / len(results):.1f} ms/section, {args.jobs} job(s))"
+    )
     return 0
 
 
 def print_table(results, noise, args) -> None:
-    tol = "vertices to 1e-6 of the width, V to 1e-6 of max V" if noise == (0.0, 0.0) else (
-        "vertices to 2 % of the width, V to 5 % of max V")
-    print(f"{len(results)} sections, step {args.step_deg:g}°, noise {noise}, "
-          f"instrument gaps {'on' if args.instrument else 'off'} ({tol})")
-    head = ("facets", "sections", "recovered", "BRDF only", "neither", "determined",
-            "det. recovered", "errors")
+    tol = (
+        "vertices to 1e-6 of the width, V to 1e-6 of max V"
+        if noise == (0.0, 0.0)
+        else ("vertices to 2 % of the width, V to 5 % of max V")
+    )
+    print(
+        f"{len(results)} sections, step {args.step_deg:g}°, noise {noise}, "
+        f"instrument gaps {'on' if args.instrument else 'off'} ({tol})"
+    )
+    head = (
+        "facets",
+        "sections",
+        "recovered",
+        "BRDF only",
+        "neither",
+        "determined",
+        "det. recovered",
+        "errors",
+    )
     print("  ".join(f"{h:>14}" for h in head))
     ns = sorted({r.n_facets for r in results})
     for n in [*ns, None]:
@@ -90,13 +121,22 @@ def print_table(results, noise, args) -> None:
         only = sum(r.reproduced and not r.recovered for r in sel)
         neither = sum(not r.reproduced and not r.recovered for r in sel)
         det = [r for r in sel if r.determined]
-        cells = ("all" if n is None else str(n), len(sel), _pct(rec, len(sel)),
-                 _pct(only, len(sel)), _pct(neither, len(sel)), _pct(len(det), len(sel)),
-                 _pct(sum(r.recovered for r in det), len(det)), sum(bool(r.error) for r in sel))
+        cells = (
+            "all" if n is None else str(n),
+            len(sel),
+            _pct(rec, len(sel)),
+            _pct(only, len(sel)),
+            _pct(neither, len(sel)),
+            _pct(len(det), len(sel)),
+            _pct(sum(r.recovered for r in det), len(det)),
+            sum(bool(r.error) for r in sel),
+        )
         print("  ".join(f"{c:>14}" for c in cells))
     allr = results
-    print(f"BRDF reproduced (recovered or not): "
-          f"{_pct(sum(r.reproduced for r in allr), len(allr))}; paper: 80.1 % recovered")
+    print(
+        f"BRDF reproduced (recovered or not): "
+        f"{_pct(sum(r.reproduced for r in allr), len(allr))}; paper: 80.1 % recovered"
+    )
 
 
 def _pct(k: int, n: int) -> str:
