@@ -16,7 +16,7 @@ Lengths are in the unit of V. See docs/estimator.md.
 from __future__ import annotations
 
 import time
-from dataclasses import dataclass, field
+from dataclasses import dataclass, field, replace
 
 import numpy as np
 
@@ -24,7 +24,7 @@ from estimation.errors import InputError
 from estimation.faces import HalfVectorLine, estimate_noise, half_vector_lines
 from estimation.forward import visible_measure
 from estimation.grid import check_step, half_vector_bin
-from estimation.join import JoinFace, search_joins, vertices_of
+from estimation.join import JoinFace, JoinResult, search_joins, vertices_of
 from estimation.occluders import (
     GrazingLine,
     Occluder,
@@ -45,8 +45,9 @@ class EstimateOptions:
     refine: bool | None = None  # None: refine when the paper's estimate does not reproduce V
     max_joins: int = 64
     max_nodes: int = 100_000
+    max_search_faces: int = 16  # above this many main faces, skip the join search
     uncertainty: bool = True
-    time_budget_s: float = 20.0  # for the join search and the refinement together
+    time_budget_s: float = 30.0  # for the join search, annealing and refinement together
 
 
 @dataclass
@@ -362,10 +363,21 @@ def estimate_profile(
         )
     t1 = time.perf_counter()
     n_occ = sum(len(f.occluders) for f in faces)
-    result = None
+    result = JoinResult([], [], 0, True)
     misses = 0
-    deadline = t1 + 0.6 * opts.time_budget_s
-    for misses in range(0, n_occ + 1):
+    deadline = t1 + 0.3 * opts.time_budget_s
+    many = len(faces) > opts.max_search_faces
+    if many:
+        # a rough surface: no join search can finish, and one facet per bin is too coarse —
+        # split every face in two (the pieces keep d(h) where both are seen) and search orders
+        # on V directly (estimation.anneal)
+        faces = [replace(f, length=f.length / 2, occluders=[]) for f in faces for _ in (0, 1)]
+        vectors = _vectors(faces)
+        notes.append(
+            f"{len(faces) // 2} main faces: too many for the join search; each split in two and "
+            "ordered on V by annealing"
+        )
+    for misses in range(0, 0 if many else n_occ + 1):
         result = search_joins(
             jfaces, opts.max_joins, opts.max_nodes, allow_misses=misses, deadline=deadline
         )
@@ -384,15 +396,14 @@ def estimate_profile(
             if result.orders:
                 break
     if not result.orders:
-        # nothing satisfies the occluders within the budget: fall back to the faces by normal
-        # angle (a convex-like arrangement), which the refinement then adjusts
-        order0 = tuple(int(k) for k in np.argsort([-f.alpha_deg for f in faces]))
+        # nothing satisfies the occluders within the budget: start from a zigzag that alternates
+        # descending and ascending faces (shadows like a rough surface's), then search on V
+        order0 = _zigzag(faces)
         result.orders = [order0]
         result.extensions = [tuple(0.0 for _ in faces)]
         result.vertices = [vertices_of(order0, vectors)]
-        notes.append(
-            "the join search found no order within its budget; faces were joined by normal angle"
-        )
+        if not many:
+            notes.append("the join search found no order within its budget")
     if misses:
         notes.append(
             f"{misses} occluding vertex/vertices lie on no join of the main faces "
@@ -419,6 +430,21 @@ def estimate_profile(
         faces[k].length += dk
     refined = False
     vstd = None
+    if rmax > tol_max and not fillers_in(prof, faces) and len(faces) > 2:
+        # the occluders did not pin a join that reproduces V: search orders on V itself
+        from estimation.anneal import anneal_order
+
+        t4 = time.perf_counter()
+        budget = t0 + 0.75 * opts.time_budget_s
+        new_order, _, steps = anneal_order(vectors, V, step_deg, order, budget)
+        verts = vertices_of(new_order, vectors)
+        cand = Profile(verts[:, 0], verts[:, 1])
+        Vc = visible_measure(cand, step_deg)
+        cmax, crms = _residual(Vc, V, mask)
+        if crms < rrms:
+            order, prof, Vm, rmax, rrms = new_order, cand, Vc, cmax, crms
+            notes.append(f"order searched on V by simulated annealing ({steps} steps)")
+        timings["anneal"] = time.perf_counter() - t4
     need_refine = opts.refine if opts.refine is not None else (rmax > tol_max or not exact)
     fillers = prof.n_facets > len(faces)
     if fillers and rmax > tol_max:
@@ -474,6 +500,24 @@ def estimate_profile(
         timings=timings,
         notes=notes,
     )
+
+
+def _zigzag(faces) -> tuple[int, ...]:
+    """Alternate descending (alpha <= 90°) and ascending faces, steepest first."""
+    desc = sorted((k for k, f in enumerate(faces) if f.alpha_deg <= 90), key=lambda k: faces[k].m)
+    asc = sorted((k for k, f in enumerate(faces) if f.alpha_deg > 90), key=lambda k: -faces[k].m)
+    out = []
+    while desc or asc:
+        if desc:
+            out.append(desc.pop(0))
+        if asc:
+            out.append(asc.pop(0))
+    return tuple(out)
+
+
+def fillers_in(prof: Profile, faces) -> bool:
+    """Does the profile hold facets that are no main face (fillers)?"""
+    return prof.n_facets > len(faces)
 
 
 def _relax_fillers(prof: Profile, faces, order, V, mask, step_deg):
