@@ -70,7 +70,7 @@ def plot_estimate(path, profile: Profile, occluders, phi, V_in, V_est) -> None:
     mid_z = 0.5 * (profile.z[1:] + profile.z[:-1])
     nrm = np.stack([-np.diff(profile.z), np.diff(profile.x)], 1)
     nrm /= np.hypot(nrm[:, 0], nrm[:, 1])[:, None]
-    scale = 0.15 * profile.width
+    scale = min(0.15 * profile.width, 1.5 * float(np.median(profile.lengths)))
     ax[0].quiver(
         mid_x,
         mid_z,
