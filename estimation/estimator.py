@@ -435,7 +435,7 @@ def estimate_profile(
         from estimation.anneal import anneal_order
 
         t4 = time.perf_counter()
-        budget = t0 + 0.75 * opts.time_budget_s
+        budget = min(t0 + 0.75 * opts.time_budget_s, t4 + 0.4 * opts.time_budget_s)
         new_order, _, steps = anneal_order(vectors, V, step_deg, order, budget)
         verts = vertices_of(new_order, vectors)
         cand = Profile(verts[:, 0], verts[:, 1])

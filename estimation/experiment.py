@@ -94,6 +94,7 @@ def run_section(
     rng=None,
     vertex_tol=1e-6,
     brdf_tol=1e-6,
+    time_budget_s: float = 2.0,
 ) -> SectionOutcome:
     V = visible_measure(profile, step_deg)
     top = V.max()
@@ -111,6 +112,7 @@ def run_section(
             data,
             step_deg,
             EstimateOptions(
+                time_budget_s=time_budget_s,
                 noise_rel=None if noise == (0.0, 0.0) else noise[0],
                 noise_abs=None if noise == (0.0, 0.0) else noise[1] * top,
             ),

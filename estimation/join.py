@@ -249,6 +249,8 @@ def search_joins(
     n = len(faces)
     unit = [f.vector / np.hypot(*f.vector) for f in faces]
     length = [float(np.hypot(*f.vector)) for f in faces]
+    # the most a face can add to x: partial faces may be longer than their vector
+    dx = [np.inf if f.partial else float(f.vector[0]) for f in faces]
     out = JoinResult([], [], 0, True)
     nodes = 0
     stop = False
@@ -295,6 +297,11 @@ def search_joins(
             finish(st)
             return
         t = len(st.order)
+        if st.open_t is None and st.pend and not max_gaps:
+            # a pending occluder beyond the reach of the faces still to place can never be met
+            reach = st.pts[-1, 0] + sum(dx[k] for k in range(n) if k not in st.order)
+            if any(x > reach + tol for x, _, tol, _ in st.pend) and (st.misses + 1 > allow_misses):
+                return
         for f in range(n):
             if f in st.order:
                 continue

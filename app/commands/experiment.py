@@ -41,18 +41,33 @@ def register(sub: argparse._SubParsersAction) -> None:
         "phi outside 5°-175°)",
     )
     p.add_argument("--jobs", type=int, default=1)
+    p.add_argument(
+        "--time-budget",
+        type=float,
+        default=5.0,
+        help="seconds the estimator may spend on one section (5)",
+    )
     p.add_argument("--min-facets", type=int, default=3)
     p.add_argument("--max-facets", type=int, default=8)
     p.set_defaults(func=run)
 
 
 def _one(job):
-    seed, step, noise, instrument, gen = job
+    seed, step, noise, instrument, gen, budget = job
     rng = np.random.default_rng(seed)
     profile = random_section(rng, step, gen)
     tol_v = 1e-6 if noise == (0.0, 0.0) else 0.02
     tol_b = 1e-6 if noise == (0.0, 0.0) else 0.05
-    return run_section(profile, step, noise, instrument, rng, vertex_tol=tol_v, brdf_tol=tol_b)
+    return run_section(
+        profile,
+        step,
+        noise,
+        instrument,
+        rng,
+        vertex_tol=tol_v,
+        brdf_tol=tol_b,
+        time_budget_s=budget,
+    )
 
 
 def run(args: argparse.Namespace) -> int:
@@ -64,7 +79,7 @@ def run(args: argparse.Namespace) -> int:
     noise = (0.0, 0.0) if args.noise is None else tuple(args.noise)
     gen = GeneratorSettings(n_min=args.min_facets, n_max=args.max_facets)
     seeds = np.random.SeedSequence(args.seed).generate_state(args.sections)
-    jobs = [(int(s), args.step_deg, noise, args.instrument, gen) for s in seeds]
+    jobs = [(int(s), args.step_deg, noise, args.instrument, gen, args.time_budget) for s in seeds]
     t0 = time.perf_counter()
     try:
         from rich.progress import track

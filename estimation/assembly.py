@@ -1,0 +1,691 @@
+"""Step 4 of the method (paper §3.6): cross-sections of several planes theta → a 3-D structure.
+
+Public names (docs/assembly.md):
+
+* ``estimate_planes(table: BrdfTable, options: PlaneOptions | None = None) -> PlaneEstimates`` —
+  one cross-section per plane theta (estimation.estimator.estimate_profile on each plane's V
+  grid) and the verdict of :func:`compare_planes`: does the BRDF change with theta? When it does
+  not (within the noise), one cross-section stands for all (§3.5): it is estimated once from the
+  noise-weighted mean of the planes and shared, unless ``PlaneOptions.estimate_every_plane``.
+* ``compare_planes(grids, noises, significance=0.01) -> ThetaTest`` — the test: each sample
+  measured in k ≥ 2 planes contributes Σ_k (V_k − V̄)²/σ_k² with V̄ the weighted mean and
+  σ_k² = abs_k² + (rel_k·V̄)² from each plane's noise (Estimate.noise, i.e. estimated from the
+  data unless given); the sum is χ² with Σ(k − 1) degrees of freedom if the planes agree.
+  ``unchanged`` when its p-value ≥ ``significance``. Exact data (noise 0) get a numerical floor
+  of 1e-9 of max V, so exact equality is "unchanged" and any real difference is not.
+* ``assemble(planes: PlaneEstimates, *, tol=None, base=None, x_grid=None) -> Structure3D`` —
+  register every plane's section on the others through their occluding vertices
+  (Estimate.occluders_abs; profile vertices when a plane has too few) by a rigid 2-D offset in
+  its own plane coordinates, then loft (estimation.structure3d). Each section's ``offset``,
+  ``residual`` (RMS distance of its matched occluders from the common ones), ``matched`` and
+  ``method`` are kept in ``Structure3D.sections``.
+* ``match_points(A, B, tol) -> Match`` — the robust matcher (every pair a hypothesis, MSAC
+  score, one-to-one assignment, least squares).
+* ``reproduction(structure, planes) -> list[dict]`` — each plane's V from the flatland forward
+  model of its placed section (and of its lofted, resampled section) against the input.
+* ``PlaneEstimates.from_estimates(thetas, estimates, step_deg, grids=None)`` — for callers that
+  estimated the planes themselves (a session).
+
+Bad input raises estimation.errors.InputError with one line: planes with inconsistent grids
+(different sets of attempted (phi_i, phi_r) pairs, angles off the step's grid, two planes at one
+theta), a single plane asked to give a 3-D structure, a plane whose estimate has no profile.
+"""
+
+from __future__ import annotations
+
+import time
+from dataclasses import dataclass, field, replace
+
+import numpy as np
+from scipy.optimize import linear_sum_assignment
+from scipy.stats import chi2 as chi2_dist
+
+from estimation.csvio import BrdfTable
+from estimation.errors import InputError
+from estimation.estimator import Estimate, EstimateOptions, estimate_profile
+from estimation.faces import estimate_noise, half_vector_lines
+from estimation.forward import visible_measure
+from estimation.grid import GRID_TOL, check_step
+from estimation.profile import Profile
+from estimation.structure3d import PlaneSection, Structure3D
+
+#: Relative noise floor for exact data in the "unchanged with theta" test (float rounding).
+EXACT_FLOOR = 1e-9
+
+
+@dataclass
+class PlaneOptions:
+    """Knobs of :func:`estimate_planes`."""
+
+    estimate: EstimateOptions | None = None  # passed to estimate_profile for every plane
+    significance: float = 0.01  # p-value below which the BRDF "changes with theta"
+    estimate_every_plane: bool = False  # estimate each plane even when the BRDF is unchanged
+    require_same_grid: bool = True  # every plane must have attempted the same (phi_i, phi_r)
+
+
+@dataclass(frozen=True)
+class ThetaTest:
+    """Does the BRDF change with theta? χ² of the planes' differences against their noise."""
+
+    unchanged: bool | None  # None: fewer than two planes or no common sample
+    chi2: float
+    dof: int
+    p_value: float
+    significance: float
+    common_samples: int  # samples measured in at least two planes
+    plane_reduced_chi2: dict[float, float]  # each plane against the weighted mean, χ²/dof
+    noise: dict[float, tuple[float, float]]  # (abs, rel) used for each plane
+    message: str
+
+    def report(self) -> dict:
+        return {
+            "unchanged": self.unchanged,
+            "chi2": self.chi2,
+            "dof": self.dof,
+            "reduced_chi2": self.chi2 / self.dof if self.dof else None,
+            "p_value": self.p_value,
+            "significance": self.significance,
+            "common_samples": self.common_samples,
+            "plane_reduced_chi2": {f"{k:g}": v for k, v in self.plane_reduced_chi2.items()},
+            "noise": {f"{k:g}": {"abs": a, "rel": r} for k, (a, r) in self.noise.items()},
+            "message": self.message,
+        }
+
+
+@dataclass
+class PlaneEstimates:
+    """The cross-section of every plane theta (sorted), with the grids they came from."""
+
+    step_deg: float
+    thetas: np.ndarray  # (K,) degrees, increasing
+    estimates: list[Estimate]  # one per plane (the same object for all when shared)
+    grids: np.ndarray | None  # (K, G, G) V per plane, NaN = not measured
+    theta_test: ThetaTest
+    shared: bool = False  # one cross-section stands for all planes
+    notes: list[str] = field(default_factory=list)
+    timings: dict[str, float] = field(default_factory=dict)
+
+    @classmethod
+    def from_estimates(
+        cls,
+        thetas,
+        estimates: list[Estimate],
+        step_deg: float,
+        grids: np.ndarray | None = None,
+        significance: float = 0.01,
+    ) -> PlaneEstimates:
+        """Wrap estimates made elsewhere; the theta test is run when the grids are given."""
+        th = np.asarray(thetas, dtype=float).ravel()
+        if th.size != len(estimates):
+            raise InputError(f"{th.size} plane angles for {len(estimates)} estimates")
+        order = np.argsort(th)
+        th = th[order]
+        _check_thetas(th)
+        ests = [estimates[k] for k in order]
+        if grids is not None:
+            grids = np.asarray(grids, dtype=float)[order]
+            test = compare_planes(grids, [e.noise for e in ests], significance, th)
+        else:
+            test = _no_test(th, "no grids given: the theta test was not run")
+        return cls(float(step_deg), th, ests, grids, test)
+
+    def estimate(self, theta_deg: float) -> Estimate:
+        k = int(np.argmin(np.abs(self.thetas - theta_deg)))
+        if abs(self.thetas[k] - theta_deg) > 1e-6:
+            raise InputError(f"no plane theta={theta_deg:g} (planes: {_list(self.thetas)})")
+        return self.estimates[k]
+
+    def report(self) -> dict:
+        return {
+            "step_deg": self.step_deg,
+            "planes_deg": self.thetas.tolist(),
+            "shared_cross_section": self.shared,
+            "theta_test": self.theta_test.report(),
+            "planes": [
+                {"theta_deg": float(t), **_short_report(e)}
+                for t, e in zip(self.thetas, self.estimates, strict=True)
+            ],
+            "notes": list(self.notes),
+            "timings_s": dict(self.timings),
+        }
+
+
+def _short_report(e: Estimate) -> dict:
+    return {
+        "facets_found": len(e.faces),
+        "residual_max": e.residual_max,
+        "residual_rms": e.residual_rms,
+        "occluding_vertices": int(len(e.occluders_abs)),
+        "noise_estimate": {"abs": e.noise[0], "rel": e.noise[1]},
+    }
+
+
+def _list(th) -> str:
+    return ", ".join(f"{t:g}" for t in th)
+
+
+def _check_thetas(th: np.ndarray) -> None:
+    if th.size == 0:
+        raise InputError("no plane")
+    if not np.isfinite(th).all() or (th <= 0).any() or (th >= 180).any():
+        raise InputError(f"plane angles theta must lie in 0..180 (open), got {_list(th)}")
+    close = np.flatnonzero(np.diff(th) < 1e-6)
+    if close.size:
+        k = int(close[0])
+        raise InputError(f"planes theta={th[k]:.9g} and {th[k + 1]:.9g} are one plane (too close)")
+
+
+def _no_test(th, message: str) -> ThetaTest:
+    return ThetaTest(None, float("nan"), 0, float("nan"), 0.01, 0, {}, {}, message)
+
+
+# ---------------------------------------------------------------------------------------------
+# Per-plane grids and the theta test
+
+
+def plane_grids(table: BrdfTable, require_same_grid: bool = True) -> tuple[np.ndarray, np.ndarray]:
+    """``(thetas, grids)``: every plane of the table as a (G, G) V grid (NaN = not measured).
+
+    Raises InputError when the planes' grids are inconsistent: an angle off the step's grid, two
+    planes at one theta, or (``require_same_grid``) planes that attempted different pairs.
+    """
+    src = f"{table.source}: " if table.source else ""
+    try:
+        g = check_step(table.step_deg)
+    except InputError as exc:
+        raise InputError(f"{src}{exc}") from None
+    th = np.unique(np.asarray(table.theta, dtype=float))
+    _check_thetas(th)
+    s = table.step_deg
+    grids, attempted = [], []
+    for t in th:
+        p = table.plane(t)
+        for name, a in (("phi_i", p.phi_i), ("phi_r", p.phi_r)):
+            q = np.asarray(a, float) / s
+            off = np.abs(q - np.rint(q)) > GRID_TOL * np.maximum(1.0, np.abs(q))
+            out = (np.rint(q) < 1) | (np.rint(q) > g)
+            if off.any() or out.any():
+                bad = float(np.asarray(a)[np.argmax(off | out)])
+                raise InputError(
+                    f"{src}plane theta={t:g}: {name} = {bad:g}° is not on the {s:g}° grid "
+                    f"(phi = {s:g}, {2 * s:g}, … < 180)"
+                )
+        i = np.rint(p.phi_i / s).astype(int) - 1
+        j = np.rint(p.phi_r / s).astype(int) - 1
+        att = np.zeros((g, g), bool)
+        if np.any(att[i, j]) or len(set(zip(i.tolist(), j.tolist(), strict=True))) < i.size:
+            raise InputError(f"{src}plane theta={t:g}: a (phi_i, phi_r) pair appears twice")
+        att[i, j] = True
+        grids.append(p.to_grid())
+        attempted.append(att)
+    if require_same_grid:
+        for t, att in zip(th[1:], attempted[1:], strict=True):
+            diff = att != attempted[0]
+            if diff.any():
+                a, b = np.argwhere(diff)[0]
+                where = "attempted only in" if att[a, b] else "missing from"
+                raise InputError(
+                    f"{src}plane theta={t:g} has another grid than plane theta={th[0]:g} "
+                    f"({int(att.sum())} pairs against {int(attempted[0].sum())}; "
+                    f"(phi_i, phi_r) = ({(a + 1) * s:g}, {(b + 1) * s:g}) {where} it)"
+                )
+    return th, np.stack(grids)
+
+
+def plane_noise(V: np.ndarray, step_deg: float, options: EstimateOptions | None = None):
+    """The (abs, rel) noise σ of one measurement of V in one plane (given in ``options``, or
+    estimated from the data).
+
+    Estimated from reciprocity when at least 20 pairs were measured in both orders: V(i, r) and
+    V(r, i) have one expectation, so d = (V(i,r) − V(r,i))/√2 has the noise of one measurement
+    whatever the surface. abs = 1.4826·median|d| where V is below 2 % of its maximum; rel from
+    1.4826·median(|d|/V) where V is above 20 % of it, less the abs part. Otherwise (a one-sided
+    plan) estimation.faces.estimate_noise. (That one reads the reciprocity-averaged values, whose
+    noise is σ/√2 where both orders exist: it is not used for two-sided grids.)
+    """
+    opts = options or EstimateOptions()
+    auto = None
+    if opts.noise_abs is None or opts.noise_rel is None:
+        auto = _reciprocity_noise(V)
+        if auto is None:
+            auto = estimate_noise(V, half_vector_lines(V, step_deg))
+    return (
+        float(auto[0] if opts.noise_abs is None else opts.noise_abs),
+        float(auto[1] if opts.noise_rel is None else opts.noise_rel),
+    )
+
+
+def _reciprocity_noise(V: np.ndarray, min_pairs: int = 20):
+    iu = np.triu_indices(V.shape[0], 1)
+    a, b = V[iu], V.T[iu]
+    ok = np.isfinite(a) & np.isfinite(b)
+    if ok.sum() < min_pairs:
+        return None
+    a, b = a[ok], b[ok]
+    d = np.abs(a - b) / np.sqrt(2.0)
+    m = 0.5 * (a + b)
+    top = float(np.max(np.abs(m)))
+    if top <= 0:
+        return 0.0, 0.0
+    low = np.abs(m) < 0.02 * top
+    floor = 1.4826 * float(np.median(d[low])) if low.sum() >= min_pairs else 0.0
+    high = m > 0.2 * top
+    rel = 0.0
+    if high.sum() >= min_pairs:
+        q = 1.4826 * float(np.median(d[high] / m[high]))
+        rel = float(np.sqrt(max(q**2 - (floor / float(np.median(m[high]))) ** 2, 0.0)))
+    return floor, rel
+
+
+def compare_planes(grids, noises, significance: float = 0.01, thetas=None) -> ThetaTest:
+    """χ² test of "the BRDF does not change with theta" (see the module docstring).
+
+    ``grids``: (K, G, G) V per plane (NaN = not measured); ``noises``: K pairs (abs, rel).
+    """
+    V = np.asarray(grids, dtype=float)
+    K = V.shape[0]
+    th = np.arange(K, dtype=float) if thetas is None else np.asarray(thetas, float)
+    noise = {float(t): (float(a), float(r)) for t, (a, r) in zip(th, noises, strict=True)}
+    if K < 2:
+        return _no_test(th, "one plane only: nothing to compare")
+    finite = np.isfinite(V)
+    top = float(np.nanmax(np.abs(V))) if finite.any() else 0.0
+    ab = np.array([a for a, _ in noises], float)[:, None, None]
+    rl = np.array([r for _, r in noises], float)[:, None, None]
+    floor2 = (EXACT_FLOOR * top) ** 2
+    # first pass: unweighted mean for the relative part, then the weighted mean
+    count = finite.sum(axis=0)
+    with np.errstate(invalid="ignore", divide="ignore"):
+        mean0 = np.where(count > 0, np.nansum(V, axis=0) / np.maximum(count, 1), 0.0)
+        var = ab**2 + (rl * mean0[None]) ** 2 + floor2
+        w = np.where(finite, 1.0 / var, 0.0)
+        mean = np.where(count > 0, np.nansum(np.where(finite, V, 0.0) * w, 0) / w.sum(0), 0.0)
+        var = ab**2 + (rl * mean[None]) ** 2 + floor2
+        terms = np.where(finite, (np.where(finite, V, 0.0) - mean[None]) ** 2 / var, 0.0)
+    use = count >= 2
+    terms = terms * use[None]
+    dof = int(np.sum(count[use] - 1))
+    if dof == 0:
+        return _no_test(th, "no sample was measured in two planes: nothing to compare")
+    stat = float(terms.sum())
+    p = float(chi2_dist.sf(stat, dof))
+    per = {}
+    for k in range(K):
+        n_k = int(np.sum(finite[k] & use))
+        # each plane's share of the dof is n_k (K − 1)/K
+        per[float(th[k])] = float(terms[k].sum() / max(n_k * (K - 1) / K, 1e-300)) if n_k else 0.0
+    unchanged = p >= significance
+    worst = max(per, key=per.get)
+    if unchanged:
+        msg = (
+            f"the BRDF does not change with theta within the noise (chi2/dof = {stat / dof:.3g} "
+            f"over {dof} dof, p = {p:.3g}): one cross-section stands for all {K} planes"
+        )
+    else:
+        msg = (
+            f"the BRDF changes with theta (chi2/dof = {stat / dof:.3g} over {dof} dof, "
+            f"p = {p:.3g} < {significance:g}); most different: plane theta={worst:g} "
+            f"(chi2/dof {per[worst]:.3g})"
+        )
+    return ThetaTest(
+        bool(unchanged), stat, dof, p, float(significance), int(use.sum()), per, noise, msg
+    )
+
+
+def estimate_planes(table: BrdfTable, options: PlaneOptions | None = None) -> PlaneEstimates:
+    """Estimate the cross-section of every plane theta of ``table`` and test whether the BRDF
+    changes with theta. See the module docstring."""
+    opts = options or PlaneOptions()
+    t0 = time.perf_counter()
+    th, grids = plane_grids(table, opts.require_same_grid)
+    step = float(table.step_deg)
+    noises = [plane_noise(V, step, opts.estimate) for V in grids]
+    test = compare_planes(grids, noises, opts.significance, th)
+    timings = {"theta_test": time.perf_counter() - t0}
+    notes = [test.message]
+    src = f"{table.source}: " if table.source else ""
+
+    def one(V, label):
+        try:
+            return estimate_profile(V, step, opts.estimate)
+        except InputError as exc:
+            raise InputError(f"{src}plane theta={label}: {exc}") from None
+
+    t1 = time.perf_counter()
+    shared = bool(test.unchanged) and not opts.estimate_every_plane
+    if shared:
+        V = _pooled(grids, noises)
+        est = one(V, "all (pooled)")
+        estimates = [est] * len(th)
+        notes.append(f"one cross-section estimated from the mean of the {len(th)} planes")
+    else:
+        estimates = [one(V, f"{t:g}") for t, V in zip(th, grids, strict=True)]
+    timings["estimates"] = time.perf_counter() - t1
+    return PlaneEstimates(step, th, estimates, grids, test, shared, notes, timings)
+
+
+def _pooled(grids: np.ndarray, noises) -> np.ndarray:
+    """Noise-weighted mean of the planes (NaN where no plane measured)."""
+    finite = np.isfinite(grids)
+    top = float(np.nanmax(np.abs(grids)))
+    ab = np.array([max(a, EXACT_FLOOR * top) for a, _ in noises])[:, None, None]
+    w = np.where(finite, 1.0 / ab**2, 0.0)
+    with np.errstate(invalid="ignore", divide="ignore"):
+        out = np.nansum(np.where(finite, grids, 0.0) * w, 0) / w.sum(0)
+    out[~finite.any(axis=0)] = np.nan
+    return out
+
+
+# ---------------------------------------------------------------------------------------------
+# Registration
+
+
+@dataclass(frozen=True)
+class Match:
+    """A rigid 2-D offset taking point set A onto B: A[i] + offset ≈ B[j] for (i, j) in pairs."""
+
+    offset: np.ndarray
+    pairs: list[tuple[int, int]]
+    rms: float  # RMS distance of the matched pairs after the offset
+    ambiguous: bool  # another offset (beyond tol) matches as many points
+
+
+def match_points(A, B, tol: float) -> Match:
+    """Robust rigid-offset matching of two small point sets (K, 2).
+
+    Every pair (i, j) is a hypothesis d = B[j] − A[i]; each is scored by MSAC
+    (Σ_i min(dist_i², tol²), dist_i the distance from A[i] + d to its nearest B). The best
+    hypothesis (ties: the smaller |d|) is refined twice: one-to-one assignment of A to B
+    (Hungarian) within tol, then
+    d = mean(B[j] − A[i]) over the assigned pairs (least squares).
+    """
+    A = np.asarray(A, float).reshape(-1, 2)
+    B = np.asarray(B, float).reshape(-1, 2)
+    if len(A) == 0 or len(B) == 0:
+        return Match(np.zeros(2), [], float("nan"), False)
+    hyp = (B[None, :, :] - A[:, None, :]).reshape(-1, 2)  # (n·m, 2)
+    scores = np.empty(len(hyp))
+    inl = np.empty(len(hyp), dtype=np.int64)
+    chunk = max(1, 2_000_000 // max(len(A) * len(B), 1))
+    for h0 in range(0, len(hyp), chunk):
+        d = hyp[h0 : h0 + chunk]
+        moved = A[None, :, :] + d[:, None, :]  # (H, n, 2)
+        dist = np.linalg.norm(moved[:, :, None, :] - B[None, None, :, :], axis=3).min(axis=2)
+        scores[h0 : h0 + chunk] = np.minimum(dist, tol).__pow__(2).sum(axis=1)
+        inl[h0 : h0 + chunk] = (dist <= tol).sum(axis=1)
+    best_score = scores.min()
+    near = np.flatnonzero(scores <= best_score + 1e-12 * max(tol, 1e-300) ** 2 * len(A))
+    k = int(near[np.argmin(np.linalg.norm(hyp[near], axis=1))])
+    offset = hyp[k].copy()
+    pairs: list[tuple[int, int]] = []
+    for _ in range(3):
+        cost = np.linalg.norm(A[:, None, :] + offset - B[None, :, :], axis=2)
+        big = np.where(cost <= tol, cost, 1e6 * (tol + cost.max() + 1.0))
+        ri, ci = linear_sum_assignment(big)
+        pairs = [(int(i), int(j)) for i, j in zip(ri, ci, strict=True) if cost[i, j] <= tol]
+        if not pairs:
+            break
+        ii = np.array([p[0] for p in pairs])
+        jj = np.array([p[1] for p in pairs])
+        offset = np.mean(B[jj] - A[ii], axis=0)
+    if pairs:
+        ii = np.array([p[0] for p in pairs])
+        jj = np.array([p[1] for p in pairs])
+        rms = float(np.sqrt(np.mean(np.sum((A[ii] + offset - B[jj]) ** 2, axis=1))))
+    else:
+        rms = float("nan")
+    far = np.linalg.norm(hyp - offset, axis=1) > 2 * tol
+    ambiguous = bool(pairs) and bool(np.any(far & (inl >= len(pairs))))
+    return Match(offset, pairs, rms, ambiguous)
+
+
+def dedupe(points, tol: float) -> np.ndarray:
+    """Merge points closer than tol (greedy clusters, mean position)."""
+    P = np.asarray(points, float).reshape(-1, 2)
+    out: list[list[np.ndarray]] = []
+    for p in P:
+        for c in out:
+            if np.linalg.norm(np.mean(c, axis=0) - p) <= tol:
+                c.append(p)
+                break
+        else:
+            out.append([p])
+    return np.array([np.mean(c, axis=0) for c in out]).reshape(-1, 2)
+
+
+class _Landmarks:
+    """Common points (registered frame) with the members that define them."""
+
+    def __init__(self) -> None:
+        self.pos = np.zeros((0, 2))
+        self.members: list[list[tuple[int, int]]] = []  # (plane, point index)
+
+    def add(self, plane: int, pts: np.ndarray, offset: np.ndarray, pairs) -> None:
+        matched = {i for i, _ in pairs}
+        for i, j in pairs:
+            self.members[j].append((plane, i))
+        new = [i for i in range(len(pts)) if i not in matched]
+        if new:
+            self.pos = np.vstack([self.pos, pts[new] + offset])
+            self.members += [[(plane, i)] for i in new]
+
+
+def _tolerance(ests: list[Estimate], scale: float) -> float:
+    stds = [
+        o.std
+        for e in ests
+        for f in e.faces
+        for o in f.occluders
+        if o.std is not None and np.isfinite(o.std)
+    ]
+    tol = 1e-6 * scale
+    if stds:
+        tol = max(tol, 3.0 * float(np.median(stds)))
+    for e in ests:
+        if e.vertex_std is not None and np.isfinite(e.vertex_std).all():
+            tol = max(tol, 3.0 * float(np.median(np.abs(e.vertex_std))) * np.sqrt(2.0))
+    return min(tol, 0.05 * scale)
+
+
+def _vertices(e: Estimate) -> np.ndarray:
+    return np.stack([e.profile.x, e.profile.z], axis=1)
+
+
+def assemble(
+    planes: PlaneEstimates,
+    *,
+    tol: float | None = None,
+    base: float | None = None,
+    x_grid=None,
+) -> Structure3D:
+    """Place the cross-sections of the planes so that their occluding vertices coincide (§3.6,
+    fig. 7) and loft them into a 3-D structure.
+
+    ``tol``: matching tolerance (length unit); default from the occluders' uncertainties
+    (3 × median std, at least 1e-6 of the sections' size, at most 5 %). ``base``: if given, all
+    sections are shifted in t (together) so that the lowest vertex has t = base (the absolute t,
+    the distance from the x axis, is not known from a BRDF). ``x_grid``: the loft's x grid
+    (default: the union of the sections' vertex x).
+    """
+    th = np.asarray(planes.thetas, float)
+    if th.size < 2:
+        one = f" (theta={th[0]:g})" if th.size else ""
+        raise InputError(
+            f"a 3-D structure needs cross-sections in at least two planes; got {th.size}{one}"
+        )
+    ests = planes.estimates
+    for t, e in zip(th, ests, strict=True):
+        if e.profile is None:
+            raise InputError(f"plane theta={t:g}: the estimate has no cross-section")
+    notes: list[str] = []
+    K = th.size
+    if planes.shared or all(e is ests[0] for e in ests):
+        secs = [
+            PlaneSection(
+                float(t),
+                ests[0].profile,
+                np.zeros(2),
+                np.asarray(ests[0].occluders_abs, float).reshape(-1, 2),
+                0.0,
+                len(ests[0].occluders_abs),
+                "shared",
+            )
+            for t in th
+        ]
+        notes.append("one cross-section stands for every plane (the BRDF does not change)")
+        return _finish(secs, base, x_grid, notes)
+
+    scale = max(max(e.profile.width, float(np.ptp(e.profile.z))) for e in ests)
+    tol = _tolerance(ests, scale) if tol is None else float(tol)
+    if not (np.isfinite(tol) and tol > 0):
+        raise InputError(f"the matching tolerance must be positive, got {tol!r}")
+    occ = [dedupe(e.occluders_abs, tol) for e in ests]
+    verts = [_vertices(e) for e in ests]
+    ref = max(range(K), key=lambda k: (len(occ[k]), -abs(th[k] - 90.0)))
+    offsets = np.zeros((K, 2))
+    method = ["none"] * K
+    method[ref] = "reference"
+    lm_occ, lm_vert = _Landmarks(), _Landmarks()
+    lm_occ.add(ref, occ[ref], offsets[ref], [])
+    lm_vert.add(ref, verts[ref], offsets[ref], [])
+    occ_pairs: dict[int, list] = {ref: []}
+    vert_pairs: dict[int, list] = {ref: []}
+    for k in sorted(range(K), key=lambda k: (abs(th[k] - th[ref]), th[k])):
+        if k == ref:
+            continue
+        m = match_points(occ[k], lm_occ.pos, tol)
+        need = 1 if min(len(occ[k]), len(lm_occ.pos)) == 1 else 2
+        if len(m.pairs) >= need:
+            offsets[k], method[k] = m.offset, "occluders"
+            if m.ambiguous:
+                notes.append(
+                    f"plane theta={th[k]:g}: another offset matches as many occluders "
+                    "(the smaller offset was taken)"
+                )
+            if len(m.pairs) == 1:
+                notes.append(f"plane theta={th[k]:g}: registered on one occluder only")
+        else:
+            mv = match_points(verts[k], lm_vert.pos, tol)
+            if len(mv.pairs) >= 2:
+                offsets[k], method[k] = mv.offset, "vertices"
+                notes.append(
+                    f"plane theta={th[k]:g}: too few common occluding vertices; registered on "
+                    f"its profile vertices ({len(mv.pairs)} matched)"
+                )
+            else:
+                notes.append(
+                    f"plane theta={th[k]:g}: shares no occluding vertex or vertex with the "
+                    "other planes; left unregistered (offset 0)"
+                )
+        mo = match_points(occ[k], lm_occ.pos - offsets[k], tol) if len(occ[k]) else m
+        occ_pairs[k] = mo.pairs if method[k] != "none" else []
+        lm_occ.add(k, occ[k], offsets[k], occ_pairs[k])
+        mv2 = match_points(verts[k], lm_vert.pos - offsets[k], tol)
+        vert_pairs[k] = mv2.pairs if method[k] != "none" else []
+        lm_vert.add(k, verts[k], offsets[k], vert_pairs[k])
+    _refine(offsets, ref, method, occ, lm_occ, verts, lm_vert)
+    secs = []
+    for k in range(K):
+        use_v = method[k] == "vertices"
+        lm, pts = (lm_vert, verts[k]) if use_v else (lm_occ, occ[k])
+        d = [
+            np.linalg.norm(pts[i] + offsets[k] - lm.pos[j])
+            for j, mem in enumerate(lm.members)
+            if len(mem) > 1
+            for (p, i) in mem
+            if p == k
+        ]
+        res = float(np.sqrt(np.mean(np.square(d)))) if d else float("nan")
+        p = ests[k].profile.translated(*offsets[k])
+        secs.append(
+            PlaneSection(
+                float(th[k]),
+                p,
+                offsets[k].copy(),
+                np.asarray(ests[k].occluders_abs, float).reshape(-1, 2) + offsets[k],
+                res,
+                len(d),
+                method[k],
+            )
+        )
+    notes.append(f"registered on plane theta={th[ref]:g} (most occluding vertices); tol {tol:.3g}")
+    return _finish(secs, base, x_grid, notes)
+
+
+def _refine(offsets, ref, method, occ, lm_occ, verts, lm_vert, iterations: int = 10) -> None:
+    """Joint least squares of offsets and common points with the matches fixed (alternating:
+    each common point the mean of its members, each offset the mean of its residual vectors)."""
+    for _ in range(iterations):
+        for lm, pts in ((lm_occ, occ), (lm_vert, verts)):
+            for j, mem in enumerate(lm.members):
+                lm.pos[j] = np.mean([pts[p][i] + offsets[p] for p, i in mem], axis=0)
+        for k in range(len(offsets)):
+            if k == ref or method[k] in ("none", "reference"):
+                continue
+            lm, pts = (lm_vert, verts) if method[k] == "vertices" else (lm_occ, occ)
+            diffs = [
+                lm.pos[j] - pts[k][i]
+                for j, mem in enumerate(lm.members)
+                if len(mem) > 1
+                for (p, i) in mem
+                if p == k
+            ]
+            if diffs:
+                offsets[k] = np.mean(diffs, axis=0)
+
+
+def _finish(secs, base, x_grid, notes) -> Structure3D:
+    if base is not None:
+        if not np.isfinite(base):
+            raise InputError(f"base must be a finite height, got {base!r}")
+        low = min(float(s.profile.z.min()) for s in secs)
+        shift = float(base) - low
+        secs = [
+            replace(
+                s,
+                profile=s.profile.translated(0.0, shift),
+                offset=s.offset + np.array([0.0, shift]),
+                occluders=s.occluders + np.array([0.0, shift]),
+            )
+            for s in secs
+        ]
+    try:
+        return Structure3D.from_sections(secs, x_grid, notes)
+    except InputError as exc:
+        lone = [f"{s.theta_deg:g}" for s in secs if s.method == "none"]
+        if not lone:
+            raise
+        raise InputError(
+            f"{exc} (plane(s) theta={', '.join(lone)} share no occluding vertex or vertex with "
+            "the others and were left unregistered)"
+        ) from None
+
+
+# ---------------------------------------------------------------------------------------------
+# Does the structure reproduce the planes' BRDF?
+
+
+def reproduction(structure: Structure3D, planes: PlaneEstimates) -> list[dict]:
+    """Per plane: max and RMS of V(placed section) − V(input), and the same for the lofted
+    (resampled, x-clipped) section, over the measured samples; ``relative`` = max / max V."""
+    if planes.grids is None:
+        raise InputError("the plane estimates hold no grids to compare with")
+    out = []
+    for k, s in enumerate(structure.sections):
+        i = int(np.argmin(np.abs(planes.thetas - s.theta_deg)))
+        V = planes.grids[i]
+        mask = np.isfinite(V)
+        top = float(np.max(np.abs(V[mask])))
+        row = {"theta_deg": s.theta_deg}
+        for name, prof in (("section", s.profile), ("loft", structure.loft_profile(k))):
+            r = (visible_measure(_plain(prof), planes.step_deg) - V)[mask]
+            row[f"{name}_max"] = float(np.max(np.abs(r)))
+            row[f"{name}_rms"] = float(np.sqrt(np.mean(r**2)))
+        row["relative"] = row["section_max"] / top
+        row["loft_relative"] = row["loft_max"] / top
+        out.append(row)
+    return out
+
+
+def _plain(p: Profile) -> Profile:
+    return Profile(p.x, p.z)
