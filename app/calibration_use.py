@@ -1,0 +1,147 @@
+"""How an acquisition uses calibration records: pick them, make them (simulated instrument),
+and convert every point's signal into the flatland BRDF f and the visible measure V.
+
+The records, the store and the conversions are :mod:`calibration` (records, convert,
+procedures); this module only wires them into a run:
+
+- :func:`stored_records` — the newest ``dark`` and ``reference`` records of an instrument;
+- :func:`calibrate_simulated` — on the simulated instrument, a dark and a reference taken now
+  (``calibration.procedures.run_dark`` / ``run_reference``), the sample under test put back;
+- :class:`PointConverter` — ``PointDoc → PointDoc`` with ``brdf`` (1/rad, via
+  ``calibration.convert.signal_to_brdf``) and ``visible`` (V per unit width, via
+  ``brdf_to_visible``), NaN without a reference or for an overflowed reading;
+- :class:`CalibratedRunEngine` — a run engine that converts each point document before any
+  subscriber (the session writer first) sees it.
+"""
+
+from __future__ import annotations
+
+import logging
+import math
+from collections.abc import Callable, Mapping
+from dataclasses import replace
+from typing import Any
+
+import numpy as np
+
+from app.documents import STATUS_OK, Document, PointDoc
+from app.engine import RunEngine
+from calibration.convert import brdf_to_visible, reference_constants, signal_to_brdf
+from calibration.records import CalibrationRecord, CalibrationStore
+from estimation.errors import InputError
+
+log = logging.getLogger(__name__)
+
+
+def stored_records(
+    instrument: str, store: CalibrationStore | None = None
+) -> dict[str, CalibrationRecord | None]:
+    """``{"dark": rec|None, "reference": rec|None}``: the newest of each for ``instrument``."""
+    store = store or CalibrationStore()
+    return {k: store.latest(k, instrument) for k in ("dark", "reference")}
+
+
+def dark_current(rec: CalibrationRecord | None) -> float:
+    """The dark current (A) of a dark record (0 without one)."""
+    if rec is None:
+        return 0.0
+    for key in ("dark_A", "dark_a", "mean_A"):
+        if key in rec.values:
+            return float(rec.values[key])
+    raise InputError(f"dark calibration of {rec.created}: no dark_A value")
+
+
+def calibrate_simulated(
+    inst: Any, say: Callable[[str], None] = print
+) -> dict[str, CalibrationRecord]:
+    """Take a dark and a reference on the (connected) simulated instrument now, with the
+    calibration procedures; the sample under test is put back in the beam afterwards."""
+    from calibration import procedures
+
+    try:
+        say("calibration: no stored dark/reference for the simulated instrument; measuring them")
+        dark = procedures.run_dark(inst)
+        ref = procedures.run_reference(inst)
+    finally:
+        if hasattr(inst, "restore_sample"):
+            inst.restore_sample()
+    say(
+        f"calibration: dark {dark_current(dark):.3g} A, reference K = "
+        f"{reference_constants(ref)['K_A']:.4g} A"
+    )
+    return {"dark": dark, "reference": ref}
+
+
+class PointConverter:
+    """Adds ``brdf`` and ``visible`` to a point document (see the module docstring).
+
+    ``step_deg``: the grid step (V bins); ``ior``: the sample's refractive index (None: F = 1).
+    """
+
+    def __init__(
+        self, reference: CalibrationRecord | None, step_deg: float, ior: Any = None
+    ) -> None:
+        self.reference = reference
+        self.step_deg = float(step_deg)
+        self.ior = ior
+        self.acceptance_deg = math.nan
+        if reference is not None:
+            c = reference_constants(reference)
+            self.acceptance_deg = c["acceptance_deg"]
+            if math.isfinite(self.step_deg) and abs(self.acceptance_deg - self.step_deg) > 1e-9:
+                log.warning(
+                    "grid step %g deg differs from the reference's detector acceptance %g deg: "
+                    "V bins will not match the forward model's",
+                    self.step_deg,
+                    self.acceptance_deg,
+                )
+
+    def values(self, doc: PointDoc) -> tuple[float, float]:
+        """(f in 1/rad, V per unit width) of a point; NaN where they cannot be had."""
+        if self.reference is None or doc.status != STATUS_OK or not math.isfinite(doc.signal_a):
+            return math.nan, math.nan
+        pi, pr = doc.phi_i_deg, doc.phi_r_deg
+        f = float(
+            signal_to_brdf(
+                doc.signal_a, doc.dark_a, pi, pr, doc.lamp_output, self.reference,
+                self.acceptance_deg,
+            )
+        )  # fmt: skip
+        if not math.isfinite(self.step_deg):
+            return f, math.nan
+        V = float(np.asarray(brdf_to_visible(f, pi, pr, self.step_deg, self.ior)))
+        return f, V
+
+    def __call__(self, doc: PointDoc) -> PointDoc:
+        f, V = self.values(doc)
+        return replace(doc, brdf=f, visible=V)
+
+
+class CalibratedRunEngine(RunEngine):
+    """A :class:`RunEngine` whose point documents carry ``brdf`` and ``visible`` (converted by
+    ``converter`` before they are dispatched, so the session stores them and every consumer
+    sees the same values)."""
+
+    def __init__(self, *args: Any, converter: Callable[[PointDoc], PointDoc], **kw: Any) -> None:
+        super().__init__(*args, **kw)
+        self.converter = converter
+
+    def _dispatch(self, doc: Document) -> None:
+        if isinstance(doc, PointDoc):
+            doc = self.converter(doc)
+        super()._dispatch(doc)
+
+
+def session_calibration(records: Mapping[str, CalibrationRecord | None]) -> dict[str, Any]:
+    """The records as session groups (``SessionWriter.create(calibration=...)``)."""
+    return {k: r.to_session_group() for k, r in records.items() if r is not None}
+
+
+def records_from_session(groups: Mapping[str, Any]) -> dict[str, CalibrationRecord | None]:
+    """The dark and reference records stored in a session (None where absent)."""
+    out: dict[str, CalibrationRecord | None] = {"dark": None, "reference": None}
+    for name in out:
+        g = groups.get(name)
+        if g is not None:
+            out[name] = CalibrationRecord.from_session_group(g, f"session calibration/{name}")
+    return out

@@ -1,0 +1,369 @@
+"""``microbrdf acquire``: measure a plan on the simulated instrument or on hardware into a session.
+
+    microbrdf acquire --simulated [--sample PROFILE.csv] [--plan paper|PLAN.toml] [--step-deg S]
+                      [--speed fast|real] --out SESSION.h5
+    microbrdf acquire --config FILE [--plan ...] [--step-deg S] --out SESSION.h5
+    microbrdf acquire --resume SESSION.h5 [--config FILE]
+
+A dry run comes first (points, unreachable ones listed, motion, ETA), then the devices are
+connected, calibration records are picked (stored ones; on the simulated instrument a dark and a
+reference are measured when none are stored), and the run engine measures every point with a
+progress bar. Every point is stored with its raw signal, dark, lamp output, BRDF and V.
+
+Exit status: 0 success; 1 a device fault, stopped safely (the session closed with its status and
+reason); 2 bad input; 130 interrupted (Ctrl-C or SIGTERM: lamp off, arms parked, session closed).
+"""
+
+from __future__ import annotations
+
+import argparse
+import logging
+import math
+import signal
+import sys
+import threading
+from pathlib import Path
+from typing import Any
+
+from app.config import load_config, parse_config
+from app.documents import StopDoc
+from app.plans import dry_run, resolve_plan
+from app.plans.loader import parse_plan
+from app.plans.model import Plan
+from app.progress import ProgressConsumer
+from drivers.errors import DeviceError
+from estimation.errors import InputError
+from estimation.fresnel import parse_index
+
+EXIT_OK, EXIT_FAULT, EXIT_INPUT, EXIT_INTERRUPTED = 0, 1, 2, 130
+
+
+def register(sub: argparse._SubParsersAction) -> None:
+    p = sub.add_parser(
+        "acquire",
+        help="measure a plan into a session file (simulated instrument or hardware)",
+        description=(
+            "Run a measurement plan on the simulated instrument (--simulated) or on hardware "
+            "(--config FILE), or resume an interrupted session (--resume). Exit status: 0 done, "
+            "1 device fault stopped safely, 2 bad input, 130 interrupted."
+        ),
+    )
+    src = p.add_mutually_exclusive_group()
+    src.add_argument("--simulated", action="store_true", help="the simulated instrument")
+    src.add_argument("--resume", type=Path, metavar="SESSION.h5", help="resume this session")
+    p.add_argument("--config", type=Path, help="instrument config (TOML) for real hardware")
+    p.add_argument("--out", type=Path, help="session file to write (.h5)")
+    p.add_argument(
+        "--plan", default="paper", help="'paper' (all half vectors, theta 90) or a plan TOML file"
+    )
+    p.add_argument("--step-deg", type=float, default=None, help="grid step of 'paper' (deg; 1)")
+    p.add_argument("--sample", type=Path, default=None, help="profile CSV of the simulated sample")
+    p.add_argument(
+        "--speed",
+        choices=("fast", "real"),
+        default=None,
+        help="simulated clock (default fast; on --resume the session's)",
+    )
+    p.add_argument("--noise", type=float, default=None, help="simulated relative noise (0.01)")
+    p.add_argument("--seed", type=int, default=None, help="simulated noise seed")
+    p.add_argument(
+        "--zero-error",
+        nargs=2,
+        type=float,
+        metavar=("LIGHT", "DETECTOR"),
+        default=None,
+        help="simulated true zero error of the arms (deg)",
+    )
+    p.add_argument("--ior", default=None, help="sample refractive index for V (default F = 1)")
+    p.add_argument("--estimate-every", type=int, default=None, help="live estimate period")
+    p.add_argument("--force", action="store_true", help="overwrite an existing --out file")
+    p.add_argument("--dry-run", action="store_true", help="only print the dry run")
+    p.add_argument("--no-progress", action="store_true", help="no progress bar")
+    p.set_defaults(func=run)
+
+
+# ------------------------------------------------------------------------------- inputs
+def _plan(args: argparse.Namespace) -> Plan:
+    spec = args.plan
+    if spec == "paper" or spec.startswith("paper@"):
+        if args.step_deg is not None:
+            if spec != "paper":
+                raise InputError("--step-deg: give either paper@S or --step-deg, not both")
+            spec = f"paper@{args.step_deg:g}"
+        return resolve_plan(spec)
+    if args.step_deg is not None:
+        raise InputError("--step-deg: only for the built-in 'paper' plan (a plan file has its own)")
+    return resolve_plan(spec)
+
+
+def _step(plan: Plan) -> float:
+    s = plan.step_deg
+    return float(s) if s is not None and math.isfinite(s) else math.nan
+
+
+def _ior(text: str | None) -> Any:
+    if not text:
+        return None
+    try:
+        return parse_index(text)
+    except ValueError:
+        raise InputError(f"--ior: {text!r} is not a refractive index") from None
+
+
+def _simulated(args: argparse.Namespace, step: float, meta: dict[str, Any] | None = None):
+    from app.instrument import SimulatedInstrument
+    from app.simserve import DEFAULT_SAMPLE, load_sample
+
+    m = meta or {}
+    sample_path = args.sample or (Path(m["sample_profile"]) if m.get("sample_profile") else None)
+    if sample_path is None:
+        sample_path = DEFAULT_SAMPLE
+    profile, name = load_sample(sample_path)
+    acceptance = step if math.isfinite(step) else 1.0
+    zero = m.get("zero_error_deg")
+    if args.zero_error is not None:
+        zero = {"light": args.zero_error[0], "detector": args.zero_error[1]}
+    noise = args.noise if args.noise is not None else m.get("noise_rel")
+    if noise is not None and not 0 <= noise < 1:
+        raise InputError(f"--noise: must be in [0, 1), not {noise}")
+    inst = SimulatedInstrument(
+        profile,
+        speed=args.speed or m.get("speed") or "fast",
+        noise_rel=noise,
+        zero_error_deg=zero,
+        acceptance_deg=acceptance,
+        seed=args.seed if args.seed is not None else m.get("seed"),
+        sample_name=name,
+    )
+    o = inst.options
+    meta_out = {
+        "simulated": True,
+        "sample_profile": str(Path(sample_path).resolve()),
+        "speed": o.speed,
+        "noise_rel": o.noise_rel,
+        "seed": o.seed,
+        "zero_error_deg": dict(o.zero_error_deg),
+        "acceptance_deg": o.acceptance_deg,
+    }
+    return inst, name, meta_out
+
+
+def _hardware(config_path: Path | None, config_text: str = ""):
+    from app.instrument import Instrument
+
+    if config_path is not None:
+        cfg = load_config(config_path)
+    elif config_text:
+        cfg = parse_config(config_text, "config stored in the session")
+    else:
+        raise InputError("--config FILE is required for hardware (or use --simulated)")
+    return Instrument(cfg), {"simulated": False, "config_file": str(config_path or "")}
+
+
+# ------------------------------------------------------------------------------- the run
+def _say(msg: str) -> None:
+    print(msg, flush=True)
+
+
+def _print_dry_run(plan: Plan, inst, skip: frozenset[int]) -> None:
+    d = dry_run(plan, inst.config.limits(), inst.config.motion(), skip=skip)
+    _say(f"plan '{plan.name}': {d.summary()}")
+    if getattr(inst, "simulated", False) and inst.options.speed == "fast":
+        _say("  (the ETA is instrument time; the fast simulated clock runs it much faster)")
+    for p, why in d.unreachable[:5]:
+        _say(f"  unreachable #{p.index} ({p.theta_deg:g}, {p.phi_i_deg:g}, {p.phi_r_deg:g}): {why}")
+    if len(d.unreachable) > 5:
+        _say(f"  ... and {len(d.unreachable) - 5} more unreachable (stored in /entry/plan)")
+
+
+def _setup_logging() -> None:
+    """Driver warnings on stderr; the engine's own lines arrive as log documents (printed by
+    the progress consumer), so its logger stays quiet here."""
+    if not logging.getLogger().handlers:
+        logging.basicConfig(level=logging.WARNING, format="%(message)s")
+    logging.getLogger("app.engine").setLevel(logging.CRITICAL)
+    logging.getLogger("calibration.convert").setLevel(logging.ERROR)
+    logging.getLogger("pymodbus").setLevel(logging.CRITICAL)
+
+
+def run(args: argparse.Namespace) -> int:
+    _setup_logging()
+    from app.calibration_use import (
+        CalibratedRunEngine,
+        PointConverter,
+        calibrate_simulated,
+        dark_current,
+        records_from_session,
+        session_calibration,
+        stored_records,
+    )
+    from app.live_estimate import LiveEstimator
+    from app.session import SessionWriter, read_session
+    from calibration.convert import reference_constants
+    from calibration.records import CalibrationStore
+
+    resumed = args.resume is not None
+    session = None
+    if resumed:
+        if args.out is not None and Path(args.out).resolve() != Path(args.resume).resolve():
+            raise InputError("--out: a resumed session is written in place (drop --out)")
+        session = read_session(args.resume)
+        plan = parse_plan(session.plan_toml, f"{args.resume} /entry/plan")
+        step = _step(plan)
+        meta = dict(session.metadata)
+        out = Path(args.resume)
+        if meta.get("simulated") and args.config is None:
+            inst, sample_name, meta = _simulated(args, step, meta)
+        else:
+            inst, meta = _hardware(args.config, session.config_toml)
+            sample_name = str(session.sample.get("name", ""))
+    else:
+        if args.out is None and not args.dry_run:
+            raise InputError("--out SESSION.h5 is required")
+        if not args.simulated and args.config is None:
+            raise InputError("give --simulated, --config FILE or --resume SESSION.h5")
+        plan = _plan(args)
+        step = _step(plan)
+        out = Path(args.out) if args.out else None
+        if out is not None and out.exists() and not args.force and not args.dry_run:
+            raise InputError(f"{out}: session file exists (resume it, --force, or another name)")
+        if args.simulated:
+            inst, sample_name, meta = _simulated(args, step)
+        else:
+            inst, meta = _hardware(args.config)
+            sample_name = inst.config.sample.name
+    try:
+        ior = _ior(args.ior or inst.config.sample.ior or meta.get("ior"))
+        skip = frozenset(int(i) for i in session.completed) if session is not None else frozenset()
+        _print_dry_run(plan, inst, skip)
+        if args.dry_run:
+            return EXIT_OK
+        _say(f"connecting: {inst.describe()}")
+        inst.connect()
+        # ---- calibration
+        if session is not None and session.calibration:
+            records = records_from_session(session.calibration)
+            _say("calibration: using the records stored in the session")
+        else:
+            store = CalibrationStore()
+            records = stored_records(inst.name, store)
+            ref = records["reference"]
+            if inst.simulated and ref is not None and math.isfinite(step):
+                if abs(reference_constants(ref)["acceptance_deg"] - step) > 1e-9:
+                    records = {"dark": records["dark"], "reference": None}  # other acceptance
+            found = [k for k, r in records.items() if r is not None]
+            if found:
+                _say(
+                    "calibration: stored "
+                    + ", ".join(f"{k} of {records[k].created}" for k in found)  # type: ignore[union-attr]
+                )
+            if inst.simulated and (records["dark"] is None or records["reference"] is None):
+                made = calibrate_simulated(inst, _say)
+                for rec in made.values():
+                    store.save(rec)
+                _say(f"calibration: saved in {store.root}")
+                records = {**records, **made}
+        if records["reference"] is None:
+            _say(
+                "calibration: no reference record: BRDF and V are stored as NaN "
+                "(run `microbrdf calibrate reference`, then convert)"
+            )
+        converter = PointConverter(records["reference"], step, ior)
+        dark_a = dark_current(records["dark"])
+        every = args.estimate_every or inst.config.run.estimate_every
+        meta = {**meta, "ior": args.ior or inst.config.sample.ior or ""}
+        # ---- session
+        if resumed:
+            writer = SessionWriter.resume(out, plan)
+            skip = writer.completed
+        else:
+            writer = SessionWriter.create(
+                out,
+                plan,
+                limits=inst.config.limits(),
+                config_toml=inst.config.text,
+                instrument_attrs={"name": inst.name, "simulated": bool(inst.simulated)},
+                sample={"name": sample_name or "unnamed", **_sample_extra(meta)},
+                calibration=session_calibration(records),
+                metadata=meta,
+                overwrite=args.force,
+            )
+        settings = inst.run_settings(dark_a=dark_a, skip=skip, metadata=meta)
+        engine = CalibratedRunEngine(
+            inst.gonio, inst.lamp, inst.detector, plan, settings, converter=converter
+        )
+        engine.subscribe(writer, critical=True)
+        live = None
+        if every and math.isfinite(step) and records["reference"] is not None:
+            live = LiveEstimator(engine.publish_estimate, every=every, step_deg=step)
+            engine.subscribe(live)
+        progress = ProgressConsumer(
+            eta=lambda: engine.progress().eta_s, enabled=not args.no_progress
+        )
+        engine.subscribe(progress)
+        status = _run_engine(engine, progress)
+        if live is not None:
+            live.close()
+        stop = engine.stop_doc
+    finally:
+        inst.close()
+    return _report(stop, status, out, writer)
+
+
+def _sample_extra(meta: dict[str, Any]) -> dict[str, Any]:
+    return {k: v for k, v in (("profile", meta.get("sample_profile", "")),) if v}
+
+
+def _run_engine(engine, progress: ProgressConsumer) -> str:
+    """Run with SIGINT/SIGTERM turned into an abort at the next point boundary."""
+    interrupted = threading.Event()
+
+    def on_signal(signum, _frame):
+        if not interrupted.is_set():
+            interrupted.set()
+            name = "Ctrl-C" if signum == signal.SIGINT else signal.Signals(signum).name
+            engine.abort(f"interrupted ({name})")
+            progress.note(f"{name}: stopping at the next point (lamp off, arms parked)")
+
+    in_main = threading.current_thread() is threading.main_thread()
+    old = {}
+    if in_main:
+        for s in (signal.SIGINT, signal.SIGTERM):
+            old[s] = signal.signal(s, on_signal)
+    try:
+        with progress:
+            engine.start()
+            while engine.wait(0.2) in ("running", "paused", "aborting", "idle"):
+                pass
+    finally:
+        for s, h in old.items():
+            signal.signal(s, h)
+    return "interrupted" if interrupted.is_set() else engine.state
+
+
+def _report(stop: StopDoc | None, state: str, out: Path, writer) -> int:
+    n = writer.points_written
+    if stop is None:
+        print(
+            f"microbrdf: run ended without a stop document; {out} keeps {n} points", file=sys.stderr
+        )
+        return EXIT_FAULT
+    if stop.exit_status == "success":
+        _say(f"done: {stop.points} points measured; {out} holds {n} points")
+        return EXIT_OK
+    if stop.exit_status == "aborted":
+        print(
+            f"microbrdf: {stop.reason}: lamp off, arms parked; {out} keeps {n} points "
+            f"(continue with `microbrdf acquire --resume {out}`)",
+            file=sys.stderr,
+        )
+        return EXIT_INTERRUPTED
+    print(
+        f"microbrdf: {stop.reason}; stopped safely (lamp off, motion halted); {out} keeps {n} "
+        f"points (continue with `microbrdf acquire --resume {out}`)",
+        file=sys.stderr,
+    )
+    return EXIT_FAULT
+
+
+__all__ = ["DeviceError", "register", "run"]

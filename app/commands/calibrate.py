@@ -1,0 +1,134 @@
+"""``microbrdf calibrate``: take calibrations and keep them in the calibration store.
+
+    microbrdf calibrate dark|reference|mirror-zero|detector-range|direct-beam|all
+                        (--simulated [--speed fast|real] [--zero-error L D] | --config FILE)
+                        [--rho R] [--light-zero home|amplitude] [--store DIR]
+
+Each record is saved to the store (``$MICROBRDF_DATA_DIR/calibrations`` or the user data folder,
+or ``--store DIR``) and printed with its uncertainties. ``all`` runs dark, mirror-zero, reference
+(with the arm errors just found) and detector-range. On hardware the operator is asked to place
+the standard and the mirror (Enter to go on). The physics and the equations:
+docs/calibration.md. Exit status: 0 done, 1 a device fault (lamp off), 2 bad input.
+"""
+
+from __future__ import annotations
+
+import argparse
+from pathlib import Path
+from typing import Any
+
+from estimation.errors import InputError
+
+WHAT = ("dark", "reference", "mirror-zero", "detector-range", "direct-beam", "all")
+
+
+def register(sub: argparse._SubParsersAction) -> None:
+    p = sub.add_parser(
+        "calibrate",
+        help="dark, reference, mirror zero, detector range: measure and store calibrations",
+        description=(
+            "Measure a calibration on the simulated instrument (--simulated) or on hardware "
+            "(--config FILE) and save it to the calibration store (docs/calibration.md)."
+        ),
+    )
+    p.add_argument("what", choices=WHAT, help="which calibration (all: dark, mirror-zero, "
+                   "reference, detector-range)")  # fmt: skip
+    src = p.add_mutually_exclusive_group(required=True)
+    src.add_argument("--simulated", action="store_true", help="the simulated instrument")
+    src.add_argument("--config", type=Path, help="instrument config (TOML) for real hardware")
+    p.add_argument("--speed", choices=("fast", "real"), default="fast", help="simulated clock")
+    p.add_argument("--seed", type=int, default=None, help="simulated noise seed")
+    p.add_argument("--noise", type=float, default=None, help="simulated relative noise")
+    p.add_argument(
+        "--zero-error", nargs=2, type=float, metavar=("LIGHT", "DETECTOR"), default=None,
+        help="simulated: true minus configured zero of the light and detector arms (deg)",
+    )  # fmt: skip
+    p.add_argument("--acceptance-deg", type=float, default=None,
+                   help="detector acceptance (deg; simulated default 1)")  # fmt: skip
+    p.add_argument("--rho", type=float, default=0.99, help="albedo of the diffuse standard")
+    p.add_argument("--u-rho", type=float, default=0.0, help="standard uncertainty of --rho")
+    p.add_argument("--light-zero", choices=("home", "amplitude"), default="home",
+                   help="mirror zero: light arm's zero from its home (default) or the peak "
+                   "heights")  # fmt: skip
+    p.add_argument("--mirror-reflectance", type=float, default=1.0,
+                   help="direct-beam: reflectance of the reference mirror")  # fmt: skip
+    p.add_argument("--store", type=Path, default=None, help="calibration store folder")
+    p.set_defaults(func=run)
+
+
+def _instrument(args: argparse.Namespace) -> Any:
+    if args.simulated:
+        from app.instrument import SimulatedInstrument
+
+        if args.noise is not None and not 0 <= args.noise < 1:
+            raise InputError(f"--noise: must be in [0, 1), not {args.noise}")
+        zero = None
+        if args.zero_error is not None:
+            zero = {"light": args.zero_error[0], "detector": args.zero_error[1]}
+        return SimulatedInstrument(
+            None,
+            speed=args.speed,
+            noise_rel=args.noise,
+            zero_error_deg=zero,
+            acceptance_deg=args.acceptance_deg,
+            seed=args.seed,
+        )
+    from app.instrument import open_instrument
+
+    return open_instrument(args.config)
+
+
+def _prompt(message: str) -> None:
+    input(f"calibration: {message}, then press Enter ")
+
+
+def run(args: argparse.Namespace) -> int:
+    from calibration import procedures as P
+    from calibration.records import CalibrationStore
+
+    if not 0 < args.rho <= 1:
+        raise InputError(f"--rho: must be in (0, 1], not {args.rho}")
+    store = CalibrationStore(args.store)
+    inst = _instrument(args)
+    prompt = None if args.simulated else _prompt
+    common = {"prompt": prompt, "acceptance_deg": args.acceptance_deg}
+    with inst:
+        iid = P.instrument_id(inst)
+        steps = (
+            ["dark", "mirror-zero", "reference", "detector-range"]
+            if args.what == "all"
+            else [args.what]
+        )
+        done: dict[str, Any] = {}
+        for step in steps:
+            dark = done.get("dark") or store.latest("dark", iid)
+            zero = done.get("mirror-zero")
+            if step == "dark":
+                rec = P.run_dark(inst)
+            elif step == "reference":
+                rec = P.run_reference(inst, rho=args.rho, dark=dark, zero=zero, u_rho=args.u_rho,
+                                      **common)  # fmt: skip
+            elif step == "mirror-zero":
+                rec = P.run_mirror_zero(inst, light_zero=args.light_zero, **common)
+            elif step == "direct-beam":
+                zero = store.latest("mirror_zero", iid)
+                rec = P.run_direct_beam(
+                    inst, mirror_reflectance=args.mirror_reflectance, zero=zero, **common
+                )
+            else:
+                rec = P.run_detector_range(inst, rho=args.rho, dark=dark, prompt=prompt)
+            done[step] = rec
+            path = store.save(rec)
+            print(P.describe(rec))
+            print(f"  saved {path}")
+        if hasattr(inst, "restore_sample"):
+            inst.restore_sample()
+    if "mirror-zero" in done and not args.simulated:
+        z = done["mirror-zero"].values
+        if "light_zero_offset_deg" in z:
+            print(
+                "mirror zero: put these into the instrument config: "
+                f"[goniometer.axes.light] zero_offset_deg = {z['light_zero_offset_deg']:.4f}, "
+                f"[goniometer.axes.detector] zero_offset_deg = {z['detector_zero_offset_deg']:.4f}"
+            )
+    return 0

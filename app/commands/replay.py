@@ -1,0 +1,94 @@
+"""``microbrdf replay SESSION.h5 [--rate X]``: stream a stored session through the live consumers.
+
+The session's points go, as documents, through the same consumers as a live run: the progress
+display and the live estimator (which estimates every ``--estimate-every`` points and once at
+the end). ``--rate X`` plays X times faster than recorded (default: as fast as possible).
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import math
+from pathlib import Path
+
+from app.documents import EstimateDoc
+from app.live_estimate import LiveEstimator
+from app.progress import ProgressConsumer
+from app.replay import SessionReplay
+from estimation.errors import InputError
+
+
+def register(sub: argparse._SubParsersAction) -> None:
+    p = sub.add_parser(
+        "replay",
+        help="replay a session through the live consumers (progress, live estimate)",
+        description="Stream a session's stored points through the same document consumers as a "
+        "live run: progress and the live estimator.",
+    )
+    p.add_argument("session", type=Path, help="session file (.h5)")
+    p.add_argument(
+        "--rate", type=float, default=0.0, help="X times faster than recorded (0: at once)"
+    )
+    p.add_argument("--estimate-every", type=int, default=2000, help="points between estimates")
+    p.add_argument("--no-estimate", action="store_true", help="no live estimator")
+    p.add_argument("--json", action="store_true", help="print a JSON summary at the end")
+    p.add_argument("--no-progress", action="store_true", help="no progress bar")
+    p.set_defaults(func=run)
+
+
+def run(args: argparse.Namespace) -> int:
+    if args.rate < 0 or not math.isfinite(args.rate):
+        raise InputError(f"--rate: must be a number >= 0, not {args.rate}")
+    if args.estimate_every < 1:
+        raise InputError("--estimate-every: must be >= 1")
+    replay = SessionReplay(args.session, rate=args.rate)
+    estimates: list[EstimateDoc] = []
+    replay.subscribe(lambda d: estimates.append(d) if isinstance(d, EstimateDoc) else None)
+    progress = ProgressConsumer(enabled=not args.no_progress)
+    replay.subscribe(progress)
+    live = None
+    if not args.no_estimate and math.isfinite(replay.session.step_deg):
+        live = LiveEstimator(replay.publish_estimate, every=args.estimate_every)
+        replay.subscribe(live)
+
+    def final() -> None:
+        if live is not None:
+            live.request()
+            live.wait_idle(60.0)
+
+    try:
+        with progress:
+            stop = replay.run(before_stop=final)
+    finally:
+        if live is not None:
+            live.close()
+    s = replay.session
+    summary = {
+        "file": str(args.session),
+        "points": int(len(s.points)),
+        "status": stop.exit_status,
+        "estimates": len(estimates),
+        "last_estimate": None,
+    }
+    if estimates:
+        e = estimates[-1]
+        summary["last_estimate"] = {
+            "point_count": e.point_count,
+            "theta_deg": e.theta_deg,
+            "facets": max(len(e.x) - 1, 0),
+            "residual_rms": e.residual_rms,
+            "x": list(e.x),
+            "z": list(e.z),
+        }
+    if args.json:
+        print(json.dumps(summary, indent=2))
+    else:
+        line = (
+            f"replayed {summary['points']} points ({stop.exit_status}); {len(estimates)} estimates"
+        )
+        if estimates:
+            le = summary["last_estimate"]
+            line += f"; last: {le['facets']} facets, residual rms {le['residual_rms']:.3g}"
+        print(line)
+    return 0

@@ -1,0 +1,131 @@
+"""The Calibration tab: a guided dark → reference → mirror-zero sequence, with the records.
+
+The steps call ``calibration.procedures`` (``run_dark``, ``run_reference``, ``run_mirror_zero``)
+when that module exists; without it the tab says "calibration package not available" and the
+buttons stay disabled. The main window runs each step in a worker thread and hands the result
+(a :class:`calibration.records.CalibrationRecord`) to :meth:`CalibrationPanel.show_record`.
+The table lists the stored records of the connected instrument, newest first, with their dates.
+"""
+
+from __future__ import annotations
+
+import importlib
+from typing import Any
+
+from PySide6.QtCore import Signal
+from PySide6.QtWidgets import (
+    QGroupBox,
+    QHBoxLayout,
+    QLabel,
+    QPlainTextEdit,
+    QPushButton,
+    QTableWidget,
+    QTableWidgetItem,
+    QVBoxLayout,
+    QWidget,
+)
+
+STEPS = (
+    ("dark", "1. Dark", "run_dark", "lamp off (or beam blocked): the detector's dark current"),
+    (
+        "reference",
+        "2. Reference",
+        "run_reference",
+        "a reference standard in the beam: the instrument constant K",
+    ),
+    (
+        "mirror_zero",
+        "3. Mirror zero",
+        "run_mirror_zero",
+        "a flat mirror: the arms' zero errors from the specular peak",
+    ),
+)
+
+
+def procedures_module() -> Any | None:
+    """``calibration.procedures`` when it is installed, else None."""
+    try:
+        return importlib.import_module("calibration.procedures")
+    except ImportError:
+        return None
+
+
+class CalibrationPanel(QWidget):
+    """Guided calibration; emits :attr:`step_requested` with the step kind."""
+
+    step_requested = Signal(str)
+
+    def __init__(self, parent: QWidget | None = None) -> None:
+        super().__init__(parent)
+        self.module = procedures_module()
+        self.state = QLabel()
+        self.state.setWordWrap(True)
+        box = QGroupBox("Sequence")
+        v = QVBoxLayout(box)
+        self.buttons: dict[str, QPushButton] = {}
+        self.results: dict[str, QLabel] = {}
+        for kind, title, _fn, what in STEPS:
+            row = QHBoxLayout()
+            b = QPushButton(title)
+            b.setMinimumWidth(140)
+            b.clicked.connect(lambda _=False, k=kind: self.step_requested.emit(k))
+            self.buttons[kind] = b
+            res = QLabel(what)
+            res.setWordWrap(True)
+            self.results[kind] = res
+            row.addWidget(b)
+            row.addWidget(res, 1)
+            v.addLayout(row)
+        self.table = QTableWidget(0, 4)
+        self.table.setHorizontalHeaderLabels(["kind", "date (UTC)", "instrument", "values"])
+        self.table.horizontalHeader().setStretchLastSection(True)
+        self.detail = QPlainTextEdit(readOnly=True)
+        self.detail.setMaximumHeight(120)
+        lay = QVBoxLayout(self)
+        lay.addWidget(self.state)
+        lay.addWidget(box)
+        lay.addWidget(QLabel("Stored calibration records:"))
+        lay.addWidget(self.table, 1)
+        lay.addWidget(self.detail)
+        self.set_enabled(False)
+
+    @property
+    def available(self) -> bool:
+        return self.module is not None
+
+    def function(self, kind: str):
+        name = {k: fn for k, _, fn, _ in STEPS}[kind]
+        return getattr(self.module, name, None) if self.module is not None else None
+
+    def set_enabled(self, connected: bool, busy: bool = False) -> None:
+        if not self.available:
+            self.state.setText(
+                '<span style="color:#a06000"><b>calibration package not available</b></span>: '
+                "calibration.procedures is not installed, so the dark / reference / mirror-zero "
+                "steps cannot run here. Stored records are still listed."
+            )
+        elif not connected:
+            self.state.setText("Connect an instrument to calibrate it.")
+        else:
+            self.state.setText("Run the steps in order; each result is stored with its date.")
+        for kind, b in self.buttons.items():
+            b.setEnabled(
+                self.available and connected and not busy and self.function(kind) is not None
+            )
+
+    def show_record(self, kind: str, rec: Any) -> None:
+        lines = rec.summary() if hasattr(rec, "summary") else [str(rec)]
+        created = getattr(rec, "created", "")
+        self.results[kind].setText(f"<b>done {created}</b>: " + "; ".join(lines[:4]))
+
+    def show_failure(self, kind: str, text: str) -> None:
+        self.results[kind].setText(f'<span style="color:#c00000">failed: {text}</span>')
+
+    def show_records(self, records: list[Any]) -> None:
+        recs = sorted(records, key=lambda r: r.created, reverse=True)
+        self.table.setRowCount(len(recs))
+        for i, r in enumerate(recs):
+            vals = "; ".join(r.summary()[:3])
+            for j, text in enumerate((r.kind, r.created, r.instrument, vals)):
+                self.table.setItem(i, j, QTableWidgetItem(str(text)))
+        self.table.resizeColumnsToContents()

@@ -1,0 +1,483 @@
+"""The live views (pyqtgraph, no OpenGL): what a run or a replay shows for one plane.
+
+:class:`LiveViews` holds, for the plane picked in its selector:
+
+- the heat map of V (or the net current) over (phi_i, phi_r), filling as points arrive;
+- a half-vector slice: V along h = (phi_i + phi_r)/2 against phi_i (measured, and the model);
+- d(h), the maximum of V along each half vector (eq. 11), with the main faces found;
+- the d_m curves, d(h) − V along each main face's half vector (eq. 12);
+- the grazing-line intersections and their clusters, drawn in the profile frame (each face's
+  intersections are relative to its anchor vertex: the end vertex for ``right``/``either``
+  occluders, the start vertex for ``left``, placed with the estimate's profile and order);
+- the estimated cross-section with its occluding vertices and facet normals;
+- the residual V_model − V.
+
+:meth:`LiveViews.show_data` only stores the data and marks the views dirty; :meth:`redraw`
+(called by the window's QTimer) draws them. Angles in degrees.
+"""
+
+from __future__ import annotations
+
+import numpy as np
+import pyqtgraph as pg
+from PySide6.QtCore import QRectF, Qt
+from PySide6.QtWidgets import (
+    QComboBox,
+    QDoubleSpinBox,
+    QGridLayout,
+    QHBoxLayout,
+    QLabel,
+    QVBoxLayout,
+    QWidget,
+)
+
+from app.gui.estimator_worker import EstimateResult
+from app.gui.rundata import PlaneGrid, RunData
+from estimation.faces import half_vector_lines
+
+pg.setConfigOptions(background="w", foreground="k", antialias=True, imageAxisOrder="col-major")
+
+_COLOURS = [
+    (31, 119, 180),
+    (255, 127, 14),
+    (44, 160, 44),
+    (214, 39, 40),
+    (148, 103, 189),
+    (140, 86, 75),
+    (227, 119, 194),
+    (127, 127, 127),
+    (188, 189, 34),
+    (23, 190, 207),
+]
+
+
+def colour(k: int) -> tuple[int, int, int]:
+    return _COLOURS[k % len(_COLOURS)]
+
+
+def _plot(title: str, x: str, y: str) -> pg.PlotWidget:
+    w = pg.PlotWidget()
+    w.setTitle(title, size="10pt")
+    w.setLabel("bottom", x)
+    w.setLabel("left", y)
+    w.showGrid(x=True, y=True, alpha=0.25)
+    w.setMinimumSize(220, 180)
+    return w
+
+
+class HeatMap(pg.PlotWidget):
+    """A grid over (phi_i, phi_r) as an image with a colour bar; NaN cells stay blank."""
+
+    def __init__(self, title: str, cmap: str = "viridis", symmetric: bool = False) -> None:
+        super().__init__()
+        self.setTitle(title, size="10pt")
+        self.setLabel("bottom", "phi_i (deg)")
+        self.setLabel("left", "phi_r (deg)")
+        self.setAspectLocked(True)
+        self.image = pg.ImageItem()
+        self.addItem(self.image)
+        self.symmetric = symmetric
+        cm = pg.colormap.get(cmap)
+        self.bar = pg.ColorBarItem(values=(0, 1), colorMap=cm, interactive=False, width=12)
+        self.bar.setImageItem(self.image, insert_in=self.getPlotItem())
+        self.setMinimumSize(240, 200)
+        self._shape: tuple[int, int] | None = None
+
+    def set_grid(self, phi: np.ndarray, grid: np.ndarray | None) -> None:
+        if grid is None or not np.isfinite(grid).any():
+            self.image.clear()
+            return
+        s = float(phi[1] - phi[0]) if len(phi) > 1 else 1.0
+        finite = grid[np.isfinite(grid)]
+        lo, hi = float(finite.min()), float(finite.max())
+        if self.symmetric:
+            m = max(abs(lo), abs(hi), 1e-300)
+            lo, hi = -m, m
+        if hi <= lo:
+            hi = lo + (abs(lo) or 1.0) * 1e-6
+        self.image.setImage(np.asarray(grid, dtype=float), autoLevels=False, levels=(lo, hi))
+        self.bar.setLevels((lo, hi))
+        if self._shape != grid.shape:
+            self._shape = grid.shape
+            n = len(phi)
+            self.image.setRect(QRectF(phi[0] - s / 2, phi[0] - s / 2, n * s, n * s))
+            self.setRange(xRange=(0, 180), yRange=(0, 180), padding=0.02)
+
+
+class LiveViews(QWidget):
+    """The live views of one plane at a time (selector on top)."""
+
+    def __init__(self, parent: QWidget | None = None) -> None:
+        super().__init__(parent)
+        self.data: RunData | None = None
+        self.results: dict[float, EstimateResult] = {}
+        self._dirty = True
+
+        self.plane = QComboBox()
+        self.plane.setToolTip("the plane (theta, degrees) shown in every view")
+        self.plane.currentIndexChanged.connect(self.mark_dirty)
+        self.quantity = QComboBox()
+        self.quantity.addItems(["V", "net current (A)"])
+        self.quantity.currentIndexChanged.connect(self.mark_dirty)
+        self.h_spin = QDoubleSpinBox(decimals=2, minimum=0.0, maximum=180.0, value=90.0)
+        self.h_spin.setSuffix(" deg")
+        self.h_spin.setToolTip("half vector h = (phi_i + phi_r)/2 of the slice")
+        self.h_spin.valueChanged.connect(self._h_changed)
+        self._h_auto = True  # follow the longest face until the user picks an h
+        self.summary = QLabel("no data")
+        self.summary.setTextInteractionFlags(Qt.TextInteractionFlag.TextSelectableByMouse)
+
+        top = QHBoxLayout()
+        for label, w in (
+            ("Plane theta:", self.plane),
+            ("Heat map:", self.quantity),
+            ("Slice h:", self.h_spin),
+        ):
+            top.addWidget(QLabel(label))
+            top.addWidget(w)
+        top.addWidget(self.summary, 1)
+
+        self.heat = HeatMap("V over (phi_i, phi_r)", "viridis")
+        self.slice = _plot("half-vector slice", "phi_i (deg)", "V")
+        self.slice.addLegend(offset=(5, 5))
+        self.dh = _plot("d(h) = max V along h", "h (deg)", "d(h)")
+        self.dm = _plot("d_m = d(h) - V (shadowed length)", "phi_i (deg)", "d_m")
+        self.inter = _plot("grazing-line intersections", "x", "z")
+        self.inter.setAspectLocked(True)
+        self.profile = _plot("estimated cross-section", "x", "z")
+        self.profile.setAspectLocked(True)
+        self.profile.addLegend(offset=(5, 5))
+        self.resid = HeatMap("residual V_model - V", "CET-D1", symmetric=True)
+
+        grid = QGridLayout()
+        grid.setSpacing(4)
+        views = [self.heat, self.slice, self.dh, self.dm, self.inter, self.profile, self.resid]
+        for k, w in enumerate(views):
+            grid.addWidget(w, k // 4, k % 4)
+        self.info = QLabel()
+        self.info.setWordWrap(True)
+        self.info.setAlignment(Qt.AlignmentFlag.AlignTop | Qt.AlignmentFlag.AlignLeft)
+        self.info.setTextInteractionFlags(Qt.TextInteractionFlag.TextSelectableByMouse)
+        grid.addWidget(self.info, 1, 3)
+        lay = QVBoxLayout(self)
+        lay.setContentsMargins(2, 2, 2, 2)
+        lay.addLayout(top)
+        lay.addLayout(grid, 1)
+
+    # ------------------------------------------------------------ state
+    def mark_dirty(self, *_: object) -> None:
+        """The points changed (or the plane / quantity): redraw everything next time."""
+        self._dirty = True
+        self._dirty_est = True
+
+    def mark_points(self) -> None:
+        """New points only: the estimate views stay as they are."""
+        self._dirty = True
+
+    def _h_changed(self, *_: object) -> None:
+        if not self._setting_h:
+            self._h_auto = False
+        self.mark_dirty()
+
+    _setting_h = False
+    _dirty_est = True
+
+    def set_slice_h(self, h: float) -> None:
+        self._setting_h = True
+        try:
+            self.h_spin.setValue(h)
+        finally:
+            self._setting_h = False
+
+    def show_data(self, data: RunData | None) -> None:
+        """Show ``data`` (drawn at the next :meth:`redraw`)."""
+        self.data = data
+        self._sync_planes()
+        self.mark_dirty()
+
+    def set_result(self, res: EstimateResult) -> None:
+        self.results[round(res.theta_deg, 6)] = res
+        self.mark_dirty()
+
+    def clear_results(self) -> None:
+        self.results.clear()
+        self.mark_dirty()
+
+    def _sync_planes(self) -> None:
+        thetas = list(self.data.thetas_deg) if self.data is not None else []
+        have = [self.plane.itemData(i) for i in range(self.plane.count())]
+        if have != thetas:
+            current = self.plane.currentData()
+            self.plane.blockSignals(True)
+            self.plane.clear()
+            for t in thetas:
+                self.plane.addItem(f"{t:g} deg", t)
+            if current in thetas:
+                self.plane.setCurrentIndex(thetas.index(current))
+            self.plane.blockSignals(False)
+
+    def current_grid(self) -> PlaneGrid | None:
+        if self.data is None or not self.data.planes:
+            return None
+        t = self.plane.currentData()
+        if t is None:
+            t = self.data.thetas_deg[0]
+        return self.data.planes.get(round(float(t), 6))
+
+    # ------------------------------------------------------------ drawing
+    def _make_items(self) -> None:
+        """Every curve is made once and updated with setData (making items is what costs)."""
+        P = pg.mkPen
+        self.i_slice = self.slice.plot(
+            [], [], pen=None, symbol="o", symbolSize=5, symbolBrush=colour(0), name="measured"
+        )
+        self.i_slice_model = self.slice.plot([], [], pen=P(colour(3), width=1.5), name="model")
+        self.i_dh = self.dh.plot(
+            [], [], pen=P(colour(0), width=1.2), symbol="o", symbolSize=3, symbolBrush=colour(0)
+        )
+        self.i_faces = self.dh.plot(
+            [], [], pen=None, symbol="t", symbolSize=10, symbolBrush=colour(3)
+        )
+        self.i_dm: list = []
+        self.i_inter_prof = self.inter.plot([], [], pen=P((160, 160, 160), width=1))
+        self.i_inter = pg.ScatterPlotItem(size=4, pen=None)
+        self.inter.addItem(self.i_inter)
+        self.i_inter_q = pg.ScatterPlotItem(size=12, symbol="x")
+        self.inter.addItem(self.i_inter_q)
+        self.i_stored = self.profile.plot(
+            [],
+            [],
+            pen=P(colour(2), width=1.5, style=Qt.PenStyle.DashLine),
+            name="stored/live estimate",
+        )
+        self.i_prof = self.profile.plot(
+            [],
+            [],
+            pen=P(colour(0), width=2),
+            symbol="o",
+            symbolSize=5,
+            symbolBrush=colour(0),
+            name="estimate",
+        )
+        self.i_normals = self.profile.plot(
+            [], [], pen=P(colour(1), width=1.2), connect="finite", name="facet normals"
+        )
+        self.i_occ = self.profile.plot(
+            [],
+            [],
+            pen=None,
+            symbol="x",
+            symbolSize=12,
+            symbolPen=P(colour(3), width=2),
+            symbolBrush=colour(3),
+            name="occluders",
+        )
+
+    def redraw(self, force: bool = False) -> bool:
+        """Draw if something changed; returns True when it drew."""
+        if not (self._dirty or force):
+            return False
+        if not hasattr(self, "i_slice"):
+            self._make_items()
+        est_too = self._dirty_est or force
+        self._dirty = self._dirty_est = False
+        g = self.current_grid()
+        res = self.results.get(round(g.theta_deg, 6)) if g is not None else None
+        est = res.estimate if res is not None else None
+        lines = self._lines(g) if g is not None and np.isfinite(g.V).any() else []
+        self._draw_heat(g)
+        self._draw_slice(g, est)
+        self._draw_dh(lines, est)
+        if est_too:
+            self._draw_dm(lines, est)
+            self._draw_intersections(est)
+            self._draw_profile(g, est)
+            self._draw_residual(g, res)
+        self._draw_info(g, res)
+        return True
+
+    def _draw_heat(self, g: PlaneGrid | None) -> None:
+        if g is None:
+            self.heat.set_grid(np.array([1.0]), None)
+            return
+        if self.quantity.currentIndex() == 1:
+            self.heat.setTitle(f"net current (A), theta {g.theta_deg:g} deg", size="10pt")
+            self.heat.set_grid(g.phi, g.signal)
+        else:
+            calibrated = self.data is not None and self.data.calibrated
+            kind = "V" if calibrated else "V (relative, uncalibrated)"
+            self.heat.setTitle(f"{kind}, theta {g.theta_deg:g} deg", size="10pt")
+            self.heat.set_grid(g.phi, g.V)
+
+    def _draw_slice(self, g: PlaneGrid | None, est) -> None:
+        if g is None:
+            self.i_slice.setData([], [])
+            self.i_slice_model.setData([], [])
+            return
+        if self._h_auto and est is not None and est.faces:
+            self.set_slice_h(max(est.faces, key=lambda f: f.length).h_deg)
+            self._dirty = False
+        h = self.h_spin.value()
+        s = g.step_deg
+        m = int(round(2 * h / s))
+        h = m * s / 2
+        self.slice.setTitle(f"half-vector slice h = {h:g} deg", size="10pt")
+        i = np.arange(len(g.phi))
+        j = m - 2 - i  # phi_i + phi_r = m·s with phi = (k+1)·s
+        ok = (j >= 0) & (j < len(g.phi))
+        i, j = i[ok], j[ok]
+        v = g.V[i, j]
+        seen = np.isfinite(v)
+        self.i_slice.setData(g.phi[i][seen], v[seen])
+        if est is not None and est.V_model is not None and i.size:
+            self.i_slice_model.setData(g.phi[i], est.V_model[i, j])
+        else:
+            self.i_slice_model.setData([], [])
+
+    def _lines(self, g: PlaneGrid):
+        return half_vector_lines(g.V, g.step_deg)
+
+    def _draw_dh(self, lines, est) -> None:
+        if not lines:
+            self.i_dh.setData([], [])
+        else:
+            h = np.array([ln.h_deg for ln in lines])
+            d = np.array([np.max(ln.value) for ln in lines])
+            self.i_dh.setData(h, d)
+        if est is not None and est.faces:
+            self.i_faces.setData([f.alpha_deg for f in est.faces], [f.length for f in est.faces])
+        else:
+            self.i_faces.setData([], [])
+
+    def _draw_dm(self, lines, est) -> None:
+        curves = []
+        if est is not None and est.faces:
+            by_m = {ln.m: ln for ln in lines}
+            for f in est.faces:
+                ln = by_m.get(f.m)
+                if ln is not None:
+                    curves.append((ln.phi_a, f.length - ln.value))
+        while len(self.i_dm) < len(curves):
+            k = len(self.i_dm)
+            self.i_dm.append(
+                self.dm.plot(
+                    [],
+                    [],
+                    pen=pg.mkPen(colour(k), width=1.2),
+                    symbol="o",
+                    symbolSize=3,
+                    symbolBrush=colour(k),
+                )
+            )
+        for k, item in enumerate(self.i_dm):
+            if k < len(curves):
+                item.setData(*curves[k])
+            else:
+                item.setData([], [])
+
+    def _draw_intersections(self, est) -> None:
+        if est is None or est.profile is None:
+            self.i_inter_prof.setData([], [])
+            self.i_inter.setData([])
+            self.i_inter_q.setData([])
+            return
+        prof = est.profile
+        self.i_inter_prof.setData(prof.x, prof.z)
+        pts, brushes, qs, qpens = [], [], [], []
+        k = 0
+        for pos, fi in enumerate(est.order):
+            f = est.faces[fi]
+            start = np.array([prof.x[pos], prof.z[pos]])
+            end = np.array([prof.x[pos + 1], prof.z[pos + 1]])
+            for o in f.occluders:
+                anchor = start if o.side == "left" else end
+                c = colour(k)
+                k += 1
+                if o.intersections:
+                    p = anchor + np.asarray(o.intersections, dtype=float)
+                    pts.append(p)
+                    brushes += [pg.mkBrush(c)] * len(p)
+                qs.append(anchor + np.asarray(o.rel, dtype=float))
+                qpens.append(pg.mkPen(c, width=2))
+        if pts:
+            allp = np.concatenate(pts)
+            self.i_inter.setData(x=allp[:, 0], y=allp[:, 1], brush=brushes)
+        else:
+            self.i_inter.setData([])
+        if qs:
+            q = np.array(qs)
+            self.i_inter_q.setData(
+                x=q[:, 0], y=q[:, 1], pen=qpens, brush=[p.color() for p in qpens]
+            )
+        else:
+            self.i_inter_q.setData([])
+
+    def _draw_profile(self, g: PlaneGrid | None, est) -> None:
+        stored = (
+            self.data.latest_estimate(g.theta_deg)
+            if self.data is not None and g is not None
+            else None
+        )
+        if stored is not None and len(stored.x):
+            self.i_stored.setData(stored.x, stored.z)
+        else:
+            self.i_stored.setData([], [])
+        if est is None or est.profile is None:
+            for it in (self.i_prof, self.i_normals, self.i_occ):
+                it.setData([], [])
+            return
+        p = est.profile
+        self.i_prof.setData(p.x, p.z)
+        dx, dz = np.diff(p.x), np.diff(p.z)
+        length = np.hypot(dx, dz)
+        scale = 0.25 * float(np.mean(length)) if length.size else 1.0
+        mx, mz = p.x[:-1] + dx / 2, p.z[:-1] + dz / 2
+        nx, nz = -dz / np.maximum(length, 1e-300), dx / np.maximum(length, 1e-300)
+        xs = np.ravel(np.column_stack([mx, mx + scale * nx, np.full_like(mx, np.nan)]))
+        zs = np.ravel(np.column_stack([mz, mz + scale * nz, np.full_like(mz, np.nan)]))
+        self.i_normals.setData(xs, zs, connect="finite")
+        occ = np.asarray(est.occluders_abs, dtype=float).reshape(-1, 2)
+        self.i_occ.setData(occ[:, 0], occ[:, 1])
+
+    def _draw_residual(self, g: PlaneGrid | None, res: EstimateResult | None) -> None:
+        if g is None or res is None or res.estimate is None or res.estimate.V_model is None:
+            self.resid.set_grid(np.array([1.0]), None)
+            return
+        r = res.estimate.V_model - res.V
+        self.resid.set_grid(g.phi, np.where(np.isfinite(res.V), r, np.nan))
+
+    def _draw_info(self, g: PlaneGrid | None, res: EstimateResult | None) -> None:
+        if g is None:
+            self.summary.setText("no data")
+            self.info.setText("")
+            return
+        n = len(self.data) if self.data is not None else 0
+        planned = f" of {self.data.planned}" if self.data is not None and self.data.planned else ""
+        self.summary.setText(
+            f"{n}{planned} points; plane {g.theta_deg:g} deg: {g.count} on the "
+            f"{g.step_deg:g} deg grid"
+        )
+        if res is None:
+            self.info.setText("<b>Estimate</b><br>none yet (needs more points)")
+            return
+        if res.estimate is None:
+            self.info.setText(
+                f"<b>Estimate</b> after {res.point_count} points<br>not possible: {res.error}"
+            )
+            return
+        e = res.estimate
+        faces = ", ".join(f"{f.alpha_deg:.1f}" for f in sorted(e.faces, key=lambda f: f.h_deg))
+        self.info.setText(
+            f"<b>Estimate</b> after {res.point_count} points ({res.seconds:.2f} s)<br>"
+            f"{len(e.faces)} facets, {len(e.occluders_abs)} occluding vertices<br>"
+            f"normals (deg): {faces}<br>"
+            f"residual max {e.residual_max:.3g}, rms {e.residual_rms:.3g}<br>"
+            f"joins reproducing V: {e.joins_reproducing}"
+            + (" (ambiguous)" if e.joins_reproducing > 1 else "")
+            + ("<br>refined by least squares" if e.refined else "")
+            + "".join(f"<br><i>{_esc(n)}</i>" for n in e.notes[:3])
+        )
+
+
+def _esc(s: str) -> str:
+    return s.replace("&", "&amp;").replace("<", "&lt;").replace(">", "&gt;")

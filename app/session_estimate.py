@@ -1,0 +1,122 @@
+"""``microbrdf estimate SESSION.h5 --out PROFILE.csv``: a cross-section from a session's stored V.
+
+The session's points (status ok, V finite) are put on the plan's grid (CONVENTIONS.md §3; NaN
+where nothing was measured; repeated points averaged), one grid per plane theta, and estimated
+with :func:`estimation.estimator.estimate_profile`. V in a session is per unit width (the BRDF
+gives V/W only), so the profile comes out with unit width (CONVENTIONS.md §5).
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import math
+from pathlib import Path
+
+import numpy as np
+
+from app.session import read_session
+from app.session.reader import Session
+from estimation.csvio import write_profile
+from estimation.errors import InputError
+from estimation.estimator import EstimateOptions, estimate_profile
+from estimation.grid import check_step, grid_angles
+
+SESSION_SUFFIXES = (".h5", ".hdf5", ".nxs")
+
+
+def is_session_path(path: Path) -> bool:
+    return Path(path).suffix.lower() in SESSION_SUFFIXES
+
+
+def session_grids(s: Session) -> tuple[float, dict[float, np.ndarray]]:
+    """(step, {theta: V grid}) from a session's points (InputError if none carry V)."""
+    step = s.step_deg
+    if not (isinstance(step, float) and math.isfinite(step)):
+        raise InputError(f"{s.path}: the plan has no grid step (a point list cannot be estimated)")
+    n = check_step(step)
+    pts = s.points
+    ok = (pts["status"] == 0) & np.isfinite(pts["V"])
+    if not ok.any():
+        raise InputError(
+            f"{s.path}: no calibrated V in the session ({len(pts)} points, none with V: "
+            "it was measured without a reference calibration)"
+        )
+    pts = pts[ok]
+    sums: dict[float, np.ndarray] = {}
+    counts: dict[float, np.ndarray] = {}
+    i = np.rint(pts["phi_i"] / step).astype(int) - 1
+    j = np.rint(pts["phi_r"] / step).astype(int) - 1
+    inside = (i >= 0) & (i < n) & (j >= 0) & (j < n)
+    for theta in np.unique(np.round(pts["theta"], 6)):
+        sel = inside & (np.round(pts["theta"], 6) == theta)
+        S = np.zeros((n, n))
+        C = np.zeros((n, n))
+        np.add.at(S, (i[sel], j[sel]), pts["V"][sel])
+        np.add.at(C, (i[sel], j[sel]), 1.0)
+        sums[float(theta)] = S
+        counts[float(theta)] = C
+    grids = {}
+    for t in sums:
+        with np.errstate(invalid="ignore", divide="ignore"):
+            grids[t] = np.where(counts[t] > 0, sums[t] / counts[t], np.nan)
+    return float(step), grids
+
+
+def run_session(args: argparse.Namespace) -> int:
+    """The ``estimate`` command on a session file (arguments as in app/commands/estimate.py)."""
+    path = Path(args.brdf)
+    if getattr(args, "quantity", "visible") != "visible":
+        raise InputError(f"{path}: --quantity is for CSV input; a session stores V itself")
+    s = read_session(path)
+    step, grids = session_grids(s)
+    if len(grids) > 1:
+        planes = ", ".join(f"{t:g}" for t in grids)
+        raise InputError(
+            f"{path}: {len(grids)} planes (theta = {planes}): a profile CSV holds one "
+            "cross-section; give a session of one plane"
+        )
+    theta, grid = next(iter(grids.items()))
+    noise_abs = noise_rel = None
+    if getattr(args, "noise", None) is not None:
+        noise_rel, noise_abs = args.noise
+        if noise_rel < 0 or noise_abs < 0:
+            raise InputError("--noise: REL and ABS must be >= 0")
+    opts = EstimateOptions(
+        noise_abs=noise_abs,
+        noise_rel=noise_rel,
+        refine=False if getattr(args, "no_refine", False) else None,
+        time_budget_s=getattr(args, "time_budget", 20.0),
+    )
+    try:
+        est = estimate_profile(grid, step, opts)
+    except InputError as exc:
+        raise InputError(f"{path}: {exc}") from None
+    if est.profile is None:
+        raise InputError(f"{path}: no facets found in the session's V")
+    prof = est.profile.normalised()
+    try:
+        write_profile(args.out, prof)
+    except OSError as exc:
+        raise InputError(f"{args.out}: cannot write ({exc.strerror})") from None
+    report = est.report()
+    report["width"] = 1.0
+    report["input"] = {
+        "file": str(path),
+        "quantity": "visible (session, per unit width)",
+        "step_deg": step,
+        "theta_deg": theta,
+        "points": int(np.isfinite(grid).sum()),
+    }
+    if getattr(args, "report", None):
+        args.report.write_text(json.dumps(report, indent=2) + "\n", encoding="utf-8")
+    if getattr(args, "plot", None):
+        from app.plots import plot_estimate
+
+        plot_estimate(args.plot, prof, est.occluders_abs, grid_angles(step), grid, est.V_model)
+    print(
+        f"{len(est.faces)} facets, {len(est.occluders_abs)} occluders, "
+        f"residual max {report['residual_max']:.3g} rms {report['residual_rms']:.3g} "
+        f"(V per unit width, {int(np.isfinite(grid).sum())} points, theta {theta:g})"
+    )
+    return 0
