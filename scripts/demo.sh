@@ -1,13 +1,28 @@
 #!/usr/bin/env bash
-# The main job on what exists so far: the forward model on a bundled example profile, with a PNG
-# heat map of its BRDF. (The simulated acquisition and live estimate join here as they land.)
+# The main job on the simulated instrument: acquire the paper's sweep of a virtual sample (emulated
+# Dynamixel bus, Modbus lamp and SCPI meter; 1 % detector noise), estimate its cross-section from
+# the session, and draw the results. Everything lands in demo-output/.
 set -euo pipefail
 cd "$(dirname "$0")/.."
 out=demo-output
 mkdir -p "$out"
 bin=.venv/bin/microbrdf
-$bin forward config/examples/sawtooth.csv --out "$out/sawtooth-V.csv" --plot "$out/sawtooth-V.png"
-$bin forward config/examples/sawtooth.csv --quantity brdf --ior 1.5 --out "$out/sawtooth-brdf.csv" \
-  --plot "$out/sawtooth-brdf.png"
-echo "wrote $out/sawtooth-V.csv, $out/sawtooth-V.png (visible measure V)"
-echo "wrote $out/sawtooth-brdf.csv, $out/sawtooth-brdf.png (flatland BRDF, glass n = 1.5)"
+sample=config/examples/facets-half-degree.csv
+step=${DEMO_STEP_DEG:-1}
+
+echo "== 1. the forward model of the virtual sample"
+$bin forward "$sample" --out "$out/sample-V.csv" --step-deg "$step" --plot "$out/sample-V.png"
+
+echo "== 2. simulated acquisition of the 'paper' plan (step ${step} deg, live estimate)"
+$bin acquire --simulated --sample "$sample" --plan paper --step-deg "$step" --speed fast \
+  --out "$out/session.h5" --force
+$bin info "$out/session.h5"
+
+echo "== 3. the estimate from the session (unit width)"
+$bin estimate "$out/session.h5" --out "$out/estimate.csv" --report "$out/estimate.json" \
+  --plot "$out/estimate.png"
+
+echo "== 4. the application, offscreen, after 200 points"
+QT_QPA_PLATFORM=offscreen $bin gui --simulated --screenshot "$out/gui.png" --after-points 200
+
+echo "wrote: $(cd "$out" && ls | tr '\n' ' ')"
