@@ -24,7 +24,7 @@ from typing import Any
 
 import numpy as np
 
-from app.documents import STATUS_OK, Document, PointDoc
+from app.documents import STATUS_OK, PointDoc
 from app.engine import RunEngine
 from calibration.convert import brdf_to_visible, reference_constants, signal_to_brdf
 from calibration.records import CalibrationRecord, CalibrationStore
@@ -123,13 +123,8 @@ class CalibratedRunEngine(RunEngine):
     sees the same values)."""
 
     def __init__(self, *args: Any, converter: Callable[[PointDoc], PointDoc], **kw: Any) -> None:
-        super().__init__(*args, **kw)
+        super().__init__(*args, point_transform=converter, **kw)
         self.converter = converter
-
-    def _dispatch(self, doc: Document) -> None:
-        if isinstance(doc, PointDoc):
-            doc = self.converter(doc)
-        super()._dispatch(doc)
 
 
 def session_calibration(records: Mapping[str, CalibrationRecord | None]) -> dict[str, Any]:

@@ -137,8 +137,13 @@ class RunEngine:
         detector: Detector,
         plan: Plan,
         settings: RunSettings | None = None,
+        point_transform: Callable[[PointDoc], PointDoc] | None = None,
     ) -> None:
+        """``point_transform`` maps each point document before anyone sees it (calibration adds
+        the BRDF and V there), so the session and every consumer get the same values."""
         self.gonio = goniometer
+        self.point_transform = point_transform
+        self._no_park = False
         self.lamp = lamp
         self.detector = detector
         self.plan = plan
@@ -211,6 +216,8 @@ class RunEngine:
         return s
 
     def _dispatch(self, doc: Document) -> None:
+        if self.point_transform is not None and isinstance(doc, PointDoc):
+            doc = self.point_transform(doc)
         with self._dispatch_lock:
             failures: list[str] = []
             for token, cb, critical in list(self._subs):
@@ -291,6 +298,17 @@ class RunEngine:
                 self._abort_reason = reason
                 self._state = "aborting"
                 self._wake.notify_all()
+
+    def emergency_stop(self, reason: str = "emergency stop") -> None:
+        """Halt motion now (torque stays on), then end the run without parking: lamp off,
+        exit status ``aborted``. Safe to call from any thread."""
+        with self._lock:
+            self._no_park = True
+        self.abort(reason)
+        try:
+            self.gonio.stop()
+        except Exception as exc:  # the stop itself must never raise into the caller
+            log.error("emergency stop: goniometer stop failed: %s", exc)
 
     def progress(self) -> Progress:
         """Done/total this run and the ETA (motion model, scaled by the pace so far)."""
@@ -434,7 +452,7 @@ class RunEngine:
             self._finish_devices(park=s.park_on_success)
         except _Abort as exc:
             status, reason = "aborted", str(exc)
-            self._finish_devices(park=True)
+            self._finish_devices(park=not self._no_park)
         except _CriticalSubscriberError as exc:
             status, reason = "failed", f"session writer failed ({exc.name}: {one_line(exc.exc)})"
             self._safe_stop()

@@ -350,7 +350,7 @@ class RunController(QObject):
     def emergency_stop(self) -> list[str]:
         """Abort the run and halt the devices now (called from a worker thread)."""
         if self.engine is not None:
-            self.engine.abort("emergency stop")
+            self.engine.emergency_stop()
         return self.link.emergency_stop()
 
     def wait(self, timeout_s: float = 10.0) -> str:

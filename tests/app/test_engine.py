@@ -137,6 +137,24 @@ def test_abort_switches_lamp_off_and_parks():
     assert gonio.moves[-1] == {"light": 20.0, "detector": 160.0}
 
 
+def test_emergency_stop_halts_without_parking():
+    eng, gonio, lamp, _ = make()
+    rec = Recorder()
+
+    def stopper(doc):
+        if isinstance(doc, PointDoc) and len(rec.points()) == 3:
+            eng.emergency_stop()
+
+    eng.subscribe(rec)
+    eng.subscribe(stopper)
+    stop = eng.run(timeout=10)
+    assert stop.exit_status == "aborted" and stop.reason == "emergency stop"
+    assert len(rec.points()) == 3 == stop.points
+    assert not lamp.is_on
+    assert gonio.stops >= 1
+    assert gonio.moves[-1] != {"light": 20.0, "detector": 160.0}  # not parked
+
+
 def test_abort_while_paused():
     eng, gonio, lamp, _ = make()
     rec = Recorder()
