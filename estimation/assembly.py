@@ -124,7 +124,8 @@ class PlaneEstimates:
         ests = [estimates[k] for k in order]
         if grids is not None:
             grids = np.asarray(grids, dtype=float)[order]
-            test = compare_planes(grids, [e.noise for e in ests], significance, th)
+            noises = [plane_noise(V, step_deg) for V in grids]
+            test = compare_planes(grids, noises, significance, th)
         else:
             test = _no_test(th, "no grids given: the theta test was not run")
         return cls(float(step_deg), th, ests, grids, test)

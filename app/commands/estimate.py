@@ -63,11 +63,14 @@ def run(args: argparse.Namespace) -> int:
         return run_session(args)
     table = read_brdf(args.brdf)
     planes = table.planes
+    three_d = args.out.suffix.lower() in (".ply", ".stl")
+    if three_d:
+        return run_structure(args, table)
     if planes.size > 1:
         raise InputError(
             f"{args.brdf}: {planes.size} planes (theta = "
             f"{', '.join(f'{t:g}' for t in planes)}): a profile CSV holds one cross-section; "
-            "give one plane"
+            "write a 3-D structure instead (--out STRUCTURE.ply or .stl)"
         )
     step = table.step_deg
     grid = table.to_grid()
@@ -127,4 +130,59 @@ def run(args: argparse.Namespace) -> int:
             else ""
         )
     )
+    return 0
+
+
+def _as_visible(table, quantity: str, ior_text):
+    """The table with its values as V (per unit width for a physical BRDF)."""
+    if quantity != "brdf":
+        return table
+    from dataclasses import replace
+
+    try:
+        n = parse_index(ior_text)
+    except ValueError:
+        raise InputError(f"--ior: {ior_text!r} is not a refractive index") from None
+    K = brdf_factor(table.phi_i, table.phi_r, table.step_deg, 1.0, n)
+    return replace(table, value=table.value / K)
+
+
+def run_structure(args: argparse.Namespace, table) -> int:
+    """Several planes → per-plane cross-sections → the assembled 3-D structure (paper §3.6)."""
+    from estimation.assembly import PlaneOptions, assemble, estimate_planes, reproduction
+
+    if table.planes.size < 2:
+        raise InputError(
+            f"{args.brdf}: one plane (theta = {table.planes[0]:g}) cannot give a 3-D structure; "
+            "write a profile CSV instead"
+        )
+    table = _as_visible(table, args.quantity, args.ior)
+    opts = PlaneOptions(
+        estimate=EstimateOptions(
+            refine=False if args.no_refine else None, time_budget_s=args.time_budget
+        )
+    )
+    try:
+        planes = estimate_planes(table, opts)
+        structure = assemble(planes)
+    except InputError as exc:
+        raise InputError(f"{args.brdf}: {exc}") from None
+    try:
+        if args.out.suffix.lower() == ".ply":
+            structure.to_ply(args.out)
+        else:
+            structure.to_stl(args.out)
+    except OSError as exc:
+        raise InputError(f"{args.out}: cannot write ({exc.strerror})") from None
+    checks = reproduction(structure, planes)
+    report = {
+        "planes": planes.report(),
+        "structure": structure.report(),
+        "reproduction": checks,
+        "input": {"file": str(args.brdf), "quantity": args.quantity, "step_deg": table.step_deg},
+    }
+    if args.report:
+        args.report.write_text(json.dumps(report, indent=2, default=float) + "\n", "utf-8")
+    verdict = planes.theta_test.message if planes.theta_test is not None else ""
+    print(f"{table.planes.size} planes, {len(structure.sections)} sections assembled; {verdict}")
     return 0
