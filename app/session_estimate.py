@@ -17,7 +17,7 @@ import numpy as np
 
 from app.session import read_session
 from app.session.reader import Session
-from estimation.csvio import write_profile
+from estimation.csvio import BrdfTable, write_profile
 from estimation.errors import InputError
 from estimation.estimator import EstimateOptions, estimate_profile
 from estimation.grid import check_step, grid_angles
@@ -63,6 +63,18 @@ def session_grids(s: Session) -> tuple[float, dict[float, np.ndarray]]:
     return float(step), grids
 
 
+def session_table(path: Path, step: float, grids: dict[float, np.ndarray]) -> BrdfTable:
+    """The session's per-plane V grids as one table (measured samples only)."""
+    phi = grid_angles(step)
+    pi, pr = np.meshgrid(phi, phi, indexing="ij")
+    parts = []
+    for theta, g in grids.items():
+        keep = np.isfinite(g)
+        parts.append((pi[keep], pr[keep], g[keep], np.full(int(keep.sum()), theta)))
+    cat = [np.concatenate([p[k] for p in parts]) for k in range(4)]
+    return BrdfTable(cat[0], cat[1], cat[2], cat[3], step, str(path))
+
+
 def run_session(args: argparse.Namespace) -> int:
     """The ``estimate`` command on a session file (arguments as in app/commands/estimate.py)."""
     path = Path(args.brdf)
@@ -70,11 +82,15 @@ def run_session(args: argparse.Namespace) -> int:
         raise InputError(f"{path}: --quantity is for CSV input; a session stores V itself")
     s = read_session(path)
     step, grids = session_grids(s)
+    if Path(args.out).suffix.lower() in (".ply", ".stl"):
+        from app.commands.estimate import run_structure
+
+        return run_structure(args, session_table(path, step, grids))
     if len(grids) > 1:
         planes = ", ".join(f"{t:g}" for t in grids)
         raise InputError(
             f"{path}: {len(grids)} planes (theta = {planes}): a profile CSV holds one "
-            "cross-section; give a session of one plane"
+            "cross-section; write a 3-D structure instead (--out STRUCTURE.ply or .stl)"
         )
     theta, grid = next(iter(grids.items()))
     noise_abs = noise_rel = None

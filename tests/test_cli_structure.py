@@ -1,6 +1,7 @@
 """`microbrdf estimate` with several planes: the 3-D structure through the command line."""
 
 import json
+from pathlib import Path
 
 import numpy as np
 import pytest
@@ -66,3 +67,18 @@ def test_stl_output(tmp_path, suffix):
     out = tmp_path / f"s{suffix}"
     assert main(["estimate", str(src), "--out", str(out)]) == 0
     assert out.stat().st_size > 84
+
+
+def test_multi_plane_session_gives_a_structure(tmp_path, monkeypatch):
+    """acquire three planes on the simulated instrument, then estimate the session into PLY."""
+    monkeypatch.setenv("MICROBRDF_DATA_DIR", str(tmp_path / "data"))
+    root = Path(__file__).resolve().parents[1]
+    session = tmp_path / "s.h5"
+    args = ["acquire", "--simulated", "--plan", str(root / "config/plans/three-planes.toml"),
+            "--out", str(session), "--no-progress"]  # fmt: skip
+    assert main(args) == 0
+    out, rep = tmp_path / "s.ply", tmp_path / "r.json"
+    assert main(["estimate", str(session), "--out", str(out), "--report", str(rep)]) == 0
+    report = json.loads(rep.read_text())
+    assert [r["theta_deg"] for r in report["reproduction"]] == [60.0, 90.0, 120.0]
+    assert len(read_ply(out).vertices) > 0
