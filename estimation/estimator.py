@@ -414,7 +414,7 @@ def estimate_profile(
     t2 = time.perf_counter()
     sig_all = _sigma_v(np.where(mask, V, 0.0), noise)[mask]
     tol_max = 1e-6 * top if exact else 4.0 * float(np.max(sig_all))
-    best = None
+    candidates = []
     reproducing = 0
     for order, ext, verts in zip(result.orders, result.extensions, result.vertices, strict=True):
         prof = Profile(verts[:, 0], verts[:, 1])
@@ -422,14 +422,50 @@ def estimate_profile(
         rmax, rrms = _residual(Vm, V, mask)
         ok = rmax <= tol_max if exact else rrms <= 1.5 * float(np.sqrt(np.mean(sig_all**2)))
         reproducing += ok
-        if best is None or rrms < best[2]:
-            best = (order, prof, rrms, rmax, Vm, ext)
+        candidates.append((rrms, rmax, order, prof, Vm, ext))
+    candidates.sort(key=lambda c: c[0])
     timings["confirm"] = time.perf_counter() - t2
-    order, prof, rrms, rmax, Vm, ext = best
-    for k, dk in enumerate(ext):
-        faces[k].length += dk
+    rrms, rmax, order, prof, Vm, ext = candidates[0]
     refined = False
     vstd = None
+    if exact and rmax > tol_max and len(candidates) > 1:
+        # normals off their bins' centres: no join is exact before refinement, and the best one
+        # before it need not be the best after: refine the leading few and keep the best
+        from estimation.refine import refine_profile
+
+        t5 = time.perf_counter()
+        for _, _, c_order, c_prof, _, c_ext in candidates[:4]:
+            if c_prof.n_facets > len(faces) or time.perf_counter() > t0 + 0.5 * opts.time_budget_s:
+                continue
+            trial = [replace(faces[k], length=faces[k].length + c_ext[k]) for k in c_order]
+            fit = refine_profile(
+                V,
+                step_deg,
+                trial,
+                noise,
+                uncertainty=False,
+                max_nfev=30,
+                deadline=t0 + 0.5 * opts.time_budget_s,
+            )
+            f_max, f_rrms = _residual(fit.V_model, V, mask)
+            if f_rrms < rrms:
+                rrms, rmax, order, prof, Vm, ext = (
+                    f_rrms,
+                    f_max,
+                    c_order,
+                    fit.profile,
+                    fit.V_model,
+                    c_ext,
+                )
+                for k, f in enumerate(c_order):
+                    faces[f].length = float(fit.lengths[k]) - c_ext[f]
+                    faces[f].alpha_deg = float(fit.alphas[k])
+                refined = True
+            if rmax <= tol_max:
+                break
+        timings["refine_candidates"] = time.perf_counter() - t5
+    for k, dk in enumerate(ext):
+        faces[k].length += dk
     if rmax > tol_max and not fillers_in(prof, faces) and len(faces) > 2:
         # the occluders did not pin a join that reproduces V: search orders on V itself
         from estimation.anneal import anneal_order
@@ -446,6 +482,8 @@ def estimate_profile(
             notes.append(f"order searched on V by simulated annealing ({steps} steps)")
         timings["anneal"] = time.perf_counter() - t4
     need_refine = opts.refine if opts.refine is not None else (rmax > tol_max or not exact)
+    if refined and rmax <= tol_max:
+        need_refine = False
     fillers = prof.n_facets > len(faces)
     if fillers and rmax > tol_max:
         prof, Vm = _relax_fillers(prof, faces, order, V, mask, step_deg)
