@@ -61,20 +61,36 @@ def main() -> None:
     args = ap.parse_args()
     estimate_profile(visible_measure(random_section(np.random.default_rng(0), 1.0), 1.0), 1.0)
     t8 = one_section_times(8)
-    print(f"one 8-facet section: median {1e3 * np.median(t8):.1f} ms, "
-          f"p90 {1e3 * np.percentile(t8, 90):.1f} ms (target <= 20 ms)")
+    print(
+        f"one 8-facet section: median {1e3 * np.median(t8):.1f} ms, "
+        f"p90 {1e3 * np.percentile(t8, 90):.1f} ms (target <= 20 ms)"
+    )
     ti = incremental()
-    print(f"re-estimation after one new sample: median {1e3 * np.median(ti):.1f} ms "
-          "(target <= 50 ms; full re-run, no incremental path yet)")
-    cmd = [sys.executable, "-m", "app", "experiment", "--sections", str(args.sections),
-           "--seed", "0", "--jobs", str(args.jobs)]
+    print(
+        f"re-estimation after one new sample: median {1e3 * np.median(ti):.1f} ms "
+        "(target <= 50 ms; full re-run, no incremental path yet)"
+    )
+    cmd = [
+        sys.executable,
+        "-m",
+        "app",
+        "experiment",
+        "--sections",
+        str(args.sections),
+        "--seed",
+        "0",
+        "--jobs",
+        str(args.jobs),
+    ]
     t = time.perf_counter()
     out = subprocess.run(cmd, capture_output=True, text=True, check=True).stdout
     wall = time.perf_counter() - t
     peak = resource.getrusage(resource.RUSAGE_CHILDREN).ru_maxrss / 1024
     print(out.rstrip())
-    print(f"experiment: {args.sections} sections in {wall:.1f} s with {args.jobs} jobs "
-          f"(target 6000 in <= 60 s); peak RSS of one process {peak:.0f} MiB (target <= 1 GiB)")
+    print(
+        f"experiment: {args.sections} sections in {wall:.1f} s with {args.jobs} jobs "
+        f"(target 6000 in <= 60 s); peak RSS of one process {peak:.0f} MiB (target <= 1 GiB)"
+    )
 
 
 if __name__ == "__main__":
