@@ -3,6 +3,7 @@
 import json
 from pathlib import Path
 
+import h5py
 import numpy as np
 import pytest
 
@@ -10,7 +11,7 @@ from app.cli import main
 from estimation.forward import visible_measure
 from estimation.grid import grid_angles
 from estimation.profile import Profile
-from estimation.structure3d import read_ply
+from estimation.structure3d import Structure3D, read_ply
 
 PROFILE = Profile([0, 0.6, 1.1, 1.9, 2.4], [0, -0.5, 0.2, -0.3, 0.1])
 
@@ -78,7 +79,13 @@ def test_multi_plane_session_gives_a_structure(tmp_path, monkeypatch):
             "--out", str(session), "--no-progress"]  # fmt: skip
     assert main(args) == 0
     out, rep = tmp_path / "s.ply", tmp_path / "r.json"
-    assert main(["estimate", str(session), "--out", str(out), "--report", str(rep)]) == 0
+    args = ["estimate", str(session), "--out", str(out), "--report", str(rep)]
+    assert main([*args, "--save-to-session"]) == 0
     report = json.loads(rep.read_text())
     assert [r["theta_deg"] for r in report["reproduction"]] == [60.0, 90.0, 120.0]
-    assert len(read_ply(out).vertices) > 0
+    mesh = read_ply(out)
+    with h5py.File(session, "r") as f:
+        stored = Structure3D.from_arrays(f["entry/structure3d"])
+        assert f["entry/data"] is not None  # the points are still there
+    assert np.allclose(stored.mesh.vertices, mesh.vertices)
+    assert main(["info", str(session)]) == 0

@@ -51,6 +51,12 @@ def register(sub: argparse._SubParsersAction) -> None:
     )
     p.add_argument("--no-refine", action="store_true", help="stop at the paper's estimate")
     p.add_argument(
+        "--save-to-session",
+        action="store_true",
+        help="with a session and a .ply/.stl output: also store the 3-D structure in the "
+        "session file (/entry/structure3d, NXcollection)",
+    )
+    p.add_argument(
         "--time-budget", type=float, default=20.0, help="seconds for join search + refinement"
     )
     p.set_defaults(func=run)
@@ -174,6 +180,8 @@ def run_structure(args: argparse.Namespace, table) -> int:
             structure.to_stl(args.out)
     except OSError as exc:
         raise InputError(f"{args.out}: cannot write ({exc.strerror})") from None
+    if getattr(args, "save_to_session", False):
+        store_structure(args.brdf, structure)
     checks = reproduction(structure, planes)
     report = {
         "planes": planes.report(),
@@ -186,3 +194,25 @@ def run_structure(args: argparse.Namespace, table) -> int:
     verdict = planes.theta_test.message if planes.theta_test is not None else ""
     print(f"{table.planes.size} planes, {len(structure.sections)} sections assembled; {verdict}")
     return 0
+
+
+def store_structure(path, structure) -> None:
+    """Write the structure's arrays into ``/entry/structure3d`` of a closed session file
+    (replacing an earlier one); the points are not touched."""
+    from app.session_estimate import is_session_path
+
+    if not is_session_path(path):
+        raise InputError(f"--save-to-session: {path} is not a session file")
+    import h5py
+
+    try:
+        with h5py.File(path, "r+") as f:
+            entry = f["entry"]
+            if "structure3d" in entry:
+                del entry["structure3d"]
+            g = entry.create_group("structure3d")
+            g.attrs["NX_class"] = "NXcollection"
+            for key, value in structure.to_arrays().items():
+                g.create_dataset(key, data=value)
+    except OSError as exc:
+        raise InputError(f"{path}: cannot store the structure ({exc})") from None
