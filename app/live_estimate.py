@@ -3,7 +3,8 @@
 Subscribe an :class:`LiveEstimator` to a run engine (or a replay, :mod:`app.replay`). It keeps,
 per plane theta, the grid of V (CONVENTIONS.md §3, NaN where not measured) filled from the point
 documents' ``visible``. Every ``every`` points it hands a copy of the grids to ONE worker thread,
-which runs :func:`estimation.estimator.estimate_profile` per plane (the paper plan measures only
+which runs the estimator per plane (:class:`estimation.incremental.IncrementalEstimator`: the
+last join is kept while the main faces stay the same) (the paper plan measures only
 phi_i < phi_r; the estimator handles one-sided data and averages reciprocal pairs when both are
 there) and publishes the result with ``publish(point_count, theta_deg, x, z, residual_rms)`` —
 the engine's :meth:`app.engine.RunEngine.publish_estimate`, which puts an estimate document into
@@ -28,8 +29,9 @@ import numpy as np
 from app.documents import Document, PointDoc, StartDoc, StopDoc
 from app.plans.loader import parse_plan
 from estimation.errors import InputError
-from estimation.estimator import EstimateOptions, estimate_profile
+from estimation.estimator import EstimateOptions
 from estimation.grid import check_step
+from estimation.incremental import IncrementalEstimator
 
 log = logging.getLogger(__name__)
 
@@ -77,6 +79,7 @@ class LiveEstimator:
         self._busy = False
         self._stopped = False
         self._thread: threading.Thread | None = None
+        self._incremental: dict[float, IncrementalEstimator] = {}  # per plane: keeps the join
 
     # ------------------------------------------------------------------ the stream
     def __call__(self, doc: Document) -> None:
@@ -166,7 +169,11 @@ class LiveEstimator:
             return
         t0 = time.perf_counter()
         try:
-            est = estimate_profile(V, float(self.step_deg), replace(self.options))
+            inc = self._incremental.get(theta)
+            if inc is None:
+                inc = IncrementalEstimator(float(self.step_deg), replace(self.options))
+                self._incremental[theta] = inc
+            est = inc.update(V)
         except Exception as exc:  # an estimate that fails must not touch the run
             msg = f"live estimate after {count} points (theta {theta:g}): {exc}"
             log.info(msg)

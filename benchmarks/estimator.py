@@ -38,18 +38,23 @@ def one_section_times(n_facets: int, count: int = 30) -> np.ndarray:
 
 
 def incremental(count: int = 20) -> np.ndarray:
-    """Re-estimate after one new sample arrives (the live view's case): today a full re-run."""
+    """Re-estimate after one new sample arrives (the live view's case), with the incremental
+    estimator (estimation/incremental.py: the last join is kept while the faces stay the same)."""
+    from estimation.incremental import IncrementalEstimator
+
     rng = np.random.default_rng(2)
     p = random_section(rng, 1.0)
     V = visible_measure(p, 1.0)
     data = np.full_like(V, np.nan)
     order = rng.permutation(V.size)
     data.flat[order[: V.size // 2]] = V.flat[order[: V.size // 2]]
+    inc = IncrementalEstimator(1.0)
+    inc.update(data)
     times = []
     for k in range(count):
         data.flat[order[V.size // 2 + k]] = V.flat[order[V.size // 2 + k]]
         t = time.perf_counter()
-        estimate_profile(data, 1.0)
+        inc.update(data)
         times.append(time.perf_counter() - t)
     return np.array(times)
 
@@ -67,9 +72,11 @@ def main() -> None:
     )
     ti = incremental()
     print(
-        f"re-estimation after one new sample: median {1e3 * np.median(ti):.1f} ms "
-        "(target <= 50 ms; full re-run, no incremental path yet)"
+        f"re-estimation after one new sample: median {1e3 * np.median(ti):.1f} ms, "
+        f"max {1e3 * np.max(ti):.1f} ms (target <= 50 ms; estimation/incremental.py)"
     )
+    if args.sections <= 0:
+        return
     cmd = [
         sys.executable,
         "-m",

@@ -201,3 +201,27 @@ def test_bad_brdf_input_exits_2_with_one_line(tmp_path, case):
     lines = r.stderr.strip().splitlines()
     assert len(lines) == 1 and str(src) in lines[0] and message in lines[0], r.stderr
     assert not (tmp_path / "o.csv").exists()
+
+
+def test_incremental_estimator_reuses_the_join_and_notices_change():
+    from estimation.incremental import IncrementalEstimator
+
+    truth = from_facets([60.0, 135.0, 45.0, 120.0], [1.0, 1.2, 0.8, 1.0])
+    V = visible_measure(truth, 1.0)
+    rng = np.random.default_rng(4)
+    order = rng.permutation(V.size)
+    data = np.full_like(V, np.nan)
+    data.flat[order[: int(0.6 * V.size)]] = V.flat[order[: int(0.6 * V.size)]]
+    inc = IncrementalEstimator(1.0)
+    first = inc.update(data)
+    for k in range(5):  # new samples arrive: same faces, the join is kept
+        data.flat[order[int(0.6 * V.size) + k]] = V.flat[order[int(0.6 * V.size) + k]]
+        est = inc.update(data)
+        assert np.array_equal(vertices(est.profile), vertices(first.profile))
+    assert inc.reuses == 5 and inc.full_runs == 1
+    full = estimate_profile(data, 1.0)
+    assert np.max(np.abs(vertices(full.profile) - vertices(est.profile))) < 1e-9
+    # a different sample (another profile) changes the faces: a full run
+    other = visible_measure(from_facets([70.0, 110.0], [1.0, 1.0]), 1.0)
+    inc.update(other)
+    assert inc.full_runs == 2
