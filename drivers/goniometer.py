@@ -764,6 +764,11 @@ class DynamixelGoniometer:
         log.info("%s: emergency stop: motion halted, torque on", DEVICE)
 
     # ------------------------------------------------------------------ torque and recovery
+    @property
+    def torque_enabled(self) -> bool:
+        """Whether the driver last enabled torque on the axes (the emergency stop keeps it on)."""
+        return bool(self._torque)
+
     def torque(self, on: bool) -> None:
         """Enable or disable torque on all axes (enabling holds the present position)."""
         self._require()

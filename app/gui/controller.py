@@ -111,7 +111,7 @@ class InstrumentLink:
         out["positions"] = g.positions()
         hw = getattr(g, "hardware_errors", None)
         out["servo_errors"] = hw() if callable(hw) else {}
-        out["torque"] = getattr(g, "_torque", None)
+        out["torque"] = getattr(g, "torque_enabled", None)
         st = self.lamp.status()
         out["lamp"] = st
         try:

@@ -206,7 +206,7 @@ def test_corrupt_reply_is_retried_and_logged(dxl_emulator_fast, gonio_fast, capl
     emu, g = dxl_emulator_fast, gonio_fast
     expected = g.positions()
     emu.faults.corrupt_replies(1)
-    with caplog.at_level(logging.WARNING, logger="drivers.goniometer"):
+    with caplog.at_level(logging.INFO, logger="drivers.goniometer"):
         assert g.positions() == expected
     (rec,) = [r for r in caplog.records if "Incorrect status packet" in r.getMessage()]
     assert "axis 'light' (ID 1)" in rec.getMessage() and "sync read" in rec.getMessage()
@@ -216,7 +216,7 @@ def test_corrupt_reply_is_retried_and_logged(dxl_emulator_fast, gonio_fast, capl
 def test_dropped_reply_is_retried(dxl_emulator_fast, gonio_fast, caplog):
     emu, g = dxl_emulator_fast, gonio_fast
     emu.faults.drop_replies(2)  # the light's and detector's replies to the first poll
-    with caplog.at_level(logging.WARNING, logger="drivers.goniometer"):
+    with caplog.at_level(logging.INFO, logger="drivers.goniometer"):
         got = g.move({"light": 50.0})
     assert got["light"] == pytest.approx(50.0, abs=DEG)
     (rec,) = [r for r in caplog.records if "There is no status packet" in r.getMessage()]
