@@ -412,7 +412,10 @@ def estimate_profile(
     timings["join_search"] = time.perf_counter() - t1
 
     t2 = time.perf_counter()
-    sig_all = _sigma_v(np.where(mask, V, 0.0), noise)[mask]
+    # the noise was estimated on reciprocity-averaged values: a raw sample whose reciprocal was
+    # also measured is noisier by sqrt(2)
+    raw = np.where(mask & mask.T, np.sqrt(2.0), 1.0)
+    sig_all = (_sigma_v(np.where(mask, V, 0.0), noise) * raw)[mask]
     tol_max = 1e-6 * top if exact else 4.0 * float(np.max(sig_all))
     candidates = []
     reproducing = 0
