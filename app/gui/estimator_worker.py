@@ -1,8 +1,8 @@
 """The estimator off the GUI thread: one worker, the newest request per plane wins.
 
 :meth:`EstimatorWorker.request` hands over a copy of a plane's V grid (cheap, GUI thread); a
-dispatcher thread runs :func:`estimation.estimator.estimate_profile` — by default in a separate
-*process* (one spawned worker, started at the first request), because the estimator is
+dispatcher thread runs the estimator (incremental per plane, :mod:`app.gui.estimate_job`) —
+by default in a separate *process* (one spawned worker, started at the first request), because the estimator is
 CPU-bound Python that would otherwise hold the GIL for seconds and make the event loop stutter
 (docs/benchmarks.md, GUI) — and emits :attr:`finished` with an :class:`EstimateResult`. Qt
 delivers that signal queued into the GUI thread (the worker object lives there), so slots never
@@ -19,7 +19,7 @@ from dataclasses import dataclass
 import numpy as np
 from PySide6.QtCore import QObject, Signal
 
-from estimation.estimator import Estimate, EstimateOptions, estimate_profile
+from estimation.estimator import Estimate, EstimateOptions
 
 log = logging.getLogger(__name__)
 
@@ -101,7 +101,7 @@ class EstimatorWorker(QObject):
                 self._busy = True
             t0 = time.perf_counter()
             try:
-                est = self._estimate(V, step)
+                est = self._estimate(V, step, key)
                 res = EstimateResult(key, theta, count, step, V, est)
             except Exception as exc:  # the estimator refuses data it cannot use: say why
                 res = EstimateResult(key, theta, count, step, V, None, f"{exc}")
@@ -112,17 +112,17 @@ class EstimatorWorker(QObject):
             if not closing:
                 self.finished.emit(res)
 
-    def _estimate(self, V: np.ndarray, step: float) -> Estimate:
+    def _estimate(self, V: np.ndarray, step: float, key: object = None) -> Estimate:
+        from app.gui.estimate_job import estimate_job
+
         if not self.use_process:
-            return estimate_profile(V, step, self.options)
+            return estimate_job(V, step, self.options, key)
         if self._pool is None:
             import multiprocessing as mp
             from concurrent.futures import ProcessPoolExecutor
 
             self._pool = ProcessPoolExecutor(1, mp_context=mp.get_context("spawn"))
-        from app.gui.estimate_job import estimate_job
-
-        return self._pool.submit(estimate_job, V, step, self.options).result()
+        return self._pool.submit(estimate_job, V, step, self.options, key).result()
 
     def close(self, timeout_s: float = 30.0) -> None:
         """Stop the worker (an estimate in progress finishes first), its process and thread."""
