@@ -2,8 +2,9 @@
 
 :meth:`EstimatorWorker.request` hands over a copy of a plane's V grid (cheap, GUI thread); a
 dispatcher thread runs the estimator (incremental per plane, :mod:`app.gui.estimate_job`) —
-by default in a separate *process* (one spawned worker, started at the first request), because the estimator is
-CPU-bound Python that would otherwise hold the GIL for seconds and make the event loop stutter
+by default in a separate *process* (one spawned worker, started at the first request), because
+the estimator is CPU-bound Python that would otherwise hold the GIL for seconds and make the event
+loop stutter
 (docs/benchmarks.md, GUI) — and emits :attr:`finished` with an :class:`EstimateResult`. Qt
 delivers that signal queued into the GUI thread (the worker object lives there), so slots never
 run on the worker thread. Call :meth:`close` to stop the process and join the thread.
