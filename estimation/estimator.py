@@ -419,7 +419,14 @@ def estimate_profile(
     tol_max = 1e-6 * top if exact else 4.0 * float(np.max(sig_all))
     candidates = []
     reproducing = 0
+    seen: list[np.ndarray] = []
     for order, ext, verts in zip(result.orders, result.extensions, result.vertices, strict=True):
+        if any(
+            v.shape == verts.shape and np.allclose(v, verts, rtol=0, atol=1e-12 * scale)
+            for v in seen
+        ):
+            continue  # the same profile reached through another search option
+        seen.append(verts)
         prof = Profile(verts[:, 0], verts[:, 1])
         Vm = visible_measure(prof, step_deg)
         rmax, rrms = _residual(Vm, V, mask)
@@ -526,7 +533,7 @@ def estimate_profile(
         faces=faces,
         order=tuple(order),
         occluders_abs=occ_abs,
-        joins_found=len(result.orders),
+        joins_found=len(candidates),
         joins_reproducing=int(reproducing),
         search_exhausted=result.exhausted,
         occluders_missed=misses,
