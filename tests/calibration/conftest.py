@@ -26,29 +26,18 @@ from drivers.sim.lamp_server import LampControllerEmulator, LampPhysics
 from drivers.sim.scpi_detector import DetectorEmulatorConfig, ScpiDetectorEmulator
 from drivers.sim.virtual_sample import LambertianStandard
 from drivers.sim.world import SimWorld
+from tests.drivers.conftest import DXL_IDS, dxl_axes
 
-IDS = {"light": 1, "detector": 2, "tilt": 3}
+IDS = DXL_IDS
 START = {"light": 60.0, "detector": 120.0, "tilt": 0.0}
 
 
 def axes(zero_error: dict[str, float] | None = None) -> tuple[AxisConfig, ...]:
-    """Light arm and detector arm (reversed) around 90°, a geared tilt; ``zero_error`` added to
+    """The driver tests' standard axes (tests/drivers/conftest.py), with ``zero_error`` added to
     the zero offsets (for the TRUE axes of the world)."""
+    base = {a.name: a.zero_offset_deg for a in dxl_axes()}
     err = zero_error or {}
-    base = {
-        "light": dict(zero_offset_deg=90.0, min_deg=5.0, max_deg=175.0,
-                      velocity_deg_s=120.0, accel_deg_s2=600.0),
-        "detector": dict(direction=-1, zero_offset_deg=90.0, min_deg=5.0, max_deg=175.0,
-                         velocity_deg_s=90.0, accel_deg_s2=400.0),
-        "tilt": dict(gear_ratio=3.0, zero_offset_deg=0.0, min_deg=-60.0, max_deg=60.0,
-                     velocity_deg_s=30.0, accel_deg_s2=200.0),
-    }  # fmt: skip
-    out = []
-    for name, kw in base.items():
-        kw = dict(kw)
-        kw["zero_offset_deg"] += err.get(name, 0.0)
-        out.append(AxisConfig(name=name, servo_id=IDS[name], **kw))
-    return tuple(out)
+    return dxl_axes(**{n: {"zero_offset_deg": base[n] + e} for n, e in err.items()})
 
 
 class Rig:
