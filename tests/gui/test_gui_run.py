@@ -22,9 +22,13 @@ def test_start_pause_resume_abort(qtbot, window, messages):
 
     qtbot.keyClick(w, Qt.Key.Key_Space)  # pause
     qtbot.waitUntil(lambda: w.run.state() == "paused", timeout=5_000)
+    done_at = w.run.progress().done
+    # the point measured just before the pause reaches the GUI through a queued signal
+    qtbot.wait(150)
     paused_at = w.points_seen
     qtbot.wait(300)
-    assert w.points_seen == paused_at  # nothing is measured while paused
+    assert w.run.progress().done == done_at  # nothing is measured while paused
+    assert w.points_seen == paused_at  # and nothing more reaches the views
     assert w.act_pause.text() == "Resume"
 
     qtbot.keyClick(w, Qt.Key.Key_Space)  # resume
