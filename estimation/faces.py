@@ -70,8 +70,15 @@ def estimate_noise(V: np.ndarray, lines: list[HalfVectorLine]) -> tuple[float, f
     """Estimate (absolute floor, relative) noise of V from the data itself.
 
     The floor comes from the bins whose maximum is small (no facet: V should be 0 there), as a
-    robust standard deviation (1.4826 × MAD about 0). The relative part from the scatter of the
-    top of each main face's plateau around its median. Both are 0 for exact data.
+    robust standard deviation (1.4826 × MAD about 0).
+
+    The relative part comes from reciprocity where the data allow it: V(i, r) = V(r, i) exactly
+    (Helmholtz; docs/forward-model.md), so when both orders of a pair were measured their
+    difference is pure noise, of variance 2(floor² + rel²·V²). Exact data give 0 exactly.
+    Otherwise (a one-sided plan) it comes from the scatter of the top of each main face's
+    plateau around its median — with one guard: the plateau of exact data is a run of exactly
+    equal values (a fully lit and seen facet), which noisy data never show, so ties at the top
+    mean exact data. Both parts are 0 for exact data.
     """
     finite = V[np.isfinite(V)]
     if finite.size == 0:
@@ -83,12 +90,43 @@ def estimate_noise(V: np.ndarray, lines: list[HalfVectorLine]) -> tuple[float, f
     if empty:
         vals = np.concatenate(empty)
         floor = 1.4826 * float(np.median(np.abs(vals)))
-    rel = []
+    rel = _relative_noise_reciprocity(V, floor, top)
+    if rel is not None:
+        return floor, rel
+    return floor, _relative_noise_plateau(lines, maxima, top)
+
+
+def _relative_noise_reciprocity(V: np.ndarray, floor: float, top: float) -> float | None:
+    """Relative noise from the differences of reciprocal pairs; None if too few were measured."""
+    ii, jj = np.triu_indices(V.shape[0], k=1)
+    a, b = V[ii, jj], V[jj, ii]
+    both = np.isfinite(a) & np.isfinite(b)
+    mean = 0.5 * (a + b)
+    big = both & (mean > 0.2 * top)
+    if big.sum() < 10:
+        return None
+    diff = np.abs(a - b)[big]
+    if float(np.max(diff)) <= 1e-12 * top:
+        return 0.0
+    # |d| / sqrt(2) is one sample's deviation; remove the floor's share of it (the floor is
+    # measured on averaged values, sqrt(2) below a sample's) and return, like the floor, the
+    # noise of a reciprocity-averaged value
+    s = 1.4826 * float(np.median(diff / mean[big])) / np.sqrt(2.0)
+    f = floor / float(np.median(mean[big]))
+    return float(np.sqrt(max(s * s - 2.0 * f * f, 0.0) / 2.0))
+
+
+def _relative_noise_plateau(lines: list[HalfVectorLine], maxima: np.ndarray, top: float) -> float:
+    rel, ties = [], 0
     for line, mx in zip(lines, maxima, strict=True):
         if mx < 0.2 * top or line.value.size < 6:
             continue
+        top_two = np.sort(line.value)[-2:]
+        ties += bool(top_two[1] - top_two[0] <= 1e-12 * mx)
         plateau = line.value[line.value > mx - 0.05 * mx]
         if plateau.size >= 4:
             med = np.median(plateau)
             rel.append(1.4826 * np.median(np.abs(plateau - med)) / med)
-    return floor, float(np.median(rel)) if rel else 0.0
+    if ties >= 2:
+        return 0.0
+    return float(np.median(rel)) if rel else 0.0
