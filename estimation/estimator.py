@@ -241,6 +241,40 @@ def _occluders_for(lines_by_side, alpha, tol, store_intersections=True):
     return occ
 
 
+def _refined_normals(occ, by_side, h_deg: float, half_bin: float, exact: bool):
+    """(alpha, n_lines) from every first-pass run that fixes the normal inside the bin
+    (estimation.occluders.refine_alpha). With exact data the run must be concurrent to rounding
+    at that normal — a run that only looked concurrent under the bin's tolerance is not used —
+    and opposite-side ("either") runs count too, under whichever reading is concurrent."""
+    out = []
+    rtol = 1e-7 if exact else None
+    for o in occ:
+        if o.side == "either" and not exact:
+            continue
+        src = by_side[o.side]
+        run = [g for g in src if o.phi_range[0] <= g.phi_deg <= o.phi_range[1]]
+        readings = [(run, o.side)]
+        if o.side == "either":
+            mirrored = [GrazingLine(2 * h_deg - g.phi_deg, g.sigma, True) for g in run]
+            readings = [(run, "right"), (mirrored, "left")]
+        for lines, side in readings:
+            a = refine_alpha(lines, side, h_deg, half_bin, rtol=rtol)
+            if a is not None:
+                out.append((a, o.n_lines))
+    return out
+
+
+def _consensus_normal(refined, exact: bool) -> float:
+    """One normal from the runs' estimates: their weighted mean (noisy data), or with exact
+    data the value that the most grazing lines agree on (to 1e-6°)."""
+    a = np.array([x for x, _ in refined])
+    w = np.array([n for _, n in refined], float)
+    if not exact:
+        return float(np.sum(a * w) / w.sum())
+    support = [(w[np.abs(a - x) <= 1e-6].sum(), x) for x in a]
+    return float(max(support)[1])
+
+
 def extract_faces(V: np.ndarray, step_deg: float, noise, top: float) -> list[FaceEstimate]:
     """Steps 1–2: main faces and their occluders."""
     lines = half_vector_lines(V, step_deg)
@@ -262,19 +296,15 @@ def extract_faces(V: np.ndarray, step_deg: float, noise, top: float) -> list[Fac
         # first pass with the bin centre: the normal may be anywhere in the bin
         tol = base_tol + L * np.radians(half_bin)
         occ = _occluders_for(by_side, alpha, tol, False)
-        refined = []
-        for o in occ:
-            if o.side == "either":
-                continue
-            run_lines = [
-                g for g in by_side[o.side] if o.phi_range[0] <= g.phi_deg <= o.phi_range[1]
-            ]
-            a = refine_alpha(run_lines, o.side, line.h_deg, half_bin)
-            if a is not None:
-                refined.append((a, o.n_lines))
+        refined = _refined_normals(occ, by_side, line.h_deg, half_bin, exact)
         if refined:
-            w = np.array([n for _, n in refined], float)
-            alpha = float(np.sum([a for a, _ in refined] * w) / w.sum())
+            alpha = _consensus_normal(refined, exact)
+        if refined and not exact:
+            occ2 = _occluders_for(by_side, alpha, base_tol, True)
+            if sum(o.n_lines for o in occ2) < sum(o.n_lines for o in occ):
+                # the refined normal explains fewer grazing lines than the bin centre did: the
+                # first pass merged lines of different occluders; keep the centre
+                refined, alpha = [], line.h_deg
         tol = base_tol + (0.0 if refined else L * np.radians(half_bin))
         occ = _occluders_for(by_side, alpha, tol, True)
         rhp, lhp = _half_planes(line, L, alpha, tol_sigma)

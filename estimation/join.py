@@ -86,7 +86,9 @@ class _State:
     grp: np.ndarray  # (t+1,) rigid group of each vertex (a new group after an open face)
     H: np.ndarray  # (K, 4) right half-planes: sin, cos, u_B absolute, group
     H_tol: np.ndarray  # (K,)
-    pend: tuple[tuple[float, float, float, int], ...]  # pending right occluders (x, z, tol, grp)
+    # pending right occluders (x, z, tol, grp, alternatives): met when a vertex of the group
+    # reaches (x, z) or one of the alternative targets (an (K, 2) array or None)
+    pend: tuple[tuple, ...]
     misses: int
     open_t: int | None
     starts: tuple[int, ...] = ()  # index in pts of each placed face's start vertex
@@ -109,15 +111,43 @@ def _vertex_ok(pt, g, H, H_tol, pend, misses):
             if np.any(u < H[sel, 2] - H_tol[sel]):
                 return None
     out = []
-    for x, z, tol, pg in pend:
+    for item in pend:
+        x, z, tol, pg, alts = item
         if pg == g:
             if np.hypot(pt[0] - x, pt[1] - z) <= tol:
                 continue
-            if pt[0] > x + tol:
-                misses += 1
-                continue
-        out.append((x, z, tol, pg))
+            if alts is None:
+                if pt[0] > x + tol:
+                    misses += 1
+                    continue
+            else:
+                if np.min(np.hypot(pt[0] - alts[:, 0], pt[1] - alts[:, 1])) <= tol:
+                    continue
+                if pt[0] > max(x, float(alts[:, 0].max())) + tol:
+                    misses += 1
+                    continue
+        out.append(item)
     return out, misses
+
+
+def _double_shadow_targets(q_abs, earlier: np.ndarray, left_anchor, e) -> np.ndarray | None:
+    """Where a later vertex must be for an opposite-side ("either") run to be two shadows at
+    once: one at the face's end from a vertex Q_R on the right and one at its start from a
+    vertex Q_L on the left. The loss is then σ_R(φ_a) + σ_L(φ_b), and its grazing lines (right
+    reading) are still concurrent, at q = Q_R − M(Q_L − v_s) with M the reflection that keeps the
+    face's direction e and flips its normal n (docs/estimator.md §2). So for each earlier
+    vertex Q_L: Q_R = q + M(Q_L − v_s)."""
+    if earlier.size == 0:
+        return None
+    n = np.array([-e[1], e[0]])
+    r = earlier - left_anchor
+    m = np.outer(r @ e, e) - np.outer(r @ n, n)
+    return q_abs + m
+
+
+def _lowest_x(item) -> float:
+    x, _, _, _, alts = item
+    return x if alts is None else min(x, float(alts[:, 0].min()))
 
 
 def _place(
@@ -177,10 +207,18 @@ def _place(
         return None
     if d is not None:
         for q in face.right:
-            pend.append((ra[0] + q[0], ra[1] + q[1], face.tol, g_end))
+            pend.append((ra[0] + q[0], ra[1] + q[1], face.tol, g_end, None))
         for q_r, q_l in face.either:
             if not _near(earlier, la + q_l, face.tol):
-                pend.append((ra[0] + q_r[0], ra[1] + q_r[1], face.tol, g_end))
+                pend.append(
+                    (
+                        ra[0] + q_r[0],
+                        ra[1] + q_r[1],
+                        face.tol,
+                        g_end,
+                        _double_shadow_targets(ra + q_r, earlier, la, e),
+                    )
+                )
         if face.right_hp is not None and face.right_hp.size:
             hp = face.right_hp
             uB = hp[:, 2] + ra[0] * hp[:, 0] - ra[1] * hp[:, 1]
@@ -270,7 +308,7 @@ def search_joins(
         pend = st.pend
         if max_gaps and len(pend) == 1 and sum(gp is not None for gp in st.gaps) < max_gaps:
             # a trailing filler: the profile ends at the last unmet right-side occluder
-            x, z, tol, g = pend[0]
+            x, z, tol, g, _ = pend[0]
             if x > pts[-1, 0] + tol:
                 res = _vertex_ok(np.array([x, z]), g, st.H, st.H_tol, (), 0)
                 if res is not None:
@@ -300,7 +338,9 @@ def search_joins(
         if st.open_t is None and st.pend and not max_gaps:
             # a pending occluder beyond the reach of the faces still to place can never be met
             reach = st.pts[-1, 0] + sum(dx[k] for k in range(n) if k not in st.order)
-            if any(x > reach + tol for x, _, tol, _ in st.pend) and (st.misses + 1 > allow_misses):
+            if any(_lowest_x(p) > reach + p[2] for p in st.pend) and (
+                st.misses + 1 > allow_misses
+            ):
                 return
         for f in range(n):
             if f in st.order:
@@ -327,9 +367,10 @@ def search_joins(
                         perp = abs(float(r[0] * unit[f][1] - r[1] * unit[f][0]))
                         if perp <= face.tol and along >= -face.tol:
                             options.append((max(along, 0.0), "start", None))
-            elif face.partial and st.open_t == t - 1:
-                for da, df in _groove_options(faces, st, unit, length, f):
-                    options.append((df, "start", (st.open_t, da)))
+            if st.open_t is not None and face.left:
+                for da, df in _close_options(faces, st, unit, length, f):
+                    side = "start" if face.partial else None
+                    options.append((df if face.partial else 0.0, side, (st.open_t, da)))
             if max_gaps and t == 0 and face.left:
                 # a leading filler: the profile starts at this face's left occluder
                 for q in face.left:
@@ -371,26 +412,38 @@ def search_joins(
     return out
 
 
-def _groove_options(faces, st: _State, unit, length, f):
-    """A partial face f placed right after an open (end-hidden) face a: both extend to a common
-    hidden vertex E = S_a + (L_a + δ_a) e_a. A left occluder q of f (shifted by δ_f) meeting a
-    known vertex P gives P = E + δ_f e_f + q, two linear equations for (δ_a, δ_f)."""
-    t_a = len(st.order) - 1
+def _close_options(faces, st: _State, unit, length, f):
+    """Extensions that close the open (end-hidden) face a when face f is placed next: a left
+    occluder q of f meeting a vertex P known relative to a's start fixes a's unknown end
+    E = S_a + (L_a + δ_a) e_a, since f starts at E + o (o: the current end relative to E). For a
+    partial f (its start hidden by δ_f) P = E + o + δ_f e_f + q gives two linear equations for
+    (δ_a, δ_f) — a hidden groove bottom; otherwise P − (S_a + L_a e_a + o + q) must lie along
+    e_a. Returns (δ_a, δ_f) pairs, δ_f = 0 for a face that is not partial."""
+    t_a = st.open_t
     a = st.order[t_a]
     i_a = st.starts[t_a]
+    if st.grp[-1] != st.grp[i_a] + 1:
+        return []
     S_a = st.pts[i_a]
     known = st.pts[: i_a + 1][st.grp[: i_a + 1] == st.grp[i_a]]
-    M = np.stack([unit[a], unit[f]], axis=1)
-    if abs(np.linalg.det(M)) < 1e-9:
-        return []
-    out = []
+    base = S_a + length[a] * unit[a] + st.pts[-1]
     tol = max(faces[a].tol, faces[f].tol)
+    e_a = unit[a]
+    out = []
+    M = np.stack([e_a, unit[f]], axis=1)
+    solvable = faces[f].partial and abs(np.linalg.det(M)) >= 1e-9
     for q in faces[f].left:
         for P in known:
-            rhs = P - S_a - length[a] * unit[a] - q
-            da, df = np.linalg.solve(M, rhs)
-            if da >= -tol and df >= -tol:
-                out.append((max(float(da), 0.0), max(float(df), 0.0)))
+            rhs = P - base - q
+            if solvable:
+                da, df = np.linalg.solve(M, rhs)
+                if da >= -tol and df >= -tol:
+                    out.append((max(float(da), 0.0), max(float(df), 0.0)))
+                continue
+            along = float(rhs @ e_a)
+            perp = abs(float(rhs[0] * e_a[1] - rhs[1] * e_a[0]))
+            if perp <= tol and along >= -tol:
+                out.append((max(along, 0.0), 0.0))
     return out
 
 

@@ -92,10 +92,14 @@ def successive_intersections(lines, alpha_deg: float, side: str) -> list[tuple[f
     return out
 
 
-def refine_alpha(lines, side: str, alpha0_deg: float, half_width_deg: float) -> float | None:
+def refine_alpha(
+    lines, side: str, alpha0_deg: float, half_width_deg: float, rtol: float | None = None
+) -> float | None:
     """Joint fit of (q, alpha) to one concurrent run: the homogeneous system
     [sin φ, −cos φ, ±σ cos φ, ±σ sin φ] · [q_x, q_z, cos α, sin α] = 0 (null vector by SVD).
-    Returns the refined alpha if it lies in the face's bin, else None. Needs >= 4 lines."""
+    Returns the refined alpha if it lies in the face's bin, else None. Needs >= 4 lines.
+    ``rtol`` (exact data): also None unless the lines are concurrent at that alpha, the smallest
+    singular value at most ``rtol`` of the largest."""
     if len(lines) < 4:
         return None
     phi = np.radians([ln.phi_deg for ln in lines])
@@ -107,6 +111,8 @@ def refine_alpha(lines, side: str, alpha0_deg: float, half_width_deg: float) -> 
     _, sv, vt = np.linalg.svd(M / scale)
     if sv[-2] < 1e-8 * sv[0]:
         return None  # the null space is not one-dimensional: alpha is not fixed by these lines
+    if rtol is not None and sv[-1] > rtol * sv[0]:
+        return None  # not one occluder at any normal: lines of different vertices
     v = vt[-1] / scale
     ca, sa = v[2], v[3]
     if np.hypot(ca, sa) == 0:
