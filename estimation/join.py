@@ -380,7 +380,8 @@ def search_joins(
                 used = sum(gp is not None for gp in st.gaps)
                 if used < max_gaps:
                     end = st.pts[-1]
-                    known = st.pts[:-1][st.grp[:-1] == st.grp[-1]]
+                    # the current end too: a groove whose far wall starts lower than its rim
+                    known = st.pts[st.grp == st.grp[-1]]
                     for q in face.left:
                         for P in known:
                             gvec = P - q - end
