@@ -271,6 +271,27 @@ def _try_close(st: _State, faces, unit, length) -> float | None:
     return None
 
 
+def _gap_closes(st: _State, faces, unit, length) -> list[np.ndarray]:
+    """Filler vectors that close the open face a through a hidden facet: one of a's right
+    occluders meets the newest vertex, which fixes the unknown group origin E; a's measured end
+    S_a + L_a e_a and E are then joined by a filler (a facet the light never reaches). V leaves
+    one degree of freedom (how far a extends before the filler); estimator._relax_fillers picks
+    it."""
+    t_open = st.open_t
+    f = st.order[t_open]
+    if t_open + 1 >= len(st.order) or st.gaps[t_open + 1] is not None:
+        return []
+    if st.grp[-1] != st.grp[st.starts[t_open]] + 1:
+        return []
+    off = st.pts[-1]
+    out = []
+    for q in (*faces[f].right, *(qr for qr, _ in faces[f].either)):
+        gap = q - off
+        if gap[0] > faces[f].tol:
+            out.append(gap)
+    return out
+
+
 def search_joins(
     faces: list[JoinFace],
     max_joins: int = 256,
@@ -293,10 +314,14 @@ def search_joins(
     nodes = 0
     stop = False
 
-    def closed(st: _State, t_open: int, d_open: float) -> _State | None:
+    def closed(st: _State, t_open: int, d_open: float, gap=None) -> _State | None:
         delta = list(st.delta)
         delta[t_open] = d_open
-        return _replay(faces, unit, length, st.order, delta, st.hidden, allow_misses, st.gaps)
+        gaps = st.gaps
+        if gap is not None:
+            gaps = list(gaps)
+            gaps[t_open + 1] = (float(gap[0]), float(gap[1]))
+        return _replay(faces, unit, length, st.order, delta, st.hidden, allow_misses, gaps)
 
     def finish(st: _State):
         nonlocal stop
@@ -371,31 +396,50 @@ def search_joins(
                 for da, df in _close_options(faces, st, unit, length, f):
                     side = "start" if face.partial else None
                     options.append((df if face.partial else 0.0, side, (st.open_t, da)))
+                if max_gaps and sum(gp is not None for gp in st.gaps) < max_gaps:
+                    for gvec in _close_gap_options(faces, st, unit, length, f):
+                        options.append((0.0, None, (st.open_t, 0.0, gvec)))
             if max_gaps and t == 0 and face.left:
                 # a leading filler: the profile starts at this face's left occluder
                 for q in face.left:
                     if -q[0] > face.tol:
                         options.append((0.0, None, ("gap", -np.asarray(q))))
-            if max_gaps and t > 0 and st.open_t is None and face.left:
+            if max_gaps and t > 0 and face.left:
                 used = sum(gp is not None for gp in st.gaps)
-                if used < max_gaps:
-                    end = st.pts[-1]
+                # after an open face the filler starts at its measured end (V does not fix how
+                # deep a hidden groove goes; estimator._relax_fillers slides that vertex)
+                gs = st if st.open_t is None else closed(st, st.open_t, 0.0)
+                if used < max_gaps and gs is not None:
+                    end = gs.pts[-1]
                     # the current end too: a groove whose far wall starts lower than its rim
-                    known = st.pts[st.grp == st.grp[-1]]
+                    known = gs.pts[gs.grp == gs.grp[-1]]
                     for q in face.left:
                         for P in known:
                             gvec = P - q - end
                             if gvec[0] > face.tol:
-                                options.append((0.0, None, ("gap", gvec)))
+                                options.append((0.0, None, ("gap", gvec, gs)))
             for d, side, merge in options:
                 if merge is not None and merge[0] == "gap":
-                    nxt = _place(st, faces, unit, length, f, d, side, allow_misses, merge[1])
+                    src = merge[2] if len(merge) > 2 else st
+                    nxt = _place(src, faces, unit, length, f, d, side, allow_misses, merge[1])
                 elif merge is not None:
-                    base = closed(st, merge[0], merge[1])
+                    gvec = merge[2] if len(merge) > 2 else None
+                    before = gvec is not None and merge[0] + 1 == t  # the filler precedes f
+                    base = closed(st, merge[0], merge[1], None if before else gvec)
                     nxt = (
                         None
                         if base is None
-                        else _place(base, faces, unit, length, f, d, side, allow_misses)
+                        else _place(
+                            base,
+                            faces,
+                            unit,
+                            length,
+                            f,
+                            d,
+                            side,
+                            allow_misses,
+                            gvec if before else None,
+                        )
                     )
                 else:
                     nxt = _place(st, faces, unit, length, f, d, side, allow_misses)
@@ -403,6 +447,13 @@ def search_joins(
                         c = _try_close(nxt, faces, unit, length)
                         if c is not None:
                             nxt = closed(nxt, nxt.open_t, c)
+                        elif max_gaps and sum(gp is not None for gp in nxt.gaps) < max_gaps:
+                            for gvec in _gap_closes(nxt, faces, unit, length):
+                                alt = closed(nxt, nxt.open_t, 0.0, gvec)
+                                if alt is not None:
+                                    dfs(alt)
+                                if stop:
+                                    return
                 if nxt is not None:
                     dfs(nxt)
                 if stop:
@@ -445,6 +496,29 @@ def _close_options(faces, st: _State, unit, length, f):
             perp = abs(float(rhs[0] * e_a[1] - rhs[1] * e_a[0]))
             if perp <= tol and along >= -tol:
                 out.append((max(along, 0.0), 0.0))
+    return out
+
+
+def _close_gap_options(faces, st: _State, unit, length, f) -> list[np.ndarray]:
+    """As _close_options, but through a hidden facet: f's left occluder q meeting a vertex P
+    known relative to the open face a's start fixes the unknown group origin E = P − q − o; a's
+    measured end and E are joined by a filler (see _gap_closes)."""
+    t_open = st.open_t
+    a = st.order[t_open]
+    i_a = st.starts[t_open]
+    if st.grp[-1] != st.grp[i_a] + 1:
+        return []
+    if t_open + 1 < len(st.gaps) and st.gaps[t_open + 1] is not None:
+        return []
+    S_a = st.pts[i_a]
+    known = st.pts[: i_a + 1][st.grp[: i_a + 1] == st.grp[i_a]]
+    base = S_a + length[a] * unit[a] + st.pts[-1]
+    out = []
+    for q in faces[f].left:
+        for P in known:
+            gap = P - base - q
+            if gap[0] > faces[f].tol:
+                out.append(gap)
     return out
 
 
