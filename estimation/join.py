@@ -363,9 +363,7 @@ def search_joins(
         if st.open_t is None and st.pend and not max_gaps:
             # a pending occluder beyond the reach of the faces still to place can never be met
             reach = st.pts[-1, 0] + sum(dx[k] for k in range(n) if k not in st.order)
-            if any(_lowest_x(p) > reach + p[2] for p in st.pend) and (
-                st.misses + 1 > allow_misses
-            ):
+            if any(_lowest_x(p) > reach + p[2] for p in st.pend) and (st.misses + 1 > allow_misses):
                 return
         for f in range(n):
             if f in st.order:
