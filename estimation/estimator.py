@@ -602,6 +602,16 @@ def _relax_fillers(prof: Profile, faces, order, V, mask, step_deg):
     """Slide each vertex between a filler facet and a partial face along that face's line
     (keeping its normal) to where the forward model best matches V: the extension of a face
     into a region the light never reaches is not fixed by the occluders, only by V."""
+    best = None
+    for start in (prof, _collapse_fillers(prof, faces, order, step_deg)):
+        cand = _slide_fillers(start, faces, order, V, mask, step_deg)
+        r = float(np.max(np.abs(cand[1] - V)[mask]))
+        if best is None or r < best[0]:
+            best = (r, cand)
+    return best[1]
+
+
+def _slide_fillers(prof: Profile, faces, order, V, mask, step_deg):
     pos = _facet_positions(faces, order, prof, step_deg)
     carried = set(pos)
     verts = np.stack([prof.x, prof.z], 1)
@@ -635,6 +645,43 @@ def _relax_fillers(prof: Profile, faces, order, V, mask, step_deg):
             verts[j] += best[1] * e
     prof = Profile(verts[:, 0], verts[:, 1])
     return prof, visible_measure(prof, step_deg)
+
+
+def _collapse_fillers(prof: Profile, faces, order, step_deg) -> Profile:
+    """Remove each filler facet between two faces where the faces, extended along their lines,
+    meet (a partial face may grow, a fully seen one may not): the simplest hidden groove bottom.
+    The caller keeps it only if the forward model then matches V better."""
+    verts = np.stack([prof.x, prof.z], 1)
+    changed = True
+    while changed:
+        changed = False
+        cur = Profile(verts[:, 0], verts[:, 1])
+        pos = _facet_positions(faces, order, cur, step_deg)
+        for k in range(1, cur.n_facets - 1):
+            if k in pos or k - 1 not in pos or k + 1 not in pos:
+                continue
+            fa, fb = (faces[order[pos.index(j)]] for j in (k - 1, k + 1))
+            A, B = verts[k - 1], verts[k + 2]  # start of the face before, end of the one after
+            ea, eb = (
+                np.array([np.sin(np.radians(f.alpha_deg)), -np.cos(np.radians(f.alpha_deg))])
+                for f in (fa, fb)
+            )
+            M = np.stack([ea, eb], 1)
+            if abs(np.linalg.det(M)) < 1e-12:
+                continue
+            ta, tb = np.linalg.solve(M, B - A)  # A + ta·ea = B − tb·eb
+            grow_a, grow_b = ta - fa.length, tb - fb.length
+            tol = 1e-9 * max(fa.length, fb.length)
+            if grow_a < -tol or grow_b < -tol:
+                continue
+            if (grow_a > tol and not fa.partial) or (grow_b > tol and not fb.partial):
+                continue
+            X = A + ta * ea
+            if not (A[0] < X[0] < B[0]):
+                continue
+            verts, changed = np.vstack([verts[:k], X, verts[k + 2 :]]), True
+            break
+    return Profile(verts[:, 0], verts[:, 1])
 
 
 def _facet_positions(faces, order, prof: Profile, step_deg: float) -> list[int]:

@@ -75,6 +75,9 @@ def _near(points: np.ndarray, target: np.ndarray, tol: float) -> bool:
     return bool(np.min(np.hypot(points[:, 0] - target[0], points[:, 1] - target[1])) <= tol)
 
 
+_MAX_OPEN = 3  # faces whose hidden end is pinned later, at most this many at once
+
+
 @dataclass
 class _State:
     """The search's state after a prefix of placements (immutable by convention: copied)."""
@@ -90,14 +93,19 @@ class _State:
     # reaches (x, z) or one of the alternative targets (an (K, 2) array or None)
     pend: tuple[tuple, ...]
     misses: int
-    open_t: int | None
+    opens: tuple[int, ...]  # placed faces whose end is hidden and not yet pinned, innermost last
     starts: tuple[int, ...] = ()  # index in pts of each placed face's start vertex
     gaps: tuple[tuple[float, float] | None, ...] = ()  # filler vector placed before each face
+
+    @property
+    def open_t(self) -> int | None:
+        """The innermost open face (its end is the origin of the newest group)."""
+        return self.opens[-1] if self.opens else None
 
 
 def _empty_state() -> _State:
     return _State(
-        (), (), (), np.zeros((1, 2)), np.zeros(1, int), np.zeros((0, 4)), np.zeros(0), (), 0, None
+        (), (), (), np.zeros((1, 2)), np.zeros(1, int), np.zeros((0, 4)), np.zeros(0), (), 0, ()
     )
 
 
@@ -193,10 +201,10 @@ def _place(
         return None
     if d is None:  # open: the end starts a new rigid group at its own origin
         end, g_end = np.zeros(2), g + 1
-        open_t = t
+        opens = st.opens + (t,)
     else:
         end, g_end = S + (length[f] + d) * e, g
-        open_t = st.open_t
+        opens = st.opens
     ra = end - (d or 0.0) * e if side == "end" else end
     H, H_tol = st.H, st.H_tol
     res = _vertex_ok(end, g_end, H, H_tol, pend0, misses)
@@ -235,7 +243,7 @@ def _place(
         H_tol,
         tuple(pend),
         misses,
-        open_t,
+        opens,
         st.starts + (s_index,),
         st.gaps + (None if gap is None else (float(gap[0]), float(gap[1])),),
     )
@@ -253,21 +261,23 @@ def _replay(faces, unit, length, order, delta, hidden, allow, gaps=None) -> _Sta
 
 
 def _try_close(st: _State, faces, unit, length) -> float | None:
-    """δ of the open face from one of its right occluders meeting the newest vertex."""
+    """δ of the innermost open face from one of its right occluders meeting a vertex placed
+    after it (relative to its unknown end, so the meeting must lie along its direction)."""
     t_open = st.open_t
     f = st.order[t_open]
-    S = st.pts[st.starts[t_open]]
-    off = st.pts[-1]
-    if st.grp[-1] != st.grp[st.starts[t_open]] + 1:
+    g_open = st.grp[st.starts[t_open]] + 1
+    if st.grp[-1] != g_open:
         return None
+    after = st.pts[st.grp == g_open][::-1]  # newest first
     e = unit[f]
     for q in (*faces[f].right, *(qr for qr, _ in faces[f].either)):
-        r = S + length[f] * e + q - off - S
-        along = float(r @ e)
-        perp = abs(float(r[0] * e[1] - r[1] * e[0]))
-        dlt = along - length[f]
-        if perp <= faces[f].tol and dlt >= -faces[f].tol:
-            return max(dlt, 0.0)
+        for off in after:
+            r = length[f] * e + q - off
+            along = float(r @ e)
+            perp = abs(float(r[0] * e[1] - r[1] * e[0]))
+            dlt = along - length[f]
+            if perp <= faces[f].tol and dlt >= -faces[f].tol:
+                return max(dlt, 0.0)
     return None
 
 
@@ -281,14 +291,15 @@ def _gap_closes(st: _State, faces, unit, length) -> list[np.ndarray]:
     f = st.order[t_open]
     if t_open + 1 >= len(st.order) or st.gaps[t_open + 1] is not None:
         return []
-    if st.grp[-1] != st.grp[st.starts[t_open]] + 1:
+    g_open = st.grp[st.starts[t_open]] + 1
+    if st.grp[-1] != g_open:
         return []
-    off = st.pts[-1]
     out = []
     for q in (*faces[f].right, *(qr for qr, _ in faces[f].either)):
-        gap = q - off
-        if gap[0] > faces[f].tol:
-            out.append(gap)
+        for off in st.pts[st.grp == g_open]:  # the group's origin (the next face's start) too
+            gap = q - off
+            if gap[0] > faces[f].tol:
+                out.append(gap)
     return out
 
 
@@ -325,7 +336,7 @@ def search_joins(
 
     def finish(st: _State):
         nonlocal stop
-        if st.open_t is not None:  # an end-hidden face never pinned keeps its measured length
+        while st.open_t is not None:  # an end-hidden face never pinned keeps its measured length
             st = closed(st, st.open_t, 0.0)
             if st is None:
                 return
@@ -379,7 +390,7 @@ def search_joins(
             options: list[tuple[float | None, str | None, tuple[int, float] | None]] = [
                 (0.0, None, None)
             ]
-            if face.partial and st.open_t is None:
+            if face.partial and len(st.opens) < _MAX_OPEN:
                 options.append((None, "end", None))
                 S = st.pts[-1]
                 known = st.pts[:-1][st.grp[:-1] == st.grp[-1]]
@@ -443,9 +454,21 @@ def search_joins(
                     nxt = _place(st, faces, unit, length, f, d, side, allow_misses)
                     if nxt is not None and nxt.open_t is not None and nxt.open_t < t:
                         c = _try_close(nxt, faces, unit, length)
-                        if c is not None:
+                        while c is not None and nxt is not None:
                             nxt = closed(nxt, nxt.open_t, c)
-                        elif max_gaps and sum(gp is not None for gp in nxt.gaps) < max_gaps:
+                            c = (
+                                _try_close(nxt, faces, unit, length)
+                                if nxt is not None and nxt.open_t is not None
+                                else None
+                            )
+                        if nxt is None:
+                            pass
+                        elif (
+                            nxt.open_t is not None
+                            and nxt.open_t < t
+                            and max_gaps
+                            and sum(gp is not None for gp in nxt.gaps) < max_gaps
+                        ):
                             for gvec in _gap_closes(nxt, faces, unit, length):
                                 alt = closed(nxt, nxt.open_t, 0.0, gvec)
                                 if alt is not None:
