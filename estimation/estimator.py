@@ -308,7 +308,7 @@ def extract_faces(V: np.ndarray, step_deg: float, noise, top: float) -> list[Fac
         tol = base_tol + (0.0 if refined else L * np.radians(half_bin))
         occ = _occluders_for(by_side, alpha, tol, True)
         rhp, lhp = _half_planes(line, L, alpha, tol_sigma)
-        partial = exact and int(np.sum(line.value >= L - tol_sigma)) < 2
+        partial = int(np.sum(line.value >= L - (tol_sigma if exact else sig))) < 2
         faces.append(
             FaceEstimate(
                 line.m,
