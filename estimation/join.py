@@ -303,6 +303,56 @@ def _gap_closes(st: _State, faces, unit, length) -> list[np.ndarray]:
     return out
 
 
+class _SubsetReach:
+    """Which points the faces still to place can reach from the current end: the sums of their
+    vectors over every subset (a face placed later can come in any order, so any subset can
+    precede a given vertex). A partial face adds L·e plus any extension δ ≥ 0 along e — a ray;
+    a subset with two or more partial faces is taken to reach anything (a 2-D cone)."""
+
+    def __init__(self, unit, length, partial) -> None:
+        n = len(unit)
+        self.n = n
+        self.masks = np.arange(1 << n)
+        bits = (self.masks[:, None] >> np.arange(n)[None, :]) & 1  # (2^n, n)
+        vec = np.array([length[k] * unit[k] for k in range(n)]).reshape(n, 2)
+        self.sums = bits @ vec
+        part = np.array(partial, bool)
+        self.npart = bits[:, part].sum(axis=1) if part.any() else np.zeros(1 << n, int)
+        # the direction of the one partial face of a subset (when there is exactly one)
+        e = np.array(unit).reshape(n, 2)
+        self.ray = (bits * part[None, :]) @ e
+
+    def unreachable(self, st: _State, remaining: list[int]) -> int:
+        """How many pending occluders of the current group no later vertex can meet."""
+        rmask = 0
+        for k in remaining:
+            rmask |= 1 << k
+        subs = self.masks[(self.masks & ~rmask) == 0]
+        sums, npart, ray = self.sums[subs], self.npart[subs], self.ray[subs]
+        g = st.grp[-1]
+        end = st.pts[-1]
+        misses = 0
+        for x, z, tol, pg, alts in st.pend:
+            if pg != g:
+                continue
+            targets = np.array([[x, z]]) if alts is None else np.vstack([[x, z], alts])
+            ok = False
+            for T in targets:
+                w = (T - end)[None, :] - sums
+                if np.any(npart >= 2):
+                    ok = True
+                    break
+                d0 = np.hypot(w[:, 0], w[:, 1])
+                along = w[:, 0] * ray[:, 0] + w[:, 1] * ray[:, 1]
+                perp = np.abs(w[:, 0] * ray[:, 1] - w[:, 1] * ray[:, 0])
+                hit = np.where(npart == 0, d0 <= tol, (perp <= tol) & (along >= -tol))
+                if hit.any():
+                    ok = True
+                    break
+            misses += not ok
+        return misses
+
+
 def search_joins(
     faces: list[JoinFace],
     max_joins: int = 256,
@@ -319,11 +369,10 @@ def search_joins(
     n = len(faces)
     unit = [f.vector / np.hypot(*f.vector) for f in faces]
     length = [float(np.hypot(*f.vector)) for f in faces]
-    # the most a face can add to x: partial faces may be longer than their vector
-    dx = [np.inf if f.partial else float(f.vector[0]) for f in faces]
     out = JoinResult([], [], 0, True)
     nodes = 0
     stop = False
+    reach = _SubsetReach(unit, length, [f.partial for f in faces])
 
     def closed(st: _State, t_open: int, d_open: float, gap=None) -> _State | None:
         delta = list(st.delta)
@@ -371,10 +420,11 @@ def search_joins(
             finish(st)
             return
         t = len(st.order)
-        if st.open_t is None and st.pend and not max_gaps:
-            # a pending occluder beyond the reach of the faces still to place can never be met
-            reach = st.pts[-1, 0] + sum(dx[k] for k in range(n) if k not in st.order)
-            if any(_lowest_x(p) > reach + p[2] for p in st.pend) and (st.misses + 1 > allow_misses):
+        if st.pend and (not max_gaps or sum(gp is not None for gp in st.gaps) >= max_gaps):
+            # a pending occluder that no choice of the faces still to place can reach is a miss
+            # already (no filler left to bridge to it)
+            remaining = [k for k in range(n) if k not in st.order]
+            if st.misses + reach.unreachable(st, remaining) > allow_misses:
                 return
         for f in range(n):
             if f in st.order:
