@@ -463,6 +463,30 @@ def estimate_profile(
         ok = rmax <= tol_max if exact else rrms <= 1.5 * float(np.sqrt(np.mean(sig_all**2)))
         reproducing += ok
         candidates.append((rrms, rmax, order, prof, Vm, ext))
+    if not exact and not reproducing and not many and time.perf_counter() < deadline:
+        # with noise the search tries fillers only now: no join without one fits V within the
+        # noise, so a facet the light never reaches may be what is missing
+        for gap_misses in range(0, min(n_occ, 2) + 1):
+            gap_result = search_joins(
+                jfaces,
+                opts.max_joins,
+                opts.max_nodes,
+                allow_misses=gap_misses,
+                deadline=deadline,
+                max_gaps=2,
+            )
+            if gap_result.orders:
+                break
+        for order, ext, verts in zip(
+            gap_result.orders, gap_result.extensions, gap_result.vertices, strict=True
+        ):
+            if verts.shape[0] == len(faces) + 1:
+                continue  # no filler: already among the candidates
+            prof = Profile(verts[:, 0], verts[:, 1])
+            trial_faces = [replace(f, length=f.length + ext[k]) for k, f in enumerate(faces)]
+            prof, Vm = _relax_fillers(prof, trial_faces, order, V, mask, step_deg, ext)
+            rmax, rrms = _residual(Vm, V, mask)
+            candidates.append((rrms, rmax, order, prof, Vm, ext))
     candidates.sort(key=lambda c: c[0])
     timings["confirm"] = time.perf_counter() - t2
     rrms, rmax, order, prof, Vm, ext = candidates[0]
@@ -526,7 +550,7 @@ def estimate_profile(
         need_refine = False
     fillers = prof.n_facets > len(faces)
     if fillers and rmax > tol_max:
-        prof, Vm = _relax_fillers(prof, faces, order, V, mask, step_deg)
+        prof, Vm = _relax_fillers(prof, faces, order, V, mask, step_deg, ext)
         rmax, rrms = _residual(Vm, V, mask)
     if fillers:
         notes.append(
@@ -598,20 +622,21 @@ def fillers_in(prof: Profile, faces) -> bool:
     return prof.n_facets > len(faces)
 
 
-def _relax_fillers(prof: Profile, faces, order, V, mask, step_deg):
+def _relax_fillers(prof: Profile, faces, order, V, mask, step_deg, ext=None):
     """Slide each vertex between a filler facet and a partial face along that face's line
     (keeping its normal) to where the forward model best matches V: the extension of a face
     into a region the light never reaches is not fixed by the occluders, only by V."""
+    pinned = frozenset(k for k, d in enumerate(ext or ()) if d > 1e-12)
     best = None
     for start in (prof, _collapse_fillers(prof, faces, order, step_deg)):
-        cand = _slide_fillers(start, faces, order, V, mask, step_deg)
+        cand = _slide_fillers(start, faces, order, V, mask, step_deg, pinned)
         r = float(np.max(np.abs(cand[1] - V)[mask]))
         if best is None or r < best[0]:
             best = (r, cand)
     return best[1]
 
 
-def _slide_fillers(prof: Profile, faces, order, V, mask, step_deg):
+def _slide_fillers(prof: Profile, faces, order, V, mask, step_deg, pinned=frozenset()):
     pos = _facet_positions(faces, order, prof, step_deg)
     carried = set(pos)
     verts = np.stack([prof.x, prof.z], 1)
@@ -624,24 +649,30 @@ def _slide_fillers(prof: Profile, faces, order, V, mask, step_deg):
             f = order[pos.index(neighbour)]
             if not faces[f].partial:
                 continue
+            if f in pinned:
+                continue  # the search fixed this face's extension: its end is no free choice
             a = np.radians(faces[f].alpha_deg)
             e = np.array([np.sin(a), -np.cos(a)])
             lo = verts[j - 1, 0] if j > 0 else -np.inf
             hi = verts[j + 1, 0] if j + 1 < len(verts) else np.inf
-            # t moves vertex j along e; keep x strictly between its neighbours
+            # t moves vertex j along e; keep x strictly between its neighbours. A coarse grid,
+            # then a fine one around its best
             span = faces[f].length * 3
-            ts = np.linspace(-span, span, 121)
             best = (np.inf, 0.0)
-            for t in ts:
-                x = verts[j, 0] + t * e[0]
-                if not (lo < x < hi):
-                    continue
-                trial = verts.copy()
-                trial[j] += t * e
-                Vt = visible_measure(Profile(trial[:, 0], trial[:, 1]), step_deg)
-                r = float(np.max(np.abs(Vt - V)[mask]))
-                if r < best[0]:
-                    best = (r, t)
+            for ts in (np.linspace(-span, span, 121), None):
+                if ts is None:
+                    step = span / 60
+                    ts = best[1] + np.linspace(-step, step, 41)
+                for t in ts:
+                    x = verts[j, 0] + t * e[0]
+                    if not (lo < x < hi):
+                        continue
+                    trial = verts.copy()
+                    trial[j] += t * e
+                    Vt = visible_measure(Profile(trial[:, 0], trial[:, 1]), step_deg)
+                    r = float(np.max(np.abs(Vt - V)[mask]))
+                    if r < best[0]:
+                        best = (r, t)
             verts[j] += best[1] * e
     prof = Profile(verts[:, 0], verts[:, 1])
     return prof, visible_measure(prof, step_deg)

@@ -467,8 +467,12 @@ def search_joins(
                 used = sum(gp is not None for gp in st.gaps)
                 # after an open face the filler starts at its measured end (V does not fix how
                 # deep a hidden groove goes; estimator._relax_fillers slides that vertex)
-                gs = st if st.open_t is None else closed(st, st.open_t, 0.0)
-                if used < max_gaps and gs is not None:
+                # — or, with the open face left open, at a vertex of its own group (its end
+                # included: the far wall's left occluder is the open face's hidden end)
+                bases = [st] if st.open_t is None else [st, closed(st, st.open_t, 0.0)]
+                for gs in bases:
+                    if used >= max_gaps or gs is None:
+                        continue
                     end = gs.pts[-1]
                     # the current end too: a groove whose far wall starts lower than its rim
                     known = gs.pts[gs.grp == gs.grp[-1]]
