@@ -281,6 +281,29 @@ def _try_close(st: _State, faces, unit, length) -> float | None:
     return None
 
 
+def _try_close_pair(st: _State, faces, unit, length, f: int) -> tuple[float, float] | None:
+    """(δ_a, δ_f) for the open face a and the partial face f just placed after it (with its
+    measured length): a right occluder q of a meeting f's end gives
+    δ_a e_a + δ_f e_f = q − o (o: f's end relative to a's measured end), two equations."""
+    t_open = st.open_t
+    a = st.order[t_open]
+    if st.grp[-1] != st.grp[st.starts[t_open]] + 1:
+        return None
+    ea, ef = unit[a], unit[f]
+    det = ea[0] * ef[1] - ea[1] * ef[0]
+    if abs(det) < 1e-9:
+        return None
+    off = st.pts[-1]
+    tol = max(faces[a].tol, faces[f].tol)
+    for q in (*faces[a].right, *(qr for qr, _ in faces[a].either)):
+        r = q - off
+        da = (r[0] * ef[1] - r[1] * ef[0]) / det
+        df = (ea[0] * r[1] - ea[1] * r[0]) / det
+        if da >= -tol and df >= -tol and (da > tol or df > tol):
+            return max(float(da), 0.0), max(float(df), 0.0)
+    return None
+
+
 def _gap_closes(st: _State, faces, unit, length) -> list[np.ndarray]:
     """Filler vectors that close the open face a through a hidden facet: one of a's right
     occluders meets the newest vertex, which fixes the unknown group origin E; a's measured end
@@ -508,6 +531,29 @@ def search_joins(
                     nxt = _place(st, faces, unit, length, f, d, side, allow_misses)
                     if nxt is not None and nxt.open_t is not None and nxt.open_t < t:
                         c = _try_close(nxt, faces, unit, length)
+                        if c is None and face.partial and d == 0.0 and side is None:
+                            # a groove with both walls partial: the open face's right occluder
+                            # is this face's end, and both extensions follow from it
+                            pair = _try_close_pair(nxt, faces, unit, length, f)
+                            if pair is not None:
+                                delta = list(nxt.delta)
+                                hidden = list(nxt.hidden)
+                                delta[nxt.open_t], delta[t] = pair
+                                hidden[t] = "start"
+                                dfs_pair = _replay(
+                                    faces,
+                                    unit,
+                                    length,
+                                    nxt.order,
+                                    delta,
+                                    hidden,
+                                    allow_misses,
+                                    nxt.gaps,
+                                )
+                                if dfs_pair is not None:
+                                    dfs(dfs_pair)
+                                if stop:
+                                    return
                         while c is not None and nxt is not None:
                             nxt = closed(nxt, nxt.open_t, c)
                             c = (
