@@ -84,10 +84,16 @@ def refine_profile(
         v = _vertices(p[:n], p[n:])
         return visible_measure(Profile(v[:, 0], v[:, 1]), step_deg)
 
+    best = {"cost": np.inf, "p": x0}
+
     def residual(p):
         if deadline is not None and time.perf_counter() > deadline:
             raise _OutOfTime(p)
-        return (model(p)[mask] - data) / sigma
+        r = (model(p)[mask] - data) / sigma
+        cost = float(r @ r)
+        if cost < best["cost"]:
+            best["cost"], best["p"] = cost, p.copy()
+        return r
 
     diff = np.concatenate([np.full(n, 1e-6 * L0.mean()), np.full(n, 1e-4 * step_deg)])
     try:
@@ -102,7 +108,8 @@ def refine_profile(
         )
         p, jac, fun, ok, nfev = fit.x, fit.jac, fit.fun, bool(fit.success), int(fit.nfev)
     except _OutOfTime:
-        p, jac, fun, ok, nfev = x0, None, None, False, 0
+        # out of time: keep the best point evaluated so far, not the start
+        p, jac, fun, ok, nfev = best["p"], None, None, False, 0
         uncertainty = False
     v = _vertices(p[:n], p[n:])
     prof = Profile(v[:, 0], v[:, 1])
