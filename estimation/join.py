@@ -65,8 +65,8 @@ def _hp_violated(points: np.ndarray, anchor: np.ndarray, hp: np.ndarray, tol: fl
     d = points - anchor
     u = d[:, :1] * hp[None, :, 0] - d[:, 1:] * hp[None, :, 1]
     if right:
-        return bool(np.any(u < hp[None, :, 2] - tol))
-    return bool(np.any(u > hp[None, :, 2] + tol))
+        return bool((u < hp[None, :, 2] - tol).any())
+    return bool((u > hp[None, :, 2] + tol).any())
 
 
 def _near(points: np.ndarray, target: np.ndarray, tol: float) -> bool:
@@ -116,7 +116,7 @@ def _vertex_ok(pt, g, H, H_tol, pend, misses):
         sel = H[:, 3] == g
         if sel.any():
             u = pt[0] * H[sel, 0] - pt[1] * H[sel, 1]
-            if np.any(u < H[sel, 2] - H_tol[sel]):
+            if (u < H[sel, 2] - H_tol[sel]).any():
                 return None
     out = []
     for item in pend:
@@ -185,8 +185,8 @@ def _place(
         if res is None:
             return None
         pend0, misses = res
-        pts = np.vstack([pts, G])
-        grp = np.append(grp, g)
+        pts = np.concatenate((pts, G[None, :]))
+        grp = np.concatenate((grp, (g,)))
     S = pts[-1]
     s_index = len(pts) - 1
     earlier = pts[:-1][grp[:-1] == g]
@@ -230,15 +230,18 @@ def _place(
         if face.right_hp is not None and face.right_hp.size:
             hp = face.right_hp
             uB = hp[:, 2] + ra[0] * hp[:, 0] - ra[1] * hp[:, 1]
-            rows = np.column_stack([hp[:, 0], hp[:, 1], uB, np.full(len(hp), g_end)])
-            H = np.vstack([H, rows])
-            H_tol = np.concatenate([H_tol, np.full(len(hp), face.tol)])
+            rows = np.empty((len(hp), 4))
+            rows[:, :2] = hp[:, :2]
+            rows[:, 2] = uB
+            rows[:, 3] = g_end
+            H = np.concatenate((H, rows))
+            H_tol = np.concatenate((H_tol, np.broadcast_to(face.tol, (len(hp),))))
     return _State(
         st.order + (f,),
         st.delta + (d,),
         st.hidden + (side,),
-        np.vstack([pts, end]),
-        np.append(grp, g_end),
+        np.concatenate((pts, end[None, :])),
+        np.concatenate((grp, (g_end,))),
         H,
         H_tol,
         tuple(pend),
@@ -603,13 +606,15 @@ def _close_options(faces, st: _State, unit, length, f):
     tol = max(faces[a].tol, faces[f].tol)
     e_a = unit[a]
     out = []
-    M = np.stack([e_a, unit[f]], axis=1)
-    solvable = faces[f].partial and abs(np.linalg.det(M)) >= 1e-9
+    e_f = unit[f]
+    det = float(e_a[0] * e_f[1] - e_a[1] * e_f[0])
+    solvable = faces[f].partial and abs(det) >= 1e-9
     for q in faces[f].left:
         for P in known:
             rhs = P - base - q
-            if solvable:
-                da, df = np.linalg.solve(M, rhs)
+            if solvable:  # Cramer's rule for [e_a e_f] (δ_a, δ_f) = rhs
+                da = (rhs[0] * e_f[1] - rhs[1] * e_f[0]) / det
+                df = (e_a[0] * rhs[1] - e_a[1] * rhs[0]) / det
                 if da >= -tol and df >= -tol:
                     out.append((max(float(da), 0.0), max(float(df), 0.0)))
                 continue
