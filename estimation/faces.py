@@ -13,11 +13,12 @@ halves the noise variance where both exist.
 from __future__ import annotations
 
 from dataclasses import dataclass
+from functools import lru_cache
 
 import numpy as np
 
 
-@dataclass(frozen=True)
+@dataclass(slots=True)
 class HalfVectorLine:
     """The samples of one half-vector bin, as unordered pairs phi_a < phi_b (degrees).
 
@@ -33,6 +34,16 @@ class HalfVectorLine:
     n_measurements: np.ndarray  # 1 or 2 (both orders measured)
 
 
+@lru_cache(maxsize=8)
+def _pairs_by_half_vector(g: int) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """The grid's unordered pairs i <= j (phi_a <= phi_b), sorted by half-vector bin m = i + j + 2
+    and then by i: the same for every V of this size, so computed once."""
+    ii, jj = np.triu_indices(g)
+    m = ii + jj + 2
+    order = np.lexsort((ii, m))
+    return ii[order], jj[order], m[order]
+
+
 def half_vector_lines(V: np.ndarray, step_deg: float) -> list[HalfVectorLine]:
     """Split a (G, G) grid [phi_i, phi_r] (NaN = missing) into its half-vector lines."""
     g = V.shape[0]
@@ -41,26 +52,26 @@ def half_vector_lines(V: np.ndarray, step_deg: float) -> list[HalfVectorLine]:
     total = np.nansum(both, axis=0)
     with np.errstate(invalid="ignore", divide="ignore"):
         sym = np.where(n_meas > 0, total / np.maximum(n_meas, 1), np.nan)
-    ii, jj = np.triu_indices(g)  # i <= j: phi_a <= phi_b
+    ii, jj, m = _pairs_by_half_vector(g)
     keep = np.isfinite(sym[ii, jj])
-    ii, jj = ii[keep], jj[keep]
-    m = ii + jj + 2
-    order = np.lexsort((ii, m))
-    ii, jj, m = ii[order], jj[order], m[order]
+    ii, jj, m = ii[keep], jj[keep], m[keep]
     lines = []
     if m.size == 0:
         return lines
-    cuts = np.flatnonzero(np.diff(m)) + 1
-    for seg in np.split(np.arange(m.size), cuts):
-        a, b = ii[seg], jj[seg]
+    # gather once, then hand out contiguous slices (the pairs are sorted by bin)
+    phi_a, phi_b = (ii + 1) * step_deg, (jj + 1) * step_deg
+    value, count = sym[ii, jj], n_meas[ii, jj]
+    bounds = np.concatenate(([0], np.flatnonzero(np.diff(m)) + 1, [m.size])).tolist()
+    for lo, hi in zip(bounds[:-1], bounds[1:], strict=True):
+        mm = int(m[lo])
         lines.append(
             HalfVectorLine(
-                m=int(m[seg[0]]),
-                h_deg=m[seg[0]] * step_deg / 2.0,
-                phi_a=(a + 1) * step_deg,
-                phi_b=(b + 1) * step_deg,
-                value=sym[a, b],
-                n_measurements=n_meas[a, b],
+                m=mm,
+                h_deg=mm * step_deg / 2.0,
+                phi_a=phi_a[lo:hi],
+                phi_b=phi_b[lo:hi],
+                value=value[lo:hi],
+                n_measurements=count[lo:hi],
             )
         )
     return lines

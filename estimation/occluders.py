@@ -75,7 +75,14 @@ def line_rows(lines, alpha_deg: float, side: str) -> tuple[np.ndarray, np.ndarra
 def fit_occluder(lines, alpha_deg: float, side: str) -> tuple[np.ndarray, np.ndarray]:
     """Least-squares occluder position for a run of lines; returns (q, residuals)."""
     A, y = line_rows(lines, alpha_deg, side)
-    q, *_ = np.linalg.lstsq(A, y, rcond=None)
+    # the 2×2 normal equations in closed form (lstsq costs more than the fit for ~10 lines)
+    a11, a12, a22 = A[:, 0] @ A[:, 0], A[:, 0] @ A[:, 1], A[:, 1] @ A[:, 1]
+    b1, b2 = A[:, 0] @ y, A[:, 1] @ y
+    det = a11 * a22 - a12 * a12
+    if det > 1e-12 * max(a11 * a22, 1e-300):
+        q = np.array([(a22 * b1 - a12 * b2) / det, (a11 * b2 - a12 * b1) / det])
+    else:
+        q, *_ = np.linalg.lstsq(A, y, rcond=None)
     return q, A @ q - y
 
 
