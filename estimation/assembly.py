@@ -235,47 +235,16 @@ def plane_grids(table: BrdfTable, require_same_grid: bool = True) -> tuple[np.nd
 
 def plane_noise(V: np.ndarray, step_deg: float, options: EstimateOptions | None = None):
     """The (abs, rel) noise σ of one measurement of V in one plane (given in ``options``, or
-    estimated from the data).
-
-    Estimated from reciprocity when at least 20 pairs were measured in both orders: V(i, r) and
-    V(r, i) have one expectation, so d = (V(i,r) − V(r,i))/√2 has the noise of one measurement
-    whatever the surface. abs = 1.4826·median|d| where V is below 2 % of its maximum; rel from
-    1.4826·median(|d|/V) where V is above 20 % of it, less the abs part. Otherwise (a one-sided
-    plan) estimation.faces.estimate_noise. (That one reads the reciprocity-averaged values, whose
-    noise is σ/√2 where both orders exist: it is not used for two-sided grids.)
-    """
+    estimated from the data by estimation.faces.estimate_noise: from reciprocity where both
+    orders were measured, else from the faces' plateaus)."""
     opts = options or EstimateOptions()
     auto = None
     if opts.noise_abs is None or opts.noise_rel is None:
-        auto = _reciprocity_noise(V)
-        if auto is None:
-            auto = estimate_noise(V, half_vector_lines(V, step_deg))
+        auto = estimate_noise(V, half_vector_lines(V, step_deg))
     return (
         float(auto[0] if opts.noise_abs is None else opts.noise_abs),
         float(auto[1] if opts.noise_rel is None else opts.noise_rel),
     )
-
-
-def _reciprocity_noise(V: np.ndarray, min_pairs: int = 20):
-    iu = np.triu_indices(V.shape[0], 1)
-    a, b = V[iu], V.T[iu]
-    ok = np.isfinite(a) & np.isfinite(b)
-    if ok.sum() < min_pairs:
-        return None
-    a, b = a[ok], b[ok]
-    d = np.abs(a - b) / np.sqrt(2.0)
-    m = 0.5 * (a + b)
-    top = float(np.max(np.abs(m)))
-    if top <= 0:
-        return 0.0, 0.0
-    low = np.abs(m) < 0.02 * top
-    floor = 1.4826 * float(np.median(d[low])) if low.sum() >= min_pairs else 0.0
-    high = m > 0.2 * top
-    rel = 0.0
-    if high.sum() >= min_pairs:
-        q = 1.4826 * float(np.median(d[high] / m[high]))
-        rel = float(np.sqrt(max(q**2 - (floor / float(np.median(m[high]))) ** 2, 0.0)))
-    return floor, rel
 
 
 def compare_planes(grids, noises, significance: float = 0.01, thetas=None) -> ThetaTest:

@@ -40,8 +40,8 @@ from estimation.profile import Profile
 class EstimateOptions:
     """Knobs of the estimator. Noise levels default to an estimate from the data itself."""
 
-    noise_abs: float | None = None  # absolute noise of V (length unit)
-    noise_rel: float | None = None  # relative noise of V
+    noise_abs: float | None = None  # absolute noise of one measured sample of V (length unit)
+    noise_rel: float | None = None  # relative noise of one measured sample of V
     refine: bool | None = None  # None: refine when the paper's estimate does not reproduce V
     max_joins: int = 64
     max_nodes: int = 100_000
@@ -354,7 +354,7 @@ def estimate_profile(
     if not top > 0:
         raise InputError("every measured value is zero or negative")
     notes: list[str] = []
-    auto = estimate_noise(V, half_vector_lines(V, step_deg))
+    auto = estimate_noise(V, half_vector_lines(V, step_deg))  # of one sample, like the options
     noise = (
         auto[0] if opts.noise_abs is None else opts.noise_abs,
         auto[1] if opts.noise_rel is None else opts.noise_rel,
@@ -442,8 +442,9 @@ def estimate_profile(
     timings["join_search"] = time.perf_counter() - t1
 
     t2 = time.perf_counter()
-    # the noise was estimated on reciprocity-averaged values: a raw sample whose reciprocal was
-    # also measured is noisier by sqrt(2)
+    # a join "reproduces V" within the noise: σ of one sample, with a margin of √2 where both
+    # orders were measured (the faces and occluders come from their average, and the margin
+    # accepted the right join more often in the noisy experiment: docs/estimator.md §4)
     raw = np.where(mask & mask.T, np.sqrt(2.0), 1.0)
     sig_all = (_sigma_v(np.where(mask, V, 0.0), noise) * raw)[mask]
     tol_max = 1e-6 * top if exact else 4.0 * float(np.max(sig_all))

@@ -78,19 +78,22 @@ def half_vector_lines(V: np.ndarray, step_deg: float) -> list[HalfVectorLine]:
 
 
 def estimate_noise(V: np.ndarray, lines: list[HalfVectorLine]) -> tuple[float, float]:
-    """Estimate (absolute floor, relative) noise of V from the data itself.
+    """Estimate the (absolute floor, relative) noise σ of **one measured sample** of V from the
+    data itself; both are 0 for exact data.
 
-    The floor comes from the bins whose maximum is small (no facet: V should be 0 there), as a
-    robust standard deviation (1.4826 × MAD about 0).
+    From reciprocity when at least 20 pairs were measured in both orders: V(i, r) = V(r, i)
+    exactly (Helmholtz; docs/forward-model.md), so d = (V(i,r) − V(r,i))/√2 has the noise of one
+    sample whatever the surface. floor = 1.4826·median|d| where V is below 2 % of its maximum;
+    rel from 1.4826·median(|d|/V) where V is above 20 % of it, less the floor's share.
 
-    The relative part comes from reciprocity where the data allow it: V(i, r) = V(r, i) exactly
-    (Helmholtz; docs/forward-model.md), so when both orders of a pair were measured their
-    difference is pure noise, of variance 2(floor² + rel²·V²). Exact data give 0 exactly.
-    Otherwise (a one-sided plan) it comes from the scatter of the top of each main face's
-    plateau around its median — with one guard: the plateau of exact data is a run of exactly
-    equal values (a fully lit and seen facet), which noisy data never show, so ties at the top
-    mean exact data. Both parts are 0 for exact data.
+    Otherwise (a one-sided plan, one sample a pair): the floor from the bins that hold no face
+    (robust σ about zero), the relative part from the scatter of the top of each main face's
+    plateau around its median — except that ties at the top (a fully lit facet gives a run of
+    exactly equal values, which noisy data never show) mean exact data.
     """
+    rec = _reciprocity_noise(V)
+    if rec is not None:
+        return rec
     finite = V[np.isfinite(V)]
     if finite.size == 0:
         return 0.0, 0.0
@@ -101,30 +104,30 @@ def estimate_noise(V: np.ndarray, lines: list[HalfVectorLine]) -> tuple[float, f
     if empty:
         vals = np.concatenate(empty)
         floor = 1.4826 * float(np.median(np.abs(vals)))
-    rel = _relative_noise_reciprocity(V, floor, top)
-    if rel is not None:
-        return floor, rel
     return floor, _relative_noise_plateau(lines, maxima, top)
 
 
-def _relative_noise_reciprocity(V: np.ndarray, floor: float, top: float) -> float | None:
-    """Relative noise from the differences of reciprocal pairs; None if too few were measured."""
+def _reciprocity_noise(V: np.ndarray, min_pairs: int = 20) -> tuple[float, float] | None:
+    """Per-sample (floor, rel) from the pairs measured in both orders; None if too few."""
     ii, jj = np.triu_indices(V.shape[0], k=1)
     a, b = V[ii, jj], V[jj, ii]
-    both = np.isfinite(a) & np.isfinite(b)
-    mean = 0.5 * (a + b)
-    big = both & (mean > 0.2 * top)
-    if big.sum() < 10:
+    ok = np.isfinite(a) & np.isfinite(b)
+    if ok.sum() < min_pairs:
         return None
-    diff = np.abs(a - b)[big]
-    if float(np.max(diff)) <= 1e-12 * top:
-        return 0.0
-    # |d| / sqrt(2) is one sample's deviation; remove the floor's share of it (the floor is
-    # measured on averaged values, sqrt(2) below a sample's) and return, like the floor, the
-    # noise of a reciprocity-averaged value
-    s = 1.4826 * float(np.median(diff / mean[big])) / np.sqrt(2.0)
-    f = floor / float(np.median(mean[big]))
-    return float(np.sqrt(max(s * s - 2.0 * f * f, 0.0) / 2.0))
+    a, b = a[ok], b[ok]
+    d = np.abs(a - b) / np.sqrt(2.0)
+    m = 0.5 * (a + b)
+    top = float(np.max(np.abs(m)))
+    if top <= 0 or float(np.max(d)) <= 1e-12 * top:
+        return 0.0, 0.0
+    low = np.abs(m) < 0.02 * top
+    floor = 1.4826 * float(np.median(d[low])) if low.sum() >= min_pairs else 0.0
+    high = m > 0.2 * top
+    rel = 0.0
+    if high.sum() >= min_pairs:
+        q = 1.4826 * float(np.median(d[high] / m[high]))
+        rel = float(np.sqrt(max(q**2 - (floor / float(np.median(m[high]))) ** 2, 0.0)))
+    return floor, rel
 
 
 def _relative_noise_plateau(lines: list[HalfVectorLine], maxima: np.ndarray, top: float) -> float:

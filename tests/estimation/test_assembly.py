@@ -219,7 +219,9 @@ def test_paper_rotated_structure_with_noise():
     s = assemble(pe, base=1.0)
     assert all(x.method in ("reference", "occluders") for x in s.sections)
     resid = np.array([x.residual for x in s.sections])
-    assert np.all(resid < 0.015)  # the occluders of the planes agree within their noise
+    # the occluders of the planes agree within their noise: RMS distance from the common ones
+    # under 2 % of the width (measured 0.4–1.3 %)
+    assert np.all(resid < 0.02 * truth.width)
     assert np.all(resid > 0)  # … and do not coincide exactly
     for row in reproduction(s, pe):
         assert row["section_rms"] < 1.5 * sigma  # every plane's V within its noise

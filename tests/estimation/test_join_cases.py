@@ -53,6 +53,23 @@ CASES = {
         [75.0, 126.0, 141.0, 106.5, 32.0, 155.0],
         [0.717642, 1.214886, 0.610527, 1.491745, 0.521682, 1.490973],
     ),
+    # a groove whose walls are both partial: the open wall's right occluder is the far wall's
+    # end, which fixes both extensions
+    "groove with two partial walls": (
+        [15.0, 147.0, 18.0, 23.0],
+        [1.196895, 0.839031, 1.411991, 1.466067],
+    ),
+    # two open faces with a hidden wall between them, and a groove bottom where two partial
+    # faces meet (the filler there collapses)
+    "nested open faces": (
+        [23.0, 66.5, 162.5, 61.5, 154.5],
+        [1.432996, 0.986138, 0.679512, 0.741044, 0.91353],
+    ),
+    # the far wall's left occluder is the open face's own hidden end
+    "far wall hangs off an open face": (
+        [41.5, 134.0, 19.5, 158.0],
+        [1.35529, 1.104053, 0.611577, 1.428545],
+    ),
     # an opposite-side run that only looked concurrent under the bin's tolerance
     "loose run rejected": (
         [36.0, 152.0, 95.5, 49.5, 72.0, 112.0],
@@ -94,8 +111,8 @@ def test_noise_estimate_is_zero_for_exact_data():
 
 @pytest.mark.parametrize("rel", [0.003, 0.01, 0.03])
 def test_noise_estimate_from_reciprocal_pairs(rel):
-    """Both orders measured with independent noise: the estimate is the noise of a
-    reciprocity-averaged value, rel/√2 and floor/√2."""
+    """Both orders measured with independent noise: the estimate is the noise of one sample,
+    from the differences of reciprocal pairs."""
     rng = np.random.default_rng(6)
     got = []
     for _ in range(12):
@@ -106,8 +123,8 @@ def test_noise_estimate_from_reciprocal_pairs(rel):
         floor, r = estimate_noise(data, half_vector_lines(data, 1.0))
         got.append((floor / top, r))
     floor, r = np.median(np.array(got), axis=0)
-    assert r == pytest.approx(rel / np.sqrt(2), rel=0.15)
-    assert floor == pytest.approx(1e-3 / np.sqrt(2), rel=0.15)
+    assert r == pytest.approx(rel, rel=0.15)
+    assert floor == pytest.approx(1e-3, rel=0.15)
 
 
 def test_noise_estimate_one_sided_plan():
@@ -120,3 +137,33 @@ def test_noise_estimate_one_sided_plan():
         data[np.tril_indices(V.shape[0])] = np.nan
         got.append(estimate_noise(data, half_vector_lines(data, 1.0))[1])
     assert np.median(got) == pytest.approx(0.01, rel=0.25)
+
+
+def test_refinement_cut_by_its_deadline_keeps_its_best_point(monkeypatch):
+    """A refinement stopped by its deadline returns the best parameters it evaluated, not its
+    starting point. The clock is made to run out after a fixed number of model evaluations."""
+    import estimation.refine as refine_mod
+    from estimation.estimator import FaceEstimate
+
+    truth = from_facets([60.0, 135.0, 45.0, 120.0], [1.0, 1.2, 0.8, 1.0])
+    V = visible_measure(truth, 1.0)
+    # a start off by 5 % in every length: far from the optimum, inside the bins
+    faces = [
+        FaceEstimate(int(round(2 * a)), a, a, 1.05 * L, 0)
+        for a, L in zip(truth.alpha_deg, truth.lengths, strict=True)
+    ]
+    start = from_facets(truth.alpha_deg, 1.05 * truth.lengths)
+    start_rms = float(np.sqrt(np.mean((visible_measure(start, 1.0) - V) ** 2)))
+
+    calls = {"n": 0}
+
+    class Clock:
+        @staticmethod
+        def perf_counter():
+            calls["n"] += 1
+            return 0.0 if calls["n"] < 20 else 1.0
+
+    monkeypatch.setattr(refine_mod, "time", Clock)
+    cut = refine_mod.refine_profile(V, 1.0, faces, (0.0, 0.0), uncertainty=False, deadline=0.5)
+    assert not cut.success  # the deadline stopped it
+    assert cut.rms < 0.5 * start_rms
