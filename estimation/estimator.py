@@ -529,6 +529,7 @@ def estimate_profile(
             if rmax <= tol_max:
                 break
         timings["refine_candidates"] = time.perf_counter() - t5
+    measured_lengths = [f.length for f in faces]
     for k, dk in enumerate(ext):
         faces[k].length += dk
     if rmax > tol_max and not fillers_in(prof, faces) and len(faces) > 2:
@@ -553,6 +554,21 @@ def estimate_profile(
     if fillers and rmax > tol_max:
         prof, Vm = _relax_fillers(prof, faces, order, V, mask, step_deg, ext)
         rmax, rrms = _residual(Vm, V, mask)
+    if exact and fillers and rmax > tol_max and time.perf_counter() < t0 + 0.6 * opts.time_budget_s:
+        # the filler did not close the residual: maybe it stood in for an occluder that a normal
+        # known only to its bin put slightly off. Try the joins with one more missed occluder and
+        # no filler, each refined, and keep the best if it fits V better
+        alt = _joins_without_fillers(
+            jfaces, faces, measured_lengths, misses + 1, V, mask, step_deg, noise, opts, t0
+        )
+        if alt is not None and alt[0] < rmax:
+            rmax, rrms, order, prof, Vm, lengths, alphas = alt
+            for k, f in enumerate(order):
+                faces[f].length = float(lengths[k])
+                faces[f].alpha_deg = float(alphas[k])
+            fillers = False
+            refined = True
+            notes.append("a join with one more missed occluder and no filler fits V better")
     if fillers:
         notes.append(
             f"{prof.n_facets - len(faces)} filler facet(s) where the light never reaches "
@@ -603,6 +619,34 @@ def estimate_profile(
         timings=timings,
         notes=notes,
     )
+
+
+def _joins_without_fillers(jfaces, faces, lengths0, misses, V, mask, step_deg, noise, opts, t0):
+    """Best refined join (no fillers) allowing ``misses`` unmet occluders: (rmax, rrms, order,
+    profile, V_model, lengths, alphas) or None."""
+    from estimation.refine import refine_profile
+
+    stop = t0 + 0.75 * opts.time_budget_s
+    res = search_joins(jfaces, opts.max_joins, opts.max_nodes, allow_misses=misses, deadline=stop)
+    ranked = []
+    for order, ext, verts in zip(res.orders, res.extensions, res.vertices, strict=True):
+        if verts.shape[0] != len(faces) + 1:
+            continue
+        Vm = visible_measure(Profile(verts[:, 0], verts[:, 1]), step_deg)
+        ranked.append((_residual(Vm, V, mask)[1], order, ext))
+    ranked.sort(key=lambda c: c[0])
+    best = None
+    for _, order, ext in ranked[:4]:
+        if time.perf_counter() > stop:
+            break
+        trial = [replace(faces[k], length=lengths0[k] + ext[k]) for k in order]
+        fit = refine_profile(
+            V, step_deg, trial, noise, uncertainty=False, max_nfev=30, deadline=stop
+        )
+        rmax, rrms = _residual(fit.V_model, V, mask)
+        if best is None or rmax < best[0]:
+            best = (rmax, rrms, order, fit.profile, fit.V_model, fit.lengths, fit.alphas)
+    return best
 
 
 def _zigzag(faces) -> tuple[int, ...]:
