@@ -245,22 +245,36 @@ def _refined_normals(occ, by_side, h_deg: float, half_bin: float, exact: bool):
     """(alpha, n_lines) from every first-pass run that fixes the normal inside the bin
     (estimation.occluders.refine_alpha). With exact data the run must be concurrent to rounding
     at that normal — a run that only looked concurrent under the bin's tolerance is not used —
-    and opposite-side ("either") runs count too, under whichever reading is concurrent."""
-    out = []
+    and opposite-side ("either") runs count too — with care: the left reading of a run is the
+    mirror image of its right reading, so both are exactly concurrent, at alpha and at
+    2h − alpha. Such a run fixes the normal only when the two agree (the normal on the bin
+    centre) or when a same-side run picks one of them."""
+    certain, mirrored_pairs = [], []
     rtol = 1e-7 if exact else None
     for o in occ:
         if o.side == "either" and not exact:
             continue
-        src = by_side[o.side]
-        run = [g for g in src if o.phi_range[0] <= g.phi_deg <= o.phi_range[1]]
-        readings = [(run, o.side)]
-        if o.side == "either":
-            mirrored = [GrazingLine(2 * h_deg - g.phi_deg, g.sigma, True) for g in run]
-            readings = [(run, "right"), (mirrored, "left")]
-        for lines, side in readings:
-            a = refine_alpha(lines, side, h_deg, half_bin, rtol=rtol)
+        run = [g for g in by_side[o.side] if o.phi_range[0] <= g.phi_deg <= o.phi_range[1]]
+        if o.side != "either":
+            a = refine_alpha(run, o.side, h_deg, half_bin, rtol=rtol)
             if a is not None:
-                out.append((a, o.n_lines))
+                certain.append((a, o.n_lines))
+            continue
+        mirrored = [GrazingLine(2 * h_deg - g.phi_deg, g.sigma, True) for g in run]
+        found = [
+            a
+            for lines, side in ((run, "right"), (mirrored, "left"))
+            if (a := refine_alpha(lines, side, h_deg, half_bin, rtol=rtol)) is not None
+        ]
+        if len(found) == 2 and abs(found[0] - found[1]) <= 1e-6:
+            certain.append((found[0], o.n_lines))
+        elif found:
+            mirrored_pairs.append((found, o.n_lines))
+    out = list(certain)
+    for found, n in mirrored_pairs:  # kept only where a same-side run agrees with one reading
+        for a in found:
+            if any(abs(a - c) <= 1e-6 for c, _ in certain):
+                out.append((a, n))
     return out
 
 
