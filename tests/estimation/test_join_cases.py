@@ -167,3 +167,23 @@ def test_refinement_cut_by_its_deadline_keeps_its_best_point(monkeypatch):
     cut = refine_mod.refine_profile(V, 1.0, faces, (0.0, 0.0), uncertainty=False, deadline=0.5)
     assert not cut.success  # the deadline stopped it
     assert cut.rms < 0.5 * start_rms
+
+
+def test_off_bin_centre_normals_are_not_mirrored():
+    """Normals off their bin centres: an opposite-side run is exactly concurrent at alpha and,
+    read from the other side, at its mirror 2h − alpha. Taking the mirror moved the 92.41° and
+    106.95° faces to 92.59° and 107.05°, and no join reproduced V."""
+    alpha = [160.4888, 92.4103, 32.3798, 108.5235, 131.5025, 106.9505, 152.5947]
+    truth = from_facets(alpha, [0.5396, 1.0286, 0.9593, 0.5623, 1.1413, 1.3526, 1.0929])
+    V = visible_measure(truth, 1.0)
+    faces = extract_faces(V, 1.0, (0.0, 0.0), float(V.max()))
+    got = {round(f.h_deg, 1): f.alpha_deg for f in faces}
+    for h, a in ((92.5, 92.4103), (107.0, 106.9505)):
+        # left at the bin centre (no same-side run decides) or right — never the mirror
+        assert got[h] == pytest.approx(h, abs=1e-9) or got[h] == pytest.approx(a, abs=1e-6)
+        assert got[h] != pytest.approx(2 * h - a, abs=1e-3)
+    est = estimate_profile(V, 1.0, EstimateOptions(time_budget_s=10.0))
+    assert np.max(np.abs(est.V_model - V)) <= 1e-6 * V.max()
+    final = {round(f.h_deg, 1): f.alpha_deg for f in est.faces}
+    assert final[92.5] == pytest.approx(92.4103, abs=1e-6)  # the refinement finds them
+    assert final[107.0] == pytest.approx(106.9505, abs=1e-6)
