@@ -115,9 +115,9 @@ def test_round_trip_on_generated_sections():
             )
     assert determined >= 4
     assert recovered_determined == determined
-    # measured: 16 of these 24 (docs/experiments.md has the large-sample figures); a floor
-    # against regressions, not the goal (99 %)
-    assert reproduced >= 0.6 * n
+    # measured: 22 of these 24 (16 at the end of the first session; docs/experiments.md has the
+    # large-sample figures); a floor against regressions, not the goal (99 %)
+    assert reproduced >= 0.8 * n
 
 
 def test_noise_and_instrument_gaps():
