@@ -96,6 +96,10 @@ def refine_profile(
         return r
 
     diff = np.concatenate([np.full(n, 1e-6 * L0.mean()), np.full(n, 1e-4 * step_deg)])
+    exact = floor == 0 and rel == 0
+    # exact data must be matched to 1e-6 of max V: the default tolerances (1e-8 on the cost)
+    # stop short of that; give it tight ones and more evaluations (the deadline still bounds it)
+    tols = {"ftol": 1e-15, "xtol": 1e-15, "gtol": 1e-15} if exact else {}
     try:
         fit = least_squares(
             residual,
@@ -103,8 +107,9 @@ def refine_profile(
             bounds=(lo, hi),
             x_scale="jac",
             diff_step=diff / np.maximum(np.abs(x0), 1e-12),
-            max_nfev=max_nfev,
+            max_nfev=max_nfev * 3 if exact else max_nfev,
             method="trf",
+            **tols,
         )
         p, jac, fun, ok, nfev = fit.x, fit.jac, fit.fun, bool(fit.success), int(fit.nfev)
     except _OutOfTime:
