@@ -2,7 +2,8 @@
 
 Generator (docs/experiments.md): n facets, n uniform in [n_min, n_max]; normals drawn without
 replacement from the half-vector grid h = m·s/2 inside [alpha_min, alpha_max] (one facet per
-normal, as the paper's method assumes, and on the grid so that a normal is knowable from its bin);
+normal, as the paper's method assumes, and on the grid so that a normal is knowable from its bin;
+``on_grid=False`` moves each anywhere inside its bin);
 lengths uniform in [0.5, 1.5]; facets joined in the drawn order from (0, 0).
 
 Outcomes per section: *recovered* (same number of vertices, every vertex within ``vertex_tol`` of
@@ -33,6 +34,9 @@ class GeneratorSettings:
     alpha_max: float = 165.0
     length_min: float = 0.5
     length_max: float = 1.5
+    # False: normals uniform in [alpha_min, alpha_max] (still one facet a half-vector bin), so a
+    # normal is not known from its bin and must come from the shadows
+    on_grid: bool = True
 
 
 def random_section(rng: np.random.Generator, step_deg: float, gen=GeneratorSettings()) -> Profile:
@@ -42,6 +46,10 @@ def random_section(rng: np.random.Generator, step_deg: float, gen=GeneratorSetti
     m_hi = int(np.floor(2 * gen.alpha_max / step_deg))
     m = rng.choice(np.arange(m_lo, m_hi + 1), size=n, replace=False)
     alpha = np.radians(m * step_deg / 2.0)
+    if not gen.on_grid:
+        # anywhere inside each drawn bin [h − s/4, h + s/4), kept inside [alpha_min, alpha_max]
+        a = m * step_deg / 2.0 + rng.uniform(-0.25, 0.25, n) * step_deg
+        alpha = np.radians(np.clip(a, gen.alpha_min, gen.alpha_max))
     L = rng.uniform(gen.length_min, gen.length_max, n)
     w = np.stack([L * np.sin(alpha), -L * np.cos(alpha)], axis=1)
     v = np.vstack([[0.0, 0.0], np.cumsum(w, axis=0)])

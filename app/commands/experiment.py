@@ -49,6 +49,11 @@ def register(sub: argparse._SubParsersAction) -> None:
     )
     p.add_argument("--min-facets", type=int, default=3)
     p.add_argument("--max-facets", type=int, default=8)
+    p.add_argument(
+        "--off-grid-normals",
+        action="store_true",
+        help="normals anywhere inside their half-vector bins, not on the bin centres",
+    )
     p.set_defaults(func=run)
 
 
@@ -77,7 +82,9 @@ def run(args: argparse.Namespace) -> int:
     if not 2 <= args.min_facets <= args.max_facets:
         raise InputError("--min-facets/--max-facets: need 2 <= min <= max")
     noise = (0.0, 0.0) if args.noise is None else tuple(args.noise)
-    gen = GeneratorSettings(n_min=args.min_facets, n_max=args.max_facets)
+    gen = GeneratorSettings(
+        n_min=args.min_facets, n_max=args.max_facets, on_grid=not args.off_grid_normals
+    )
     seeds = np.random.SeedSequence(args.seed).generate_state(args.sections)
     jobs = [(int(s), args.step_deg, noise, args.instrument, gen, args.time_budget) for s in seeds]
     t0 = time.perf_counter()
