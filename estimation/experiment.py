@@ -21,7 +21,7 @@ import numpy as np
 
 from estimation.estimator import EstimateOptions, estimate_profile
 from estimation.forward import visible_measure
-from estimation.grid import grid_angles
+from estimation.grid import grid_angles, half_vector_bin
 from estimation.profile import Profile
 from estimation.visibility import both_lit, lit_boundary
 
@@ -103,7 +103,11 @@ def run_section(
     vertex_tol=1e-6,
     brdf_tol=1e-6,
     time_budget_s: float = 2.0,
+    normals_on_grid: bool = True,
 ) -> SectionOutcome:
+    """Estimate one section from its V (with the noise and gaps asked for) and compare.
+    ``normals_on_grid=False`` (the off-grid generator): a section counts as determined only if
+    V also pins every normal inside its bin (normals_pinned)."""
     V = visible_measure(profile, step_deg)
     top = V.max()
     data = V.copy()
@@ -150,9 +154,42 @@ def run_section(
     determined = bool(fully_visible(profile, step_deg).all()) and _unique_true_join(
         profile, V, step_deg
     )
+    if determined and not normals_on_grid:
+        determined = normals_pinned(profile, V, step_deg)
     return SectionOutcome(
         profile.n_facets, recovered, reproduced, determined, res, dt, est.joins_reproducing > 1
     )
+
+
+def normals_pinned(
+    profile: Profile, V: np.ndarray, step_deg: float, turn_deg: float = 0.05, tol: float = 1e-6
+) -> bool:
+    """Does V fix every facet's normal inside its bin? Turning one facet by ±``turn_deg``
+    (the rest of the chain following) must change V by more than ``tol`` of max V. A facet that
+    is fully lit and casts and receives no shadow that depends on its angle leaves V unchanged,
+    so its normal is anywhere in its bin as far as V can tell."""
+    top = float(V.max())
+    vec = np.stack([profile.dx, profile.dz], 1)
+    bins = half_vector_bin(profile.alpha_deg, step_deg)
+    for k in range(profile.n_facets):
+        changed = False
+        for sign in (1.0, -1.0):
+            t = np.radians(sign * turn_deg)
+            c, s_ = np.cos(t), np.sin(t)
+            w = vec.copy()
+            w[k] = [c * vec[k, 0] + s_ * vec[k, 1], -s_ * vec[k, 0] + c * vec[k, 1]]
+            a_new = np.degrees(np.arctan2(w[k, 0], -w[k, 1]))
+            if half_vector_bin(np.array([a_new]), step_deg)[0] != bins[k]:
+                continue  # that way the normal leaves its bin: V changes for another reason
+            start = np.array([profile.x[0], profile.z[0]])
+            v = np.vstack([start, start + np.cumsum(w, 0)])
+            Vt = visible_measure(Profile(v[:, 0], v[:, 1]), step_deg)
+            if float(np.max(np.abs(Vt - V))) > tol * top:
+                changed = True
+                break
+        if not changed:
+            return False
+    return True
 
 
 def _unique_true_join(profile: Profile, V: np.ndarray, step_deg: float) -> bool:

@@ -31,3 +31,16 @@ def test_experiment_command_prints_its_table(capsys):
     assert "4 sections" in out and "BRDF reproduced" in out
     assert main(["experiment", "--sections", "3", "--seed", "3", "--off-grid-normals"]) == 0
     assert "3 sections" in capsys.readouterr().out
+
+
+def test_normals_pinned_tells_a_free_normal_from_a_pinned_one():
+    """A lone facet is fully lit and shadows nothing: V is the same for any normal in its bin.
+    In a V-groove each wall shadows the other, so turning either changes V."""
+    from estimation.experiment import normals_pinned
+    from estimation.forward import visible_measure
+    from estimation.profile import Profile
+
+    flat = Profile(np.array([0.0, 1.0]), np.array([0.0, 0.2]))
+    assert not normals_pinned(flat, visible_measure(flat, 1.0), 1.0)
+    groove = Profile(np.array([0.0, 1.0, 2.0]), np.array([0.0, -1.0, 0.0]))
+    assert normals_pinned(groove, visible_measure(groove, 1.0), 1.0)

@@ -72,6 +72,7 @@ def _one(job):
         vertex_tol=tol_v,
         brdf_tol=tol_b,
         time_budget_s=budget,
+        normals_on_grid=gen.on_grid,
     )
 
 
