@@ -595,33 +595,27 @@ def _close_options(faces, st: _State, unit, length, f):
     partial f (its start hidden by δ_f) P = E + o + δ_f e_f + q gives two linear equations for
     (δ_a, δ_f) — a hidden groove bottom; otherwise P − (S_a + L_a e_a + o + q) must lie along
     e_a. Returns (δ_a, δ_f) pairs, δ_f = 0 for a face that is not partial."""
-    t_a = st.open_t
-    a = st.order[t_a]
-    i_a = st.starts[t_a]
-    if st.grp[-1] != st.grp[i_a] + 1:
+    meet = _left_meetings(faces, st, unit, length, f)
+    if meet is None:
         return []
-    S_a = st.pts[i_a]
-    known = st.pts[: i_a + 1][st.grp[: i_a + 1] == st.grp[i_a]]
-    base = S_a + length[a] * unit[a] + st.pts[-1]
+    a, offsets = meet
     tol = max(faces[a].tol, faces[f].tol)
     e_a = unit[a]
     out = []
     e_f = unit[f]
     det = float(e_a[0] * e_f[1] - e_a[1] * e_f[0])
     solvable = faces[f].partial and abs(det) >= 1e-9
-    for q in faces[f].left:
-        for P in known:
-            rhs = P - base - q
-            if solvable:  # Cramer's rule for [e_a e_f] (δ_a, δ_f) = rhs
-                da = (rhs[0] * e_f[1] - rhs[1] * e_f[0]) / det
-                df = (e_a[0] * rhs[1] - e_a[1] * rhs[0]) / det
-                if da >= -tol and df >= -tol:
-                    out.append((max(float(da), 0.0), max(float(df), 0.0)))
-                continue
-            along = float(rhs @ e_a)
-            perp = abs(float(rhs[0] * e_a[1] - rhs[1] * e_a[0]))
-            if perp <= tol and along >= -tol:
-                out.append((max(along, 0.0), 0.0))
+    for rhs in offsets:
+        if solvable:  # Cramer's rule for [e_a e_f] (δ_a, δ_f) = rhs
+            da = (rhs[0] * e_f[1] - rhs[1] * e_f[0]) / det
+            df = (e_a[0] * rhs[1] - e_a[1] * rhs[0]) / det
+            if da >= -tol and df >= -tol:
+                out.append((max(float(da), 0.0), max(float(df), 0.0)))
+            continue
+        along = float(rhs @ e_a)
+        perp = abs(float(rhs[0] * e_a[1] - rhs[1] * e_a[0]))
+        if perp <= tol and along >= -tol:
+            out.append((max(along, 0.0), 0.0))
     return out
 
 
@@ -630,22 +624,28 @@ def _close_gap_options(faces, st: _State, unit, length, f) -> list[np.ndarray]:
     known relative to the open face a's start fixes the unknown group origin E = P − q − o; a's
     measured end and E are joined by a filler (see _gap_closes)."""
     t_open = st.open_t
-    a = st.order[t_open]
-    i_a = st.starts[t_open]
-    if st.grp[-1] != st.grp[i_a] + 1:
-        return []
     if t_open + 1 < len(st.gaps) and st.gaps[t_open + 1] is not None:
         return []
-    S_a = st.pts[i_a]
+    meet = _left_meetings(faces, st, unit, length, f)
+    if meet is None:
+        return []
+    return [gap for gap in meet[1] if gap[0] > faces[f].tol]
+
+
+def _left_meetings(faces, st: _State, unit, length, f):
+    """For the innermost open face a and a face f placed now: (a, offsets), one offset
+    P − (S_a + L_a e_a + o + q) for each left occluder q of f and each vertex P known relative to
+    a's start (o: the current end relative to a's unknown end). What an offset must be for f's
+    occluder to meet P — along e_a (a longer a), or anything (a filler) — is the caller's.
+    None when the current group is not a's."""
+    t_a = st.open_t
+    a = st.order[t_a]
+    i_a = st.starts[t_a]
+    if st.grp[-1] != st.grp[i_a] + 1:
+        return None
     known = st.pts[: i_a + 1][st.grp[: i_a + 1] == st.grp[i_a]]
-    base = S_a + length[a] * unit[a] + st.pts[-1]
-    out = []
-    for q in faces[f].left:
-        for P in known:
-            gap = P - base - q
-            if gap[0] > faces[f].tol:
-                out.append(gap)
-    return out
+    base = st.pts[i_a] + length[a] * unit[a] + st.pts[-1]
+    return a, [P - base - q for q in faces[f].left for P in known]
 
 
 def vertices_of(order, vectors: np.ndarray, extensions=None) -> np.ndarray:
