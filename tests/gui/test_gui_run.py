@@ -42,7 +42,9 @@ def test_start_pause_resume_abort(qtbot, window, messages):
     assert 30 <= stop.points < 3403
     assert w.points_seen == stop.points == len(w.data)
     assert w.link.lamp.status().on is False  # the lamp is off after an abort
-    assert w.act_start.isEnabled()
+    # Start comes back when the window hears that the engine thread has ended (a queued
+    # callback after run.wait), which can be a moment after run.active turns false
+    qtbot.waitUntil(w.act_start.isEnabled, timeout=5_000)
 
     # the session file holds exactly the points the views got, in order
     s = read_session(w.last_session_path)
