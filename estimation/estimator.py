@@ -388,11 +388,20 @@ def estimate_profile(
     vectors = _vectors(faces)
     scale = float(np.sum([f.length for f in faces]))
     half_bin = np.radians(step_deg / 4.0)
+    # an occluder and the vertex it must meet are joined through other faces, each vector
+    # known to its length's noise and, unless shadows refined it, its normal's half bin: every
+    # face's tolerance carries the whole chain's error, not only its own
+    chain = float(
+        np.sum(
+            [
+                3.0 * float(_sigma_v(f.length, noise))
+                + (0.0 if f.alpha_refined else f.length * half_bin)
+                for f in faces
+            ]
+        )
+    )
     jfaces = []
     for f, w in zip(faces, vectors, strict=True):
-        chain = len(faces) * (
-            float(_sigma_v(f.length, noise)) * 3 + (0 if f.alpha_refined else f.length * half_bin)
-        )
         jfaces.append(
             JoinFace(
                 vector=w,
@@ -507,7 +516,7 @@ def estimate_profile(
     rrms, rmax, order, prof, Vm, ext = candidates[0]
     refined = False
     vstd = None
-    if exact and rmax > tol_max and len(candidates) > 1:
+    if exact and rmax > tol_max:
         # normals off their bins' centres: no join is exact before refinement, and the best one
         # before it need not be the best after: refine the leading few and keep the best
         from estimation.refine import refine_profile

@@ -75,6 +75,17 @@ CASES = {
         [36.0, 152.0, 95.5, 49.5, 72.0, 112.0],
         [0.946794, 0.508664, 0.560366, 1.181978, 1.192413, 1.075209],
     ),
+    # normals off their bins' centres (the off-grid generator): the 145.88° face's normal is
+    # fixed by its shadows, yet its left occluder sits on a vertex placed through the 78.24°
+    # face, known only to its bin, so the tolerance must carry the whole chain's error
+    "off-centre normals, error carried by the chain": (
+        [159.479105, 78.237585, 145.880326],
+        [0.827829, 0.576703, 1.426663],
+    ),
+    "off-centre normals, five facets": (
+        [59.622998, 87.09174, 25.902444, 21.188083, 99.317813],
+        [0.517821, 0.873358, 1.168452, 1.446173, 1.008645],
+    ),
 }
 
 
