@@ -597,14 +597,24 @@ def estimate_profile(
             f"{prof.n_facets - len(faces)} filler facet(s) where the light never reaches "
             "(no main face shows them)"
         )
-    if need_refine and not fillers:
-        from estimation.refine import refine_profile
+    if need_refine and (not fillers or rmax > tol_max):
+        from estimation.refine import Filler, refine_profile
 
         t3 = time.perf_counter()
+        # the profile's facets in order: the faces (with the lengths the fillers' sliding left
+        # them), and each filler as a free vector
+        pos = _facet_positions(faces, order, prof, step_deg) if fillers else list(range(len(order)))
+        items = []
+        for j in range(prof.n_facets):
+            if j in pos:
+                f = faces[order[pos.index(j)]]
+                items.append(replace(f, length=float(prof.lengths[j])) if fillers else f)
+            else:
+                items.append(Filler((float(prof.dx[j]), float(prof.dz[j]))))
         fit = refine_profile(
             V,
             step_deg,
-            [faces[k] for k in order],
+            items,
             noise,
             uncertainty=opts.uncertainty,
             deadline=t0 + opts.time_budget_s,
@@ -615,8 +625,8 @@ def estimate_profile(
             refined = True
             vstd = fit.vertex_std
             for k, f in enumerate(order):
-                faces[f].length = float(fit.lengths[k])
-                faces[f].alpha_deg = float(fit.alphas[k])
+                faces[f].length = float(fit.lengths[pos[k]])
+                faces[f].alpha_deg = float(fit.alphas[pos[k]])
         timings["refine"] = time.perf_counter() - t3
     occ_abs = _absolute_occluders(faces, order, prof, step_deg)
     timings["total"] = time.perf_counter() - t0

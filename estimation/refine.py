@@ -7,6 +7,9 @@ their half-vector bins, [h − s/4, h + s/4] (a facet that left its bin would ch
 it feeds, a jump the local model cannot see). Weights w_n = 1/σ_n² from the noise model
 σ_n² = floor² + (rel·V)². The vertices are v_0 = (0, 0), v_{k+1} = v_k + L_k (sin α_k, −cos α_k).
 
+Filler facets (estimation.estimator: facets the light never reaches, which no main face shows)
+may sit between the faces; each is refined as a free vector (dx, dz) with dx > 0.
+
 Uncertainty: the covariance of the parameters is s²(JᵀJ)⁻¹ at the solution (s² the reduced
 chi-square, or 1 when the weights are absolute), propagated linearly to the vertices.
 """
@@ -26,8 +29,8 @@ from estimation.profile import Profile
 @dataclass
 class RefineResult:
     profile: Profile
-    lengths: np.ndarray
-    alphas: np.ndarray
+    lengths: np.ndarray  # per item of ``faces`` (a filler's: its vector's length)
+    alphas: np.ndarray  # degrees, per item (a filler's: its vector's direction)
     V_model: np.ndarray
     rms: float
     vertex_std: np.ndarray | None
@@ -35,53 +38,79 @@ class RefineResult:
     nfev: int
 
 
-def _vertices(L, alpha_deg):
-    a = np.radians(alpha_deg)
-    w = np.stack([L * np.sin(a), -L * np.cos(a)], axis=1)
+@dataclass(frozen=True)
+class Filler:
+    """A facet that no main face shows, refined as a free vector (dx, dz) in length units."""
+
+    vector: tuple[float, float]
+
+
+def _vectors(p: np.ndarray, is_face: np.ndarray) -> np.ndarray:
+    """(n, 2) facet vectors from the parameters: faces (L, alpha [deg]), fillers (dx, dz)."""
+    a = np.radians(p[1::2])
+    return np.where(
+        is_face[:, None],
+        np.stack([p[0::2] * np.sin(a), -p[0::2] * np.cos(a)], axis=1),
+        np.stack([p[0::2], p[1::2]], axis=1),
+    )
+
+
+def _vertices(w: np.ndarray) -> np.ndarray:
     return np.vstack([[0.0, 0.0], np.cumsum(w, axis=0)])
 
 
-def _vertex_jacobian(L, alpha_deg):
-    """d(vertices)/d(L, alpha) as an ((n+1)·2, 2n) matrix (alpha in degrees)."""
-    n = L.size
-    a = np.radians(alpha_deg)
+def _vertex_jacobian(p: np.ndarray, is_face: np.ndarray) -> np.ndarray:
+    """d(vertices)/d(parameters) as an ((n+1)·2, 2n) matrix (alpha in degrees); parameters
+    interleaved per item: (L_k, alpha_k) for a face, (dx_k, dz_k) for a filler."""
+    n = is_face.size
     J = np.zeros((n + 1, 2, 2 * n))
     for k in range(n):
-        dL = np.array([np.sin(a[k]), -np.cos(a[k])])
-        da = L[k] * np.array([np.cos(a[k]), np.sin(a[k])]) * np.pi / 180.0
-        J[k + 1 :, :, k] = dL
-        J[k + 1 :, :, n + k] = da
+        if is_face[k]:
+            L, a = p[2 * k], np.radians(p[2 * k + 1])
+            J[k + 1 :, :, 2 * k] = [np.sin(a), -np.cos(a)]
+            J[k + 1 :, :, 2 * k + 1] = L * np.array([np.cos(a), np.sin(a)]) * np.pi / 180.0
+        else:
+            J[k + 1 :, 0, 2 * k] = 1.0
+            J[k + 1 :, 1, 2 * k + 1] = 1.0
     return J.reshape((n + 1) * 2, 2 * n)
 
 
 def refine_profile(
     V, step_deg, faces, noise, uncertainty=True, max_nfev=60, deadline: float | None = None
 ) -> RefineResult:
-    """Refine the facets ``faces`` (in join order; objects with ``length``, ``alpha_deg`` and
-    ``h_deg``) against the grid ``V`` (NaN = not measured)."""
-    g = V.shape[0]
+    """Refine the facets ``faces`` (in profile order; objects with ``length``, ``alpha_deg`` and
+    ``h_deg``, or :class:`Filler`) against the grid ``V`` (NaN = not measured)."""
     ii, jj = np.indices(V.shape)
-    # only the samples of the faces' half-vector bins can change: a facet stays in its bin
-    bins = np.array([int(round(2 * f.h_deg / step_deg)) for f in faces])
-    in_bins = np.isin(ii + jj + 2, bins)
-    mask = np.isfinite(V) & in_bins
+    is_face = np.array([not isinstance(f, Filler) for f in faces])
+    main = [f for f in faces if not isinstance(f, Filler)]
+    # only the samples of the faces' half-vector bins can change: a face stays in its bin, and
+    # a filler that turned visible would show in the caller's residual over every sample
+    bins = np.array([int(round(2 * f.h_deg / step_deg)) for f in main])
+    mask = np.isfinite(V) & np.isin(ii + jj + 2, bins)
     data = V[mask]
-    del g
     floor, rel = noise
     top = float(np.nanmax(V))
     sigma = np.sqrt(floor**2 + (rel * np.abs(data)) ** 2 + (1e-6 * top) ** 2)
     n = len(faces)
-    L0 = np.array([f.length for f in faces], float)
-    a0 = np.array([f.alpha_deg for f in faces], float)
-    h = np.array([f.h_deg for f in faces], float)
+    scale = float(sum(f.length for f in main)) / max(len(main), 1)
     half = step_deg / 4.0
     eps = 1e-7 * step_deg
-    lo = np.concatenate([np.full(n, 1e-9 * L0.sum()), h - half + eps])
-    hi = np.concatenate([np.full(n, np.inf), h + half - eps])
-    x0 = np.clip(np.concatenate([L0, a0]), lo, hi)
+    x0, lo, hi, diff = (np.empty(2 * n) for _ in range(4))
+    for k, f in enumerate(faces):
+        if isinstance(f, Filler):
+            x0[2 * k : 2 * k + 2] = f.vector
+            lo[2 * k : 2 * k + 2] = (1e-9 * scale, -np.inf)
+            hi[2 * k : 2 * k + 2] = (np.inf, np.inf)
+            diff[2 * k : 2 * k + 2] = 1e-6 * scale
+        else:
+            x0[2 * k : 2 * k + 2] = (f.length, f.alpha_deg)
+            lo[2 * k : 2 * k + 2] = (1e-9 * scale * len(main), f.h_deg - half + eps)
+            hi[2 * k : 2 * k + 2] = (np.inf, f.h_deg + half - eps)
+            diff[2 * k : 2 * k + 2] = (1e-6 * scale, 1e-4 * step_deg)
+    x0 = np.clip(x0, lo, hi)
 
     def model(p):
-        v = _vertices(p[:n], p[n:])
+        v = _vertices(_vectors(p, is_face))
         return visible_measure(Profile(v[:, 0], v[:, 1]), step_deg)
 
     best = {"cost": np.inf, "p": x0}
@@ -95,7 +124,6 @@ def refine_profile(
             best["cost"], best["p"] = cost, p.copy()
         return r
 
-    diff = np.concatenate([np.full(n, 1e-6 * L0.mean()), np.full(n, 1e-4 * step_deg)])
     exact = floor == 0 and rel == 0
     # exact data must be matched to 1e-6 of max V: the default tolerances (1e-8 on the cost)
     # stop short of that; give it tight ones and more evaluations (the deadline still bounds it)
@@ -116,24 +144,26 @@ def refine_profile(
         # out of time: keep the best point evaluated so far, not the start
         p, jac, fun, ok, nfev = best["p"], None, None, False, 0
         uncertainty = False
-    v = _vertices(p[:n], p[n:])
+    w = _vectors(p, is_face)
+    v = _vertices(w)
     prof = Profile(v[:, 0], v[:, 1])
     Vm = visible_measure(prof, step_deg)
     full = np.isfinite(V)
     r = Vm[full] - V[full]  # over every measured sample, like the caller's residual
     vstd = None
     if uncertainty and jac is not None:
-        J = jac
         dof = max(data.size - 2 * n, 1)
         chi2 = float(np.sum(fun**2)) / dof
         try:
-            cov = np.linalg.pinv(J.T @ J) * (chi2 if floor == 0 and rel == 0 else max(chi2, 1.0))
-            Jv = _vertex_jacobian(p[:n], p[n:])
+            cov = np.linalg.pinv(jac.T @ jac) * (chi2 if exact else max(chi2, 1.0))
+            Jv = _vertex_jacobian(p, is_face)
             cv = Jv @ cov @ Jv.T
             vstd = np.sqrt(np.clip(np.diag(cv), 0, None)).reshape(n + 1, 2)
         except np.linalg.LinAlgError:
             vstd = None
-    return RefineResult(prof, p[:n], p[n:], Vm, float(np.sqrt(np.mean(r**2))), vstd, ok, nfev)
+    lengths = np.hypot(w[:, 0], w[:, 1])
+    alphas = np.degrees(np.arctan2(w[:, 0], -w[:, 1]))
+    return RefineResult(prof, lengths, alphas, Vm, float(np.sqrt(np.mean(r**2))), vstd, ok, nfev)
 
 
 class _OutOfTime(Exception):

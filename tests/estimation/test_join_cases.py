@@ -82,6 +82,12 @@ CASES = {
         [159.479105, 78.237585, 145.880326],
         [0.827829, 0.576703, 1.426663],
     ),
+    # off-centre normals and a facet the light never reaches: the filler is refined with the
+    # faces, as a free vector
+    "off-centre normals around a filler": (
+        [87.923802, 23.301824, 129.430569, 153.757765],
+        [1.498426, 0.636714, 0.838997, 0.800906],
+    ),
     "off-centre normals, five facets": (
         [59.622998, 87.09174, 25.902444, 21.188083, 99.317813],
         [0.517821, 0.873358, 1.168452, 1.446173, 1.008645],
