@@ -340,6 +340,17 @@ def extract_faces(V: np.ndarray, step_deg: float, noise, top: float) -> list[Fac
     return faces
 
 
+def rough_pieces(d: np.ndarray, min_pieces: int = 2, quantile: float = 25.0) -> np.ndarray:
+    """How many pieces each main face of length ``d`` (length unit) becomes on the rough-surface
+    path: at least ``min_pieces``, and about one per ``quantile``-th percentile of the face
+    lengths. On a real surface a bin's d(h) is the sum of several facets (on the stylus profile
+    xy-1, 21 horizontal facets make one face 12× the median), and a face that long cannot cast
+    or receive the shadows of 21 separate facets; two pieces for the rest keep a face free to
+    be apart from its twin (docs/estimator.md §5)."""
+    ell = float(np.percentile(d, quantile))
+    return np.maximum(min_pieces, np.rint(d / ell)).astype(int)
+
+
 def _vectors(faces):
     a = np.radians([f.alpha_deg for f in faces])
     L = np.array([f.length for f in faces])
@@ -422,13 +433,18 @@ def estimate_profile(
     many = len(faces) > opts.max_search_faces
     if many:
         # a rough surface: no join search can finish, and one facet per bin is too coarse —
-        # split every face in two (the pieces keep d(h) where both are seen) and search orders
-        # on V directly (estimation.anneal)
-        faces = [replace(f, length=f.length / 2, occluders=[]) for f in faces for _ in (0, 1)]
+        # split every face into pieces and search orders on V directly (estimation.anneal)
+        n_main = len(faces)
+        pieces = rough_pieces(np.array([f.length for f in faces]))
+        faces = [
+            replace(f, length=f.length / k, occluders=[])
+            for f, k in zip(faces, pieces, strict=True)
+            for _ in range(k)
+        ]
         vectors = _vectors(faces)
         notes.append(
-            f"{len(faces) // 2} main faces: too many for the join search; each split in two and "
-            "ordered on V by annealing"
+            f"{n_main} main faces: too many for the join search; split into {len(faces)} pieces "
+            "and ordered on V by annealing"
         )
     for misses in range(0, 0 if many else n_occ + 1):
         result = search_joins(
@@ -516,7 +532,7 @@ def estimate_profile(
     rrms, rmax, order, prof, Vm, ext = candidates[0]
     refined = False
     vstd = None
-    if exact and rmax > tol_max:
+    if exact and rmax > tol_max and not many:
         # normals off their bins' centres: no join is exact before refinement, and the best one
         # before it need not be the best after: refine the leading few and keep the best
         from estimation.refine import refine_profile
