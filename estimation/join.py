@@ -272,6 +272,11 @@ def _try_close(st: _State, faces, unit, length) -> float | None:
     if st.grp[-1] != g_open:
         return None
     after = st.pts[st.grp == g_open][::-1]  # newest first
+    # and the pending right occluders of the faces after it: a vertex still to come (two
+    # faces' grazing rays meeting at one hidden wall's top, reached by a filler later)
+    ahead = [(x, z) for x, z, _, pg, alts in st.pend if pg == g_open and alts is None]
+    if ahead:
+        after = np.concatenate((after, np.array(ahead)))
     e = unit[f]
     for q in (*faces[f].right, *(qr for qr, _ in faces[f].either)):
         for off in after:
@@ -507,6 +512,14 @@ def search_joins(
                             gvec = P - q - end
                             if gvec[0] > face.tol:
                                 options.append((0.0, None, ("gap", gvec, gs)))
+            if max_gaps and t > 0 and st.pend and st.open_t is None:
+                if sum(gp is not None for gp in st.gaps) < max_gaps:
+                    # a hidden wall up to a pending right occluder: the occluder is the
+                    # filler's far end, where this face starts (its left side unseen)
+                    end, g = st.pts[-1], st.grp[-1]
+                    for x, z, tol, pg, _ in st.pend:
+                        if pg == g and x > end[0] + tol:
+                            options.append((0.0, None, ("gap", np.array([x, z]) - end)))
             for d, side, merge in options:
                 if merge is not None and merge[0] == "gap":
                     src = merge[2] if len(merge) > 2 else st

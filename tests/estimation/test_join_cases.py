@@ -75,6 +75,17 @@ CASES = {
         [36.0, 152.0, 95.5, 49.5, 72.0, 112.0],
         [0.946794, 0.508664, 0.560366, 1.181978, 1.192413, 1.075209],
     ),
+    # a hidden wall (161.7°) whose top both the open first face's and the 76.7° face's right
+    # occluders are: the two pending occluders meeting fixes the open face, and a filler
+    # reaches the shared point
+    "hidden wall at two faces' occluders": (
+        [22.308273, 76.667869, 161.720363, 35.574578],
+        [1.46439, 0.977538, 1.023811, 0.574091],
+    ),
+    "hidden wall, on the grid": (
+        [19.0, 69.0, 146.5, 25.0, 125.5],
+        [1.244446, 1.027139, 0.590271, 1.233769, 0.627595],
+    ),
     # normals off their bins' centres (the off-grid generator): the 145.88° face's normal is
     # fixed by its shadows, yet its left occluder sits on a vertex placed through the 78.24°
     # face, known only to its bin, so the tolerance must carry the whole chain's error
