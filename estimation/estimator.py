@@ -550,6 +550,7 @@ def estimate_profile(
                 uncertainty=False,
                 max_nfev=30,
                 deadline=t0 + 0.5 * opts.time_budget_s,
+                hold_known=exact and not many,
             )
             f_max, f_rrms = _residual(fit.V_model, V, mask)
             if f_rrms < rrms:
@@ -634,6 +635,7 @@ def estimate_profile(
             noise,
             uncertainty=opts.uncertainty,
             deadline=t0 + opts.time_budget_s,
+            hold_known=exact and not many,
         )
         if fit.rms < rrms:
             prof, Vm = fit.profile, fit.V_model
@@ -690,7 +692,14 @@ def _joins_without_fillers(jfaces, faces, lengths0, misses, V, mask, step_deg, n
             break
         trial = [replace(faces[k], length=lengths0[k] + ext[k]) for k in order]
         fit = refine_profile(
-            V, step_deg, trial, noise, uncertainty=False, max_nfev=30, deadline=stop
+            V,
+            step_deg,
+            trial,
+            noise,
+            uncertainty=False,
+            max_nfev=30,
+            deadline=stop,
+            hold_known=noise == (0.0, 0.0),
         )
         rmax, rrms = _residual(fit.V_model, V, mask)
         if best is None or rmax < best[0]:

@@ -76,10 +76,23 @@ def _vertex_jacobian(p: np.ndarray, is_face: np.ndarray) -> np.ndarray:
 
 
 def refine_profile(
-    V, step_deg, faces, noise, uncertainty=True, max_nfev=60, deadline: float | None = None
+    V,
+    step_deg,
+    faces,
+    noise,
+    uncertainty=True,
+    max_nfev=60,
+    deadline: float | None = None,
+    hold_known: bool = False,
 ) -> RefineResult:
     """Refine the facets ``faces`` (in profile order; objects with ``length``, ``alpha_deg`` and
-    ``h_deg``, or :class:`Filler`) against the grid ``V`` (NaN = not measured)."""
+    ``h_deg``, or :class:`Filler`) against the grid ``V`` (NaN = not measured).
+
+    ``hold_known`` (exact data): keep what the data already fix exactly — the length of a face
+    seen whole (``partial`` false: d(h) is its length) and the normal of a face whose grazing
+    lines fixed it (``alpha_refined``). Left free, those only give the fit directions in which
+    to wander (V is not smooth where a shadow changes its caster), and the normals known only
+    to their bins are then not found."""
     ii, jj = np.indices(V.shape)
     is_face = np.array([not isinstance(f, Filler) for f in faces])
     main = [f for f in faces if not isinstance(f, Filler)]
@@ -108,20 +121,31 @@ def refine_profile(
             hi[2 * k : 2 * k + 2] = (np.inf, f.h_deg + half - eps)
             diff[2 * k : 2 * k + 2] = (1e-6 * scale, 1e-4 * step_deg)
     x0 = np.clip(x0, lo, hi)
+    free = np.ones(2 * n, bool)
+    if hold_known:
+        for k, f in enumerate(faces):
+            if not isinstance(f, Filler):
+                free[2 * k] = bool(getattr(f, "partial", True))
+                free[2 * k + 1] = not getattr(f, "alpha_refined", False)
+    if not free.any():
+        free[:] = True  # nothing to fit: let the fit confirm the start (uncertainty needs it)
+    full_p = x0.copy()
 
-    def model(p):
+    def model(q):
+        p = full_p.copy()
+        p[free] = q
         v = _vertices(_vectors(p, is_face))
         return visible_measure(Profile(v[:, 0], v[:, 1]), step_deg)
 
-    best = {"cost": np.inf, "p": x0}
+    best = {"cost": np.inf, "p": x0[free]}
 
-    def residual(p):
+    def residual(q):
         if deadline is not None and time.perf_counter() > deadline:
-            raise _OutOfTime(p)
-        r = (model(p)[mask] - data) / sigma
+            raise _OutOfTime(q)
+        r = (model(q)[mask] - data) / sigma
         cost = float(r @ r)
         if cost < best["cost"]:
-            best["cost"], best["p"] = cost, p.copy()
+            best["cost"], best["p"] = cost, q.copy()
         return r
 
     exact = floor == 0 and rel == 0
@@ -131,19 +155,21 @@ def refine_profile(
     try:
         fit = least_squares(
             residual,
-            x0,
-            bounds=(lo, hi),
+            x0[free],
+            bounds=(lo[free], hi[free]),
             x_scale="jac",
-            diff_step=diff / np.maximum(np.abs(x0), 1e-12),
+            diff_step=(diff / np.maximum(np.abs(x0), 1e-12))[free],
             max_nfev=max_nfev * 3 if exact else max_nfev,
             method="trf",
             **tols,
         )
-        p, jac, fun, ok, nfev = fit.x, fit.jac, fit.fun, bool(fit.success), int(fit.nfev)
+        q, jac, fun, ok, nfev = fit.x, fit.jac, fit.fun, bool(fit.success), int(fit.nfev)
     except _OutOfTime:
         # out of time: keep the best point evaluated so far, not the start
-        p, jac, fun, ok, nfev = best["p"], None, None, False, 0
+        q, jac, fun, ok, nfev = best["p"], None, None, False, 0
         uncertainty = False
+    p = full_p.copy()
+    p[free] = q
     w = _vectors(p, is_face)
     v = _vertices(w)
     prof = Profile(v[:, 0], v[:, 1])
@@ -152,10 +178,13 @@ def refine_profile(
     r = Vm[full] - V[full]  # over every measured sample, like the caller's residual
     vstd = None
     if uncertainty and jac is not None:
-        dof = max(data.size - 2 * n, 1)
+        dof = max(data.size - int(free.sum()), 1)
         chi2 = float(np.sum(fun**2)) / dof
         try:
-            cov = np.linalg.pinv(jac.T @ jac) * (chi2 if exact else max(chi2, 1.0))
+            cov = np.zeros((2 * n, 2 * n))  # held parameters: known exactly
+            cov[np.ix_(free, free)] = np.linalg.pinv(jac.T @ jac) * (
+                chi2 if exact else max(chi2, 1.0)
+            )
             Jv = _vertex_jacobian(p, is_face)
             cv = Jv @ cov @ Jv.T
             vstd = np.sqrt(np.clip(np.diag(cv), 0, None)).reshape(n + 1, 2)

@@ -99,6 +99,12 @@ CASES = {
         [87.923802, 23.301824, 129.430569, 153.757765],
         [1.498426, 0.636714, 0.838997, 0.800906],
     ),
+    # the right join at once, but refining every length and normal wandered off: the lengths
+    # of faces seen whole and the normals fixed by shadows are held
+    "off-centre normals, the known held": (
+        [153.192594, 47.364687, 43.923967, 128.60481, 59.397708],
+        [1.232248, 1.479889, 0.862098, 1.037035, 0.521004],
+    ),
     "off-centre normals, five facets": (
         [59.622998, 87.09174, 25.902444, 21.188083, 99.317813],
         [0.517821, 0.873358, 1.168452, 1.446173, 1.008645],
@@ -215,3 +221,31 @@ def test_off_bin_centre_normals_are_not_mirrored():
     final = {round(f.h_deg, 1): f.alpha_deg for f in est.faces}
     assert final[92.5] == pytest.approx(92.4103, abs=1e-6)  # the refinement finds them
     assert final[107.0] == pytest.approx(106.9505, abs=1e-6)
+
+
+def test_refinement_holds_what_exact_data_fix_and_finds_the_rest():
+    """hold_known: lengths of faces seen whole and normals fixed by shadows stay exactly as
+    given; a normal known only to its bin is found (to 1e-6°) from the shadows it casts."""
+    from estimation.estimator import FaceEstimate
+    from estimation.refine import refine_profile
+
+    alpha = [153.192594, 47.364687, 43.923967, 128.60481, 59.397708]
+    lengths = [1.232248, 1.479889, 0.862098, 1.037035, 0.521004]
+    truth = from_facets(alpha, lengths)
+    V = visible_measure(truth, 1.0)
+    faces = [
+        FaceEstimate(int(np.floor(2 * a + 0.5)), np.floor(2 * a + 0.5) / 2, a, L, 0)
+        for a, L in zip(alpha, lengths, strict=True)
+    ]
+    for k, f in enumerate(faces):
+        f.alpha_refined = k in (2, 3)  # as extract_faces finds them
+        if not f.alpha_refined:
+            f.alpha_deg = f.h_deg  # 153.0, 47.5 and 59.5: only their bins are known
+    fit = refine_profile(V, 1.0, faces, (0.0, 0.0), uncertainty=False, hold_known=True)
+    np.testing.assert_allclose(fit.alphas[2:4], alpha[2:4], rtol=0, atol=1e-12)
+    np.testing.assert_allclose(fit.lengths, lengths, rtol=0, atol=1e-12)
+    assert abs(fit.alphas[1] - alpha[1]) < 1e-6  # the shadows it casts fix it
+    assert np.max(np.abs(fit.V_model - V)) <= 1e-9 * V.max()
+    # the same start with every parameter free does not get there (it used to be the rule)
+    loose = refine_profile(V, 1.0, faces, (0.0, 0.0), uncertainty=False)
+    assert np.max(np.abs(loose.V_model - V)) > 1e-6 * V.max()
