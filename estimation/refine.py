@@ -2,7 +2,8 @@
 
 Started from the paper's estimate (the join's order, lengths d(h) and normals), the lengths L_k
 and normal angles alpha_k are adjusted to minimise Σ w_n (V_model − V_data)² over the measured
-samples, with scipy.optimize.least_squares (trust-region reflective). The normals stay inside
+samples, with scipy.optimize.least_squares (trust-region reflective; dogbox for exact data). The
+normals stay inside
 their half-vector bins, [h − s/4, h + s/4] (a facet that left its bin would change which samples
 it feeds, a jump the local model cannot see). Weights w_n = 1/σ_n² from the noise model
 σ_n² = floor² + (rel·V)². The vertices are v_0 = (0, 0), v_{k+1} = v_k + L_k (sin α_k, −cos α_k).
@@ -152,19 +153,34 @@ def refine_profile(
     # exact data must be matched to 1e-6 of max V: the default tolerances (1e-8 on the cost)
     # stop short of that; give it tight ones and more evaluations (the deadline still bounds it)
     tols = {"ftol": 1e-15, "xtol": 1e-15, "gtol": 1e-15} if exact else {}
-    try:
-        fit = least_squares(
-            residual,
-            x0[free],
-            bounds=(lo[free], hi[free]),
-            x_scale="jac",
-            diff_step=(diff / np.maximum(np.abs(x0), 1e-12))[free],
-            max_nfev=max_nfev * 3 if exact else max_nfev,
-            method="trf",
-            **tols,
-        )
+    # exact data: dogbox first. Off-grid normals sit anywhere in their bins, often near a bound,
+    # where trf's reflective scaling shrinks its steps to a crawl (hundreds of evaluations short
+    # of 1e-6 where dogbox needs 4–9); trf from the same start when dogbox stops short (it does
+    # around some fillers)
+    methods = ("dogbox", "trf") if exact else ("trf",)
+    done = None
+    for method in methods:
+        try:
+            fit = least_squares(
+                residual,
+                x0[free],
+                bounds=(lo[free], hi[free]),
+                x_scale="jac",
+                diff_step=(diff / np.maximum(np.abs(x0), 1e-12))[free],
+                max_nfev=max_nfev * 3 if exact else max_nfev,
+                method=method,
+                **tols,
+            )
+        except _OutOfTime:
+            break
+        if done is None or fit.cost < done[1].cost:
+            done = (method, fit)
+        if not exact or float(np.max(np.abs(fit.fun))) <= 1.0:  # r in units of 1e-6 of max V
+            break
+    if done is not None and 2.0 * done[1].cost <= best["cost"] * (1 + 1e-12):
+        fit = done[1]
         q, jac, fun, ok, nfev = fit.x, fit.jac, fit.fun, bool(fit.success), int(fit.nfev)
-    except _OutOfTime:
+    else:
         # out of time: keep the best point evaluated so far, not the start
         q, jac, fun, ok, nfev = best["p"], None, None, False, 0
         uncertainty = False

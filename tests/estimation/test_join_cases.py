@@ -105,6 +105,15 @@ CASES = {
         [153.192594, 47.364687, 43.923967, 128.60481, 59.397708],
         [1.232248, 1.479889, 0.862098, 1.037035, 0.521004],
     ),
+    # the right join, but trf crawled (normals near their bins' bounds): dogbox converges
+    "off-centre normals near the bounds, four facets": (
+        [15.214057, 129.694864, 125.990251, 23.47738],
+        [1.166993, 1.358755, 0.837298, 1.293655],
+    ),
+    "off-centre normals near the bounds, seven facets": (
+        [22.260061, 50.028442, 61.495319, 100.548999, 88.114789, 123.51237, 21.031519],
+        [0.991784, 1.115207, 0.748127, 1.052613, 1.172387, 0.691113, 1.490367],
+    ),
     "off-centre normals, five facets": (
         [59.622998, 87.09174, 25.902444, 21.188083, 99.317813],
         [0.517821, 0.873358, 1.168452, 1.446173, 1.008645],
@@ -246,6 +255,3 @@ def test_refinement_holds_what_exact_data_fix_and_finds_the_rest():
     np.testing.assert_allclose(fit.lengths, lengths, rtol=0, atol=1e-12)
     assert abs(fit.alphas[1] - alpha[1]) < 1e-6  # the shadows it casts fix it
     assert np.max(np.abs(fit.V_model - V)) <= 1e-9 * V.max()
-    # the same start with every parameter free does not get there (it used to be the rule)
-    loose = refine_profile(V, 1.0, faces, (0.0, 0.0), uncertainty=False)
-    assert np.max(np.abs(loose.V_model - V)) > 1e-6 * V.max()
