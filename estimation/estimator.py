@@ -538,14 +538,22 @@ def estimate_profile(
         from estimation.refine import refine_profile
 
         t5 = time.perf_counter()
+        start = [(f.length, f.alpha_deg) for f in faces]
         for _, _, c_order, c_prof, _, c_ext in candidates[:4]:
-            if c_prof.n_facets > len(faces) or time.perf_counter() > t0 + 0.5 * opts.time_budget_s:
+            if time.perf_counter() > t0 + 0.5 * opts.time_budget_s:
                 continue
-            trial = [replace(faces[k], length=faces[k].length + c_ext[k]) for k in c_order]
+            trial = [
+                replace(f, length=start[k][0] + c_ext[k], alpha_deg=start[k][1])
+                for k, f in enumerate(faces)
+            ]
+            if c_prof.n_facets > len(faces):
+                # fillers: relaxed first (their depth), then refined with the faces
+                c_prof, _ = _relax_fillers(c_prof, trial, c_order, V, mask, step_deg, c_ext)
+            items, pos = _refine_items(c_prof, trial, c_order, step_deg)
             fit = refine_profile(
                 V,
                 step_deg,
-                trial,
+                items,
                 noise,
                 uncertainty=False,
                 max_nfev=30,
@@ -563,8 +571,8 @@ def estimate_profile(
                     c_ext,
                 )
                 for k, f in enumerate(c_order):
-                    faces[f].length = float(fit.lengths[k]) - c_ext[f]
-                    faces[f].alpha_deg = float(fit.alphas[k])
+                    faces[f].length = float(fit.lengths[pos[k]]) - c_ext[f]
+                    faces[f].alpha_deg = float(fit.alphas[pos[k]])
                 refined = True
             if rmax <= tol_max:
                 break
@@ -615,19 +623,10 @@ def estimate_profile(
             "(no main face shows them)"
         )
     if need_refine and (not fillers or rmax > tol_max):
-        from estimation.refine import Filler, refine_profile
+        from estimation.refine import refine_profile
 
         t3 = time.perf_counter()
-        # the profile's facets in order: the faces (with the lengths the fillers' sliding left
-        # them), and each filler as a free vector
-        pos = _facet_positions(faces, order, prof, step_deg) if fillers else list(range(len(order)))
-        items = []
-        for j in range(prof.n_facets):
-            if j in pos:
-                f = faces[order[pos.index(j)]]
-                items.append(replace(f, length=float(prof.lengths[j])) if fillers else f)
-            else:
-                items.append(Filler((float(prof.dx[j]), float(prof.dz[j]))))
+        items, pos = _refine_items(prof, faces, order, step_deg)
         fit = refine_profile(
             V,
             step_deg,
@@ -718,6 +717,24 @@ def _zigzag(faces) -> tuple[int, ...]:
         if asc:
             out.append(asc.pop(0))
     return tuple(out)
+
+
+def _refine_items(prof: Profile, faces, order, step_deg: float):
+    """The profile's facets in order, for estimation.refine: each face (with the length the
+    profile gives it: a filler's sliding may have moved its end) and each filler as a free
+    vector. Also the facet index of each face of ``order``."""
+    from estimation.refine import Filler
+
+    if prof.n_facets == len(order):
+        return [faces[f] for f in order], list(range(len(order)))
+    pos = _facet_positions(faces, order, prof, step_deg)
+    items = []
+    for j in range(prof.n_facets):
+        if j in pos:
+            items.append(replace(faces[order[pos.index(j)]], length=float(prof.lengths[j])))
+        else:
+            items.append(Filler((float(prof.dx[j]), float(prof.dz[j]))))
+    return items, pos
 
 
 def fillers_in(prof: Profile, faces) -> bool:

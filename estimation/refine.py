@@ -97,14 +97,18 @@ def refine_profile(
     ii, jj = np.indices(V.shape)
     is_face = np.array([not isinstance(f, Filler) for f in faces])
     main = [f for f in faces if not isinstance(f, Filler)]
-    # only the samples of the faces' half-vector bins can change: a face stays in its bin, and
-    # a filler that turned visible would show in the caller's residual over every sample
+    # only the samples of the faces' half-vector bins can change: a face stays in its bin. A
+    # filler must stay unseen: the model's V outside those bins (measured there as nothing but
+    # noise) enters as one more residual, its norm — the same sum of squares as every sample
+    # there, at the cost of one row
     bins = np.array([int(round(2 * f.h_deg / step_deg)) for f in main])
     mask = np.isfinite(V) & np.isin(ii + jj + 2, bins)
+    outside = (np.isfinite(V) & ~mask) if not is_face.all() else None
     data = V[mask]
     floor, rel = noise
     top = float(np.nanmax(V))
     sigma = np.sqrt(floor**2 + (rel * np.abs(data)) ** 2 + (1e-6 * top) ** 2)
+    sigma0 = float(np.sqrt(floor**2 + (1e-6 * top) ** 2))
     n = len(faces)
     scale = float(sum(f.length for f in main)) / max(len(main), 1)
     half = step_deg / 4.0
@@ -143,7 +147,10 @@ def refine_profile(
     def residual(q):
         if deadline is not None and time.perf_counter() > deadline:
             raise _OutOfTime(q)
-        r = (model(q)[mask] - data) / sigma
+        Vm = model(q)
+        r = (Vm[mask] - data) / sigma
+        if outside is not None:
+            r = np.append(r, np.linalg.norm(Vm[outside] - V[outside]) / sigma0)
         cost = float(r @ r)
         if cost < best["cost"]:
             best["cost"], best["p"] = cost, q.copy()

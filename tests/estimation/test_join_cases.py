@@ -86,6 +86,12 @@ CASES = {
         [19.0, 69.0, 146.5, 25.0, 125.5],
         [1.244446, 1.027139, 0.590271, 1.233769, 0.627595],
     ),
+    # two fillers: the right join is not the first by its unrefined residual, and a filler
+    # that the refinement let turn visible looked exact on the faces' bins alone
+    "fillers refined for each candidate, kept unseen": (
+        [33.0, 65.0, 155.5, 155.0, 84.5, 78.5],
+        [1.321106, 0.855928, 0.789699, 1.0917, 1.118194, 1.359822],
+    ),
     # normals off their bins' centres (the off-grid generator): the 145.88° face's normal is
     # fixed by its shadows, yet its left occluder sits on a vertex placed through the 78.24°
     # face, known only to its bin, so the tolerance must carry the whole chain's error
