@@ -43,7 +43,9 @@ class EstimateOptions:
     noise_abs: float | None = None  # absolute noise of one measured sample of V (length unit)
     noise_rel: float | None = None  # relative noise of one measured sample of V
     refine: bool | None = None  # None: refine when the paper's estimate does not reproduce V
-    max_joins: int = 64
+    # None: 64 for exact data, 512 with noise (the noise's tolerance lets many joins satisfy the
+    # occluders, and the right one came after the 64th in 1 section in 20: docs/estimator.md §4)
+    max_joins: int | None = None
     max_nodes: int = 100_000
     max_search_faces: int = 16  # above this many main faces, skip the join search
     uncertainty: bool = True
@@ -84,6 +86,7 @@ class Estimate:
     vertex_std: np.ndarray | None
     timings: dict[str, float]
     notes: list[str]
+    faces_measured: list[FaceEstimate] = field(default_factory=list)  # before join/refinement
 
     def report(self) -> dict:
         """A JSON-ready summary (the REPORT.json of `microbrdf estimate`)."""
@@ -389,8 +392,11 @@ def estimate_profile(
     if noise[1] < 1e-10:
         noise = (noise[0], 0.0)
     exact = noise == (0.0, 0.0)
+    if opts.max_joins is None:
+        opts = replace(opts, max_joins=64 if exact else 512)
     timings = {}
     faces = extract_faces(V, step_deg, noise, top)
+    measured = [replace(f) for f in faces]  # as extracted; the join and refinement change faces
     timings["faces_and_occluders"] = time.perf_counter() - t0
     missing = int(g * g - mask.sum())
     if not faces:
@@ -668,6 +674,7 @@ def estimate_profile(
         vertex_std=vstd,
         timings=timings,
         notes=notes,
+        faces_measured=measured,
     )
 
 

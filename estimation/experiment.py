@@ -151,8 +151,10 @@ def run_section(
     Vm = visible_measure(ep, step_deg)
     res = float(np.max(np.abs(Vm - V)[mask]))
     reproduced = res <= brdf_tol * top
+    # the determinedness check reads the exact V: with exact data the estimator's faces are its
+    same = noise == (0.0, 0.0) and not instrument
     determined = bool(fully_visible(profile, step_deg).all()) and _unique_true_join(
-        profile, V, step_deg
+        profile, V, step_deg, est.faces_measured if same else None
     )
     if determined and not normals_on_grid:
         determined = normals_pinned(profile, V, step_deg)
@@ -192,13 +194,15 @@ def normals_pinned(
     return True
 
 
-def _unique_true_join(profile: Profile, V: np.ndarray, step_deg: float) -> bool:
+def _unique_true_join(profile: Profile, V: np.ndarray, step_deg: float, faces=None) -> bool:
     """Exactly one order of the true facets satisfies the occluders found in V and reproduces
-    V. Uses the estimator's own occluder extraction on the exact V, with the true facets."""
+    V. Uses the estimator's own occluder extraction on the exact V (``faces``, if already
+    extracted from it), with the true facets."""
     from estimation.estimator import extract_faces
     from estimation.join import JoinFace, search_joins, vertices_of
 
-    faces = extract_faces(V, step_deg, (0.0, 0.0), float(V.max()))
+    if faces is None:
+        faces = extract_faces(V, step_deg, (0.0, 0.0), float(V.max()))
     m_true = np.floor(2 * profile.alpha_deg / step_deg + 0.5 + 1e-9).astype(int)
     if len(set(m_true)) != profile.n_facets:
         return False

@@ -261,3 +261,24 @@ def test_refinement_holds_what_exact_data_fix_and_finds_the_rest():
     np.testing.assert_allclose(fit.lengths, lengths, rtol=0, atol=1e-12)
     assert abs(fit.alphas[1] - alpha[1]) < 1e-6  # the shadows it casts fix it
     assert np.max(np.abs(fit.V_model - V)) <= 1e-9 * V.max()
+
+
+def test_noisy_section_with_few_shadows_searches_past_the_64th_join():
+    """A 7-facet section with few shadows: under 1 % noise hundreds of joins satisfy its
+    occluders and the right one is not among the first 64 the search meets. With the noisy
+    default (512) the estimate's V is within 5 % of max V of the true one (measured 0.1–0.3 %
+    with three of four noise draws, 4.6 % with the fourth; 35 % with 64 joins)."""
+    from estimation.experiment import instrument_mask
+
+    truth = from_facets(
+        [106.0, 77.0, 73.5, 96.5, 88.5, 57.5, 47.0],
+        [0.78198, 1.192733, 0.782349, 0.548345, 1.014313, 0.782497, 0.608105],
+    )
+    V = visible_measure(truth, 1.0)
+    top = float(V.max())
+    rng = np.random.default_rng(102)
+    data = V * (1 + 0.01 * rng.standard_normal(V.shape)) + 1e-3 * top * rng.standard_normal(V.shape)
+    data[~instrument_mask(1.0)] = np.nan
+    est = estimate_profile(data, 1.0, EstimateOptions(time_budget_s=4.0))
+    seen = np.isfinite(data)
+    assert np.max(np.abs(est.V_model - V)[seen]) <= 0.05 * top
