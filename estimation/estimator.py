@@ -528,6 +528,8 @@ def estimate_profile(
         ):
             if verts.shape[0] == len(faces) + 1:
                 continue  # no filler: already among the candidates
+            if time.perf_counter() > t0 + 0.5 * opts.time_budget_s:
+                break  # each relaxation costs ~300 forward models: the rest is out of time
             prof = Profile(verts[:, 0], verts[:, 1])
             trial_faces = [replace(f, length=f.length + ext[k]) for k, f in enumerate(faces)]
             prof, Vm = _relax_fillers(prof, trial_faces, order, V, mask, step_deg, ext)
