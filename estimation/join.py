@@ -96,6 +96,14 @@ class _State:
     opens: tuple[int, ...]  # placed faces whose end is hidden and not yet pinned, innermost last
     starts: tuple[int, ...] = ()  # index in pts of each placed face's start vertex
     gaps: tuple[tuple[float, float] | None, ...] = ()  # filler vector placed before each face
+    parent: _State | None = None  # the state of the prefix one face shorter
+
+    def ancestor(self, t: int) -> _State | None:
+        """The state of this prefix's first ``t`` placements (None if not kept)."""
+        st = self
+        while st is not None and len(st.order) > t:
+            st = st.parent
+        return st if st is not None and len(st.order) == t else None
 
     @property
     def open_t(self) -> int | None:
@@ -249,15 +257,20 @@ def _place(
         opens,
         st.starts + (s_index,),
         st.gaps + (None if gap is None else (float(gap[0]), float(gap[1])),),
+        st,
     )
 
 
-def _replay(faces, unit, length, order, delta, hidden, allow, gaps=None) -> _State | None:
-    """Rebuild the state of a prefix whose extensions are all known (after an open face closes)."""
-    st = _empty_state()
+def _replay(
+    faces, unit, length, order, delta, hidden, allow, gaps=None, start: _State | None = None
+) -> _State | None:
+    """Rebuild the state of a prefix whose extensions are all known (after an open face closes).
+    ``start``: the unchanged state of its first few placements, to go on from (the placements
+    before the face that changed are the same)."""
+    st = start if start is not None else _empty_state()
     gaps = gaps or (None,) * len(order)
-    for f, d, side, gp in zip(order, delta, hidden, gaps, strict=True):
-        st = _place(st, faces, unit, length, f, d, side, allow, gp)
+    for k in range(len(st.order), len(order)):
+        st = _place(st, faces, unit, length, order[k], delta[k], hidden[k], allow, gaps[k])
         if st is None:
             return None
     return st
@@ -412,7 +425,17 @@ def search_joins(
         if gap is not None:
             gaps = list(gaps)
             gaps[t_open + 1] = (float(gap[0]), float(gap[1]))
-        return _replay(faces, unit, length, st.order, delta, st.hidden, allow_misses, gaps)
+        return _replay(
+            faces,
+            unit,
+            length,
+            st.order,
+            delta,
+            st.hidden,
+            allow_misses,
+            gaps,
+            st.ancestor(t_open),
+        )
 
     def finish(st: _State):
         nonlocal stop
@@ -457,6 +480,7 @@ def search_joins(
             remaining = [k for k in range(n) if k not in st.order]
             if st.misses + reach.unreachable(st, remaining) > allow_misses:
                 return
+        closed0: list = []  # st with its open face closed at δ = 0, made once per node if needed
         for f in range(n):
             if f in st.order:
                 continue
@@ -500,7 +524,9 @@ def search_joins(
                 # deep a hidden groove goes; estimator._relax_fillers slides that vertex)
                 # — or, with the open face left open, at a vertex of its own group (its end
                 # included: the far wall's left occluder is the open face's hidden end)
-                bases = [st] if st.open_t is None else [st, closed(st, st.open_t, 0.0)]
+                if st.open_t is not None and not closed0:
+                    closed0.append(closed(st, st.open_t, 0.0))
+                bases = [st] if st.open_t is None else [st, closed0[0]]
                 for gs in bases:
                     if used >= max_gaps or gs is None:
                         continue
@@ -565,6 +591,7 @@ def search_joins(
                                     hidden,
                                     allow_misses,
                                     nxt.gaps,
+                                    nxt.ancestor(nxt.open_t),
                                 )
                                 if dfs_pair is not None:
                                     dfs(dfs_pair)
