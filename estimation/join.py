@@ -365,14 +365,23 @@ class _SubsetReach:
         # the direction of the one partial face of a subset (when there is exactly one)
         e = np.array(unit).reshape(n, 2)
         self.ray = (bits * part[None, :]) @ e
+        self._by_remaining: dict[int, tuple] = {}
+
+    def _subsets(self, rmask: int) -> tuple:
+        got = self._by_remaining.get(rmask)
+        if got is None:
+            subs = self.masks[(self.masks & ~rmask) == 0]
+            npart = self.npart[subs]
+            got = (self.sums[subs], npart, self.ray[subs], bool(np.any(npart >= 2)))
+            self._by_remaining[rmask] = got
+        return got
 
     def unreachable(self, st: _State, remaining: list[int]) -> int:
         """How many pending occluders of the current group no later vertex can meet."""
         rmask = 0
         for k in remaining:
             rmask |= 1 << k
-        subs = self.masks[(self.masks & ~rmask) == 0]
-        sums, npart, ray = self.sums[subs], self.npart[subs], self.ray[subs]
+        sums, npart, ray, cone = self._subsets(rmask)
         g = st.grp[-1]
         end = st.pts[-1]
         misses = 0
@@ -382,10 +391,10 @@ class _SubsetReach:
             targets = np.array([[x, z]]) if alts is None else np.vstack([[x, z], alts])
             ok = False
             for T in targets:
-                w = (T - end)[None, :] - sums
-                if np.any(npart >= 2):
+                if cone:
                     ok = True
                     break
+                w = (T - end)[None, :] - sums
                 d0 = np.hypot(w[:, 0], w[:, 1])
                 along = w[:, 0] * ray[:, 0] + w[:, 1] * ray[:, 1]
                 perp = np.abs(w[:, 0] * ray[:, 1] - w[:, 1] * ray[:, 0])
