@@ -29,6 +29,7 @@ O(n!·n²·D); a node budget bounds it and the result says when it was hit.
 
 from __future__ import annotations
 
+import math
 import time
 from dataclasses import dataclass, field
 
@@ -127,19 +128,20 @@ def _vertex_ok(pt, g, H, H_tol, pend, misses):
             if (u < H[sel, 2] - H_tol[sel]).any():
                 return None
     out = []
+    px, pz = float(pt[0]), float(pt[1])
     for item in pend:
         x, z, tol, pg, alts = item
         if pg == g:
-            if np.hypot(pt[0] - x, pt[1] - z) <= tol:
+            if math.hypot(px - x, pz - z) <= tol:
                 continue
             if alts is None:
-                if pt[0] > x + tol:
+                if px > x + tol:
                     misses += 1
                     continue
             else:
-                if np.min(np.hypot(pt[0] - alts[:, 0], pt[1] - alts[:, 1])) <= tol:
+                if np.min(np.hypot(px - alts[:, 0], pz - alts[:, 1])) <= tol:
                     continue
-                if pt[0] > max(x, float(alts[:, 0].max())) + tol:
+                if px > max(x, float(alts[:, 0].max())) + tol:
                     misses += 1
                     continue
         out.append(item)
@@ -223,13 +225,13 @@ def _place(
         return None
     if d is not None:
         for q in face.right:
-            pend.append((ra[0] + q[0], ra[1] + q[1], face.tol, g_end, None))
+            pend.append((float(ra[0] + q[0]), float(ra[1] + q[1]), face.tol, g_end, None))
         for q_r, q_l in face.either:
             if not _near(earlier, la + q_l, face.tol):
                 pend.append(
                     (
-                        ra[0] + q_r[0],
-                        ra[1] + q_r[1],
+                        float(ra[0] + q_r[0]),
+                        float(ra[1] + q_r[1]),
                         face.tol,
                         g_end,
                         _double_shadow_targets(ra + q_r, earlier, la, e),
@@ -243,7 +245,7 @@ def _place(
             rows[:, 2] = uB
             rows[:, 3] = g_end
             H = np.concatenate((H, rows))
-            H_tol = np.concatenate((H_tol, np.broadcast_to(face.tol, (len(hp),))))
+            H_tol = np.concatenate((H_tol, np.full(len(hp), face.tol)))
     return _State(
         st.order + (f,),
         st.delta + (d,),
