@@ -1,7 +1,10 @@
 """Compiled inner loops (numba) for the grid forward model; see estimation/forward.py.
 
-Only the scatter of per-facet visibility into the (phi_i, phi_r) grid is compiled: in numpy it
-needs several (G × N) gathers and temporaries and dominated the run time (docs/benchmarks.md).
+The scatter of per-facet visibility into the (phi_i, phi_r) grid: in numpy it needs several
+(G × N) gathers and temporaries and dominated the run time (docs/benchmarks.md). And the lit
+boundaries of the grid's directions, for the grid forward model: the numpy version
+(estimation.visibility) costs ~20 array operations a call, which for the estimator's profiles
+(10–300 facets, thousands of calls) was most of the forward model's time.
 """
 
 from __future__ import annotations
@@ -62,3 +65,67 @@ def grid_scatter(cT, right, lengths, hbin, parts):
                 out[3, i, j] += L * (1.0 - fr)
                 out[4, i, j] += L * _both_unlit(ci, ri, cr, rr)
     return out
+
+
+@njit(cache=True, nogil=True)
+def lit_boundaries(x, z, s, co, right, periodic, width):
+    """The lit interval's boundary c of every facet from every direction, as an (N, G) array
+    (facet-major, what :func:`grid_scatter` reads), with the same arithmetic as
+    estimation.visibility._boundary_block: u = x sin φ − z cos φ, the suffix minimum (φ ≤ 90°)
+    or prefix maximum (φ > 90°) of u as the horizon, c = clip((horizon − u_k)/du_k, 0, 1) on
+    front-facing facets (du_k > 0), else 0 (left-anchored) or 1 (right-anchored). One sweep
+    over the facets per side, all directions of that side at once (contiguous writes).
+
+    x, z : (N+1,) vertices relative to the first; s, co : (G,) sin φ, cos φ; right : (G,) φ > 90°.
+    """
+    n = x.size - 1
+    g = s.size
+    cT = np.empty((n, g))
+    h = np.empty(g)
+    wrap = np.zeros(g)
+    for i in range(g):
+        h[i] = x[n] * s[i] - z[n] * co[i] if not right[i] else x[0] * s[i] - z[0] * co[i]
+    if periodic:
+        for i in range(g):
+            wrap[i] = h[i]
+        for j in range(n + 1):
+            for i in range(g):
+                u = x[j] * s[i] - z[j] * co[i]
+                if right[i]:
+                    if u > wrap[i]:
+                        wrap[i] = u
+                elif u < wrap[i]:
+                    wrap[i] = u
+        for i in range(g):
+            wrap[i] = wrap[i] - width * s[i] if right[i] else wrap[i] + width * s[i]
+    # φ ≤ 90°: k from the right end, h = min_{j > k} u_j
+    for k in range(n - 1, -1, -1):
+        for i in range(g):
+            if right[i]:
+                continue
+            uk = x[k] * s[i] - z[k] * co[i]
+            du = (x[k + 1] * s[i] - z[k + 1] * co[i]) - uk
+            hk = min(h[i], wrap[i]) if periodic else h[i]
+            if du > 0:
+                f = (hk - uk) / du
+                cT[k, i] = 0.0 if f < 0.0 else (1.0 if f > 1.0 else f)
+            else:
+                cT[k, i] = 0.0
+            if uk < h[i]:
+                h[i] = uk
+    # φ > 90°: k from the left end, h = max_{j <= k} u_j
+    for k in range(n):
+        for i in range(g):
+            if not right[i]:
+                continue
+            uk = x[k] * s[i] - z[k] * co[i]
+            if uk > h[i]:
+                h[i] = uk
+            du = (x[k + 1] * s[i] - z[k + 1] * co[i]) - uk
+            hk = max(h[i], wrap[i]) if periodic else h[i]
+            if du > 0:
+                f = (hk - uk) / du
+                cT[k, i] = 0.0 if f < 0.0 else (1.0 if f > 1.0 else f)
+            else:
+                cT[k, i] = 1.0
+    return cT

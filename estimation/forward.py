@@ -16,7 +16,7 @@ from dataclasses import dataclass
 
 import numpy as np
 
-from estimation._kernels import grid_scatter
+from estimation._kernels import grid_scatter, lit_boundaries
 from estimation.grid import grid_angles, half_vector_bin
 from estimation.profile import Profile
 from estimation.visibility import both_lit, lit_boundary
@@ -39,9 +39,19 @@ class Eq8Parts:
 
 def _accumulate(profile: Profile, step_deg: float, parts: bool):
     phi = grid_angles(step_deg)
-    c, right = lit_boundary(profile, phi)  # (G, N)
+    rad = np.radians(phi)
+    # the same boundaries as estimation.visibility.lit_boundary, compiled (estimation._kernels)
+    cT = lit_boundaries(
+        profile.x - profile.x[0],
+        profile.z - profile.z[0],
+        np.sin(rad),
+        np.cos(rad),
+        phi > 90.0,
+        profile.periodic,
+        float(profile.width),
+    )
     hbin = half_vector_bin(profile.alpha_deg, step_deg)
-    out = grid_scatter(np.ascontiguousarray(c.T), right, profile.lengths, hbin, parts)
+    out = grid_scatter(cT, phi > 90.0, profile.lengths, hbin, parts)
     return phi, out
 
 

@@ -150,3 +150,28 @@ def test_normal_distribution_is_max_bound_and_total_length():
         on = np.isclose(hsum, 2 * h[m])
         if on.any():
             assert V[on].max() <= dh + 1e-12
+
+
+@given(profile=profiles(), periodic=st.booleans())
+def test_compiled_lit_boundaries_equal_the_numpy_horizon(profile, periodic):
+    """The grid forward model's compiled boundaries (estimation._kernels.lit_boundaries) are the
+    same numbers as estimation.visibility.lit_boundary, bit for bit: the same arithmetic."""
+    from estimation._kernels import lit_boundaries
+
+    if periodic:
+        z = profile.z.copy()
+        z[-1] = z[0]
+        profile = Profile(profile.x, z, periodic=True)
+    phi = grid_angles(2.0)
+    c, right = lit_boundary(profile, phi)
+    rad = np.radians(phi)
+    cT = lit_boundaries(
+        profile.x - profile.x[0],
+        profile.z - profile.z[0],
+        np.sin(rad),
+        np.cos(rad),
+        right,
+        profile.periodic,
+        float(profile.width),
+    )
+    np.testing.assert_array_equal(cT, c.T)
