@@ -3,8 +3,9 @@
 When the occluders cannot pin a join — many faces, several facets sharing a half-vector bin (real
 surfaces), noise — the order of the main faces is searched directly: minimise the relative L2
 distance ‖V(order) − V_data‖ / ‖V_data‖ over the measured samples, with moves that swap two faces,
-move one, or reverse a run, accepted by the Metropolis rule at a falling temperature. Each step
-costs one forward model, O(G·N) (estimation.forward).
+move one, or reverse a run, accepted by the Metropolis rule at a temperature that falls
+geometrically with the time used (2 % of the starting misfit to 1e-6 of that at the deadline).
+Each step costs one forward model, O(G·N) (estimation.forward).
 """
 
 from __future__ import annotations
@@ -38,9 +39,19 @@ def anneal_order(
     best, best_cost = list(order), cost
     if n < 2:
         return tuple(order), cost, 0
-    T = 0.02 * cost + 1e-12
+    # the temperature falls with the time used, not the steps taken: from 2 % of the starting
+    # cost to 1e-6 of that at the deadline, however many steps fit (a loaded machine fits fewer,
+    # and a per-step schedule then stopped still hot: xy-1 6.4 % against 3.6 %)
+    T0 = 0.02 * cost + 1e-12
+    t_start = time.perf_counter()
+    span = max(deadline - t_start, 1e-9)
+    T = T0
     steps = 0
-    while steps < max_steps and time.perf_counter() < deadline:
+    while steps < max_steps:
+        now = time.perf_counter()
+        if now >= deadline:
+            break
+        T = T0 * 1e-6 ** ((now - t_start) / span)
         steps += 1
         trial = list(order)
         kind = rng.integers(3)
@@ -56,5 +67,4 @@ def anneal_order(
             order, cost = trial, c
             if c < best_cost:
                 best, best_cost = list(trial), c
-        T *= 0.999
     return tuple(best), best_cost, steps
