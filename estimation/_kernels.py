@@ -68,6 +68,15 @@ def grid_scatter(cT, right, lengths, hbin, parts):
 
 
 @njit(cache=True, nogil=True)
+def _boundary(horizon, uk, du, back):
+    """c = clip((horizon − u_k)/du, 0, 1) on a front-facing facet (du > 0), else ``back``."""
+    if du > 0:
+        f = (horizon - uk) / du
+        return 0.0 if f < 0.0 else (1.0 if f > 1.0 else f)
+    return back
+
+
+@njit(cache=True, nogil=True)
 def lit_boundaries(x, z, s, co, right, periodic, width):
     """The lit interval's boundary c of every facet from every direction, as an (N, G) array
     (facet-major, what :func:`grid_scatter` reads), with the same arithmetic as
@@ -106,11 +115,7 @@ def lit_boundaries(x, z, s, co, right, periodic, width):
             uk = x[k] * s[i] - z[k] * co[i]
             du = (x[k + 1] * s[i] - z[k + 1] * co[i]) - uk
             hk = min(h[i], wrap[i]) if periodic else h[i]
-            if du > 0:
-                f = (hk - uk) / du
-                cT[k, i] = 0.0 if f < 0.0 else (1.0 if f > 1.0 else f)
-            else:
-                cT[k, i] = 0.0
+            cT[k, i] = _boundary(hk, uk, du, 0.0)
             if uk < h[i]:
                 h[i] = uk
     # φ > 90°: k from the left end, h = max_{j <= k} u_j
@@ -123,9 +128,5 @@ def lit_boundaries(x, z, s, co, right, periodic, width):
                 h[i] = uk
             du = (x[k + 1] * s[i] - z[k + 1] * co[i]) - uk
             hk = max(h[i], wrap[i]) if periodic else h[i]
-            if du > 0:
-                f = (hk - uk) / du
-                cT[k, i] = 0.0 if f < 0.0 else (1.0 if f > 1.0 else f)
-            else:
-                cT[k, i] = 1.0
+            cT[k, i] = _boundary(hk, uk, du, 1.0)
     return cT

@@ -37,19 +37,24 @@ class Eq8Parts:
     dc: np.ndarray
 
 
-def _accumulate(profile: Profile, step_deg: float, parts: bool):
-    phi = grid_angles(step_deg)
-    rad = np.radians(phi)
-    # the same boundaries as estimation.visibility.lit_boundary, compiled (estimation._kernels)
-    cT = lit_boundaries(
+def grid_boundaries(profile: Profile, phi_deg: np.ndarray) -> np.ndarray:
+    """The lit boundaries of :func:`estimation.visibility.lit_boundary`, transposed to (N, G),
+    from the compiled kernel (estimation._kernels.lit_boundaries; the same arithmetic)."""
+    rad = np.radians(phi_deg)
+    return lit_boundaries(
         profile.x - profile.x[0],
         profile.z - profile.z[0],
         np.sin(rad),
         np.cos(rad),
-        phi > 90.0,
+        phi_deg > 90.0,
         profile.periodic,
         float(profile.width),
     )
+
+
+def _accumulate(profile: Profile, step_deg: float, parts: bool):
+    phi = grid_angles(step_deg)
+    cT = grid_boundaries(profile, phi)
     hbin = half_vector_bin(profile.alpha_deg, step_deg)
     out = grid_scatter(cT, phi > 90.0, profile.lengths, hbin, parts)
     return phi, out

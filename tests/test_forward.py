@@ -156,22 +156,12 @@ def test_normal_distribution_is_max_bound_and_total_length():
 def test_compiled_lit_boundaries_equal_the_numpy_horizon(profile, periodic):
     """The grid forward model's compiled boundaries (estimation._kernels.lit_boundaries) are the
     same numbers as estimation.visibility.lit_boundary, bit for bit: the same arithmetic."""
-    from estimation._kernels import lit_boundaries
+    from estimation.forward import grid_boundaries
 
     if periodic:
         z = profile.z.copy()
         z[-1] = z[0]
         profile = Profile(profile.x, z, periodic=True)
     phi = grid_angles(2.0)
-    c, right = lit_boundary(profile, phi)
-    rad = np.radians(phi)
-    cT = lit_boundaries(
-        profile.x - profile.x[0],
-        profile.z - profile.z[0],
-        np.sin(rad),
-        np.cos(rad),
-        right,
-        profile.periodic,
-        float(profile.width),
-    )
-    np.testing.assert_array_equal(cT, c.T)
+    c, _ = lit_boundary(profile, phi)
+    np.testing.assert_array_equal(grid_boundaries(profile, phi), c.T)
