@@ -653,7 +653,13 @@ def estimate_profile(
                 faces[f].length = float(fit.lengths[pos[k]])
                 faces[f].alpha_deg = float(fit.alphas[pos[k]])
         timings["refine"] = time.perf_counter() - t3
-    occ_abs = _absolute_occluders(faces, order, prof, step_deg)
+    occ_abs = _absolute_occluders(
+        faces,
+        order,
+        prof,
+        step_deg,
+        [f.length for f in measured] if len(measured) == len(faces) else None,
+    )
     timings["total"] = time.perf_counter() - t0
     if reproducing > 1:
         notes.append(f"{reproducing} joins reproduce V: the BRDF does not decide between them")
@@ -856,18 +862,29 @@ def _facet_positions(faces, order, prof: Profile, step_deg: float) -> list[int]:
     return out
 
 
-def _absolute_occluders(faces, order, prof: Profile, step_deg: float) -> np.ndarray:
+def _absolute_occluders(faces, order, prof: Profile, step_deg: float, measured=None) -> np.ndarray:
+    """Each occluder in the profile's frame. An occluder was found relative to the end (right)
+    or start (left) of the face's *visible* part; a partial face's visible part is ``measured``
+    long (d(h)) and sits at one end of the facet, which one the join decided. Of the readings
+    (either anchor; for an "either" occluder also the mirror one), the one nearest a vertex."""
+    verts = np.stack([prof.x, prof.z], 1)
     pts = []
     for pos, f in zip(_facet_positions(faces, order, prof, step_deg), order, strict=True):
-        start = np.array([prof.x[pos], prof.z[pos]])
-        end = np.array([prof.x[pos + 1], prof.z[pos + 1]])
+        start, end = verts[pos], verts[pos + 1]
+        rights, lefts = [end], [start]
+        if measured is not None and measured[f] < faces[f].length:
+            a = np.radians(faces[f].alpha_deg)
+            seen = measured[f] * np.array([np.sin(a), -np.cos(a)])
+            rights.append(start + seen)  # hidden part at the end
+            lefts.append(end - seen)  # hidden part at the start
         for o in faces[f].occluders:
             if o.side == "either":
-                a, b = end + o.rel, start + o.rel_alt
-                verts = np.stack([prof.x, prof.z], 1)
-                da = np.min(np.hypot(*(verts - a).T))
-                db = np.min(np.hypot(*(verts - b).T))
-                pts.append(a if da <= db else b)
+                cands = [r + o.rel for r in rights] + [q + o.rel_alt for q in lefts]
             else:
-                pts.append((end if o.side == "right" else start) + o.rel)
+                cands = [
+                    (r if o.side == "right" else q) + o.rel
+                    for r, q in zip(rights, lefts, strict=True)
+                ]
+            dist = [float(np.min(np.hypot(*(verts - c).T))) for c in cands]
+            pts.append(cands[int(np.argmin(dist))])
     return np.array(pts).reshape(-1, 2)

@@ -282,3 +282,22 @@ def test_noisy_section_with_few_shadows_searches_past_the_64th_join():
     est = estimate_profile(data, 1.0, EstimateOptions(time_budget_s=4.0))
     seen = np.isfinite(data)
     assert np.max(np.abs(est.V_model - V)[seen]) <= 0.05 * top
+
+
+@pytest.mark.parametrize(
+    "name", ["open face closed by a later left occluder", "groove with two partial walls"]
+)
+def test_occluders_of_partial_faces_are_reported_on_their_vertices(name):
+    """A partial face's occluders were found relative to its *visible* part: in the report they
+    must land on the profile's vertices (within 1e-6 of the width), wherever the join put the
+    hidden part — not off the profile by the hidden length. ("Either" readings may be two
+    shadows at once, at no vertex: at least the right and left ones must be on vertices.)"""
+    truth = from_facets(*CASES[name])
+    V = visible_measure(truth, 1.0)
+    est = estimate_profile(V, 1.0, EstimateOptions(time_budget_s=10.0))
+    assert any(f.partial for f in est.faces_measured)
+    verts = np.stack([est.profile.x, est.profile.z], 1)
+    plain = [o for f in est.faces for o in f.occluders if o.side != "either"]
+    assert plain
+    gaps = [float(np.min(np.hypot(*(verts - q).T))) for q in est.occluders_abs]
+    assert sum(g <= 1e-6 * est.profile.width for g in gaps) >= len(plain), gaps
