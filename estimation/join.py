@@ -76,6 +76,7 @@ def _near(points: np.ndarray, target: np.ndarray, tol: float) -> bool:
     return bool(np.min(np.hypot(points[:, 0] - target[0], points[:, 1] - target[1])) <= tol)
 
 
+_UNSET = object()  # a value not computed yet (None is a result)
 _MAX_OPEN = 3  # faces whose hidden end is pinned later, at most this many at once
 
 
@@ -491,7 +492,7 @@ def search_joins(
             remaining = [k for k in range(n) if k not in st.order]
             if st.misses + reach.unreachable(st, remaining) > allow_misses:
                 return
-        closed0: list = []  # st with its open face closed at δ = 0, made once per node if needed
+        closed0 = _UNSET  # st with its open face closed at δ = 0, made once per node if needed
         for f in range(n):
             if f in st.order:
                 continue
@@ -535,9 +536,9 @@ def search_joins(
                 # deep a hidden groove goes; estimator._relax_fillers slides that vertex)
                 # — or, with the open face left open, at a vertex of its own group (its end
                 # included: the far wall's left occluder is the open face's hidden end)
-                if st.open_t is not None and not closed0:
-                    closed0.append(closed(st, st.open_t, 0.0))
-                bases = [st] if st.open_t is None else [st, closed0[0]]
+                if st.open_t is not None and closed0 is _UNSET:
+                    closed0 = closed(st, st.open_t, 0.0)
+                bases = [st] if st.open_t is None else [st, closed0]
                 for gs in bases:
                     if used >= max_gaps or gs is None:
                         continue

@@ -180,12 +180,12 @@ def refine_profile(
             )
         except _OutOfTime:
             break
-        if done is None or fit.cost < done[1].cost:
-            done = (method, fit)
+        if done is None or fit.cost < done.cost:
+            done = fit
         if not exact or float(np.max(np.abs(fit.fun))) <= 1.0:  # r in units of 1e-6 of max V
             break
-    if done is not None and 2.0 * done[1].cost <= best["cost"] * (1 + 1e-12):
-        fit = done[1]
+    if done is not None and 2.0 * done.cost <= best["cost"] * (1 + 1e-12):
+        fit = done
         q, jac, fun, ok, nfev = fit.x, fit.jac, fit.fun, bool(fit.success), int(fit.nfev)
     else:
         # out of time: keep the best point evaluated so far, not the start
