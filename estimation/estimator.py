@@ -365,6 +365,42 @@ def _residual(Vm, V, mask):
     return float(np.max(np.abs(r))) if r.size else 0.0, float(np.sqrt(np.mean(r**2)))
 
 
+def join_faces(faces: list[FaceEstimate], noise, step_deg: float) -> list[JoinFace]:
+    """The join search's view of the main faces (estimation.join.JoinFace): vectors, occluders,
+    half-planes and each face's tolerance in length units. ``noise``: (absolute, relative) of
+    one sample of V; ``step_deg``: the grid step in degrees."""
+    vectors = _vectors(faces)
+    scale = float(np.sum([f.length for f in faces]))
+    half_bin = np.radians(step_deg / 4.0)
+    # an occluder and the vertex it must meet are joined through other faces, each vector
+    # known to its length's noise and, unless shadows refined it, its normal's half bin: every
+    # face's tolerance carries the whole chain's error, not only its own
+    chain = float(
+        np.sum(
+            [
+                3.0 * float(_sigma_v(f.length, noise))
+                + (0.0 if f.alpha_refined else f.length * half_bin)
+                for f in faces
+            ]
+        )
+    )
+    jfaces = []
+    for f, w in zip(faces, vectors, strict=True):
+        jfaces.append(
+            JoinFace(
+                vector=w,
+                right=tuple(o.rel for o in f.occluders if o.side == "right"),
+                left=tuple(o.rel for o in f.occluders if o.side == "left"),
+                either=tuple((o.rel, o.rel_alt) for o in f.occluders if o.side == "either"),
+                right_hp=f.right_hp,
+                left_hp=f.left_hp,
+                partial=f.partial,
+                tol=max(1e-7 * scale, 3 * max((o.std for o in f.occluders), default=0.0)) + chain,
+            )
+        )
+    return jfaces
+
+
 def estimate_profile(
     V: np.ndarray, step_deg: float, options: EstimateOptions | None = None
 ) -> Estimate:
@@ -404,33 +440,7 @@ def estimate_profile(
 
     vectors = _vectors(faces)
     scale = float(np.sum([f.length for f in faces]))
-    half_bin = np.radians(step_deg / 4.0)
-    # an occluder and the vertex it must meet are joined through other faces, each vector
-    # known to its length's noise and, unless shadows refined it, its normal's half bin: every
-    # face's tolerance carries the whole chain's error, not only its own
-    chain = float(
-        np.sum(
-            [
-                3.0 * float(_sigma_v(f.length, noise))
-                + (0.0 if f.alpha_refined else f.length * half_bin)
-                for f in faces
-            ]
-        )
-    )
-    jfaces = []
-    for f, w in zip(faces, vectors, strict=True):
-        jfaces.append(
-            JoinFace(
-                vector=w,
-                right=tuple(o.rel for o in f.occluders if o.side == "right"),
-                left=tuple(o.rel for o in f.occluders if o.side == "left"),
-                either=tuple((o.rel, o.rel_alt) for o in f.occluders if o.side == "either"),
-                right_hp=f.right_hp,
-                left_hp=f.left_hp,
-                partial=f.partial,
-                tol=max(1e-7 * scale, 3 * max((o.std for o in f.occluders), default=0.0)) + chain,
-            )
-        )
+    jfaces = join_faces(faces, noise, step_deg)
     t1 = time.perf_counter()
     n_occ = sum(len(f.occluders) for f in faces)
     result = JoinResult([], [], 0, True)

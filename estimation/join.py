@@ -416,9 +416,125 @@ def search_joins(
     allow_misses: int = 0,
     deadline: float | None = None,
     max_gaps: int = 0,
+    compiled: bool = True,
 ) -> JoinResult:
     """All orders of ``faces`` (up to ``max_joins``) in which every occluder lies on a vertex and
     no vertex rises above a grazing ray, allowing up to ``allow_misses`` unmet occluders.
+    ``deadline`` (time.perf_counter() value) stops the search like the node budget does.
+    ``max_gaps`` allows that many filler facets (never lit, so absent from V) between faces.
+    ``compiled``: the numba search (estimation._join_kernel), the same rules in the same order
+    as the Python reference ``_search_joins_py``, ~20× faster; it falls back to the reference
+    if its state pool would overflow or there are more than 20 faces."""
+    if compiled and 0 < len(faces) <= 20:
+        got = _search_joins_compiled(faces, max_joins, max_nodes, allow_misses, deadline, max_gaps)
+        if got is not None:
+            return got
+    return _search_joins_py(faces, max_joins, max_nodes, allow_misses, deadline, max_gaps)
+
+
+def _rows(arrays, width: int) -> tuple[np.ndarray, np.ndarray]:
+    """Concatenate per-face arrays of ``width`` columns, with offsets (n + 1,)."""
+    parts = [np.asarray(a, float).reshape(-1, width) for a in arrays]
+    off = np.zeros(len(parts) + 1, np.int64)
+    off[1:] = np.cumsum([len(a) for a in parts])
+    rows = np.concatenate(parts) if parts else np.zeros((0, width))
+    return np.ascontiguousarray(rows.reshape(-1, width), dtype=float), off
+
+
+def _search_joins_compiled(faces, max_joins, max_nodes, allow_misses, deadline, max_gaps):
+    from estimation import _join_kernel as K
+
+    n = len(faces)
+    unit = np.array([f.vector / np.hypot(*f.vector) for f in faces], float).reshape(n, 2)
+    length = np.array([float(np.hypot(*f.vector)) for f in faces])
+    tol = np.array([f.tol for f in faces], float)
+    part = np.array([f.partial for f in faces], np.bool_)
+    R, roff = _rows([np.array(f.right).reshape(-1, 2) for f in faces], 2)
+    L, loff = _rows([np.array(f.left).reshape(-1, 2) for f in faces], 2)
+    ER, eoff = _rows([np.array([qr for qr, _ in f.either]).reshape(-1, 2) for f in faces], 2)
+    EL, _ = _rows([np.array([ql for _, ql in f.either]).reshape(-1, 2) for f in faces], 2)
+    none = np.zeros((0, 3))
+    RH, rhoff = _rows([none if f.right_hp is None else f.right_hp for f in faces], 3)
+    LH, lhoff = _rows([none if f.left_hp is None else f.left_hp for f in faces], 3)
+    masks = np.arange(1 << n)
+    bits = (masks[:, None] >> np.arange(n)[None, :]) & 1
+    sums = np.ascontiguousarray(bits @ (length[:, None] * unit))
+    npart = bits[:, part].sum(axis=1).astype(np.int64) if part.any() else np.zeros(1 << n, np.int64)
+    ray = np.ascontiguousarray((bits * part[None, :]) @ unit)
+    fz = (
+        unit,
+        length,
+        tol,
+        part,
+        R,
+        roff,
+        L,
+        loff,
+        ER,
+        EL,
+        eoff,
+        RH,
+        rhoff,
+        LH,
+        lhoff,
+        sums,
+        npart,
+        ray,
+    )
+    vmax = n + max_gaps + 2
+    pmax = len(R) + len(ER) + 1
+    amax = (len(ER) + 1) * vmax
+    nl_max = int(np.max(np.diff(loff))) if n else 0
+    omax = 2 + nl_max * (5 * vmax + 1) + pmax
+    cap = K.pool_slots(n)
+    pool = K.make_pool(cap, n, vmax, pmax, amax)
+    ctl = np.zeros(6, np.int64)
+    ctl[K.EXHAUSTED] = 1
+    par = np.array([n, max_joins, max_nodes, allow_misses, max_gaps, cap], np.int64)
+    mj = max(int(max_joins), 1)
+    out_order = np.zeros((mj, n), np.int64)
+    out_ext = np.zeros((mj, n))
+    out_verts = np.zeros((mj, vmax + 1, 2))
+    out_nv = np.zeros(mj, np.int64)
+    out_miss = np.zeros(mj, np.int64)
+    K.search(
+        fz,
+        pool,
+        ctl,
+        par,
+        np.inf if deadline is None else float(deadline),
+        omax,
+        pmax * vmax,
+        out_order,
+        out_ext,
+        out_verts,
+        out_nv,
+        out_miss,
+    )
+    if ctl[K.OVERFLOW]:
+        return None
+    k = int(ctl[K.NOUT])
+    return JoinResult(
+        orders=[tuple(int(v) for v in out_order[j]) for j in range(k)],
+        extensions=[tuple(float(v) for v in out_ext[j]) for j in range(k)],
+        nodes=int(ctl[K.NODES]),
+        exhausted=bool(ctl[K.EXHAUSTED]),
+        misses=[int(v) for v in out_miss[:k]],
+        vertices=[out_verts[j, : out_nv[j]].copy() for j in range(k)],
+    )
+
+
+def _search_joins_py(
+    faces: list[JoinFace],
+    max_joins: int = 256,
+    max_nodes: int = 200_000,
+    allow_misses: int = 0,
+    deadline: float | None = None,
+    max_gaps: int = 0,
+) -> JoinResult:
+    """The reference search, in Python (search_joins's arguments). All orders of ``faces`` (up to
+    ``max_joins``) in which every occluder lies on a vertex and no vertex rises above a grazing
+    ray, allowing up to ``allow_misses`` unmet occluders.
     ``deadline`` (time.perf_counter() value) stops the search like the node budget does.
     ``max_gaps`` allows that many filler facets (never lit, so absent from V) between faces, each
     placed where a left occluder of the next face says its start must be."""

@@ -74,7 +74,10 @@ def line_rows(lines, alpha_deg: float, side: str) -> tuple[np.ndarray, np.ndarra
 
 def fit_occluder(lines, alpha_deg: float, side: str) -> tuple[np.ndarray, np.ndarray]:
     """Least-squares occluder position for a run of lines; returns (q, residuals)."""
-    A, y = line_rows(lines, alpha_deg, side)
+    return _fit_rows(*line_rows(lines, alpha_deg, side))
+
+
+def _fit_rows(A: np.ndarray, y: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
     # the 2×2 normal equations in closed form (lstsq costs more than the fit for ~10 lines)
     a11, a12, a22 = A[:, 0] @ A[:, 0], A[:, 0] @ A[:, 1], A[:, 1] @ A[:, 1]
     b1, b2 = A[:, 0] @ y, A[:, 1] @ y
@@ -88,15 +91,16 @@ def fit_occluder(lines, alpha_deg: float, side: str) -> tuple[np.ndarray, np.nda
 
 def successive_intersections(lines, alpha_deg: float, side: str) -> list[tuple[float, float]]:
     """The paper's eqs. 15–16: intersection of L_n and L_{n+1} (relative to the anchor)."""
+    if len(lines) < 2:
+        return []
     A, y = line_rows(lines, alpha_deg, side)
-    out = []
-    for n in range(len(lines) - 1):
-        M = A[n : n + 2]
-        det = np.linalg.det(M)
-        if abs(det) < 1e-12:
-            continue
-        out.append(tuple(np.linalg.solve(M, y[n : n + 2])))
-    return out
+    # each pair's 2×2 system by Cramer's rule, all pairs at once
+    a, b, c, d = A[:-1, 0], A[:-1, 1], A[1:, 0], A[1:, 1]
+    det = a * d - b * c
+    ok = np.abs(det) >= 1e-12
+    x = (y[:-1] * d - b * y[1:])[ok] / det[ok]
+    z = (a * y[1:] - c * y[:-1])[ok] / det[ok]
+    return [(float(u), float(v)) for u, v in zip(x, z, strict=True)]
 
 
 def refine_alpha(
@@ -139,15 +143,22 @@ def segment_runs(lines, alpha_deg: float, side: str, tol: float, min_lines: int 
     uncertain (opposite-side) lines that do not fit are dropped rather than ending the run.
     Returns a list of runs, each a list of lines, of at least ``min_lines`` lines.
     """
+    if not lines:
+        return []
+    A, y = line_rows(lines, alpha_deg, side)  # once: a run's fit takes its rows
+
+    def fits(idx: list[int]) -> bool:
+        _, res = _fit_rows(A[idx], y[idx])
+        return bool(np.max(np.abs(res)) <= tol)
+
     runs = []
-    current: list[GrazingLine] = []
-    for ln in lines:
-        trial = current + [ln]
+    current: list[int] = []  # indices into lines
+    for i, ln in enumerate(lines):
+        trial = current + [i]
         if len(trial) < 3:
             current = trial
             continue
-        _, res = fit_occluder(trial, alpha_deg, side)
-        if np.max(np.abs(res)) <= tol:
+        if fits(trial):
             current = trial
             continue
         if not ln.certain:
@@ -156,14 +167,12 @@ def segment_runs(lines, alpha_deg: float, side: str, tol: float, min_lines: int 
             runs.append(current)
             # start the next run at the last line that did not fit; keep its predecessor too,
             # since the horizon vertex can change between two samples
-            current = [ln]
+            current = [i]
         else:
-            current = (current[1:] if current else []) + [ln]
+            current = (current[1:] if current else []) + [i]
             # drop uncertain lines from the head: they only counted while they fit
-            while current and not current[0].certain and len(current) > 1:
+            while current and not lines[current[0]].certain and len(current) > 1:
                 current = current[1:]
-    if len(current) >= min_lines:
-        _, res = fit_occluder(current, alpha_deg, side)
-        if np.max(np.abs(res)) <= tol:
-            runs.append(current)
-    return runs
+    if len(current) >= min_lines and fits(current):
+        runs.append(current)
+    return [[lines[i] for i in run] for run in runs]

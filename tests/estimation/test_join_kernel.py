@@ -1,0 +1,83 @@
+"""The compiled join search (estimation._join_kernel) against the Python reference
+(join._search_joins_py): the same orders, extensions, vertices, misses and node counts, on the
+join faces of generated sections — exact, off-grid normals and noisy with the instrument's gaps,
+with and without fillers and misses allowed."""
+
+from __future__ import annotations
+
+import numpy as np
+import pytest
+
+from estimation.estimator import extract_faces, join_faces
+from estimation.experiment import GeneratorSettings, instrument_mask, random_section
+from estimation.forward import visible_measure
+from estimation.join import JoinFace, search_joins
+
+
+def _section_faces(seed: int, kind: str) -> list[JoinFace]:
+    rng = np.random.default_rng(seed)
+    gen = GeneratorSettings(on_grid=kind != "off-grid")
+    p = random_section(rng, 1.0, gen)
+    V = visible_measure(p, 1.0)
+    top = float(V.max())
+    noise = (0.0, 0.0)
+    if kind == "noisy":
+        V = V * (1 + 0.01 * rng.standard_normal(V.shape)) + 1e-3 * top * rng.standard_normal(
+            V.shape
+        )
+        V[~instrument_mask(1.0)] = np.nan
+        noise = (1e-3 * top, 0.01)
+    return join_faces(extract_faces(V, 1.0, noise, top), noise, 1.0)
+
+
+def _same(a, b) -> bool:
+    return (
+        a.orders == b.orders
+        and a.nodes == b.nodes
+        and a.exhausted == b.exhausted
+        and a.misses == b.misses
+        and all(
+            np.allclose(x, y, rtol=0, atol=1e-12)
+            for x, y in zip(a.extensions, b.extensions, strict=True)
+        )
+        and all(
+            x.shape == y.shape and np.allclose(x, y, rtol=0, atol=1e-12)
+            for x, y in zip(a.vertices, b.vertices, strict=True)
+        )
+    )
+
+
+@pytest.mark.parametrize(
+    "kind, seeds",
+    [("exact", range(0, 10)), ("off-grid", range(10, 16)), ("noisy", range(20, 26))],
+)
+def test_compiled_search_finds_what_the_reference_finds(kind, seeds):
+    found = 0
+    for seed in seeds:
+        faces = _section_faces(seed, kind)
+        if len(faces) > 9:
+            continue  # the reference is too slow for a test
+        for allow, gaps in ((0, 0), (1, 0), (0, 2)):
+            kw = dict(max_joins=64, max_nodes=20_000, allow_misses=allow, max_gaps=gaps)
+            ref = search_joins(faces, compiled=False, **kw)
+            got = search_joins(faces, compiled=True, **kw)
+            assert _same(ref, got), (seed, allow, gaps, ref.orders[:3], got.orders[:3])
+            found += len(ref.orders)
+    assert found > 0  # the comparison saw joins, not only empty results
+
+
+def test_compiled_search_stops_at_its_node_budget_like_the_reference():
+    faces = next(f for s in range(40) if len(f := _section_faces(s, "exact")) >= 7)
+    ref = search_joins(faces, max_nodes=50, compiled=False)
+    got = search_joins(faces, max_nodes=50, compiled=True)
+    assert not got.exhausted and got.nodes == ref.nodes == 51
+    assert _same(ref, got)
+
+
+def test_compiled_search_keeps_to_its_deadline():
+    import time
+
+    faces = next(f for s in range(40) if len(f := _section_faces(s, "noisy")) >= 8)
+    t = time.perf_counter()
+    got = search_joins(faces, max_nodes=10**9, max_gaps=2, allow_misses=2, deadline=t)
+    assert not got.exhausted and got.nodes <= 128
