@@ -157,52 +157,42 @@ def _face_length(line: HalfVectorLine, noise) -> float:
 
 def _grazing_lines(line: HalfVectorLine, L: float, tol_sigma: float):
     """Usable grazing lines of a face: same-side samples (certain) for each side, and
-    opposite-side samples read as right-side shadows (``either``, resolved by the join)."""
-    right, left, either = [], [], []
-    for a, b, v in zip(line.phi_a, line.phi_b, line.value, strict=True):
-        sigma = L - v
-        if sigma <= tol_sigma:
-            continue
-        if sigma >= L - tol_sigma:
-            continue
-        if b <= 90.0:
-            right.append(GrazingLine(float(a), float(sigma), True))
-        elif a >= 90.0:
-            left.append(GrazingLine(float(b), float(sigma), True))
-        else:
-            either.append(GrazingLine(float(a), float(sigma), True))
-    right.sort(key=lambda g: g.phi_deg)
-    left.sort(key=lambda g: -g.phi_deg)
-    either.sort(key=lambda g: g.phi_deg)
-    return right, left, either
+    opposite-side samples read as right-side shadows (``either``, resolved by the join).
+    Each list in the order the join reads it (right and either by phi, left by −phi)."""
+    a, b = line.phi_a, line.phi_b
+    sigma = L - line.value
+    use = (sigma > tol_sigma) & (sigma < L - tol_sigma)
+    right = use & (b <= 90.0)
+    left = use & ~right & (a >= 90.0)
+    either = use & ~right & ~left
+
+    def lines(sel, phi, key):
+        idx = np.flatnonzero(sel)
+        idx = idx[np.argsort(key[idx], kind="stable")]
+        return [GrazingLine(float(phi[i]), float(sigma[i]), True) for i in idx]
+
+    return lines(right, a, a), lines(left, b, -b), lines(either, a, a)
 
 
 def _half_planes(line: HalfVectorLine, L: float, alpha: float, tol_sigma: float):
     """(sin, cos, u_B) rows for the right and left half-plane constraints of a face
     (estimation.join): certain grazing samples and the directions of fully lit pairs."""
-    right, left = [], []
-    for a, b, v in zip(line.phi_a, line.phi_b, line.value, strict=True):
-        sigma = L - v
-        if sigma >= L - tol_sigma:
-            continue
-        lit = sigma <= tol_sigma
-        s = 0.0 if lit else sigma
-        if b <= 90.0 or lit:
-            if a < 90.0:
-                right.append((a, s))
-        if a >= 90.0 or lit:
-            if b > 90.0:
-                left.append((b, s))
+    a, b = line.phi_a, line.phi_b
+    sigma = L - line.value
+    use = ~(sigma >= L - tol_sigma)
+    lit = sigma <= tol_sigma
+    s = np.where(lit, 0.0, sigma)
+    right = use & ((b <= 90.0) | lit) & (a < 90.0)
+    left = use & ((a >= 90.0) | lit) & (b > 90.0)
 
-    def rows(items, sign):
-        if not items:
+    def rows(sel, phi_deg, sign):
+        if not sel.any():
             return np.zeros((0, 3))
-        phi = np.radians([p for p, _ in items])
-        sig = np.array([q for _, q in items])
-        uB = sign * sig * np.cos(phi - np.radians(alpha))
+        phi = np.radians(phi_deg[sel])
+        uB = sign * s[sel] * np.cos(phi - np.radians(alpha))
         return np.stack([np.sin(phi), np.cos(phi), uB], axis=1)
 
-    return rows(right, -1.0), rows(left, 1.0)
+    return rows(right, a, -1.0), rows(left, b, 1.0)
 
 
 def _run_occluder(run, alpha, side, tol, store):
