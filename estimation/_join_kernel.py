@@ -32,12 +32,14 @@ MAX_OPEN = 3  # join._MAX_OPEN
 # ctl: the search's counters
 NODES, STOP, EXHAUSTED, NOUT, TOP, OVERFLOW = 0, 1, 2, 3, 4, 5
 # par: its parameters
-P_N, P_MAXJ, P_MAXN, P_ALLOW, P_GAPS, P_CAP = 0, 1, 2, 3, 4, 5
+P_N, P_MAXJ, P_MAXN, P_ALLOW, P_GAPS, P_CAP, P_MINGAPS, P_EITHER = 0, 1, 2, 3, 4, 5, 6, 7
 
 # the face tables (fz)
 F_UNIT, F_LEN, F_TOL, F_PART = 0, 1, 2, 3
 F_R, F_ROFF, F_L, F_LOFF, F_ER, F_EL, F_EOFF = 4, 5, 6, 7, 8, 9, 10
 F_RH, F_RHOFF, F_LH, F_LHOFF, F_SUMS, F_NPART, F_RAY = 11, 12, 13, 14, 15, 16, 17
+# "left-like" rows: a face's left occluders, then its "either" occluders' left readings
+F_LL, F_LLOFF, F_SCALE = 18, 19, 20
 
 # the pool (pl)
 S_ORDER, S_DELTA, S_HIDDEN, S_GAP, S_START = 0, 1, 2, 3, 4
@@ -549,8 +551,9 @@ def _gap_closes(fz, pl, s):
 
 
 @njit(cache=True)
-def _left_meetings(fz, pl, s, f):
-    """join._left_meetings: (a, offsets (m, 2)); a = -1 when the current group is not a's."""
+def _left_meetings(fz, pl, s, f, either):
+    """join._left_meetings: (a, offsets (m, 2)); a = -1 when the current group is not a's.
+    ``either``: the left-like rows (left occluders and "either" left readings)."""
     sc = pl[S_SC]
     grp = pl[S_GRP]
     pts = pl[S_PTS]
@@ -563,24 +566,26 @@ def _left_meetings(fz, pl, s, f):
     La = fz[F_LEN][a]
     bx = (pts[s, i_a, 0] + La * fz[F_UNIT][a, 0]) + pts[s, nv - 1, 0]
     bz = (pts[s, i_a, 1] + La * fz[F_UNIT][a, 1]) + pts[s, nv - 1, 1]
-    lo = fz[F_LOFF][f]
-    nl = fz[F_LOFF][f + 1] - lo
+    rows = fz[F_LL] if either else fz[F_L]
+    roff = fz[F_LLOFF] if either else fz[F_LOFF]
+    lo = roff[f]
+    nl = roff[f + 1] - lo
     out = np.empty((nl * (i_a + 1), 2))
     m = 0
     for r in range(lo, lo + nl):
         for k in range(i_a + 1):
             if grp[s, k] != grp[s, i_a]:
                 continue
-            out[m, 0] = (pts[s, k, 0] - bx) - fz[F_L][r, 0]
-            out[m, 1] = (pts[s, k, 1] - bz) - fz[F_L][r, 1]
+            out[m, 0] = (pts[s, k, 0] - bx) - rows[r, 0]
+            out[m, 1] = (pts[s, k, 1] - bz) - rows[r, 1]
             m += 1
     return a, out[:m]
 
 
 @njit(cache=True)
-def _close_options(fz, pl, s, f):
+def _close_options(fz, pl, s, f, either):
     """join._close_options: (δ_a, δ_f) pairs (m, 2)."""
-    a, offsets = _left_meetings(fz, pl, s, f)
+    a, offsets = _left_meetings(fz, pl, s, f, either)
     if a < 0:
         return np.empty((0, 2))
     tol = max(fz[F_TOL][a], fz[F_TOL][f])
@@ -619,7 +624,7 @@ def _close_gap_options(fz, pl, s, f):
     t = pl[S_SC][s, C_T]
     if t_open + 1 < t and not math.isnan(pl[S_GAP][s, t_open + 1, 0]):
         return np.empty((0, 2))
-    a, offsets = _left_meetings(fz, pl, s, f)
+    a, offsets = _left_meetings(fz, pl, s, f, False)
     if a < 0:
         return np.empty((0, 2))
     keep = offsets[:, 0] > fz[F_TOL][f]
@@ -694,19 +699,56 @@ def _finish(fz, pl, ctl, par, s, out_order, out_ext, out_verts, out_nv, out_miss
     extra = False
     ex = 0.0
     ez = 0.0
-    if par[P_GAPS] and npd == 1 and _used_gaps(pl, cur) < par[P_GAPS]:
-        x = pl[S_PF][cur, 0, 0]
-        z = pl[S_PF][cur, 0, 1]
-        tol = pl[S_PF][cur, 0, 2]
-        if x > pl[S_PTS][cur, nv - 1, 0] + tol:
-            if _hp_ok(fz, pl, cur, x, z, pl[S_PI][cur, 0, 0]):
-                extra = True
-                ex = x
-                ez = z
-                npd = 0
+    if par[P_GAPS] and npd and _used_gaps(pl, cur) < par[P_GAPS]:
+        # a trailing filler: the profile ends at an unmet right occluder (or a reading of an
+        # "either" one) that every unmet occluder agrees on
+        g = pl[S_GRP][cur, nv - 1]
+        limit = pl[S_PTS][cur, nv - 1, 0] + pl[S_PF][cur, 0, 2]
+        tmp = _alloc(ctl, par)
+        if tmp < 0:
+            return
+        for k in range(npd):
+            if pl[S_PI][cur, k, 0] != g:
+                continue
+            an = pl[S_PI][cur, k, 2]
+            for i in range(1 if an < 0 else 1 + an):
+                if i == 0:
+                    tx = pl[S_PF][cur, k, 0]
+                    tz = pl[S_PF][cur, k, 1]
+                else:
+                    tx = pl[S_ALT][cur, pl[S_PI][cur, k, 1] + i - 1, 0]
+                    tz = pl[S_ALT][cur, pl[S_PI][cur, k, 1] + i - 1, 1]
+                if tx <= limit:
+                    continue
+                _copy(pl, cur, tmp)
+                ok, mis = _vertex_ok(fz, pl, tmp, tx, tz, g, 0)
+                if ok and sc[tmp, C_NP] == 0 and mis == 0:
+                    extra = True
+                    ex = tx
+                    ez = tz
+                    break
+            if extra:
+                break
+        _free_top(ctl, tmp)
+        if extra:
+            npd = 0
     m = sc[cur, C_MISS] + npd
     if m > par[P_ALLOW]:
         return
+    nv_out = nv + 1 if extra else nv
+    if nv_out - 1 - n < par[P_MINGAPS]:
+        return
+    lim = 1e-12 * fz[F_SCALE][0]
+    for j in range(ctl[NOUT]):
+        if out_nv[j] != nv_out:
+            continue
+        d = 0.0
+        for i in range(nv_out):
+            x = ex if i == nv else pl[S_PTS][cur, i, 0]
+            z = ez if i == nv else pl[S_PTS][cur, i, 1]
+            d = max(d, abs(out_verts[j, i, 0] - x), abs(out_verts[j, i, 1] - z))
+        if d <= lim:
+            return  # the same profile through another option: it would take a place of the cap
     k = ctl[NOUT]
     for j in range(n):
         f = pl[S_ORDER][cur, j]
@@ -742,8 +784,10 @@ def _options(fz, pl, ctl, par, s, f, used, closed0, opt):
     sc = pl[S_SC]
     pts = pl[S_PTS]
     grp = pl[S_GRP]
-    lq = fz[F_L]
-    loff = fz[F_LOFF]
+    either = par[P_EITHER] != 0
+    lq = fz[F_LL] if either else fz[F_L]  # the rows that place things ("lefts")
+    loff = fz[F_LLOFF] if either else fz[F_LOFF]
+    n_plain = fz[F_LOFF][f + 1] - fz[F_LOFF][f]  # of them, the face's own left occluders
     max_gaps = par[P_GAPS]
     t = sc[s, C_T]
     tol = fz[F_TOL][f]
@@ -780,9 +824,33 @@ def _options(fz, pl, ctl, par, s, f, used, closed0, opt):
                     opt[m, 1] = 1
                     opt[m, 2] = KIND_PLAIN
                     m += 1
+        # a hidden start that the face's own occluders do not see: its end is the vertex a
+        # pending right occluder of an earlier face waits for
+        L = fz[F_LEN][f]
+        for k in range(sc[s, C_NP]):
+            if pl[S_PI][s, k, 0] != gl:
+                continue
+            an = pl[S_PI][s, k, 2]
+            for i in range(1 if an < 0 else 1 + an):
+                if i == 0:
+                    tx = pl[S_PF][s, k, 0]
+                    tz = pl[S_PF][s, k, 1]
+                else:
+                    tx = pl[S_ALT][s, pl[S_PI][s, k, 1] + i - 1, 0]
+                    tz = pl[S_ALT][s, pl[S_PI][s, k, 1] + i - 1, 1]
+                r0 = tx - Sx
+                r1 = tz - Sz
+                along = (r0 * e0 + r1 * e1) - L
+                perp = abs(r0 * e1 - r1 * e0)
+                if perp <= tol and along > tol:
+                    opt[m, :] = np.nan
+                    opt[m, 0] = along
+                    opt[m, 1] = 1
+                    opt[m, 2] = KIND_PLAIN
+                    m += 1
     if nopen > 0 and nl > 0:
         t_open = _open_t(pl, s)
-        co = _close_options(fz, pl, s, f)
+        co = _close_options(fz, pl, s, f, either)
         part = fz[F_PART][f]
         for k in range(len(co)):
             opt[m, :] = np.nan
@@ -830,6 +898,8 @@ def _options(fz, pl, ctl, par, s, f, used, closed0, opt):
                 for k in range(gnv):
                     if grp[gs, k] != gg:
                         continue
+                    if r - loff[f] >= n_plain and k != gnv - 1:
+                        continue  # an "either" left reading: from the current end only
                     gx = (pts[gs, k, 0] - lq[r, 0]) - endx
                     gy = (pts[gs, k, 1] - lq[r, 1]) - endz
                     if gx > tol:

@@ -585,6 +585,24 @@ def estimate_profile(
             if rmax <= tol_max:
                 break
         timings["refine_candidates"] = time.perf_counter() - t5
+    if (
+        exact
+        and rmax > tol_max
+        and not many
+        and any(c[3].n_facets > len(faces) for c in candidates)
+    ):
+        t6 = time.perf_counter()
+        hit = _second_chance(
+            candidates, seen, jfaces, measured, misses, V, mask, step_deg, tol_max, scale, opts
+        )
+        if hit is not None:
+            # the measured faces again (the refinement above changed them for another join)
+            for f, m in zip(faces, measured, strict=True):
+                f.length, f.alpha_deg = m.length, m.alpha_deg
+            rrms, rmax, order, prof, Vm, ext = hit
+            reproducing += 1
+            refined = False
+        timings["second_chance"] = time.perf_counter() - t6
     measured_lengths = [f.length for f in faces]
     for k, dk in enumerate(ext):
         faces[k].length += dk
@@ -686,6 +704,73 @@ def estimate_profile(
     )
 
 
+def _second_chance(
+    candidates, seen, jfaces, measured, misses, V, mask, step_deg, tol_max, scale, opts
+):
+    """When no join reproduces V after the leading few were refined (exact data, fillers among
+    the joins; at most half the time budget more): (1) every join with fillers, its fillers
+    relaxed first (_relax_fillers) — ranked before, the right join came 27th of 64 in one
+    section, and only the first four are refined; (2) a second
+    search in which the left readings of "either" occluders also place fillers, extensions and
+    open faces' ends (not in the first: those options tripled the nodes of some searches that
+    did not need them), no filler, one, then two (with two the joins are many more and filled
+    the cap first). Returns the first candidate that reproduces V, or None."""
+    n = len(measured)
+
+    def relax(first: int, stop: float):
+        for i in sorted(range(first, len(candidates)), key=lambda i: candidates[i][0]):
+            c_rrms, _, c_order, c_prof, _, c_ext = candidates[i]
+            if c_prof.n_facets <= n:
+                continue
+            if time.perf_counter() > stop:
+                break
+            trial = [replace(f, length=f.length + c_ext[k]) for k, f in enumerate(measured)]
+            r_prof, r_Vm = _relax_fillers(c_prof, trial, c_order, V, mask, step_deg, c_ext)
+            r_max, r_rrms = _residual(r_Vm, V, mask)
+            if r_rrms < c_rrms:
+                candidates[i] = (r_rrms, r_max, c_order, r_prof, r_Vm, c_ext)
+            if r_max <= tol_max:
+                return candidates[i]
+        return None
+
+    budget = opts.time_budget_s
+    hit = relax(0, time.perf_counter() + 0.15 * budget)
+    if hit is not None:
+        return hit
+    stop = time.perf_counter() + 0.2 * budget
+    first = len(candidates)
+    for e_misses in range(0, misses + 1):
+        found = False
+        for gaps in (0, 1, 2):
+            more = search_joins(
+                jfaces,
+                opts.max_joins,
+                opts.max_nodes,
+                allow_misses=e_misses,
+                deadline=stop,
+                max_gaps=gaps,
+                min_gaps=gaps,
+                either_left=True,
+            )
+            for order, ext, verts in zip(more.orders, more.extensions, more.vertices, strict=True):
+                if any(
+                    v.shape == verts.shape and np.allclose(v, verts, rtol=0, atol=1e-12 * scale)
+                    for v in seen
+                ):
+                    continue
+                seen.append(verts)
+                found = True
+                prof = Profile(verts[:, 0], verts[:, 1])
+                Vm = visible_measure(prof, step_deg)
+                rmax, rrms = _residual(Vm, V, mask)
+                candidates.append((rrms, rmax, order, prof, Vm, ext))
+                if rmax <= tol_max:
+                    return candidates[-1]
+        if found or time.perf_counter() > stop:
+            break
+    return relax(first, time.perf_counter() + 0.15 * budget)
+
+
 def _joins_without_fillers(jfaces, faces, lengths0, misses, V, mask, step_deg, noise, opts, t0):
     """Best refined join (no fillers) allowing ``misses`` unmet occluders: (rmax, rrms, order,
     profile, V_model, lengths, alphas) or None."""
@@ -763,12 +848,57 @@ def _relax_fillers(prof: Profile, faces, order, V, mask, step_deg, ext=None):
     into a region the light never reaches is not fixed by the occluders, only by V."""
     pinned = frozenset(k for k, d in enumerate(ext or ()) if d > 1e-12)
     best = None
-    for start in (prof, _collapse_fillers(prof, faces, order, step_deg)):
+    starts = [prof, _collapse_fillers(prof, faces, order, step_deg)]
+    grooved = _groove_fillers(prof, faces, order, V, mask, step_deg)
+    if grooved is not None:
+        starts.append(grooved[1])
+    for start in starts:
         cand = _slide_fillers(start, faces, order, V, mask, step_deg, pinned)
         r = float(np.max(np.abs(cand[1] - V)[mask]))
         if best is None or r < best[0]:
             best = (r, cand)
+    if best[0] > 0:
+        grooved = _groove_fillers(best[1][0], faces, order, V, mask, step_deg)
+        if grooved is not None and grooved[0] < 0.5 * best[0]:
+            best = (grooved[0], grooved[1:])
     return best[1]
+
+
+def _groove_fillers(prof: Profile, faces, order, V, mask, step_deg):
+    """Each filler facet that V still sees (a straight filler between two faces is often lit)
+    split into two at a vertex below it: a hidden groove of two facets the light never reaches.
+    V does not fix its bottom (the horizon runs over vertices, and a vertex below the filler
+    never becomes one, so the rest of V is unchanged): taken from a few points below the filler,
+    the best fit kept if it halves the residual. (max residual, profile, V), or None if no
+    filler was split."""
+    pos = set(_facet_positions(faces, order, prof, step_deg))
+    verts = np.stack([prof.x, prof.z], 1)
+    changed = False
+    r0 = float(np.max(np.abs(visible_measure(prof, step_deg) - V)[mask]))
+    for k in range(prof.n_facets - 1, -1, -1):  # from the right: indices stay valid
+        if k in pos:
+            continue
+        A, B = verts[k], verts[k + 1]
+        span = float(np.hypot(*(B - A)))
+        best = None
+        for t in (0.25, 0.5, 0.75):
+            for depth in (0.5, 1.0, 2.0, 4.0, 8.0, 16.0):
+                C = A + t * (B - A) - np.array([0.0, depth * span])
+                trial = np.vstack([verts[: k + 1], C, verts[k + 1 :]])
+                if not (np.diff(trial[:, 0]) > 0).all():
+                    continue  # the filler is too steep to hold a vertex strictly inside it
+                Vt = visible_measure(Profile(trial[:, 0], trial[:, 1]), step_deg)
+                r = float(np.max(np.abs(Vt - V)[mask]))
+                if best is None or r < best[0]:
+                    best = (r, trial)
+        if best is not None and best[0] < 0.5 * r0:
+            r0, verts, changed = best[0], best[1], True
+            pos = {j + (j > k) for j in pos}
+    if not changed:
+        return None
+    out = Profile(verts[:, 0], verts[:, 1])
+    Vm = visible_measure(out, step_deg)
+    return float(np.max(np.abs(Vm - V)[mask])), out, Vm
 
 
 def _slide_fillers(prof: Profile, faces, order, V, mask, step_deg, pinned=frozenset()):

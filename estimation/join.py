@@ -164,6 +164,13 @@ def _double_shadow_targets(q_abs, earlier: np.ndarray, left_anchor, e) -> np.nda
     return q_abs + m
 
 
+def _left_like(face: JoinFace) -> tuple[np.ndarray, ...]:
+    """The left occluders of a face and the left readings of its "either" occluders: where a
+    vertex before the face may be. Used to generate the search's options (a filler up to it, an
+    extension, an open face closed by it); _place still decides which reading holds."""
+    return face.left + tuple(np.asarray(q_l) for _, q_l in face.either)
+
+
 def _lowest_x(item) -> float:
     x, _, _, _, alts = item
     return x if alts is None else min(x, float(alts[:, 0].min()))
@@ -417,19 +424,30 @@ def search_joins(
     deadline: float | None = None,
     max_gaps: int = 0,
     compiled: bool = True,
+    min_gaps: int = 0,
+    either_left: bool = False,
 ) -> JoinResult:
     """All orders of ``faces`` (up to ``max_joins``) in which every occluder lies on a vertex and
     no vertex rises above a grazing ray, allowing up to ``allow_misses`` unmet occluders.
     ``deadline`` (time.perf_counter() value) stops the search like the node budget does.
-    ``max_gaps`` allows that many filler facets (never lit, so absent from V) between faces.
+    ``max_gaps`` allows that many filler facets (never lit, so absent from V) between faces,
+    each placed where a left occluder of the next face says its start must be; ``min_gaps``
+    keeps only the joins with at least that many (a search that allows one more filler than the
+    last one then reports only what the last could not). The same profile reached through two
+    options is reported once. ``either_left``: the left readings of "either" occluders also
+    place fillers, extensions and open faces' ends (as left occluders do).
     ``compiled``: the numba search (estimation._join_kernel), the same rules in the same order
     as the Python reference ``_search_joins_py``, ~20× faster; it falls back to the reference
     if its state pool would overflow or there are more than 20 faces."""
     if compiled and 0 < len(faces) <= 20:
-        got = _search_joins_compiled(faces, max_joins, max_nodes, allow_misses, deadline, max_gaps)
+        got = _search_joins_compiled(
+            faces, max_joins, max_nodes, allow_misses, deadline, max_gaps, min_gaps, either_left
+        )
         if got is not None:
             return got
-    return _search_joins_py(faces, max_joins, max_nodes, allow_misses, deadline, max_gaps)
+    return _search_joins_py(
+        faces, max_joins, max_nodes, allow_misses, deadline, max_gaps, min_gaps, either_left
+    )
 
 
 def _rows(arrays, width: int) -> tuple[np.ndarray, np.ndarray]:
@@ -441,7 +459,9 @@ def _rows(arrays, width: int) -> tuple[np.ndarray, np.ndarray]:
     return np.ascontiguousarray(rows.reshape(-1, width), dtype=float), off
 
 
-def _search_joins_compiled(faces, max_joins, max_nodes, allow_misses, deadline, max_gaps):
+def _search_joins_compiled(
+    faces, max_joins, max_nodes, allow_misses, deadline, max_gaps, min_gaps, either_left
+):
     from estimation import _join_kernel as K
 
     n = len(faces)
@@ -453,6 +473,9 @@ def _search_joins_compiled(faces, max_joins, max_nodes, allow_misses, deadline, 
     L, loff = _rows([np.array(f.left).reshape(-1, 2) for f in faces], 2)
     ER, eoff = _rows([np.array([qr for qr, _ in f.either]).reshape(-1, 2) for f in faces], 2)
     EL, _ = _rows([np.array([ql for _, ql in f.either]).reshape(-1, 2) for f in faces], 2)
+    LL, lloff = _rows(
+        [np.array([*f.left, *(ql for _, ql in f.either)]).reshape(-1, 2) for f in faces], 2
+    )
     none = np.zeros((0, 3))
     RH, rhoff = _rows([none if f.right_hp is None else f.right_hp for f in faces], 3)
     LH, lhoff = _rows([none if f.left_hp is None else f.left_hp for f in faces], 3)
@@ -480,17 +503,23 @@ def _search_joins_compiled(faces, max_joins, max_nodes, allow_misses, deadline, 
         sums,
         npart,
         ray,
+        LL,
+        lloff,
+        np.array([max(float(length.sum()), 1e-300)]),
     )
     vmax = n + max_gaps + 2
     pmax = len(R) + len(ER) + 1
     amax = (len(ER) + 1) * vmax
-    nl_max = int(np.max(np.diff(loff))) if n else 0
-    omax = 2 + nl_max * (5 * vmax + 1) + pmax
+    nl_max = int(np.max(np.diff(lloff))) if n else 0
+    omax = 2 + nl_max * (5 * vmax + 1) + 2 * pmax + amax
     cap = K.pool_slots(n)
     pool = K.make_pool(cap, n, vmax, pmax, amax)
     ctl = np.zeros(6, np.int64)
     ctl[K.EXHAUSTED] = 1
-    par = np.array([n, max_joins, max_nodes, allow_misses, max_gaps, cap], np.int64)
+    par = np.array(
+        [n, max_joins, max_nodes, allow_misses, max_gaps, cap, min_gaps, int(either_left)],
+        np.int64,
+    )
     mj = max(int(max_joins), 1)
     out_order = np.zeros((mj, n), np.int64)
     out_ext = np.zeros((mj, n))
@@ -531,6 +560,8 @@ def _search_joins_py(
     allow_misses: int = 0,
     deadline: float | None = None,
     max_gaps: int = 0,
+    min_gaps: int = 0,
+    either_left: bool = False,
 ) -> JoinResult:
     """The reference search, in Python (search_joins's arguments). All orders of ``faces`` (up to
     ``max_joins``) in which every occluder lies on a vertex and no vertex rises above a grazing
@@ -545,6 +576,7 @@ def _search_joins_py(
     nodes = 0
     stop = False
     reach = _SubsetReach(unit, length, [f.partial for f in faces])
+    scale = max(sum(length), 1e-300)
 
     def closed(st: _State, t_open: int, d_open: float, gap=None) -> _State | None:
         delta = list(st.delta)
@@ -573,17 +605,35 @@ def _search_joins_py(
                 return
         pts = st.pts
         pend = st.pend
-        if max_gaps and len(pend) == 1 and sum(gp is not None for gp in st.gaps) < max_gaps:
-            # a trailing filler: the profile ends at the last unmet right-side occluder
-            x, z, tol, g, _ = pend[0]
-            if x > pts[-1, 0] + tol:
-                res = _vertex_ok(np.array([x, z]), g, st.H, st.H_tol, (), 0)
-                if res is not None:
-                    pts = np.vstack([pts, [x, z]])
+        if max_gaps and pend and sum(gp is not None for gp in st.gaps) < max_gaps:
+            # a trailing filler: the profile ends at an unmet right-side occluder (or one of the
+            # readings of an "either" one) that every unmet occluder agrees on — several faces'
+            # grazing rays often meet at that one hidden vertex
+            g = int(st.grp[-1])
+            targets = [
+                T
+                for x, z, _, pg, alts in pend
+                if pg == g
+                for T in ([np.array([x, z])] if alts is None else [np.array([x, z]), *alts])
+            ]
+            for T in targets:
+                if T[0] <= pts[-1, 0] + pend[0][2]:
+                    continue
+                res = _vertex_ok(np.asarray(T, float), g, st.H, st.H_tol, pend, 0)
+                if res is not None and not res[0] and res[1] == 0:
+                    pts = np.vstack([pts, T])
                     pend = ()
+                    break
         m = st.misses + len(pend)
         if m > allow_misses:
             return
+        if pts.shape[0] - 1 - n < min_gaps:
+            return
+        if any(
+            v.shape == pts.shape and float(np.max(np.abs(v - pts))) <= 1e-12 * scale
+            for v in out.vertices
+        ):
+            return  # the same profile through another option: it would take a place of the cap
         ext = [0.0] * n
         for f, d in zip(st.order, st.delta, strict=True):
             ext[f] = float(d or 0.0)
@@ -620,6 +670,7 @@ def _search_joins_py(
                 out.exhausted = False
                 return
             face = faces[f]
+            lefts = _left_like(face) if either_left else face.left
             options: list[tuple[float | None, str | None, tuple[int, float] | None]] = [
                 (0.0, None, None)
             ]
@@ -627,26 +678,37 @@ def _search_joins_py(
                 options.append((None, "end", None))
                 S = st.pts[-1]
                 known = st.pts[:-1][st.grp[:-1] == st.grp[-1]]
-                for q in face.left:
+                for q in lefts:
                     for P in known:
                         r = P - S - q
                         along = float(r @ unit[f])
                         perp = abs(float(r[0] * unit[f][1] - r[1] * unit[f][0]))
                         if perp <= face.tol and along >= -face.tol:
                             options.append((max(along, 0.0), "start", None))
-            if st.open_t is not None and face.left:
-                for da, df in _close_options(faces, st, unit, length, f):
+                # a hidden start that the face's own occluders do not see: its end is the vertex
+                # a pending right occluder of an earlier face waits for
+                for x, z, _, pg, alts in st.pend:
+                    if pg != st.grp[-1]:
+                        continue
+                    for T in [(x, z)] if alts is None else [(x, z), *alts]:
+                        r = np.asarray(T, float) - S
+                        along = float(r @ unit[f]) - length[f]
+                        perp = abs(float(r[0] * unit[f][1] - r[1] * unit[f][0]))
+                        if perp <= face.tol and along > face.tol:
+                            options.append((along, "start", None))
+            if st.open_t is not None and lefts:
+                for da, df in _close_options(faces, st, unit, length, f, either_left):
                     side = "start" if face.partial else None
                     options.append((df if face.partial else 0.0, side, (st.open_t, da)))
                 if max_gaps and sum(gp is not None for gp in st.gaps) < max_gaps:
                     for gvec in _close_gap_options(faces, st, unit, length, f):
                         options.append((0.0, None, (st.open_t, 0.0, gvec)))
-            if max_gaps and t == 0 and face.left:
+            if max_gaps and t == 0 and lefts:
                 # a leading filler: the profile starts at this face's left occluder
-                for q in face.left:
+                for q in lefts:
                     if -q[0] > face.tol:
                         options.append((0.0, None, ("gap", -np.asarray(q))))
-            if max_gaps and t > 0 and face.left:
+            if max_gaps and t > 0 and lefts:
                 used = sum(gp is not None for gp in st.gaps)
                 # after an open face the filler starts at its measured end (V does not fix how
                 # deep a hidden groove goes; estimator._relax_fillers slides that vertex)
@@ -661,8 +723,12 @@ def _search_joins_py(
                     end = gs.pts[-1]
                     # the current end too: a groove whose far wall starts lower than its rim
                     known = gs.pts[gs.grp == gs.grp[-1]]
-                    for q in face.left:
-                        for P in known:
+                    for i, q in enumerate(lefts):
+                        # an "either" occluder's left reading only from the current end (the
+                        # far wall of a groove whose hidden bottom lies below its rim): from
+                        # every vertex, its many readings that are not the vertex tripled the
+                        # search's nodes
+                        for P in known if i < len(face.left) else (end,):
                             gvec = P - q - end
                             if gvec[0] > face.tol:
                                 options.append((0.0, None, ("gap", gvec, gs)))
@@ -756,14 +822,14 @@ def _search_joins_py(
     return out
 
 
-def _close_options(faces, st: _State, unit, length, f):
+def _close_options(faces, st: _State, unit, length, f, either: bool = False):
     """Extensions that close the open (end-hidden) face a when face f is placed next: a left
     occluder q of f meeting a vertex P known relative to a's start fixes a's unknown end
     E = S_a + (L_a + δ_a) e_a, since f starts at E + o (o: the current end relative to E). For a
     partial f (its start hidden by δ_f) P = E + o + δ_f e_f + q gives two linear equations for
     (δ_a, δ_f) — a hidden groove bottom; otherwise P − (S_a + L_a e_a + o + q) must lie along
     e_a. Returns (δ_a, δ_f) pairs, δ_f = 0 for a face that is not partial."""
-    meet = _left_meetings(faces, st, unit, length, f)
+    meet = _left_meetings(faces, st, unit, length, f, either)
     if meet is None:
         return []
     a, offsets = meet
@@ -794,18 +860,20 @@ def _close_gap_options(faces, st: _State, unit, length, f) -> list[np.ndarray]:
     t_open = st.open_t
     if t_open + 1 < len(st.gaps) and st.gaps[t_open + 1] is not None:
         return []
-    meet = _left_meetings(faces, st, unit, length, f)
+    meet = _left_meetings(faces, st, unit, length, f, either=False)
     if meet is None:
         return []
     return [gap for gap in meet[1] if gap[0] > faces[f].tol]
 
 
-def _left_meetings(faces, st: _State, unit, length, f):
+def _left_meetings(faces, st: _State, unit, length, f, either: bool = False):
     """For the innermost open face a and a face f placed now: (a, offsets), one offset
     P − (S_a + L_a e_a + o + q) for each left occluder q of f and each vertex P known relative to
     a's start (o: the current end relative to a's unknown end). What an offset must be for f's
     occluder to meet P — along e_a (a longer a), or anything (a filler) — is the caller's.
-    None when the current group is not a's."""
+    None when the current group is not a's. ``either``: the left readings of f's "either"
+    occluders too (not for fillers: any offset makes one, and their many readings that are no
+    vertex multiplied the search's nodes)."""
     t_a = st.open_t
     a = st.order[t_a]
     i_a = st.starts[t_a]
@@ -813,7 +881,8 @@ def _left_meetings(faces, st: _State, unit, length, f):
         return None
     known = st.pts[: i_a + 1][st.grp[: i_a + 1] == st.grp[i_a]]
     base = st.pts[i_a] + length[a] * unit[a] + st.pts[-1]
-    return a, [P - base - q for q in faces[f].left for P in known]
+    lefts = _left_like(faces[f]) if either else faces[f].left
+    return a, [P - base - q for q in lefts for P in known]
 
 
 def vertices_of(order, vectors: np.ndarray, extensions=None) -> np.ndarray:

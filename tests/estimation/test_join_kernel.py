@@ -1,7 +1,8 @@
 """The compiled join search (estimation._join_kernel) against the Python reference
 (join._search_joins_py): the same orders, extensions, vertices, misses and node counts, on the
 join faces of generated sections — exact, off-grid normals and noisy with the instrument's gaps,
-with and without fillers and misses allowed."""
+with and without fillers and misses allowed, and with the second chance's options (at least one
+filler; "either" occluders' left readings placing things)."""
 
 from __future__ import annotations
 
@@ -57,8 +58,20 @@ def test_compiled_search_finds_what_the_reference_finds(kind, seeds):
         faces = _section_faces(seed, kind)
         if len(faces) > 9:
             continue  # the reference is too slow for a test
-        for allow, gaps in ((0, 0), (1, 0), (0, 2)):
-            kw = dict(max_joins=64, max_nodes=20_000, allow_misses=allow, max_gaps=gaps)
+        for allow, gaps, min_gaps, either in (
+            (0, 0, 0, 0),
+            (1, 0, 0, 0),
+            (0, 2, 0, 0),
+            (0, 2, 1, 1),
+        ):
+            kw = dict(
+                max_joins=64,
+                max_nodes=20_000,
+                allow_misses=allow,
+                max_gaps=gaps,
+                min_gaps=min_gaps,
+                either_left=bool(either),
+            )
             ref = search_joins(faces, compiled=False, **kw)
             got = search_joins(faces, compiled=True, **kw)
             assert _same(ref, got), (seed, allow, gaps, ref.orders[:3], got.orders[:3])
