@@ -124,6 +124,40 @@ CASES = {
         [59.622998, 87.09174, 25.902444, 21.188083, 99.317813],
         [0.517821, 0.873358, 1.168452, 1.446173, 1.008645],
     ),
+    # the last facet is never lit: four unmet right occluders all meet at the profile's end,
+    # which a trailing filler reaches (it was allowed only for one unmet occluder)
+    "trailing filler where every unmet occluder meets": (
+        [62.0, 32.0, 112.0, 16.0, 25.0, 71.0, 149.0],
+        [1.172246, 1.212093, 1.041828, 0.967499, 1.472492, 1.071827, 0.906198],
+    ),
+    # a leading filler whose only evidence is an opposite-side run's left reading
+    "leading filler from an either run's left reading": (
+        [25.0, 103.0, 160.0, 65.5, 145.5, 133.0],
+        [0.738645, 0.905153, 1.111251, 0.677549, 1.281476, 0.826313],
+    ),
+    # two hidden facets in a row: one straight filler between the faces is lit; a groove
+    # below it (a vertex V cannot see) is not
+    "two hidden facets: a groove under a lit filler": (
+        [24.5, 164.5, 137.5, 162.0, 150.5, 61.5, 130.0, 86.0],
+        [1.34666, 0.875496, 1.129194, 0.767581, 0.90103, 0.998279, 0.674776, 0.886654],
+    ),
+    # a face whose end hides, closed only by later faces' opposite-side left readings
+    "open face closed by an either run's left reading": (
+        [108.5, 37.5, 104.5, 117.5, 157.5, 94.5, 111.5],
+        [0.667876, 0.9672, 0.577632, 0.554552, 1.01934, 1.127996, 0.560518],
+    ),
+    # the right join is found but ranks 26th before its filler is relaxed: every filler join
+    # is relaxed before ranking
+    "filler join relaxed before ranking": (
+        [32.0, 46.0, 155.5, 64.5, 63.5, 43.5, 56.5, 149.5],
+        [0.991405, 1.399006, 0.772299, 1.32628, 1.490782, 0.528923, 1.427953, 0.539356],
+    ),
+    # a face with a hidden start and no occluder of its own: its end is the vertex an earlier
+    # face's pending right occluder waits for
+    "hidden start ending at a pending occluder": (
+        [130.0, 149.5, 18.5, 43.5, 113.0, 156.0],
+        [1.459742, 1.102022, 1.457172, 0.523307, 0.969475, 0.645983],
+    ),
 }
 
 
