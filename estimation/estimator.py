@@ -480,10 +480,7 @@ def estimate_profile(
         if not many:
             notes.append("the join search found no order within its budget")
     if misses:
-        notes.append(
-            f"{misses} occluding vertex/vertices lie on no join of the main faces "
-            "(a facet the light never reaches, or noise)"
-        )
+        notes.append(_misses_note(misses))
     timings["join_search"] = time.perf_counter() - t1
 
     t2 = time.perf_counter()
@@ -596,10 +593,16 @@ def estimate_profile(
             candidates, seen, jfaces, measured, misses, V, mask, step_deg, tol_max, scale, opts
         )
         if hit is not None:
+            hit, hit_misses = hit
             # the measured faces again (the refinement above changed them for another join)
             for f, m in zip(faces, measured, strict=True):
                 f.length, f.alpha_deg = m.length, m.alpha_deg
             rrms, rmax, order, prof, Vm, ext = hit
+            if hit_misses is not None and hit_misses != misses:
+                notes[:] = [x for x in notes if x != _misses_note(misses)]
+                misses = hit_misses
+                if misses:
+                    notes.append(_misses_note(misses))
             reproducing += 1
             refined = False
         timings["second_chance"] = time.perf_counter() - t6
@@ -704,6 +707,13 @@ def estimate_profile(
     )
 
 
+def _misses_note(misses: int) -> str:
+    return (
+        f"{misses} occluding vertex/vertices lie on no join of the main faces "
+        "(a facet the light never reaches, or noise)"
+    )
+
+
 def _second_chance(
     candidates, seen, jfaces, measured, misses, V, mask, step_deg, tol_max, scale, opts
 ):
@@ -714,8 +724,10 @@ def _second_chance(
     search in which the left readings of "either" occluders also place fillers, extensions and
     open faces' ends (not in the first: those options tripled the nodes of some searches that
     did not need them), no filler, one, then two (with two the joins are many more and filled
-    the cap first). Returns the first candidate that reproduces V, or None."""
+    the cap first). Returns (the first candidate that reproduces V, its unmet occluders if it
+    came from the second search, else None), or None."""
     n = len(measured)
+    found_misses: dict[int, int] = {}  # candidate index -> unmet occluders (second search)
 
     def relax(first: int, stop: float):
         for i in sorted(range(first, len(candidates)), key=lambda i: candidates[i][0]):
@@ -730,7 +742,7 @@ def _second_chance(
             if r_rrms < c_rrms:
                 candidates[i] = (r_rrms, r_max, c_order, r_prof, r_Vm, c_ext)
             if r_max <= tol_max:
-                return candidates[i]
+                return candidates[i], found_misses.get(i)
         return None
 
     budget = opts.time_budget_s
@@ -752,7 +764,9 @@ def _second_chance(
                 min_gaps=gaps,
                 either_left=True,
             )
-            for order, ext, verts in zip(more.orders, more.extensions, more.vertices, strict=True):
+            for order, ext, verts, j_miss in zip(
+                more.orders, more.extensions, more.vertices, more.misses, strict=True
+            ):
                 if any(
                     v.shape == verts.shape and np.allclose(v, verts, rtol=0, atol=1e-12 * scale)
                     for v in seen
@@ -764,8 +778,9 @@ def _second_chance(
                 Vm = visible_measure(prof, step_deg)
                 rmax, rrms = _residual(Vm, V, mask)
                 candidates.append((rrms, rmax, order, prof, Vm, ext))
+                found_misses[len(candidates) - 1] = j_miss
                 if rmax <= tol_max:
-                    return candidates[-1]
+                    return candidates[-1], j_miss
         if found or time.perf_counter() > stop:
             break
     return relax(first, time.perf_counter() + 0.15 * budget)
