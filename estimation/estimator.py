@@ -552,8 +552,16 @@ def estimate_profile(
                 for k, f in enumerate(faces)
             ]
             if c_prof.n_facets > len(faces):
-                # fillers: relaxed first (their depth), then refined with the faces
-                c_prof, _ = _relax_fillers(c_prof, trial, c_order, V, mask, step_deg, c_ext)
+                # fillers: relaxed first (their depth), then refined with the faces — unless
+                # the relaxed join already reproduces V
+                c_prof, c_Vm = _relax_fillers(c_prof, trial, c_order, V, mask, step_deg, c_ext)
+                r_max, r_rrms = _residual(c_Vm, V, mask)
+                if r_max <= tol_max:
+                    rrms, rmax, order, prof, Vm, ext = r_rrms, r_max, c_order, c_prof, c_Vm, c_ext
+                    for k, f in enumerate(faces):
+                        f.length, f.alpha_deg = start[k]
+                    refined = False
+                    break
             items, pos = _refine_items(c_prof, trial, c_order, step_deg)
             fit = refine_profile(
                 V,
