@@ -282,9 +282,13 @@ def _consensus_normal(refined, exact: bool) -> float:
     return float(max(support)[1])
 
 
-def extract_faces(V: np.ndarray, step_deg: float, noise, top: float) -> list[FaceEstimate]:
-    """Steps 1–2: main faces and their occluders."""
-    lines = half_vector_lines(V, step_deg)
+def extract_faces(
+    V: np.ndarray, step_deg: float, noise, top: float, lines: list[HalfVectorLine] | None = None
+) -> list[FaceEstimate]:
+    """Steps 1–2: main faces and their occluders. ``lines``: V's half-vector lines, if the
+    caller has them already (estimation.faces.half_vector_lines(V, step_deg))."""
+    if lines is None:
+        lines = half_vector_lines(V, step_deg)
     floor, rel = noise
     exact = floor == 0 and rel == 0
     threshold = 1e-9 * top if exact else max(6.0 * floor, 1e-3 * top)
@@ -408,7 +412,8 @@ def estimate_profile(
     if not top > 0:
         raise InputError("every measured value is zero or negative")
     notes: list[str] = []
-    auto = estimate_noise(V, half_vector_lines(V, step_deg))  # of one sample, like the options
+    lines = half_vector_lines(V, step_deg)
+    auto = estimate_noise(V, lines)  # of one sample, like the options
     noise = (
         auto[0] if opts.noise_abs is None else opts.noise_abs,
         auto[1] if opts.noise_rel is None else opts.noise_rel,
@@ -421,7 +426,7 @@ def estimate_profile(
     if opts.max_joins is None:
         opts = replace(opts, max_joins=64 if exact else 512)
     timings = {}
-    faces = extract_faces(V, step_deg, noise, top)
+    faces = extract_faces(V, step_deg, noise, top, lines)
     measured = [replace(f) for f in faces]  # as extracted; the join and refinement change faces
     timings["faces_and_occluders"] = time.perf_counter() - t0
     missing = int(g * g - mask.sum())

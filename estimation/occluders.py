@@ -37,6 +37,7 @@ from __future__ import annotations
 from dataclasses import dataclass, field
 
 import numpy as np
+from numba import njit
 
 
 @dataclass(frozen=True)
@@ -146,33 +147,93 @@ def segment_runs(lines, alpha_deg: float, side: str, tol: float, min_lines: int 
     if not lines:
         return []
     A, y = line_rows(lines, alpha_deg, side)  # once: a run's fit takes its rows
+    certain = np.array([ln.certain for ln in lines], dtype=np.bool_)
+    flat, off = _segment_indices(A, y, certain, float(tol), int(min_lines))
+    return [[lines[i] for i in flat[off[r] : off[r + 1]]] for r in range(len(off) - 1)]
 
-    def fits(idx: list[int]) -> bool:
-        _, res = _fit_rows(A[idx], y[idx])
-        return bool(np.max(np.abs(res)) <= tol)
 
-    runs = []
-    current: list[int] = []  # indices into lines
-    for i, ln in enumerate(lines):
-        trial = current + [i]
-        if len(trial) < 3:
-            current = trial
+@njit(cache=True)
+def _fits(A, y, idx, m, tol):
+    """The least-squares occluder of lines idx[:m] leaves every one within tol (as _fit_rows:
+    the 2×2 normal equations, least squares when they are singular)."""
+    a11 = 0.0
+    a12 = 0.0
+    a22 = 0.0
+    b1 = 0.0
+    b2 = 0.0
+    for k in range(m):
+        i = idx[k]
+        a11 += A[i, 0] * A[i, 0]
+        a12 += A[i, 0] * A[i, 1]
+        a22 += A[i, 1] * A[i, 1]
+        b1 += A[i, 0] * y[i]
+        b2 += A[i, 1] * y[i]
+    det = a11 * a22 - a12 * a12
+    if det > 1e-12 * max(a11 * a22, 1e-300):
+        qx = (a22 * b1 - a12 * b2) / det
+        qz = (a11 * b2 - a12 * b1) / det
+    else:
+        Am = np.empty((m, 2))
+        ym = np.empty(m)
+        for k in range(m):
+            Am[k, 0] = A[idx[k], 0]
+            Am[k, 1] = A[idx[k], 1]
+            ym[k] = y[idx[k]]
+        q = np.linalg.lstsq(Am, ym)[0]
+        qx = q[0]
+        qz = q[1]
+    for k in range(m):
+        i = idx[k]
+        if abs(A[i, 0] * qx + A[i, 1] * qz - y[i]) > tol:
+            return False
+    return True
+
+
+@njit(cache=True)
+def _segment_indices(A, y, certain, tol, min_lines):
+    """segment_runs on the lines' rows: (indices of the runs' lines, run offsets)."""
+    n = len(y)
+    cur = np.empty(n + 1, np.int64)
+    m = 0
+    flat = np.empty(n, np.int64)
+    nf = 0
+    off = np.zeros(n + 1, np.int64)
+    nr = 0
+    for i in range(n):
+        cur[m] = i
+        if m + 1 < 3:
+            m += 1
             continue
-        if fits(trial):
-            current = trial
+        if _fits(A, y, cur, m + 1, tol):
+            m += 1
             continue
-        if not ln.certain:
+        if not certain[i]:
             continue
-        if len(current) >= min_lines:
-            runs.append(current)
-            # start the next run at the last line that did not fit; keep its predecessor too,
-            # since the horizon vertex can change between two samples
-            current = [i]
+        if m >= min_lines:
+            for k in range(m):
+                flat[nf] = cur[k]
+                nf += 1
+            nr += 1
+            off[nr] = nf
+            cur[0] = i
+            m = 1
         else:
-            current = (current[1:] if current else []) + [i]
-            # drop uncertain lines from the head: they only counted while they fit
-            while current and not lines[current[0]].certain and len(current) > 1:
-                current = current[1:]
-    if len(current) >= min_lines and fits(current):
-        runs.append(current)
-    return [[lines[i] for i in run] for run in runs]
+            # drop the head, keep the line; then drop uncertain lines from the head
+            for k in range(1, m):
+                cur[k - 1] = cur[k]
+            if m >= 1:
+                cur[m - 1] = i
+            else:
+                cur[0] = i
+                m = 1
+            while m > 1 and not certain[cur[0]]:
+                for k in range(1, m):
+                    cur[k - 1] = cur[k]
+                m -= 1
+    if m >= min_lines and _fits(A, y, cur, m, tol):
+        for k in range(m):
+            flat[nf] = cur[k]
+            nf += 1
+        nr += 1
+        off[nr] = nf
+    return flat[:nf], off[: nr + 1]
