@@ -574,7 +574,7 @@ def estimate_profile(
                 items,
                 noise,
                 uncertainty=False,
-                max_nfev=30,
+                max_nfev=12,
                 deadline=t0 + 0.5 * opts.time_budget_s,
                 hold_known=exact and not many,
             )
@@ -627,7 +627,10 @@ def estimate_profile(
         from estimation.anneal import anneal_order
 
         t4 = time.perf_counter()
-        budget = min(t0 + 0.75 * opts.time_budget_s, t4 + 0.4 * opts.time_budget_s)
+        # with exact data the occluders leave few orders to anneal over (it rescued 2 of 3000
+        # noise-free sections, and spent 2 s on each of 5 it did not): a tenth of the budget
+        share = 0.1 if exact and not many else 0.4
+        budget = min(t0 + 0.75 * opts.time_budget_s, t4 + share * opts.time_budget_s)
         new_order, _, steps = anneal_order(vectors, V, step_deg, order, budget)
         verts = vertices_of(new_order, vectors)
         cand = Profile(verts[:, 0], verts[:, 1])
