@@ -13,6 +13,7 @@ Cost: O(G·N) for G grid angles and N facets (visibility by the horizon, estimat
 from __future__ import annotations
 
 from dataclasses import dataclass
+from functools import lru_cache
 
 import numpy as np
 
@@ -52,11 +53,25 @@ def grid_boundaries(profile: Profile, phi_deg: np.ndarray) -> np.ndarray:
     )
 
 
-def _accumulate(profile: Profile, step_deg: float, parts: bool):
+@lru_cache(maxsize=8)
+def _grid_directions(step_deg: float):
+    """The grid's angles (degrees), their sines and cosines, and which lie past 90°."""
     phi = grid_angles(step_deg)
-    cT = grid_boundaries(profile, phi)
-    hbin = half_vector_bin(profile.alpha_deg, step_deg)
-    out = grid_scatter(cT, phi > 90.0, profile.lengths, hbin, parts)
+    rad = np.radians(phi)
+    return phi, np.sin(rad), np.cos(rad), phi > 90.0
+
+
+def _accumulate(profile: Profile, step_deg: float, parts: bool):
+    # grid_boundaries and the profile's lengths and normals, with the grid's directions and the
+    # facets' differences computed once (the estimator calls this thousands of times)
+    phi, sin_phi, cos_phi, past = _grid_directions(float(step_deg))
+    x, z = profile.x, profile.z
+    dx, dz = np.diff(x), np.diff(z)
+    cT = lit_boundaries(
+        x - x[0], z - z[0], sin_phi, cos_phi, past, profile.periodic, float(x[-1] - x[0])
+    )
+    hbin = half_vector_bin(np.degrees(np.arctan2(dx, -dz)), step_deg)
+    out = grid_scatter(cT, past, np.hypot(dx, dz), hbin, parts)
     return phi, out
 
 
