@@ -13,6 +13,7 @@ $(STAMP): pyproject.toml scripts/ensure-system-deps.sh
 	$(PYTHON) -m venv $(VENV)
 	$(BIN)/python -m pip install --quiet --upgrade pip
 	$(BIN)/python -m pip install --quiet -e '.[test]'
+	$(BIN)/python -m estimation.warmup
 	touch $(STAMP)
 
 setup: $(STAMP)
