@@ -130,3 +130,17 @@ def lit_boundaries(x, z, s, co, right, periodic, width):
             hk = max(h[i], wrap[i]) if periodic else h[i]
             cT[k, i] = _boundary(hk, uk, du, 1.0)
     return cT
+
+
+@njit(cache=True, nogil=True)
+def max_abs_diff(a, b, mask):
+    """max |a − b| over the entries where ``mask`` is True (0 if none): the estimator's residual
+    against V in its inner loops, where numpy's masked gather cost 6× the forward model."""
+    r = 0.0
+    for i in range(a.shape[0]):
+        for j in range(a.shape[1]):
+            if mask[i, j]:
+                d = abs(a[i, j] - b[i, j])
+                if d > r:
+                    r = d
+    return r

@@ -20,6 +20,7 @@ from dataclasses import dataclass, field, replace
 
 import numpy as np
 
+from estimation._kernels import max_abs_diff
 from estimation.errors import InputError
 from estimation.faces import HalfVectorLine, estimate_noise, half_vector_lines
 from estimation.forward import visible_measure
@@ -885,7 +886,7 @@ def _relax_fillers(prof: Profile, faces, order, V, mask, step_deg, ext=None):
         starts.append(grooved[1])
     for start in starts:
         cand = _slide_fillers(start, faces, order, V, mask, step_deg, pinned)
-        r = float(np.max(np.abs(cand[1] - V)[mask]))
+        r = max_abs_diff(cand[1], V, mask)
         if best is None or r < best[0]:
             best = (r, cand)
     if best[0] > 0:
@@ -905,7 +906,7 @@ def _groove_fillers(prof: Profile, faces, order, V, mask, step_deg):
     pos = set(_facet_positions(faces, order, prof, step_deg))
     verts = np.stack([prof.x, prof.z], 1)
     changed = False
-    r0 = float(np.max(np.abs(visible_measure(prof, step_deg) - V)[mask]))
+    r0 = max_abs_diff(visible_measure(prof, step_deg), V, mask)
     for k in range(prof.n_facets - 1, -1, -1):  # from the right: indices stay valid
         if k in pos:
             continue
@@ -919,7 +920,7 @@ def _groove_fillers(prof: Profile, faces, order, V, mask, step_deg):
                 if not (np.diff(trial[:, 0]) > 0).all():
                     continue  # the filler is too steep to hold a vertex strictly inside it
                 Vt = visible_measure(Profile(trial[:, 0], trial[:, 1]), step_deg)
-                r = float(np.max(np.abs(Vt - V)[mask]))
+                r = max_abs_diff(Vt, V, mask)
                 if best is None or r < best[0]:
                     best = (r, trial)
         if best is not None and best[0] < 0.5 * r0:
@@ -929,7 +930,7 @@ def _groove_fillers(prof: Profile, faces, order, V, mask, step_deg):
         return None
     out = Profile(verts[:, 0], verts[:, 1])
     Vm = visible_measure(out, step_deg)
-    return float(np.max(np.abs(Vm - V)[mask])), out, Vm
+    return max_abs_diff(Vm, V, mask), out, Vm
 
 
 def _slide_fillers(prof: Profile, faces, order, V, mask, step_deg, pinned=frozenset()):
@@ -966,7 +967,7 @@ def _slide_fillers(prof: Profile, faces, order, V, mask, step_deg, pinned=frozen
                     trial = verts.copy()
                     trial[j] += t * e
                     Vt = visible_measure(Profile(trial[:, 0], trial[:, 1]), step_deg)
-                    r = float(np.max(np.abs(Vt - V)[mask]))
+                    r = max_abs_diff(Vt, V, mask)
                     if r < best[0]:
                         best = (r, t)
             verts[j] += best[1] * e
