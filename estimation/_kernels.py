@@ -144,3 +144,17 @@ def max_abs_diff(a, b, mask):
                 if d > r:
                     r = d
     return r
+
+
+@njit(cache=True, nogil=True)
+def masked_rss(a, b, mask):
+    """sqrt(Σ (a − b)²) over the entries where ``mask`` is True: the refinement's one residual
+    for everything outside the faces' bins (a filler must stay unseen), without the two
+    gathers of ~30k values a call that numpy needs."""
+    s = 0.0
+    for i in range(a.shape[0]):
+        for j in range(a.shape[1]):
+            if mask[i, j]:
+                d = a[i, j] - b[i, j]
+                s += d * d
+    return np.sqrt(s)

@@ -23,6 +23,7 @@ from dataclasses import dataclass
 import numpy as np
 from scipy.optimize import least_squares
 
+from estimation._kernels import masked_rss
 from estimation.forward import visible_measure
 from estimation.profile import Profile
 
@@ -105,6 +106,7 @@ def refine_profile(
     mask = np.isfinite(V) & np.isin(ii + jj + 2, bins)
     outside = (np.isfinite(V) & ~mask) if not is_face.all() else None
     data = V[mask]
+    sel = np.flatnonzero(mask)  # the same samples, as flat indices (a take is cheaper)
     floor, rel = noise
     top = float(np.nanmax(V))
     sigma = np.sqrt(floor**2 + (rel * np.abs(data)) ** 2 + (1e-6 * top) ** 2)
@@ -148,9 +150,9 @@ def refine_profile(
         if deadline is not None and time.perf_counter() > deadline:
             raise _OutOfTime(q)
         Vm = model(q)
-        r = (Vm[mask] - data) / sigma
+        r = (Vm.ravel().take(sel) - data) / sigma
         if outside is not None:
-            r = np.append(r, np.linalg.norm(Vm[outside] - V[outside]) / sigma0)
+            r = np.append(r, masked_rss(Vm, V, outside) / sigma0)
         cost = float(r @ r)
         if cost < best["cost"]:
             best["cost"], best["p"] = cost, q.copy()
