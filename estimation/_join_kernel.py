@@ -632,6 +632,23 @@ def _close_gap_options(fz, pl, s, f):
 
 
 @njit(cache=True)
+def _n_targets(pl, s, k):
+    """How many places pending occluder k of slot s can be met: its own, and for a
+    double-shadow reading its alternatives."""
+    an = pl[S_PI][s, k, 2]
+    return 1 if an < 0 else 1 + an
+
+
+@njit(cache=True)
+def _target(pl, s, k, i):
+    """Place i of pending occluder k of slot s (0: its own position)."""
+    if i == 0:
+        return pl[S_PF][s, k, 0], pl[S_PF][s, k, 1]
+    a = pl[S_PI][s, k, 1] + i - 1
+    return pl[S_ALT][s, a, 0], pl[S_ALT][s, a, 1]
+
+
+@njit(cache=True)
 def _unreachable(fz, pl, s, rmask, n):
     """join._SubsetReach.unreachable: pending occluders of the current group that no subset of
     the remaining faces can reach."""
@@ -649,19 +666,12 @@ def _unreachable(fz, pl, s, rmask, n):
         if pl[S_PI][s, k, 0] != g:
             continue
         tol = pl[S_PF][s, k, 2]
-        an = pl[S_PI][s, k, 2]
-        ntg = 1 if an < 0 else 1 + an
         ok = False
-        for i in range(ntg):
+        for i in range(_n_targets(pl, s, k)):
             if cone:
                 ok = True
                 break
-            if i == 0:
-                tx = pl[S_PF][s, k, 0]
-                tz = pl[S_PF][s, k, 1]
-            else:
-                tx = pl[S_ALT][s, pl[S_PI][s, k, 1] + i - 1, 0]
-                tz = pl[S_ALT][s, pl[S_PI][s, k, 1] + i - 1, 1]
+            tx, tz = _target(pl, s, k, i)
             sub = rmask
             while True:
                 wx = (tx - endx) - sums[sub, 0]
@@ -710,14 +720,8 @@ def _finish(fz, pl, ctl, par, s, out_order, out_ext, out_verts, out_nv, out_miss
         for k in range(npd):
             if pl[S_PI][cur, k, 0] != g:
                 continue
-            an = pl[S_PI][cur, k, 2]
-            for i in range(1 if an < 0 else 1 + an):
-                if i == 0:
-                    tx = pl[S_PF][cur, k, 0]
-                    tz = pl[S_PF][cur, k, 1]
-                else:
-                    tx = pl[S_ALT][cur, pl[S_PI][cur, k, 1] + i - 1, 0]
-                    tz = pl[S_ALT][cur, pl[S_PI][cur, k, 1] + i - 1, 1]
+            for i in range(_n_targets(pl, cur, k)):
+                tx, tz = _target(pl, cur, k, i)
                 if tx <= limit:
                     continue
                 _copy(pl, cur, tmp)
@@ -830,14 +834,8 @@ def _options(fz, pl, ctl, par, s, f, used, closed0, opt):
         for k in range(sc[s, C_NP]):
             if pl[S_PI][s, k, 0] != gl:
                 continue
-            an = pl[S_PI][s, k, 2]
-            for i in range(1 if an < 0 else 1 + an):
-                if i == 0:
-                    tx = pl[S_PF][s, k, 0]
-                    tz = pl[S_PF][s, k, 1]
-                else:
-                    tx = pl[S_ALT][s, pl[S_PI][s, k, 1] + i - 1, 0]
-                    tz = pl[S_ALT][s, pl[S_PI][s, k, 1] + i - 1, 1]
+            for i in range(_n_targets(pl, s, k)):
+                tx, tz = _target(pl, s, k, i)
                 r0 = tx - Sx
                 r1 = tz - Sz
                 along = (r0 * e0 + r1 * e1) - L
