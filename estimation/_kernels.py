@@ -158,3 +158,36 @@ def masked_rss(a, b, mask):
                 d = a[i, j] - b[i, j]
                 s += d * d
     return np.sqrt(s)
+
+
+@njit(cache=True, nogil=True)
+def slide_scan(x, z, j, e0, e1, ts, lo, hi, V, mask, s, co, right, step_deg):
+    """estimator._slide_fillers's scan, compiled: for each shift t of ``ts`` (length units),
+    vertex j of the finite profile (x, z) moved by t·(e0, e1) — skipped unless its x stays
+    strictly between ``lo`` and ``hi`` — then the grid forward model's V (as visible_measure:
+    lit_boundaries and grid_scatter, the same arithmetic) and max |V_t − V| over ``mask``.
+    Returns (best residual, its t), the first of equal ones; (inf, 0) if no t is admissible.
+    In Python each trial cost ~3× the model itself (a Profile, the masked residual)."""
+    n = x.size
+    best_r = np.inf
+    best_t = 0.0
+    xt = x.copy()
+    zt = z.copy()
+    for t in ts:
+        xj = x[j] + t * e0
+        if not (lo < xj < hi):
+            continue
+        xt[j] = xj
+        zt[j] = z[j] + t * e1
+        cT = lit_boundaries(xt - xt[0], zt - zt[0], s, co, right, False, xt[n - 1] - xt[0])
+        dx = xt[1:] - xt[:-1]
+        dz = zt[1:] - zt[:-1]
+        hbin = np.floor(2.0 * np.degrees(np.arctan2(dx, -dz)) / step_deg + 0.5 + 1e-9).astype(
+            np.int64
+        )
+        Vt = grid_scatter(cT, right, np.hypot(dx, dz), hbin, False)[0]
+        r = max_abs_diff(Vt, V, mask)
+        if r < best_r:
+            best_r = r
+            best_t = t
+    return best_r, best_t

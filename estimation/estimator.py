@@ -20,10 +20,10 @@ from dataclasses import dataclass, field, replace
 
 import numpy as np
 
-from estimation._kernels import max_abs_diff
+from estimation._kernels import max_abs_diff, slide_scan
 from estimation.errors import InputError
 from estimation.faces import HalfVectorLine, estimate_noise, half_vector_lines
-from estimation.forward import visible_measure
+from estimation.forward import grid_directions, visible_measure
 from estimation.grid import check_step, half_vector_bin
 from estimation.join import JoinFace, JoinResult, search_joins, vertices_of
 from estimation.occluders import (
@@ -934,6 +934,7 @@ def _groove_fillers(prof: Profile, faces, order, V, mask, step_deg):
 
 
 def _slide_fillers(prof: Profile, faces, order, V, mask, step_deg, pinned=frozenset()):
+    _, sin_phi, cos_phi, past = grid_directions(float(step_deg))
     pos = _facet_positions(faces, order, prof, step_deg)
     carried = set(pos)
     verts = np.stack([prof.x, prof.z], 1)
@@ -960,16 +961,24 @@ def _slide_fillers(prof: Profile, faces, order, V, mask, step_deg, pinned=frozen
                 if ts is None:
                     step = span / 60
                     ts = best[1] + np.linspace(-step, step, 41)
-                for t in ts:
-                    x = verts[j, 0] + t * e[0]
-                    if not (lo < x < hi):
-                        continue
-                    trial = verts.copy()
-                    trial[j] += t * e
-                    Vt = visible_measure(Profile(trial[:, 0], trial[:, 1]), step_deg)
-                    r = max_abs_diff(Vt, V, mask)
-                    if r < best[0]:
-                        best = (r, t)
+                r, t = slide_scan(
+                    np.ascontiguousarray(verts[:, 0]),
+                    np.ascontiguousarray(verts[:, 1]),
+                    j,
+                    float(e[0]),
+                    float(e[1]),
+                    ts,
+                    float(lo),
+                    float(hi),
+                    V,
+                    mask,
+                    sin_phi,
+                    cos_phi,
+                    past,
+                    float(step_deg),
+                )
+                if r < best[0]:
+                    best = (r, t)
             verts[j] += best[1] * e
     prof = Profile(verts[:, 0], verts[:, 1])
     return prof, visible_measure(prof, step_deg)

@@ -54,7 +54,7 @@ def grid_boundaries(profile: Profile, phi_deg: np.ndarray) -> np.ndarray:
 
 
 @lru_cache(maxsize=8)
-def _grid_directions(step_deg: float):
+def grid_directions(step_deg: float):
     """The grid's angles (degrees), their sines and cosines, and which lie past 90°."""
     phi = grid_angles(step_deg)
     rad = np.radians(phi)
@@ -64,7 +64,7 @@ def _grid_directions(step_deg: float):
 def _accumulate(profile: Profile, step_deg: float, parts: bool):
     # grid_boundaries and the profile's lengths and normals, with the grid's directions and the
     # facets' differences computed once (the estimator calls this thousands of times)
-    phi, sin_phi, cos_phi, past = _grid_directions(float(step_deg))
+    phi, sin_phi, cos_phi, past = grid_directions(float(step_deg))
     x, z = profile.x, profile.z
     dx, dz = np.diff(x), np.diff(z)
     cT = lit_boundaries(
