@@ -161,14 +161,24 @@ def masked_rss(a, b, mask):
 
 
 @njit(cache=True, nogil=True)
+def _residual_of(x, z, V, mask, s, co, right, step_deg):
+    """max |V(x, z) − V| over ``mask``, V(x, z) the grid forward model of the finite profile
+    (as visible_measure: lit_boundaries and grid_scatter, the same arithmetic)."""
+    n = x.size
+    cT = lit_boundaries(x - x[0], z - z[0], s, co, right, False, x[n - 1] - x[0])
+    dx = x[1:] - x[:-1]
+    dz = z[1:] - z[:-1]
+    hbin = np.floor(2.0 * np.degrees(np.arctan2(dx, -dz)) / step_deg + 0.5 + 1e-9).astype(np.int64)
+    return max_abs_diff(grid_scatter(cT, right, np.hypot(dx, dz), hbin, False)[0], V, mask)
+
+
+@njit(cache=True, nogil=True)
 def slide_scan(x, z, j, e0, e1, ts, lo, hi, V, mask, s, co, right, step_deg):
     """estimator._slide_fillers's scan, compiled: for each shift t of ``ts`` (length units),
     vertex j of the finite profile (x, z) moved by t·(e0, e1) — skipped unless its x stays
-    strictly between ``lo`` and ``hi`` — then the grid forward model's V (as visible_measure:
-    lit_boundaries and grid_scatter, the same arithmetic) and max |V_t − V| over ``mask``.
-    Returns (best residual, its t), the first of equal ones; (inf, 0) if no t is admissible.
-    In Python each trial cost ~3× the model itself (a Profile, the masked residual)."""
-    n = x.size
+    strictly between ``lo`` and ``hi`` — and the residual of _residual_of. Returns (best
+    residual, its t), the first of equal ones; (inf, 0) if no t is admissible. In Python each
+    trial cost ~3× the model itself (a Profile, the masked residual)."""
     best_r = np.inf
     best_t = 0.0
     xt = x.copy()
@@ -179,15 +189,17 @@ def slide_scan(x, z, j, e0, e1, ts, lo, hi, V, mask, s, co, right, step_deg):
             continue
         xt[j] = xj
         zt[j] = z[j] + t * e1
-        cT = lit_boundaries(xt - xt[0], zt - zt[0], s, co, right, False, xt[n - 1] - xt[0])
-        dx = xt[1:] - xt[:-1]
-        dz = zt[1:] - zt[:-1]
-        hbin = np.floor(2.0 * np.degrees(np.arctan2(dx, -dz)) / step_deg + 0.5 + 1e-9).astype(
-            np.int64
-        )
-        Vt = grid_scatter(cT, right, np.hypot(dx, dz), hbin, False)[0]
-        r = max_abs_diff(Vt, V, mask)
+        r = _residual_of(xt, zt, V, mask, s, co, right, step_deg)
         if r < best_r:
             best_r = r
             best_t = t
     return best_r, best_t
+
+
+@njit(cache=True, nogil=True)
+def residuals_of(X, Z, V, mask, s, co, right, step_deg):
+    """_residual_of for each row of X, Z (k profiles of the same vertex count), shape (k,)."""
+    out = np.empty(X.shape[0])
+    for q in range(X.shape[0]):
+        out[q] = _residual_of(X[q].copy(), Z[q].copy(), V, mask, s, co, right, step_deg)
+    return out

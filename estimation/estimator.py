@@ -20,7 +20,7 @@ from dataclasses import dataclass, field, replace
 
 import numpy as np
 
-from estimation._kernels import max_abs_diff, slide_scan
+from estimation._kernels import max_abs_diff, residuals_of, slide_scan
 from estimation.errors import InputError
 from estimation.faces import HalfVectorLine, estimate_noise, half_vector_lines
 from estimation.forward import grid_directions, visible_measure
@@ -903,6 +903,7 @@ def _groove_fillers(prof: Profile, faces, order, V, mask, step_deg):
     never becomes one, so the rest of V is unchanged): taken from a few points below the filler,
     the best fit kept if it halves the residual. (max residual, profile, V), or None if no
     filler was split."""
+    _, sin_phi, cos_phi, past = grid_directions(float(step_deg))
     pos = set(_facet_positions(faces, order, prof, step_deg))
     verts = np.stack([prof.x, prof.z], 1)
     changed = False
@@ -912,17 +913,29 @@ def _groove_fillers(prof: Profile, faces, order, V, mask, step_deg):
             continue
         A, B = verts[k], verts[k + 1]
         span = float(np.hypot(*(B - A)))
-        best = None
+        trials = []
         for t in (0.25, 0.5, 0.75):
             for depth in (0.5, 1.0, 2.0, 4.0, 8.0, 16.0):
                 C = A + t * (B - A) - np.array([0.0, depth * span])
                 trial = np.vstack([verts[: k + 1], C, verts[k + 1 :]])
                 if not (np.diff(trial[:, 0]) > 0).all():
                     continue  # the filler is too steep to hold a vertex strictly inside it
-                Vt = visible_measure(Profile(trial[:, 0], trial[:, 1]), step_deg)
-                r = max_abs_diff(Vt, V, mask)
-                if best is None or r < best[0]:
-                    best = (r, trial)
+                trials.append(trial)
+        best = None
+        if trials:
+            T = np.array(trials)
+            r = residuals_of(
+                np.ascontiguousarray(T[:, :, 0]),
+                np.ascontiguousarray(T[:, :, 1]),
+                V,
+                mask,
+                sin_phi,
+                cos_phi,
+                past,
+                float(step_deg),
+            )
+            i = int(np.argmin(r))  # the first of equal ones, as before
+            best = (float(r[i]), trials[i])
         if best is not None and best[0] < 0.5 * r0:
             r0, verts, changed = best[0], best[1], True
             pos = {j + (j > k) for j in pos}
