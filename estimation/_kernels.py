@@ -161,15 +161,22 @@ def masked_rss(a, b, mask):
 
 
 @njit(cache=True, nogil=True)
-def _residual_of(x, z, V, mask, s, co, right, step_deg):
-    """max |V(x, z) − V| over ``mask``, V(x, z) the grid forward model of the finite profile
-    (as visible_measure: lit_boundaries and grid_scatter, the same arithmetic)."""
+def grid_visible(x, z, s, co, right, step_deg):
+    """V of the finite profile (x, z) on the grid (sines, cosines and which directions lie past
+    90°: forward.grid_directions): visible_measure's arithmetic, for the estimator's inner loops
+    (no Profile, no numpy calls between the kernels). x must increase strictly."""
     n = x.size
     cT = lit_boundaries(x - x[0], z - z[0], s, co, right, False, x[n - 1] - x[0])
     dx = x[1:] - x[:-1]
     dz = z[1:] - z[:-1]
     hbin = np.floor(2.0 * np.degrees(np.arctan2(dx, -dz)) / step_deg + 0.5 + 1e-9).astype(np.int64)
-    return max_abs_diff(grid_scatter(cT, right, np.hypot(dx, dz), hbin, False)[0], V, mask)
+    return grid_scatter(cT, right, np.hypot(dx, dz), hbin, False)[0]
+
+
+@njit(cache=True, nogil=True)
+def _residual_of(x, z, V, mask, s, co, right, step_deg):
+    """max |V(x, z) − V| over ``mask``, V(x, z) from grid_visible."""
+    return max_abs_diff(grid_visible(x, z, s, co, right, step_deg), V, mask)
 
 
 @njit(cache=True, nogil=True)

@@ -23,8 +23,8 @@ from dataclasses import dataclass
 import numpy as np
 from scipy.optimize import least_squares
 
-from estimation._kernels import masked_rss
-from estimation.forward import visible_measure
+from estimation._kernels import grid_visible, masked_rss
+from estimation.forward import grid_directions, visible_measure
 from estimation.profile import Profile
 
 
@@ -138,11 +138,22 @@ def refine_profile(
         free[:] = True  # nothing to fit: let the fit confirm the start (uncertainty needs it)
     full_p = x0.copy()
 
+    _, sin_phi, cos_phi, past = grid_directions(float(step_deg))
+
     def model(q):
+        # visible_measure of the profile, without making one: every length is positive and
+        # every face's normal inside its bin (a filler's dx is bounded above 0), so x increases
         p = full_p.copy()
         p[free] = q
         v = _vertices(_vectors(p, is_face))
-        return visible_measure(Profile(v[:, 0], v[:, 1]), step_deg)
+        return grid_visible(
+            np.ascontiguousarray(v[:, 0]),
+            np.ascontiguousarray(v[:, 1]),
+            sin_phi,
+            cos_phi,
+            past,
+            float(step_deg),
+        )
 
     best = {"cost": np.inf, "p": x0[free]}
 
