@@ -426,6 +426,24 @@ def _used_gaps(pl, s):
 
 
 @njit(cache=True)
+def _n_right_like(fz, f):
+    """How many places face f's right side sees an occluder: its right occluders, then the
+    right readings of its "either" ones."""
+    return (fz[F_ROFF][f + 1] - fz[F_ROFF][f]) + (fz[F_EOFF][f + 1] - fz[F_EOFF][f])
+
+
+@njit(cache=True)
+def _right_like(fz, f, i):
+    """Place i of face f's right-like occluders (relative to its end)."""
+    nr = fz[F_ROFF][f + 1] - fz[F_ROFF][f]
+    if i < nr:
+        r = fz[F_ROFF][f] + i
+        return fz[F_R][r, 0], fz[F_R][r, 1]
+    r = fz[F_EOFF][f] + i - nr
+    return fz[F_ER][r, 0], fz[F_ER][r, 1]
+
+
+@njit(cache=True)
 def _try_close(fz, pl, s):
     """join._try_close: δ of the innermost open face (NaN: none)."""
     sc = pl[S_SC]
@@ -454,15 +472,8 @@ def _try_close(fz, pl, s):
     e1 = fz[F_UNIT][f, 1]
     L = fz[F_LEN][f]
     tol = fz[F_TOL][f]
-    nr = fz[F_ROFF][f + 1] - fz[F_ROFF][f]
-    ne = fz[F_EOFF][f + 1] - fz[F_EOFF][f]
-    for i in range(nr + ne):
-        if i < nr:
-            qx = fz[F_R][fz[F_ROFF][f] + i, 0]
-            qz = fz[F_R][fz[F_ROFF][f] + i, 1]
-        else:
-            qx = fz[F_ER][fz[F_EOFF][f] + i - nr, 0]
-            qz = fz[F_ER][fz[F_EOFF][f] + i - nr, 1]
+    for i in range(_n_right_like(fz, f)):
+        qx, qz = _right_like(fz, f, i)
         for k in range(m):
             r0 = (L * e0 + qx) - offs[k, 0]
             r1 = (L * e1 + qz) - offs[k, 1]
@@ -494,15 +505,8 @@ def _try_close_pair(fz, pl, s, f):
     ox = pl[S_PTS][s, nv - 1, 0]
     oz = pl[S_PTS][s, nv - 1, 1]
     tol = max(fz[F_TOL][a], fz[F_TOL][f])
-    nr = fz[F_ROFF][a + 1] - fz[F_ROFF][a]
-    ne = fz[F_EOFF][a + 1] - fz[F_EOFF][a]
-    for i in range(nr + ne):
-        if i < nr:
-            qx = fz[F_R][fz[F_ROFF][a] + i, 0]
-            qz = fz[F_R][fz[F_ROFF][a] + i, 1]
-        else:
-            qx = fz[F_ER][fz[F_EOFF][a] + i - nr, 0]
-            qz = fz[F_ER][fz[F_EOFF][a] + i - nr, 1]
+    for i in range(_n_right_like(fz, a)):
+        qx, qz = _right_like(fz, a, i)
         r0 = qx - ox
         r1 = qz - oz
         da = (r0 * ef1 - r1 * ef0) / det
@@ -526,18 +530,11 @@ def _gap_closes(fz, pl, s):
     g_open = grp[s, pl[S_START][s, t_open]] + 1
     if grp[s, nv - 1] != g_open:
         return np.empty((0, 2))
-    nr = fz[F_ROFF][f + 1] - fz[F_ROFF][f]
-    ne = fz[F_EOFF][f + 1] - fz[F_EOFF][f]
-    out = np.empty(((nr + ne) * nv, 2))
+    out = np.empty((_n_right_like(fz, f) * nv, 2))
     m = 0
     tol = fz[F_TOL][f]
-    for i in range(nr + ne):
-        if i < nr:
-            qx = fz[F_R][fz[F_ROFF][f] + i, 0]
-            qz = fz[F_R][fz[F_ROFF][f] + i, 1]
-        else:
-            qx = fz[F_ER][fz[F_EOFF][f] + i - nr, 0]
-            qz = fz[F_ER][fz[F_EOFF][f] + i - nr, 1]
+    for i in range(_n_right_like(fz, f)):
+        qx, qz = _right_like(fz, f, i)
         for k in range(nv):
             if grp[s, k] != g_open:
                 continue
