@@ -356,7 +356,8 @@ def _vectors(faces):
 
 
 def _residual(Vm, V, mask):
-    r = (Vm - V)[mask]
+    # the full grid (exact experiment data) needs no gather: the same values in the same order
+    r = (Vm - V).ravel() if mask.all() else (Vm - V)[mask]
     return float(np.max(np.abs(r))) if r.size else 0.0, float(np.sqrt(np.mean(r**2)))
 
 

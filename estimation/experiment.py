@@ -19,6 +19,7 @@ from dataclasses import dataclass
 
 import numpy as np
 
+from estimation._kernels import max_abs_diff
 from estimation.estimator import EstimateOptions, estimate_profile
 from estimation.forward import visible_measure
 from estimation.grid import grid_angles, half_vector_bin
@@ -149,7 +150,7 @@ def run_section(
     )
     mask = np.isfinite(data)
     Vm = visible_measure(ep, step_deg)
-    res = float(np.max(np.abs(Vm - V)[mask]))
+    res = max_abs_diff(Vm, V, mask)
     reproduced = res <= brdf_tol * top
     # the determinedness check reads the exact V: with exact data the estimator's faces are its
     same = noise == (0.0, 0.0) and not instrument
