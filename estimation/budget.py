@@ -1,0 +1,124 @@
+"""Work budgets: the estimator stops on work counted, not on the clock.
+
+The same input must give the same output on any machine and under any load (CONVENTIONS.md §5),
+so every "enough" inside the estimator (the join search, the refinement, annealing, the rough
+regime's iterations) counts *work*: forward-model evaluations weighted by their size, and search
+nodes. A time budget in seconds is turned into work units once, with a fixed rate measured on the
+project's reference machine (docs/benchmarks.md), never with a clock reading.
+
+The wall clock is kept only as an outer guard: when it fires (a machine several times slower than
+the reference, or heavily loaded) the estimate stops early and its report says so, because that
+output may then differ from run to run.
+
+Units: one unit is about one microsecond of the reference machine's work. A forward model of N
+facets on a grid of G directions costs ``forward_cost(N, G)`` = 20 + N·G/180 units (measured:
+20 µs fixed, 1.8e8 facet-directions per second; ``benchmarks/budget.py``).
+"""
+
+from __future__ import annotations
+
+import contextlib
+import contextvars
+import time
+from dataclasses import dataclass, field
+
+#: Units of work per second of the reference machine.
+UNITS_PER_SECOND = 1.0e6
+#: The share of a time budget given to counted work: the rest covers what is not counted
+#: (Python overhead, least-squares linear algebra), so that the reference machine finishes well
+#: inside the budget and the wall-clock guard does not fire.
+WORK_SHARE = 0.6
+#: Fixed cost of one forward-model call, and facet-directions per unit.
+_CALL_UNITS = 20.0
+_FACET_DIRECTIONS_PER_UNIT = 180.0
+
+
+def forward_cost(n_facets: int, n_directions: int, evaluations: int = 1) -> float:
+    """Work units of ``evaluations`` forward models of ``n_facets`` facets on ``n_directions``
+    grid directions (G = 180/s − 1)."""
+    return evaluations * (_CALL_UNITS + n_facets * n_directions / _FACET_DIRECTIONS_PER_UNIT)
+
+
+@dataclass
+class WorkBudget:
+    """A budget of work units for one estimate, with a wall-clock outer guard.
+
+    ``seconds``: the user's time budget (``--time-budget``); the work limit is
+    ``seconds × UNITS_PER_SECOND × WORK_SHARE``. ``guard_s``: seconds after creation at which the
+    wall-clock guard fires (default: ``seconds``).
+    """
+
+    seconds: float
+    guard_s: float | None = None
+    used: float = 0.0
+    guard_fired: bool = False
+    _t0: float = field(default_factory=time.perf_counter, repr=False)
+
+    @property
+    def limit(self) -> float:
+        return self.seconds * UNITS_PER_SECOND * WORK_SHARE
+
+    @property
+    def guard_at(self) -> float:
+        """perf_counter() value at which the wall-clock guard fires."""
+        return self._t0 + (self.seconds if self.guard_s is None else self.guard_s)
+
+    def charge(self, units: float) -> None:
+        self.used += float(units)
+
+    def left(self, fraction: float = 1.0) -> float:
+        """Units left before ``fraction`` of the limit is used (negative when past it)."""
+        return fraction * self.limit - self.used
+
+    def guard(self) -> bool:
+        """Has the wall-clock guard fired? (Remembered: the report names it.)"""
+        if not self.guard_fired and time.perf_counter() > self.guard_at:
+            self.guard_fired = True
+        return self.guard_fired
+
+    def exhausted(self, fraction: float = 1.0) -> bool:
+        """Is ``fraction`` of the work limit used, or has the wall-clock guard fired?"""
+        return self.used >= fraction * self.limit or self.guard()
+
+    def report(self) -> dict:
+        return {
+            "work_units": self.used,
+            "work_limit": self.limit,
+            "time_budget_s": self.seconds,
+            "wall_clock_guard_fired": self.guard_fired,
+            "wall_s": time.perf_counter() - self._t0,
+        }
+
+
+_ACTIVE: contextvars.ContextVar[WorkBudget | None] = contextvars.ContextVar(
+    "microbrdf_work_budget", default=None
+)
+
+
+@contextlib.contextmanager
+def active(budget: WorkBudget):
+    """Make ``budget`` the one that :func:`charge` charges, in this thread, for the block."""
+    token = _ACTIVE.set(budget)
+    try:
+        yield budget
+    finally:
+        _ACTIVE.reset(token)
+
+
+def current() -> WorkBudget | None:
+    """The budget active in this thread, if any."""
+    return _ACTIVE.get()
+
+
+def charge(units: float) -> None:
+    """Charge the active budget (no-op when none is active)."""
+    b = _ACTIVE.get()
+    if b is not None:
+        b.used += float(units)
+
+
+def charge_forward(n_facets: int, n_directions: int, evaluations: int = 1) -> None:
+    """Charge ``evaluations`` forward models to the active budget."""
+    b = _ACTIVE.get()
+    if b is not None:
+        b.used += forward_cost(n_facets, n_directions, evaluations)
