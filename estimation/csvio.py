@@ -17,11 +17,24 @@ from pathlib import Path
 import numpy as np
 
 from estimation.errors import InputError
-from estimation.grid import GRID_TOL
+from estimation.grid import GRID_TOL, MAX_GRID
 from estimation.profile import Profile
 
 _PERIODIC = re.compile(r"^#\s*periodic\s*(?:[:=]\s*(\w+))?\s*$", re.IGNORECASE)
 _TRUE = {"", "true", "yes", "1", "on"}
+#: Largest |value| accepted in a BRDF file: beyond it the estimator's sums overflow.
+MAX_VALUE = 1e150
+#: Signed-zenith column pairs accepted instead of phi_i_deg,phi_r_deg (CONVENTIONS.md §3).
+_ZENITH_PAIRS = (("theta_i_deg", "theta_o_deg"), ("theta_i_deg", "theta_r_deg"))
+
+
+def _zenith_columns(header: list[str]) -> tuple[str, str] | None:
+    if "phi_i_deg" in header:
+        return None
+    for pair in _ZENITH_PAIRS:
+        if all(c in header for c in pair):
+            return pair
+    return None
 
 
 def _read_text(path: Path) -> str:
@@ -207,10 +220,15 @@ def read_brdf(path: str | Path, *, allow_negative_fraction: float = 0.01) -> Brd
         raise InputError(f"{path}: the file is empty")
     hn, hline = lines[0]
     header = [c.strip().lower() for c in next(csv.reader(io.StringIO(hline)))]
-    for col in ("phi_i_deg", "phi_r_deg", "value"):
+    zenith = _zenith_columns(header)
+    names = ("phi_i_deg", "phi_r_deg") if zenith is None else zenith
+    for col in (*names, "value"):
         if col not in header:
-            raise InputError(f"{path}: line {hn}: the header has no column {col!r}")
-    ci, cr, cv = header.index("phi_i_deg"), header.index("phi_r_deg"), header.index("value")
+            raise InputError(
+                f"{path}: line {hn}: the header has no column {col!r} (expected "
+                "phi_i_deg,phi_r_deg,value or theta_i_deg,theta_o_deg,value)"
+            )
+    ci, cr, cv = header.index(names[0]), header.index(names[1]), header.index("value")
     ct = header.index("theta_deg") if "theta_deg" in header else None
     if len(lines) == 1:
         raise InputError(f"{path}: the file has a header but no samples")
@@ -220,8 +238,13 @@ def read_brdf(path: str | Path, *, allow_negative_fraction: float = 0.01) -> Brd
         need = max(ci, cr, cv, ct if ct is not None else 0) + 1
         if len(cells) < need:
             raise InputError(f"{path}: line {n}: expected {need} columns, found {len(cells)}")
-        a = _number(cells[ci], path, n, "phi_i_deg")
-        b = _number(cells[cr], path, n, "phi_r_deg")
+        a = _number(cells[ci], path, n, names[0])
+        b = _number(cells[cr], path, n, names[1])
+        if zenith is not None:
+            for name, z in ((names[0], a), (names[1], b)):
+                if not (-90 < z < 90):
+                    raise InputError(f"{path}: line {n}: {name} = {z:g} is outside -90..90 (open)")
+            a, b = 90.0 + a, 90.0 - b  # CONVENTIONS.md §3: signed zenith angles
         t = _number(cells[ct], path, n, "theta_deg") if ct is not None else 90.0
         for name, ang, lo, hi in (("phi_i_deg", a, 0, 180), ("phi_r_deg", b, 0, 180)):
             if not (lo < ang < hi):
@@ -235,6 +258,10 @@ def read_brdf(path: str | Path, *, allow_negative_fraction: float = 0.01) -> Brd
             v = _number(vtext, path, n, "value")
             if not math.isfinite(v):
                 raise InputError(f"{path}: line {n}: value is not finite ({vtext})")
+            if abs(v) > MAX_VALUE:
+                raise InputError(
+                    f"{path}: line {n}: value {v:g} is out of range (|value| <= {MAX_VALUE:g})"
+                )
         pis.append(a)
         prs.append(b)
         vals.append(v)
@@ -271,35 +298,28 @@ def read_brdf(path: str | Path, *, allow_negative_fraction: float = 0.01) -> Brd
 
 
 def _common_step(path, phi_i, phi_r, theta, line_no) -> float:
-    steps = {}
-    for t in np.unique(theta):
-        sel = theta == t
-        phis = np.unique(np.concatenate([phi_i[sel], phi_r[sel]]))
-        if phis.size < 2:
-            raise InputError(f"{path}: plane theta={t:g}: fewer than two distinct angles")
-        s = float(np.min(np.diff(phis)))
-        q = phis / s
-        off = np.abs(q - np.rint(q)) > GRID_TOL * np.maximum(1.0, q)
-        if off.any():
-            bad = phis[np.argmax(off)]
-            rows = np.flatnonzero((phi_i == bad) | (phi_r == bad))
-            raise InputError(
-                f"{path}: line {line_no[rows[0]]}: angle {bad:g} is off the {s:g}° grid "
-                "of the other samples"
-            )
-        n = 180.0 / s
-        if abs(n - round(n)) > GRID_TOL * n:
-            raise InputError(f"{path}: the grid step {s:g}° (from the angles) does not divide 180°")
-        idx = np.rint(q).astype(int)
-        holes = np.setdiff1d(np.arange(idx.min(), idx.max() + 1), idx)
-        if holes.size:
-            raise InputError(
-                f"{path}: plane theta={t:g}: mixed steps: no sample uses phi = "
-                f"{holes[0] * s:g}° although the grid step is {s:g}°"
-            )
-        steps[float(t)] = s
-    values = sorted(set(round(s, 9) for s in steps.values()))
-    if len(values) > 1:
-        detail = ", ".join(f"theta={t:g}: {s:g}°" for t, s in steps.items())
-        raise InputError(f"{path}: mixed steps between planes ({detail})")
-    return float(values[0])
+    """The coarsest grid step s = 180°/n that holds every angle of every plane (any subset of
+    the grid may be measured: a handful of incidence angles, one side only, gaps)."""
+    phis = np.unique(np.concatenate([phi_i, phi_r]))
+    if phis.size < 2:
+        raise InputError(f"{path}: fewer than two distinct angles")
+    d = float(np.min(np.diff(phis)))
+    if d < 180.0 / (MAX_GRID + 1) * (1 - GRID_TOL):
+        raise InputError(
+            f"{path}: angles {d:g}° apart: finer than the finest grid step supported "
+            f"({180.0 / (MAX_GRID + 1):g}°, {MAX_GRID} grid angles)"
+        )
+    n0 = max(2, int(np.floor(180.0 / d * (1 + GRID_TOL))))
+    for n in range(n0, MAX_GRID + 2):
+        q = phis * n / 180.0
+        if np.all(np.abs(q - np.rint(q)) <= GRID_TOL * np.maximum(1.0, q)):
+            break
+    else:
+        q = phis * n0 / 180.0
+        bad = phis[int(np.argmax(np.abs(q - np.rint(q))))]
+        rows = np.flatnonzero((phi_i == bad) | (phi_r == bad))
+        raise InputError(
+            f"{path}: line {line_no[rows[0]]}: angle {bad:g} is on no grid step that divides "
+            f"180° together with the other angles (the closest are {d:g}° apart)"
+        )
+    return 180.0 / n

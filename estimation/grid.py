@@ -16,6 +16,9 @@ GRID_TOL = 1e-6
 #: Added to bin coordinates so that a normal exactly on a bin's lower edge (in exact arithmetic)
 #: is not pushed into the bin below by rounding in atan2.
 _BIN_EPS = 1e-9
+#: The finest grid supported: G = 180/s − 1 grid angles at most (s = 0.1°). A (G, G) grid of V
+#: is then 26 MB, and the estimator holds a few of them.
+MAX_GRID = 1799
 
 
 def check_step(step_deg: float) -> int:
@@ -26,6 +29,11 @@ def check_step(step_deg: float) -> int:
     n = 180.0 / s
     if abs(n - round(n)) > GRID_TOL * n or round(n) < 2:
         raise InputError(f"the step {step_deg:g}° does not divide 180°")
+    if round(n) - 1 > MAX_GRID:
+        raise InputError(
+            f"the step {step_deg:g}° is finer than the finest supported "
+            f"({180.0 / (MAX_GRID + 1):g}°, {MAX_GRID} grid angles)"
+        )
     return int(round(n)) - 1
 
 

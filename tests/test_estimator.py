@@ -175,13 +175,15 @@ BAD = {
     "all zeros": ("phi_i_deg,phi_r_deg,value\n10,20,0\n20,10,0\n", "every value is zero"),
     "negative": ("phi_i_deg,phi_r_deg,value\n10,20,1\n20,10,-0.5\n", "negative"),
     "all nan": ("phi_i_deg,phi_r_deg,value\n10,20,nan\n20,10,\n", "no sample has a value"),
-    "off grid": ("phi_i_deg,phi_r_deg,value\n10,20,1\n20,10,1\n10,25.5,1\n", "off the"),
-    "out of range": ("phi_i_deg,phi_r_deg,value\n10,190,1\n", "outside 0..180"),
-    "mixed steps": (
-        "phi_i_deg,phi_r_deg,value\n"
-        + "".join(f"{a},{b},1\n" for a in range(10, 171, 10) for b in range(10, 171, 10))
-        + "".join(f"{a},{b},1\n" for a in (12, 14) for b in (12, 14)),
-        "mixed steps",
+    "off grid": (
+        "phi_i_deg,phi_r_deg,value\n10,20,1\n20,10,1\n10,25.123456,1\n",
+        "on no grid step",
+    ),
+    "too fine": ("phi_i_deg,phi_r_deg,value\n10,20,1\n10,20.0000001,1\n", "finer than"),
+    "huge value": ("phi_i_deg,phi_r_deg,value\n10,20,1e308\n20,10,1\n", "out of range"),
+    "zenith out of range": (
+        "theta_i_deg,theta_o_deg,value\n10,95,1\n20,10,1\n",
+        "outside -90..90",
     ),
     "not a number": ("phi_i_deg,phi_r_deg,value\n10,x,1\n", "not a number"),
     "missing column": ("phi_i_deg,value\n10,1\n", "no column 'phi_r_deg'"),

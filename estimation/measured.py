@@ -1,0 +1,385 @@
+"""One estimate from a measured in-plane slice, whatever its quantity and sampling.
+
+This is what ``microbrdf estimate`` runs on a CSV (docs/estimator.md §7, docs/rough-regime.md):
+
+1. the input quantity (V, the flatland BRDF, or the in-plane slice of an isotropic 3-D BRDF;
+   estimation.quantities) and its noise, from second differences along each incidence's sweep
+   (or the user's);
+2. a Lambertian floor: first guessed from the data's low quantile (facets only add light), then
+   fitted with the facets' part; it is kept out of d(h) and reported as an albedo;
+3. the regime, from the data: few isolated half-vector bins above the noise → the paper's join
+   (estimation.estimator); a continuum → the rough regime (estimation.rough);
+4. the output: unit width whenever the input is a BRDF (fillers included); one global scale
+   between the data and the profile's quantity, fitted and reported; the residual in the input's
+   units, the per-incidence relative L2 on the lobe, and one-line flags for what the data do not
+   support (a residual above the noise, hidden fillers whose depth the data do not fix, a scale
+   far from a calibrated BRDF's, half vectors the data never saw).
+
+Angles in degrees; arrays (G, G) indexed [phi_i, phi_r], NaN = not measured.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass, field
+
+import numpy as np
+
+from estimation import budget as work
+from estimation.errors import InputError
+from estimation.estimator import EstimateOptions, estimate_profile, rough_pieces
+from estimation.forward import grid_directions, visible_measure
+from estimation.grid import check_step
+from estimation.profile import Profile
+from estimation.quantities import (
+    QUANTITIES,
+    UNITS,
+    describe_index,
+    lambert_shape,
+    quantity_factor,
+    rms_slope,
+)
+from estimation.rough import (
+    RoughOptions,
+    fit_rough,
+    fit_scale_diffuse,
+    initial_lengths,
+    row_weights,
+)
+
+#: Regimes of the estimator.
+REGIMES = ("auto", "paper", "rough")
+
+
+@dataclass(frozen=True)
+class MeasuredOptions:
+    quantity: str = "visible"
+    ior: complex | float | None = None
+    noise: tuple[float, float] | None = None  # (relative, absolute in the input's units)
+    regime: str = "auto"
+    max_facets: int = 2000
+    max_search_faces: int = 16
+    time_budget_s: float = 20.0
+    refine: bool | None = None
+    fit_diffuse: bool = True
+
+
+@dataclass
+class MeasuredEstimate:
+    profile: Profile
+    regime: str
+    quantity: str
+    model: np.ndarray  # the estimate's quantity (facets + floor) on the grid
+    scale: float
+    diffuse_albedo: float
+    noise: tuple[float, float]
+    flags: list[str]
+    report_extra: dict
+    paper: object | None = None  # estimation.estimator.Estimate in the paper regime
+    notes: list[str] = field(default_factory=list)
+
+    def report(self) -> dict:
+        return self.report_extra
+
+
+def sample_noise(y: np.ndarray, mask: np.ndarray) -> tuple[float, float]:
+    """(relative, absolute) σ of one sample, from second differences along φr within each
+    incidence row: e = (y[k−1] − 2y[k] + y[k+1])/√6 has the noise's σ where the signal is locally
+    linear. Absolute part from samples below 2 % of the maximum, relative part from those above
+    20 %, each a robust (MAD) estimate. Exact piecewise-constant data give 0; a smooth exact lobe
+    gives an upper bound (its curvature)."""
+    ok = mask[:, :-2] & mask[:, 1:-1] & mask[:, 2:]
+    if ok.sum() < 20:
+        return 0.0, 0.0
+    y0 = np.where(mask, y, 0.0)
+    e = (y0[:, :-2] - 2 * y0[:, 1:-1] + y0[:, 2:])[ok] / np.sqrt(6.0)
+    c = y0[:, 1:-1][ok]
+    top = float(np.max(np.abs(y0)))
+    if top <= 0:
+        return 0.0, 0.0
+    low = np.abs(c) < 0.02 * top
+    ab = 1.4826 * float(np.median(np.abs(e[low]))) if low.sum() >= 20 else 0.0
+    high = c > 0.2 * top
+    rel = 0.0
+    if high.sum() >= 20:
+        q = 1.4826 * float(np.median(np.abs(e[high]) / c[high]))
+        rel = float(np.sqrt(max(q * q - (ab / float(np.median(c[high]))) ** 2, 0.0)))
+    if ab <= 1e-12 * top:
+        ab = 0.0
+    if rel <= 1e-10:
+        rel = 0.0
+    return rel, ab
+
+
+def lobe_misfit(model: np.ndarray, y: np.ndarray, mask: np.ndarray, phi: np.ndarray) -> dict:
+    """Relative L2 per incidence angle (row φi) on the lobe (samples ≥ 1 % of their row's
+    maximum), with one global scale fitted over all lobe samples: the acceptance metric of
+    `forward(estimate(x))` against x."""
+    y0 = np.where(mask, y, 0.0)
+    rows = np.flatnonzero(mask.any(axis=1))
+    lobe = np.zeros_like(mask)
+    for i in rows:
+        top = float(np.max(y0[i]))
+        if top > 0:
+            lobe[i] = mask[i] & (y0[i] >= 0.01 * top)
+    m, d = model[lobe], y0[lobe]
+    s = float(m @ d / (m @ m)) if m.size and float(m @ m) > 0 else 1.0
+    per = {}
+    for i in rows:
+        sel = lobe[i]
+        if sel.sum() == 0:
+            continue
+        num = float(np.linalg.norm(s * model[i][sel] - y0[i][sel]))
+        per[f"{phi[i]:.10g}"] = num / max(float(np.linalg.norm(y0[i][sel])), 1e-300)
+    worst = max(per.values()) if per else 0.0
+    return {"scale": s, "per_incidence": per, "worst": worst, "incidences": len(per)}
+
+
+def _floor_guess(y, mask, lam, sigma, fit: bool) -> float:
+    """A Lambertian albedo under the data: the 2 % quantile of data/lambert, kept only when it
+    stands above the noise (exact facet data, whose floor is 0, give exactly 0)."""
+    if not fit:
+        return 0.0
+    ratio = y[mask] / np.maximum(lam[mask], 1e-300)
+    rho = float(np.quantile(ratio, 0.02))
+    if rho <= 0:
+        return 0.0
+    if np.median(rho * lam[mask]) <= 3.0 * np.median(sigma[mask]):
+        return 0.0
+    return rho
+
+
+def choose_regime(v, mask, sigma_v, opts: MeasuredOptions):
+    """'paper' when at most ``max_search_faces`` half-vector bins hold a facet above the noise
+    (few isolated peaks: the join search can run), else 'rough'. Returns (regime, bins, d(h))."""
+    d = initial_lengths(np.where(mask, v, 0.0), mask, sigma_v, 4.0)
+    n = int(np.count_nonzero(d))
+    if opts.regime != "auto":
+        return opts.regime, n, d
+    return ("paper" if n <= opts.max_search_faces else "rough"), n, d
+
+
+def estimate_measured(y: np.ndarray, step_deg: float, opts: MeasuredOptions) -> MeasuredEstimate:
+    """Estimate a cross-section from the in-plane slice ``y`` (G, G) of ``opts.quantity``."""
+    if opts.quantity not in QUANTITIES:
+        raise InputError(f"unknown quantity {opts.quantity!r}")
+    if opts.regime not in REGIMES:
+        raise InputError(f"unknown regime {opts.regime!r} (one of {', '.join(REGIMES)})")
+    if not (1 <= opts.max_facets <= 100_000):
+        raise InputError(f"--max-facets must be between 1 and 100000, got {opts.max_facets}")
+    g = check_step(step_deg)
+    y = np.asarray(y, dtype=float)
+    if y.shape != (g, g):
+        raise InputError(f"the grid has shape {y.shape}, the {step_deg:g}° grid needs ({g}, {g})")
+    mask = np.isfinite(y)
+    if not mask.any():
+        raise InputError("no measured sample")
+    top = float(np.nanmax(y))
+    if not top > 0:
+        raise InputError("every measured value is zero or negative")
+    budget = work.WorkBudget(opts.time_budget_s)
+    with work.active(budget):
+        return _estimate(y, mask, top, step_deg, opts, budget)
+
+
+def _estimate(y, mask, top, step_deg, opts, budget) -> MeasuredEstimate:
+    phi, _, _, _ = grid_directions(float(step_deg))
+    PI, PR = np.meshgrid(phi, phi, indexing="ij")
+    q, n = opts.quantity, opts.ior
+    auto_noise = opts.noise is None
+    rel, ab = sample_noise(y, mask) if auto_noise else opts.noise
+    sigma = np.sqrt(ab**2 + (rel * np.where(mask, y, 0.0)) ** 2)
+    lam = lambert_shape(q, PI, PR, step_deg)
+    K0 = quantity_factor(q, PI, PR, step_deg, 1.0, n, 1.0)
+    rho0 = _floor_guess(y, mask, lam, sigma, opts.fit_diffuse)
+    v = np.where(mask, (y - rho0 * lam) / K0, np.nan)
+    regime, occupied, d0 = choose_regime(v, mask, sigma / K0, opts)
+    flags: list[str] = []
+    notes: list[str] = []
+    extra: dict = {}
+    paper = None
+    w = np.where(mask, row_weights(np.where(mask, y, 0.0), mask), 0.0)
+    yz = np.where(mask, y, 0.0)
+
+    def model_of(prof: Profile, fit_scale: bool):
+        Vp = visible_measure(prof, step_deg)
+        sig = rms_slope(prof) if q == "brdf3d" else None
+        if q == "brdf3d" and not sig > 0:
+            return None
+        K = quantity_factor(q, PI, PR, step_deg, prof.width, n, sig)
+        A = np.where(mask, K * Vp, 0.0)
+        if fit_scale:
+            c, rho = fit_scale_diffuse(A[mask], lam[mask], yz[mask], w[mask], opts.fit_diffuse)
+        else:
+            c, rho = 1.0, rho0
+        return c, rho, c * K * Vp + rho * lam
+
+    if regime == "paper":
+        eopts = EstimateOptions(
+            noise_rel=None if auto_noise else rel,
+            noise_abs=None if auto_noise else ab / float(np.median(K0[mask])),
+            refine=opts.refine,
+            time_budget_s=opts.time_budget_s,
+        )
+        try:
+            paper = estimate_profile(v, step_deg, eopts)
+        except InputError:
+            raise
+        prof = paper.profile.normalised()
+        if q != "visible":
+            prof = prof.scaled(1.0 / prof.width)
+        # V input: the profile is in V's unit, no scale to fit; a BRDF: the unit-width profile's
+        # quantity against the data, one global scale (1 for a calibrated BRDF)
+        fitted = model_of(prof, fit_scale=q != "visible")
+        if fitted is None:
+            raise InputError("the estimate is flat: a 3-D BRDF needs a profile with slopes")
+        scale, rho, model = fitted
+        notes += list(paper.notes)
+        extra.update(paper.report())
+        if paper.profile.n_facets > len(paper.faces):
+            k = paper.profile.n_facets - len(paper.faces)
+            flags.append(
+                f"{k} hidden filler facet(s) where no light reaches: the data do not fix their "
+                "depth (those vertices' uncertainty is unbounded)"
+            )
+            extra["vertex_uncertainty_unbounded"] = _filler_vertices(paper, step_deg)
+    else:
+        ropts = RoughOptions(max_facets=opts.max_facets, fit_diffuse=opts.fit_diffuse)
+        try:
+            fit = fit_rough(y, step_deg, q, n, sigma, ropts, budget)
+        except ValueError as exc:
+            raise InputError(str(exc)) from None
+        prof, scale, rho, model = fit.profile, fit.scale, fit.diffuse, fit.model
+        misfit = fit.misfit
+        chosen = "statistical"
+        dense = mask.mean() > 0.3
+        faces_n = occupied
+        if dense and faces_n <= 400 and not budget.exhausted(0.5):
+            # a dense grid (a simulated or fully scanned sample): the paper's faces split into
+            # pieces and ordered on V (estimation.estimator's many-face path) may fit better
+            pieces = int(np.sum(rough_pieces(d0[d0 > 0])))
+            if pieces <= opts.max_facets:
+                try:
+                    alt = estimate_profile(
+                        v,
+                        step_deg,
+                        EstimateOptions(refine=opts.refine, time_budget_s=0.5 * opts.time_budget_s),
+                    )
+                    aprof = alt.profile.normalised()
+                    if alt.profile.n_facets <= opts.max_facets:
+                        if q != "visible":
+                            aprof = aprof.scaled(1.0 / aprof.width)
+                        fitted = model_of(aprof, fit_scale=True)
+                        if fitted is not None:
+                            ac, arho, amodel = fitted
+                            amisfit = float(np.sum(w * (amodel - yz) ** 2))
+                            if amisfit < misfit:
+                                prof, scale, rho, model, misfit = aprof, ac, arho, amodel, amisfit
+                                chosen = "faces ordered on V"
+                                notes += list(alt.notes)
+                except InputError:
+                    pass
+        if q == "visible":
+            prof = prof.scaled(scale)  # V's unit: the unit-width profile times the scale
+            scale = 1.0
+        lo, hi = fit.observed_h_deg
+        extra.update(
+            {
+                "facets_found": prof.n_facets,
+                "rough": {
+                    "construction": chosen,
+                    "occupied_bins": fit.occupied_bins,
+                    "process": list(fit.process),
+                    "seed": fit.seed,
+                    "iterations": fit.iterations,
+                    "candidates": fit.candidates,
+                    "rms_slope": rms_slope(prof),
+                    "observed_half_vectors_deg": [lo, hi],
+                },
+                "vertex_std": None,
+                "vertex_uncertainty": (
+                    "not per vertex: in the rough regime the profile is one realisation of the "
+                    "estimated slope distribution and order statistics"
+                ),
+            }
+        )
+        notes.append(
+            f"rough regime: {fit.occupied_bins} occupied half-vector bins; normals outside "
+            f"{lo:.4g}°–{hi:.4g}° (half vectors the data do not hold) are not estimated"
+        )
+    r = (model - yz)[mask]
+    lobe = lobe_misfit(model, y, mask, phi)
+    s_mask = sigma[mask]
+    exact = rel == 0 and ab == 0
+    if exact:
+        within = float(np.max(np.abs(r))) <= 1e-6 * top
+        chi = None
+    else:
+        chi = float(np.sqrt(np.mean((r / np.maximum(s_mask, 1e-300)) ** 2)))
+        within = chi <= 3.0
+    if not within:
+        flags.append(
+            "the estimate does not reproduce the input within its noise: "
+            + (f"rms residual {chi:.3g} σ, " if chi is not None else "exact input, ")
+            + f"worst incidence {lobe['worst']:.1%} relative L2 on the lobe"
+        )
+    if q != "visible" and not (0.5 <= scale <= 2.0):
+        flags.append(
+            f"absolute scale {scale:.3g} fitted between the data and the unit-width profile's "
+            f"{q}: the input is not calibrated in {UNITS[q]} (or the surface is not the model's)"
+        )
+    if budget.guard_fired:
+        flags.append(
+            f"the wall-clock guard ({opts.time_budget_s:g} s) stopped the estimate before its "
+            "work budget: this output may differ from run to run"
+        )
+    extra.update(
+        {
+            "regime": regime,
+            "regime_reason": (
+                f"{occupied} half-vector bins above the noise "
+                + (
+                    f"(≤ {opts.max_search_faces}: isolated facets, the paper's join)"
+                    if regime == "paper" and opts.regime == "auto"
+                    else f"(> {opts.max_search_faces}: a continuum, the rough regime)"
+                    if opts.regime == "auto"
+                    else "(regime forced by --regime)"
+                )
+            ),
+            "quantity": q,
+            "units": UNITS[q],
+            "fresnel": describe_index(n),
+            "scale": scale,
+            "diffuse_albedo": rho,
+            "width": prof.width,
+            "residual_max": float(np.max(np.abs(r))),
+            "residual_rms": float(np.sqrt(np.mean(r**2))),
+            "residual_units": UNITS[q],
+            "residual_rms_sigma": chi,
+            "reproduces_within_noise": bool(within),
+            "lobe_relative_l2": lobe,
+            "noise_estimate": {"rel": rel, "abs": ab, "source": "data" if auto_noise else "user"},
+            "flags": flags,
+            "budget": budget.report(),
+        }
+    )
+    extra["notes"] = list(extra.get("notes", [])) + [
+        x for x in notes if x not in extra.get("notes", [])
+    ]
+    return MeasuredEstimate(
+        prof, regime, q, model, scale, rho, (rel, ab), flags, extra, paper, notes
+    )
+
+
+def _filler_vertices(est, step_deg: float) -> list[int]:
+    """Indices of the vertices that only filler facets touch (a hidden groove's bottom)."""
+    from estimation.grid import half_vector_bin
+
+    prof = est.profile
+    face_bins = {f.m for f in est.faces}
+    bins = half_vector_bin(prof.alpha_deg, step_deg)
+    is_face = np.array([b in face_bins for b in bins])
+    out = []
+    for j in range(1, prof.n_facets):
+        if not is_face[j - 1] and not is_face[j]:
+            out.append(j)
+    return out

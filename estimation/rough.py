@@ -1,0 +1,324 @@
+"""The rough regime: a cross-section for a BRDF whose normal distribution is a continuum.
+
+When d(h) occupies tens to hundreds of half-vector bins (a real, rough surface), a join of one
+facet per bin over all bins is the wrong tool: there are too many faces for any search, the
+maxima of eq. 11 are biased low where no measured pair sees a facet unshadowed, and a handful of
+incidence angles gives few grazing lines. Instead (docs/rough-regime.md):
+
+1. **Initial d(h)**: the maximum of the floor-free data, mapped to V, over each half-vector bin
+   (eq. 11), zero where it is not above the noise.
+2. **A profile with that slope distribution**: each occupied bin becomes pieces of one normal
+   (about ``target_facets`` in all), ordered by rank-matching to a reference random process: a
+   stationary one of correlation length ℓ (in facets; the slopes of Gaussian-smoothed white
+   noise) or a random walk (i.i.d. slopes). The order sets the heights and so the shadowing.
+3. **The shadowing accounted for, with the exact forward model in the loop**: a fixed point on
+   the per-bin lengths. Each iteration computes the profile's exact V, fits one global scale
+   and a Lambertian floor (non-negative least squares), and multiplies each bin's length by the
+   ratio of data to model in that bin (a weighted least-squares ratio over all incidences). A
+   bin whose facets are partly shadowed at every measured pair thus gets the length that its
+   shadowed reading needs, which the plain maximum underestimates.
+4. **The order chosen by the data**: every (process, ℓ, seed) candidate runs the fixed point;
+   the one with the smallest misfit is kept.
+
+The misfit is the sum over incidence angles (grid rows φi) of ‖model − data‖² / ‖data‖², so
+every incidence counts alike, as in the acceptance metric (relative L2 per incidence).
+
+All work is counted (estimation.budget): the same input gives the same output on any machine.
+Angles in degrees; the profile has unit width; ``scale`` is the factor between the data and
+the unit-width profile's quantity (1 for a calibrated BRDF; the profile's width for V).
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass, field
+
+import numpy as np
+from scipy.ndimage import gaussian_filter1d
+
+from estimation import budget as work
+from estimation.forward import grid_directions, visible_measure
+from estimation.profile import Profile
+from estimation.quantities import lambert_shape, quantity_factor, rms_slope
+
+#: Damping of the fixed point: each bin's length is multiplied by (data/model)^RATE_EXP.
+RATE_EXP = 0.8
+
+
+@dataclass(frozen=True)
+class RoughOptions:
+    """Knobs of the rough regime. Counts, not seconds: the result is the same everywhere."""
+
+    max_facets: int = 2000
+    target_facets: int = 1900
+    #: reference processes: ("stationary", ℓ in facets) or ("walk", 0)
+    processes: tuple[tuple[str, float], ...] = (
+        ("stationary", 2.0),
+        ("stationary", 3.0),
+        ("stationary", 4.0),
+        ("stationary", 6.0),
+        ("stationary", 8.0),
+        ("walk", 0.0),
+    )
+    seeds: tuple[int, ...] = (0, 1)
+    iterations: int = 30
+    #: a bin is occupied when its best sample is this many σ above the noise
+    occupied_sigma: float = 4.0
+    fit_diffuse: bool = True
+
+
+@dataclass
+class RoughFit:
+    """The rough regime's result."""
+
+    profile: Profile  # unit width, first vertex at (0, 0)
+    scale: float  # data ≈ scale · quantity(profile) + diffuse · lambert
+    diffuse: float  # Lambertian albedo of the non-facet part
+    model: np.ndarray  # (G, G) model of the data, in the data's quantity
+    misfit: float  # Σ_rows ‖model − data‖² / ‖data‖²
+    process: tuple[str, float]
+    seed: int
+    iterations: int
+    occupied_bins: int
+    observed_h_deg: tuple[float, float]  # range of half vectors the data holds
+    candidates: list[dict] = field(default_factory=list)
+
+
+def half_vector_index(g: int) -> np.ndarray:
+    """(G, G) half-vector bin index m = i + j + 2 (h = m·s/2) of each grid cell."""
+    i = np.arange(g)
+    return i[:, None] + i[None, :] + 2
+
+
+def initial_lengths(v: np.ndarray, mask: np.ndarray, sigma_v: np.ndarray, k_sigma: float):
+    """Eq. 11 on V-like data ``v`` (NaN-free where ``mask``): the per-bin maximum, zero where the
+    bin's best sample is not ``k_sigma`` noise σ above zero. Returns d indexed by m (size 2G+2)."""
+    g = v.shape[0]
+    m = half_vector_index(g)[mask]
+    vals = v[mask]
+    snr = vals / np.maximum(sigma_v[mask], 1e-300)
+    d = np.zeros(2 * g + 2)
+    best = np.full(2 * g + 2, -np.inf)
+    np.maximum.at(d, m, np.maximum(vals, 0.0))
+    np.maximum.at(best, m, snr)
+    d[best < k_sigma] = 0.0
+    top = d.max(initial=0.0)
+    d[d < 1e-4 * top] = 0.0
+    return d
+
+
+def gaussian_tails(d: np.ndarray, observed: np.ndarray, step_deg: float, max_zenith: float = 80.0):
+    """Lengths for the half-vector bins the data do not hold (beyond the observed range, up to
+    ``max_zenith`` degrees from the vertical), from a Gaussian slope distribution fitted to the
+    outer parts of the observed d(h): the steep facets a few incidence angles never show still
+    cast shadows. Length per bin ℓ(θh) = P2(tan θh)·Δh/cos³θh ∝ exp(−tan²θh/2σ²)/cos³θh.
+    Returns an array like ``d``, non-zero only in the extrapolated bins."""
+    out = np.zeros_like(d)
+    m = np.arange(d.size)
+    th = np.radians(m * step_deg / 2.0 - 90.0)
+    occ = d > 0
+    if occ.sum() < 6:
+        return out
+    p = np.tan(th[occ])
+    y = np.log(d[occ] * np.cos(th[occ]) ** 3)
+    # the outer half of the occupied bins by |slope|: where the tail's decay shows
+    outer = np.abs(p) >= np.median(np.abs(p))
+    A = np.stack([np.ones(int(outer.sum())), -0.5 * p[outer] ** 2], 1)
+    coef, *_ = np.linalg.lstsq(A, y[outer], rcond=None)
+    if not coef[1] > 0:
+        return out
+    inv_s2 = coef[1]
+    lo, hi = observed.min(), observed.max()
+    ext = ((m < lo) | (m > hi)) & (np.abs(np.degrees(th)) <= max_zenith)
+    val = np.exp(coef[0] - 0.5 * inv_s2 * np.tan(th[ext]) ** 2) / np.cos(th[ext]) ** 3
+    val[val < 1e-4 * d.max()] = 0.0
+    out[ext] = val
+    return out
+
+
+def _reference_slopes(n: int, process: tuple[str, float], seed: int) -> np.ndarray:
+    rng = np.random.default_rng(seed)
+    kind, ell = process
+    if kind == "walk":
+        return rng.standard_normal(n)
+    xi = rng.standard_normal(n + 1 + 8 * int(np.ceil(ell)))
+    z = gaussian_filter1d(xi, ell, mode="wrap") if ell > 0 else xi
+    lo = 4 * int(np.ceil(ell))
+    return np.diff(z[lo : lo + n + 1])
+
+
+@dataclass(frozen=True)
+class _Structure:
+    """The facets of a candidate in profile order: their bins, normals and share of their
+    bin's length."""
+
+    bins: np.ndarray  # (N,) half-vector bin m of each facet
+    sin_a: np.ndarray
+    cos_a: np.ndarray
+    share: np.ndarray  # fraction of its bin's length
+
+
+def build_structure(d, step_deg, n_target, max_facets, process, seed) -> _Structure:
+    """Pieces of the occupied bins of ``d`` ordered by rank-matching to a reference process."""
+    m_all = np.flatnonzero(d > 0)
+    alpha_c = m_all * step_deg / 2.0
+    w = d[m_all] * np.sin(np.radians(alpha_c))
+    w = w / w.sum()
+    room = max(max_facets - m_all.size, m_all.size)
+    n_goal = min(n_target, room)
+    k = np.maximum(1, np.rint(w * n_goal)).astype(int)
+    while k.sum() > max_facets and k.max() > 1:
+        k = np.maximum(1, np.floor(k * (max_facets / k.sum()))).astype(int)
+    bins = np.repeat(m_all, k)
+    # pieces of a bin spread evenly inside it: alpha in [h − s/4, h + s/4)
+    j = np.concatenate([np.arange(kk) for kk in k])
+    kk = np.repeat(k, k)
+    alpha = bins * step_deg / 2.0 + step_deg / 4.0 * ((2 * j + 1) / kk - 1.0)
+    share = 1.0 / kk
+    slope = -1.0 / np.tan(np.radians(alpha))  # dz/dx
+    ref = _reference_slopes(bins.size, process, seed)
+    pos = np.argsort(ref, kind="stable")
+    by_slope = np.argsort(slope, kind="stable")
+    order = np.empty(bins.size, dtype=np.int64)
+    order[pos] = by_slope
+    a = np.radians(alpha[order])
+    return _Structure(bins[order], np.sin(a), np.cos(a), share[order])
+
+
+def structure_profile(st: _Structure, lengths_by_bin: np.ndarray) -> Profile:
+    """The unit-width profile of the structure with per-bin total lengths ``lengths_by_bin``."""
+    L = lengths_by_bin[st.bins] * st.share
+    dx = L * st.sin_a
+    dz = -L * st.cos_a
+    W = float(dx.sum())
+    x = np.concatenate(([0.0], np.cumsum(dx))) / W
+    z = np.concatenate(([0.0], np.cumsum(dz))) / W
+    return Profile(x, z)
+
+
+def fit_scale_diffuse(A, lam, y, w, fit_diffuse: bool) -> tuple[float, float]:
+    """min Σ w (c·A + ρ·lam − y)² over c ≥ 0, ρ ≥ 0 (2-parameter NNLS, closed form)."""
+    aa, ll, al = float(np.sum(w * A * A)), float(np.sum(w * lam * lam)), float(np.sum(w * A * lam))
+    ay, ly = float(np.sum(w * A * y)), float(np.sum(w * lam * y))
+    if fit_diffuse:
+        det = aa * ll - al * al
+        if det > 1e-300 * max(aa * ll, 1e-300):
+            c = (ay * ll - ly * al) / det
+            rho = (aa * ly - al * ay) / det
+            if c >= 0 and rho >= 0:
+                return c, rho
+        rho_only = max(ly / ll, 0.0) if ll > 0 else 0.0
+        c_only = max(ay / aa, 0.0) if aa > 0 else 0.0
+        # the better of the two edges of the feasible quadrant
+        r1 = np.sum(w * (c_only * A - y) ** 2)
+        r2 = np.sum(w * (rho_only * lam - y) ** 2)
+        return (c_only, 0.0) if r1 <= r2 else (0.0, rho_only)
+    return (max(ay / aa, 0.0) if aa > 0 else 0.0), 0.0
+
+
+def row_weights(y: np.ndarray, mask: np.ndarray) -> np.ndarray:
+    """Per-sample weight 1/‖data of its row‖² (each incidence angle counts alike)."""
+    y0 = np.where(mask, y, 0.0)
+    norm2 = np.sum(y0 * y0, axis=1)
+    w_row = np.where(norm2 > 0, 1.0 / np.maximum(norm2, 1e-300), 0.0)
+    return np.broadcast_to(w_row[:, None], y.shape)
+
+
+def fit_rough(
+    y: np.ndarray,
+    step_deg: float,
+    quantity: str,
+    n=None,
+    sigma_y: np.ndarray | None = None,
+    options: RoughOptions | None = None,
+    budget: work.WorkBudget | None = None,
+) -> RoughFit:
+    """Fit the rough regime to ``y`` (G, G) in ``quantity`` (NaN = not measured), refractive
+    index ``n``, per-sample noise σ ``sigma_y`` (same shape; None: 0). See the module doc."""
+    opts = options or RoughOptions()
+    phi, _, _, _ = grid_directions(float(step_deg))
+    g = phi.size
+    PI, PR = np.meshgrid(phi, phi, indexing="ij")
+    mask = np.isfinite(y)
+    yz = np.where(mask, y, 0.0)
+    sig = np.zeros_like(yz) if sigma_y is None else np.where(mask, sigma_y, 0.0)
+    lam = np.where(mask, lambert_shape(quantity, PI, PR, step_deg), 0.0)
+    K0 = np.where(mask, quantity_factor(quantity, PI, PR, step_deg, 1.0, n, 1.0), 1.0)
+    w = np.where(mask, row_weights(yz, mask), 0.0)
+    mbin = half_vector_index(g)
+    mb = mbin[mask]
+
+    # the floor's first guess: a low quantile of data / lambert (facets only add)
+    rho0 = 0.0
+    if opts.fit_diffuse:
+        ratio = yz[mask] / np.maximum(lam[mask], 1e-300)
+        rho0 = max(float(np.quantile(ratio, 0.02)), 0.0)
+    v = np.where(mask, (yz - rho0 * lam) / K0, 0.0)
+    d0 = initial_lengths(v, mask, sig / K0 + 1e-300, opts.occupied_sigma)
+    occupied = int(np.count_nonzero(d0))
+    hm = np.flatnonzero(np.bincount(mb, minlength=2 * g + 2))
+    hm = hm[(hm * step_deg / 2 > 0) & (hm * step_deg / 2 < 180)]
+    observed = (float(hm.min() * step_deg / 2), float(hm.max() * step_deg / 2))
+    if occupied == 0:
+        raise ValueError("no half vector holds a facet above the noise")
+
+    # every half vector the data hold starts with some length: the fixed point can only scale
+    # a bin's length, so a bin left at zero (its signal under the floor's first guess) could
+    # never be revived; one the data do not want fades to nothing
+    seed_len = np.zeros_like(d0)
+    seed_len[hm] = 1e-3 * d0.max()
+    d_start = np.maximum(d0, seed_len)
+    tails = gaussian_tails(d0, hm, step_deg)
+    d_start = np.where(tails > 0, tails, d_start)
+
+    best: RoughFit | None = None
+    summaries = []
+    stages = (opts.iterations // 2, opts.iterations - opts.iterations // 2)
+    for process in opts.processes:
+        for seed in opts.seeds:
+            L = d_start.copy()
+            cand = None
+            its = 0
+            for stage_its in stages:
+                # the pieces are laid out again from the current lengths at each stage, so a
+                # bin that grew gets its share of pieces
+                st = build_structure(
+                    L, step_deg, opts.target_facets, opts.max_facets, process, seed
+                )
+                for _ in range(stage_its):
+                    its += 1
+                    prof = structure_profile(st, L)
+                    Vp = visible_measure(prof, step_deg)
+                    K = K0 / rms_slope(prof) if quantity == "brdf3d" else K0  # K0: σ = 1
+                    A = np.where(mask, K * Vp, 0.0)
+                    c, rho = fit_scale_diffuse(
+                        A[mask], lam[mask], yz[mask], w[mask], opts.fit_diffuse
+                    )
+                    model = c * A + rho * lam
+                    misfit = float(np.sum(w * (model - yz) ** 2))
+                    if cand is None or misfit < cand[0]:
+                        cand = (misfit, prof, c, rho, model, its)
+                    if budget is not None and budget.exhausted():
+                        break
+                    # the fixed point: each bin's length times data/model in that bin
+                    target = (yz - rho * lam)[mask]
+                    cA = c * A[mask]
+                    num = np.bincount(mb, w[mask] * target * cA, minlength=2 * g + 2)
+                    den = np.bincount(mb, w[mask] * cA * cA, minlength=2 * g + 2)
+                    ok = (den > 0) & (L > 0)
+                    r = np.ones_like(L)
+                    r[ok] = np.clip(num[ok] / den[ok], 0.2, 5.0)
+                    L = L * r**RATE_EXP
+                    # a bin the data do not want fades, but stays a facet (x must increase)
+                    L = np.where(L > 0, np.maximum(L, 1e-6 * L.max()), 0.0)
+            summaries.append(
+                {"process": list(process), "seed": seed, "misfit": cand[0], "iterations": cand[5]}
+            )
+            if best is None or cand[0] < best.misfit:
+                misfit, prof, c, rho, model, its = cand
+                best = RoughFit(prof, c, rho, model, misfit, process, seed, its, occupied, observed)
+            if budget is not None and budget.exhausted():
+                break
+        if budget is not None and budget.exhausted():
+            break
+    best.candidates = summaries
+    return best
