@@ -129,6 +129,20 @@ def read_profile(path: str | Path, periodic: bool | None = None) -> Profile:
         raise InputError(f"{path}: {exc}") from None
 
 
+_META = re.compile(r"^#\s*([A-Za-z_][\w-]*)\s*:\s*(.*?)\s*$")
+
+
+def read_profile_comments(path: str | Path) -> dict[str, str]:
+    """The ``# key: value`` comment lines of a profile file (what `estimate` writes there: the
+    quantity, the refractive index, the diffuse albedo, the fitted scale), keys lower-cased."""
+    out: dict[str, str] = {}
+    for raw in _read_text(Path(path)).splitlines():
+        m = _META.match(raw.strip())
+        if m:
+            out[m.group(1).lower()] = m.group(2)
+    return out
+
+
 def _is_number(text: str) -> bool:
     try:
         float(text)

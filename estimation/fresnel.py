@@ -31,11 +31,17 @@ def fresnel_reflectance(theta_rad, n: complex | float | None):
 
 
 def parse_index(text: str | None) -> complex | float | None:
-    """Read a refractive index from the command line: ``1.5``, ``0.18+3.4j``, or ``none``."""
+    """Read a refractive index from the command line: ``1.5``, ``0.18+3.4j`` (a metal; ``i``
+    works too), or ``none``. Raises ValueError for anything else, including NaN, infinite or
+    non-positive real parts."""
     if text is None or str(text).strip().lower() in ("", "none", "mirror"):
         return None
     t = str(text).strip().replace("i", "j").replace(" ", "")
+    if not t.isascii():
+        raise ValueError(f"not a refractive index: {text!r}")
     value = complex(t)
+    if not (np.isfinite(value.real) and np.isfinite(value.imag)) or value.real <= 0:
+        raise ValueError(f"not a refractive index: {text!r}")
     if value.imag == 0:
         return value.real
     return value

@@ -11,9 +11,10 @@ import numpy as np
 from estimation.brdf import brdf_factor
 from estimation.csvio import read_brdf, write_profile
 from estimation.errors import InputError
-from estimation.estimator import EstimateOptions, estimate_profile
+from estimation.estimator import EstimateOptions
 from estimation.fresnel import parse_index
 from estimation.grid import grid_angles
+from estimation.measured import REGIMES, MeasuredOptions, estimate_measured
 
 
 def register(sub: argparse._SubParsersAction) -> None:
@@ -24,7 +25,9 @@ def register(sub: argparse._SubParsersAction) -> None:
             "Estimate a cross-section whose visible measure reproduces the input (the paper's "
             "method: d(h) from maxima, shadowed parts, occluding vertices, join; then a "
             "least-squares refinement). The profile is translated to start at (0, 0); from a "
-            "physical BRDF it has unit width (CONVENTIONS.md §5)."
+            "physical BRDF it has unit width (docs/cli-contract.md). Exit status 0 with a best "
+            "estimate also when it does not reproduce the input within the noise: a 'warning:' "
+            "line and the report's flags say so; 2 on bad input."
         ),
     )
     p.add_argument(
@@ -35,11 +38,35 @@ def register(sub: argparse._SubParsersAction) -> None:
     p.add_argument("--plot", type=Path, default=None, help="write a PNG figure here")
     p.add_argument(
         "--quantity",
-        choices=("visible", "brdf"),
+        choices=("visible", "brdf", "brdf3d"),
         default="visible",
-        help="the input's value is V (default) or the flatland BRDF f in 1/rad",
+        help="the input's value is V (default), the flatland BRDF f in 1/rad, or the in-plane "
+        "slice of an isotropic 3-D BRDF in 1/sr (docs/brdf3d.md)",
     )
-    p.add_argument("--ior", default=None, help="refractive index for --quantity brdf (F=1)")
+    p.add_argument(
+        "--ior",
+        default=None,
+        help="refractive index for Fresnel: 1.5 (dielectric), 1.2+7.3j (metal); default F=1",
+    )
+    p.add_argument(
+        "--regime",
+        choices=REGIMES,
+        default="auto",
+        help="the paper's join (few isolated facets), the rough regime (a continuum of normals), "
+        "or chosen from the data (default; the report says which and why)",
+    )
+    p.add_argument(
+        "--max-facets",
+        type=int,
+        default=2000,
+        help="never more facets than this in the output profile (2000)",
+    )
+    p.add_argument(
+        "--diffuse",
+        choices=("auto", "none"),
+        default="auto",
+        help="fit a Lambertian floor and keep it out of d(h) (auto), or assume none",
+    )
     p.add_argument(
         "--noise",
         nargs=2,
@@ -57,7 +84,11 @@ def register(sub: argparse._SubParsersAction) -> None:
         "session file (/entry/structure3d, NXcollection)",
     )
     p.add_argument(
-        "--time-budget", type=float, default=20.0, help="seconds for join search + refinement"
+        "--time-budget",
+        type=float,
+        default=20.0,
+        help="seconds of work (counted, so the result is the same on any machine; the wall "
+        "clock is only an outer guard that the report names when it fires) (20)",
     )
     p.set_defaults(func=run)
 
@@ -81,62 +112,104 @@ def run(args: argparse.Namespace) -> int:
     step = table.step_deg
     grid = table.to_grid()
     phi = grid_angles(step)
-    pi, pr = np.meshgrid(phi, phi, indexing="ij")
-    try:
-        n = parse_index(args.ior)
-    except ValueError:
-        raise InputError(f"--ior: {args.ior!r} is not a refractive index") from None
-    K = None
-    if args.quantity == "brdf":
-        K = brdf_factor(pi, pr, step, 1.0, n)  # f = K·V for unit width
-        grid = grid / K
-    noise_abs = noise_rel = None
+    n = _index(args.ior)
+    noise = None
     if args.noise is not None:
         noise_rel, noise_abs = args.noise
-        if noise_rel < 0 or noise_abs < 0:
+        if not (noise_rel >= 0 and noise_abs >= 0):
             raise InputError("--noise: REL and ABS must be >= 0")
-        if K is not None:
-            noise_abs = noise_abs / float(np.nanmedian(K[np.isfinite(grid)]))
-    opts = EstimateOptions(
-        noise_abs=noise_abs,
-        noise_rel=noise_rel,
-        refine=False if args.no_refine else None,
+        noise = (noise_rel, noise_abs)
+    if not (0 < args.time_budget <= 3600):
+        raise InputError(f"--time-budget: {args.time_budget:g} s is outside (0, 3600]")
+    opts = MeasuredOptions(
+        quantity=args.quantity,
+        ior=n,
+        noise=noise,
+        regime=args.regime,
+        max_facets=args.max_facets,
         time_budget_s=args.time_budget,
+        refine=False if args.no_refine else None,
+        fit_diffuse=args.diffuse == "auto",
     )
     try:
-        est = estimate_profile(grid, step, opts)
+        est = estimate_measured(grid, step, opts)
     except InputError as exc:
         raise InputError(f"{args.brdf}: {exc}") from None
     prof = est.profile.normalised()
+    report = est.report()
+    comments = [
+        f"estimated by microbrdf from {args.brdf.name} ({args.quantity}, {est.regime} regime)",
+        f"quantity: {args.quantity}",
+        f"ior: {'none' if n is None else n}",
+        f"diffuse_albedo: {est.diffuse_albedo:.17g}",
+        f"scale: {est.scale:.17g}",
+    ]
     try:
-        write_profile(args.out, prof)
+        write_profile(args.out, prof, comments=comments)
     except OSError as exc:
         raise InputError(f"{args.out}: cannot write ({exc.strerror})") from None
-    report = est.report()
-    if K is not None:
-        mask = np.isfinite(grid)
-        r = ((est.V_model - grid) * K)[mask]
-        report["residual_max"] = float(np.max(np.abs(r)))
-        report["residual_rms"] = float(np.sqrt(np.mean(r**2)))
-        report["residual_units"] = "1/rad (flatland BRDF)"
-        report["width"] = 1.0
     report["input"] = {"file": str(args.brdf), "quantity": args.quantity, "step_deg": step}
     if args.report:
-        args.report.write_text(json.dumps(report, indent=2) + "\n", encoding="utf-8")
+        _write_report(args.report, report)
     if args.plot:
         from app.plots import plot_estimate
 
-        plot_estimate(args.plot, prof, est.occluders_abs, phi, grid, est.V_model)
+        occ = np.zeros((0, 2))
+        if est.paper is not None and len(est.paper.occluders_abs):
+            src = est.paper.profile
+            occ = est.paper.occluders_abs - [src.x[0], src.z[0]]
+            if args.quantity != "visible":
+                occ = occ / src.width
+        try:
+            plot_estimate(args.plot, prof, occ, phi, grid, est.model)
+        except (OSError, ValueError) as exc:
+            raise InputError(f"{args.plot}: cannot write the plot ({exc})") from None
+    lobe = report["lobe_relative_l2"]
     print(
-        f"{len(est.faces)} facets, {len(est.occluders_abs)} occluders, "
-        f"residual max {report['residual_max']:.3g} rms {report['residual_rms']:.3g}"
+        f"{est.regime} regime: {prof.n_facets} facets, residual max {report['residual_max']:.3g} "
+        f"rms {report['residual_rms']:.3g} ({report['residual_units']}); worst incidence "
+        f"{lobe['worst']:.2%} relative L2 on the lobe"
+        + (f"; scale {est.scale:.4g}" if args.quantity != "visible" else "")
+        + (f"; diffuse albedo {est.diffuse_albedo:.3g}" if est.diffuse_albedo else "")
         + (
-            f"; {est.joins_reproducing} joins reproduce the input"
-            if est.joins_reproducing > 1
+            f"; {est.paper.joins_reproducing} joins reproduce the input"
+            if est.paper is not None and est.paper.joins_reproducing > 1
             else ""
         )
     )
+    for flag in est.flags:
+        print(f"warning: {flag}")
     return 0
+
+
+def _index(text):
+    try:
+        return parse_index(text)
+    except ValueError:
+        raise InputError(
+            f"--ior: {text!r} is not a refractive index (e.g. 1.5 or 1.2+7.3j)"
+        ) from None
+
+
+def _write_report(path: Path, report: dict) -> None:
+    try:
+        path.write_text(
+            json.dumps(report, indent=2, default=_json_default) + "\n", encoding="utf-8"
+        )
+    except IsADirectoryError:
+        raise InputError(f"{path}: is a directory, not a file (--report)") from None
+    except OSError as exc:
+        raise InputError(f"{path}: cannot write the report ({exc.strerror})") from None
+
+
+def _json_default(o):
+    if isinstance(o, np.generic):
+        return o.item()
+    if isinstance(o, np.ndarray):
+        return o.tolist()
+    if isinstance(o, complex):
+        return str(o)
+    raise TypeError(type(o).__name__)
 
 
 def _as_visible(table, quantity: str, ior_text):
