@@ -95,3 +95,34 @@ def plot_estimate(path, profile: Profile, occluders, phi, V_in, V_est) -> None:
     fig.tight_layout()
     fig.savefig(path, dpi=100)
     plt.close(fig)
+
+
+def plot_estimate_slices(path, profile: Profile, phi, y, model, quantity: str, flags=()) -> None:
+    """For a lab's sparse slice (a handful of incidence angles): a stretch of the estimated
+    profile (heights exaggerated so they show), and data against the estimate along each
+    incidence's sweep, on a log scale (the floor and the lobe both show)."""
+    phi = np.asarray(phi)
+    rows = np.flatnonzero(np.isfinite(y).any(axis=1))
+    fig, (a0, a1) = plt.subplots(1, 2, figsize=(14, 5.2), gridspec_kw={"width_ratios": [1, 1.5]})
+    k = min(profile.n_facets, 200)
+    a0.plot(profile.x[: k + 1], profile.z[: k + 1], "-", lw=1.0)
+    a0.set_xlabel("x (unit width)")
+    a0.set_ylabel("z")
+    a0.set_title(f"first {k} of {profile.n_facets} facets (z not to scale)")
+    colours = plt.cm.viridis(np.linspace(0, 0.9, rows.size))
+    for c, i in zip(colours, rows, strict=True):
+        sel = np.isfinite(y[i])
+        a1.semilogy(phi[sel], y[i, sel], ".", ms=3, color=c)
+        a1.semilogy(phi[sel], np.maximum(model[i, sel], 1e-300), "-", lw=1, color=c,
+                    label=f"phi_i {phi[i]:.4g}°")  # fmt: skip
+    units = {"visible": "V", "brdf": "f (1/rad)", "brdf3d": "f (1/sr)"}[quantity]
+    a1.set_xlabel("phi_r (deg)")
+    a1.set_ylabel(units)
+    title = "data (dots) and estimate (lines) per incidence"
+    if flags:
+        title += "\n" + "; ".join(f[:70] for f in flags)
+    a1.set_title(title, fontsize=9 if flags else 11)
+    a1.legend(fontsize=7, ncol=2, loc="upper left", bbox_to_anchor=(1.01, 1.0))
+    fig.tight_layout()
+    fig.savefig(path, dpi=110)
+    plt.close(fig)

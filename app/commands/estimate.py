@@ -98,6 +98,10 @@ def run(args: argparse.Namespace) -> int:
 
     if is_session_path(args.brdf):
         return run_session(args)
+    if args.plot is not None:
+        from app.commands.forward import check_plot_path
+
+        check_plot_path(args.plot)
     table = read_brdf(args.brdf)
     planes = table.planes
     three_d = args.out.suffix.lower() in (".ply", ".stl")
@@ -160,8 +164,16 @@ def run(args: argparse.Namespace) -> int:
             occ = est.paper.occluders_abs - [src.x[0], src.z[0]]
             if args.quantity != "visible":
                 occ = occ / src.width
+        from app.plots import plot_estimate_slices
+
+        sparse = np.isfinite(grid).any(axis=1).sum() < 30
         try:
-            plot_estimate(args.plot, prof, occ, phi, grid, est.model)
+            if sparse:
+                plot_estimate_slices(
+                    args.plot, prof, phi, grid, est.model, args.quantity, est.flags
+                )
+            else:
+                plot_estimate(args.plot, prof, occ, phi, grid, est.model)
         except (OSError, ValueError) as exc:
             raise InputError(f"{args.plot}: cannot write the plot ({exc})") from None
     lobe = report["lobe_relative_l2"]
