@@ -162,6 +162,10 @@ def build_structure(d, step_deg, n_target, max_facets, process, seed) -> _Struct
     m_all = np.flatnonzero(d > 0)
     alpha_c = m_all * step_deg / 2.0
     w = d[m_all] * np.sin(np.radians(alpha_c))
+    if m_all.size > max_facets:
+        # more occupied bins than facets allowed: the bins of least width go
+        keep = np.sort(np.argsort(-w, kind="stable")[:max_facets])
+        m_all, alpha_c, w = m_all[keep], alpha_c[keep], w[keep]
     w = w / w.sum()
     room = max(max_facets - m_all.size, m_all.size)
     n_goal = min(n_target, room)

@@ -1,0 +1,195 @@
+"""Measured slices: the brdf3d map, lab sampling, the rough regime, honest output.
+
+The data here come from analytic microfacet BRDFs (estimation.microfacet: Beckmann and GGX with
+Smith shadowing, a Lambertian floor, noise), not from our own forward model.
+"""
+
+from __future__ import annotations
+
+import json
+
+import numpy as np
+import pytest
+
+from app.cli import main
+from estimation.csvio import read_brdf, read_profile, read_profile_comments
+from estimation.forward import visible_measure
+from estimation.microfacet import inplane_brdf, lab_slice
+from estimation.quantities import profile_quantity, rms_slope
+from estimation.rough import build_structure, structure_profile
+
+METAL = complex(1.2, 7.3)
+
+
+def _write_zenith(path, ti, to, f):
+    rows = "".join(f"{a:.10g},{b:.10g},{v:.12g}\n" for a, b, v in zip(ti, to, f, strict=True))
+    path.write_text("theta_i_deg,theta_o_deg,value\n" + rows)
+
+
+def _gaussian_profile(sigma: float, step: float, n: int = 1900):
+    """A stationary profile whose slopes follow a Gaussian of rms ``sigma``."""
+    g = int(round(180 / step)) - 1
+    m = np.arange(2 * g + 2)
+    th = np.radians(m * step / 2 - 90)
+    ok = np.abs(np.degrees(th)) < 80
+    d = np.where(ok, np.exp(-np.tan(th) ** 2 / (2 * sigma**2)) / np.cos(th) ** 3, 0.0)
+    d[d < 1e-6 * d.max()] = 0
+    st = build_structure(d, step, n, n + 400, ("stationary", 4.0), 0)
+    return structure_profile(st, d)
+
+
+def test_brdf3d_map_matches_beckmann_where_nothing_is_shadowed():
+    """f3 of a Gaussian-slope profile (docs/brdf3d.md) against Beckmann's closed form, near
+    normal incidence (G = 1 for both): the map's Jacobians and D3/D2 = 1/(√(2π) σ cos θh)."""
+    step, sigma = 0.5, 0.1
+    prof = _gaussian_profile(sigma, step)
+    assert rms_slope(prof) == pytest.approx(sigma, rel=0.02)
+    phi = step * np.arange(1, int(180 / step))
+    V = visible_measure(prof, step)
+    PI, PR = np.meshgrid(phi, phi, indexing="ij")
+    f3 = profile_quantity(prof, V, PI, PR, step, "brdf3d")
+    i = int(round(100 / step)) - 1  # light 10° from the zenith
+    j = np.flatnonzero((phi > 70) & (phi < 88))  # the lobe, detector 2°–20° on the far side
+    want = inplane_brdf("beckmann", sigma * np.sqrt(2), phi[i], phi[j])
+    # the profile's bins hold a finite number of facets: compare the lobe, not one sample
+    rel = np.linalg.norm(f3[i, j] - want) / np.linalg.norm(want)
+    assert rel < 0.05
+
+
+def test_signed_zenith_columns_put_the_specular_pair_on_h_90(tmp_path):
+    src = tmp_path / "z.csv"
+    src.write_text("theta_i_deg,theta_o_deg,value\n30,30,2\n30,-10,1\n45,45,3\n")
+    t = read_brdf(src)
+    assert t.step_deg == pytest.approx(5.0)
+    spec = t.value == 2
+    assert t.phi_i[spec][0] == pytest.approx(120) and t.phi_r[spec][0] == pytest.approx(60)
+    assert np.all((t.phi_i + t.phi_r)[t.value != 1] == pytest.approx(180))
+    assert t.phi_r[t.value == 1][0] == pytest.approx(100)
+
+
+@pytest.mark.parametrize("step", [0.703125, 0.5, 0.25])
+def test_a_handful_of_incidences_on_a_fine_step_is_read_on_that_step(tmp_path, step):
+    inc = np.round(np.array([11.25, 33.75, 56.25, 78.75]) / step) * step
+    ti, to, f = lab_slice("beckmann", 0.2, step, inc, max_zenith_deg=60)
+    src = tmp_path / "lab.csv"
+    _write_zenith(src, ti, to, f)
+    t = read_brdf(src)
+    assert t.step_deg == pytest.approx(step, rel=1e-12)
+    grid = t.to_grid()
+    assert np.isfinite(grid).sum() == ti.size
+    assert np.isfinite(grid).any(axis=1).sum() == inc.size
+
+
+def _lab_case(tmp_path, model="beckmann", alpha=0.2, step=0.703125, floor=1e-3, seed=1):
+    inc = np.round(np.linspace(11.25, 78.75, 7) / step) * step
+    ti, to, f = lab_slice(
+        model, alpha, step, inc, n=METAL, diffuse_rel=floor, noise_rel=0.01,
+        noise_abs_rel=1e-4, seed=seed,
+    )  # fmt: skip
+    src = tmp_path / f"{model}{alpha}.csv"
+    _write_zenith(src, ti, to, f)
+    return src, float(np.max(f))
+
+
+def test_rough_regime_on_a_measured_metal_is_physical_and_reproduces_it(tmp_path, capsys):
+    src, top = _lab_case(tmp_path)
+    out, rep = tmp_path / "p.csv", tmp_path / "r.json"
+    args = ["estimate", str(src), "--quantity", "brdf3d", "--ior", "1.2+7.3j"]
+    assert main([*args, "--out", str(out), "--report", str(rep)]) == 0
+    printed = capsys.readouterr().out
+    assert "rough regime" in printed and "warning" not in printed
+    r = json.loads(rep.read_text())
+    prof = read_profile(out)
+    assert r["regime"] == "rough" and "continuum" in r["regime_reason"]
+    assert prof.width == pytest.approx(1.0, abs=1e-12)  # a BRDF gives unit width
+    assert prof.n_facets <= 2000
+    assert r["fresnel"].startswith("metal n = 1.2+7.3j")
+    assert r["lobe_relative_l2"]["worst"] < 0.10
+    assert r["reproduces_within_noise"] is True
+    # Beckmann alpha: rms slope per direction alpha/√2
+    assert rms_slope(prof) == pytest.approx(0.2 / np.sqrt(2), rel=0.10)
+    # the Lambertian floor: separated and reported (albedo = π × floor)
+    assert r["diffuse_albedo"] == pytest.approx(np.pi * 1e-3 * top, rel=0.25)
+    assert r["scale"] == pytest.approx(1.0, abs=0.15)
+    # forward(estimate(x)) compares with x: the floor and the index travel in the profile file
+    meta = read_profile_comments(out)
+    assert float(meta["diffuse_albedo"]) == pytest.approx(r["diffuse_albedo"])
+    fwd = tmp_path / "f.csv"
+    assert main(["forward", str(out), "--out", str(fwd), "--step-deg", "0.703125",
+                 "--quantity", "brdf3d"]) == 0  # fmt: skip
+    x, y = read_brdf(src).to_grid(), read_brdf(fwd).to_grid()
+    for i in np.flatnonzero(np.isfinite(x).any(axis=1)):
+        sel = np.isfinite(x[i]) & (x[i] >= 0.01 * np.nanmax(x[i]))
+        assert np.linalg.norm(y[i, sel] - x[i, sel]) / np.linalg.norm(x[i, sel]) < 0.10
+
+
+def test_the_same_input_gives_the_same_bytes(tmp_path):
+    src, _ = _lab_case(tmp_path, "ggx", 0.1, 0.5, 1e-2, seed=3)
+    outs = []
+    for k in range(2):
+        out = tmp_path / f"p{k}.csv"
+        assert main(["estimate", str(src), "--quantity", "brdf3d", "--out", str(out)]) == 0
+        outs.append(out.read_bytes())
+    assert outs[0] == outs[1]
+
+
+def test_max_facets_is_never_exceeded(tmp_path):
+    src, _ = _lab_case(tmp_path, "beckmann", 0.3)
+    out = tmp_path / "p.csv"
+    args = ["estimate", str(src), "--quantity", "brdf3d", "--max-facets", "300"]
+    assert main([*args, "--out", str(out)]) == 0
+    assert read_profile(out).n_facets <= 300
+
+
+def test_an_estimate_that_misses_the_data_says_so_in_one_line(tmp_path, capsys):
+    """The paper's join forced on a continuum of normals cannot reproduce it: a best estimate is
+    written, exit 0, and one warning line and the report's flags say so."""
+    src, _ = _lab_case(tmp_path, "beckmann", 0.3)
+    out, rep = tmp_path / "p.csv", tmp_path / "r.json"
+    args = ["estimate", str(src), "--quantity", "brdf3d", "--regime", "paper"]
+    assert main([*args, "--time-budget", "2", "--out", str(out), "--report", str(rep)]) == 0
+    warnings = [x for x in capsys.readouterr().out.splitlines() if x.startswith("warning:")]
+    assert any("does not reproduce the input within its noise" in w for w in warnings)
+    r = json.loads(rep.read_text())
+    assert r["reproduces_within_noise"] is False and r["flags"]
+    assert read_profile(out).width == pytest.approx(1.0, abs=1e-12)
+
+
+def test_forward_adds_the_declared_floor_and_none_removes_it(tmp_path):
+    prof = tmp_path / "p.csv"
+    prof.write_text("# diffuse_albedo: 0.5\nx,z\n0,0\n1,-0.3\n2,0\n")
+    a, b = tmp_path / "a.csv", tmp_path / "b.csv"
+    base = ["forward", str(prof), "--step-deg", "5", "--quantity", "brdf3d"]
+    assert main([*base, "--out", str(a)]) == 0
+    assert main([*base, "--out", str(b), "--diffuse", "none"]) == 0
+    fa, fb = read_brdf(a).value, read_brdf(b).value
+    assert np.allclose(fa - fb, 0.5 / np.pi, rtol=0, atol=1e-12)
+
+
+@pytest.mark.parametrize(
+    "extra, message",
+    [
+        (["--ior", "nan"], "not a refractive index"),
+        (["--plot", "x.qqq"], "--plot writes"),
+        (["--plot", "no/such/dir/x.png"], "does not exist"),
+        (["--max-facets", "0"], "--max-facets"),
+    ],
+)
+def test_bad_options_are_one_line_and_exit_2(tmp_path, capsys, extra, message):
+    src, _ = _lab_case(tmp_path, "beckmann", 0.2)
+    code = main(["estimate", str(src), "--out", str(tmp_path / "o.csv"), *extra])
+    err = capsys.readouterr().err.strip().splitlines()
+    assert code == 2 and len(err) == 1 and message in err[0], err
+
+
+def test_convert_writes_phi_columns_on_the_grid(tmp_path):
+    src = tmp_path / "lab.csv"
+    src.write_text("inc,det,brdf\n30,30,2\n30,-10,1\n45,45,3\n")
+    out = tmp_path / "o.csv"
+    assert main(["convert", str(src), "--out", str(out), "--columns", "inc,det,brdf"]) == 0
+    t = read_brdf(out)
+    assert sorted(zip(t.phi_i, t.phi_r, t.value, strict=True)) == [
+        (120.0, 60.0, 2.0),
+        (120.0, 100.0, 1.0),
+        (135.0, 45.0, 3.0),
+    ]
