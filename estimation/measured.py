@@ -82,11 +82,19 @@ class MeasuredEstimate:
 
 
 def sample_noise(y: np.ndarray, mask: np.ndarray) -> tuple[float, float]:
-    """(relative, absolute) σ of one sample, from second differences along φr within each
-    incidence row: e = (y[k−1] − 2y[k] + y[k+1])/√6 has the noise's σ where the signal is locally
-    linear. Absolute part from samples below 2 % of the maximum, relative part from those above
+    """(relative, absolute) σ of one sample.
+
+    From Helmholtz reciprocity where >= 20 pairs were measured in both orders (estimation.faces;
+    0 for exact data); otherwise from second differences along φr within each incidence row,
+    e = (y[k−1] − 2y[k] + y[k+1])/√6, which has the noise's σ where the signal is locally linear:
+    the absolute part from samples below 2 % of the maximum, the relative part from those above
     20 %, each a robust (MAD) estimate. Exact piecewise-constant data give 0; a smooth exact lobe
     gives an upper bound (its curvature)."""
+    from estimation.faces import _reciprocity_noise
+
+    rec = _reciprocity_noise(np.where(mask, y, np.nan))
+    if rec is not None:  # both orders of ≥ 20 pairs: Helmholtz reciprocity gives the noise
+        return rec[1], rec[0]
     ok = mask[:, :-2] & mask[:, 1:-1] & mask[:, 2:]
     if ok.sum() < 20:
         return 0.0, 0.0
@@ -151,7 +159,9 @@ def _floor_guess(y, mask, lam, sigma, fit: bool) -> float:
 def choose_regime(v, mask, sigma_v, opts: MeasuredOptions):
     """'paper' when at most ``max_search_faces`` half-vector bins hold a facet above the noise
     (few isolated peaks: the join search can run), else 'rough'. Returns (regime, bins, d(h))."""
-    d = initial_lengths(np.where(mask, v, 0.0), mask, sigma_v, 4.0)
+    exact = not np.any(sigma_v[mask] > 0)
+    # the paper's face threshold for exact data (estimator.extract_faces); noise: 4 σ
+    d = initial_lengths(np.where(mask, v, 0.0), mask, sigma_v, 4.0, 1e-9 if exact else 1e-4)
     n = int(np.count_nonzero(d))
     if opts.regime != "auto":
         return opts.regime, n, d
@@ -188,6 +198,8 @@ def _estimate(y, mask, top, step_deg, opts, budget) -> MeasuredEstimate:
     auto_noise = opts.noise is None
     rel, ab = sample_noise(y, mask) if auto_noise else opts.noise
     sigma = np.sqrt(ab**2 + (rel * np.where(mask, y, 0.0)) ** 2)
+    if rel or ab:
+        sigma = np.maximum(sigma, 1e-6 * top)  # no sample is known better than that
     lam = lambert_shape(q, PI, PR, step_deg)
     K0 = quantity_factor(q, PI, PR, step_deg, 1.0, n, 1.0)
     rho0 = _floor_guess(y, mask, lam, sigma, opts.fit_diffuse)
@@ -244,10 +256,7 @@ def _estimate(y, mask, top, step_deg, opts, budget) -> MeasuredEstimate:
             extra["vertex_uncertainty_unbounded"] = _filler_vertices(paper, step_deg)
     else:
         ropts = RoughOptions(max_facets=opts.max_facets, fit_diffuse=opts.fit_diffuse)
-        try:
-            fit = fit_rough(y, step_deg, q, n, sigma, ropts, budget)
-        except ValueError as exc:
-            raise InputError(str(exc)) from None
+        fit = fit_rough(y, step_deg, q, n, sigma, ropts, budget)
         prof, scale, rho, model = fit.profile, fit.scale, fit.diffuse, fit.model
         misfit = fit.misfit
         chosen = "statistical"

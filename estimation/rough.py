@@ -36,12 +36,16 @@ import numpy as np
 from scipy.ndimage import gaussian_filter1d
 
 from estimation import budget as work
+from estimation._kernels import lit_boundaries
+from estimation.errors import InputError
 from estimation.forward import grid_directions, visible_measure
 from estimation.profile import Profile
 from estimation.quantities import lambert_shape, quantity_factor, rms_slope
 
 #: Damping of the fixed point: each bin's length is multiplied by (data/model)^RATE_EXP.
 RATE_EXP = 0.8
+#: Ridge of the per-facet polish, relative to the bin's column norms (a trust region).
+POLISH_RIDGE = 0.1
 
 
 @dataclass(frozen=True)
@@ -64,6 +68,7 @@ class RoughOptions:
     #: a bin is occupied when its best sample is this many σ above the noise
     occupied_sigma: float = 4.0
     fit_diffuse: bool = True
+    polish_iterations: int = 8
 
 
 @dataclass
@@ -81,6 +86,9 @@ class RoughFit:
     occupied_bins: int
     observed_h_deg: tuple[float, float]  # range of half vectors the data holds
     candidates: list[dict] = field(default_factory=list)
+    structure: object = None  # the chosen candidate's facets (rough._Structure)
+    lengths: np.ndarray | None = None  # its facet lengths (profile order)
+    polished: bool = False
 
 
 def half_vector_index(g: int) -> np.ndarray:
@@ -89,9 +97,12 @@ def half_vector_index(g: int) -> np.ndarray:
     return i[:, None] + i[None, :] + 2
 
 
-def initial_lengths(v: np.ndarray, mask: np.ndarray, sigma_v: np.ndarray, k_sigma: float):
+def initial_lengths(
+    v: np.ndarray, mask: np.ndarray, sigma_v: np.ndarray, k_sigma: float, rel_floor: float = 1e-4
+):
     """Eq. 11 on V-like data ``v`` (NaN-free where ``mask``): the per-bin maximum, zero where the
-    bin's best sample is not ``k_sigma`` noise σ above zero. Returns d indexed by m (size 2G+2)."""
+    bin's best sample is not ``k_sigma`` noise σ above zero or below ``rel_floor`` of the largest.
+    Returns d indexed by m (size 2G+2)."""
     g = v.shape[0]
     m = half_vector_index(g)[mask]
     vals = v[mask]
@@ -102,16 +113,20 @@ def initial_lengths(v: np.ndarray, mask: np.ndarray, sigma_v: np.ndarray, k_sigm
     np.maximum.at(best, m, snr)
     d[best < k_sigma] = 0.0
     top = d.max(initial=0.0)
-    d[d < 1e-4 * top] = 0.0
+    d[d < rel_floor * top] = 0.0
     return d
 
 
-def gaussian_tails(d: np.ndarray, observed: np.ndarray, step_deg: float, max_zenith: float = 80.0):
+def extrapolated_tails(
+    d: np.ndarray, observed: np.ndarray, step_deg: float, max_zenith: float = 80.0
+) -> np.ndarray:
     """Lengths for the half-vector bins the data do not hold (beyond the observed range, up to
-    ``max_zenith`` degrees from the vertical), from a Gaussian slope distribution fitted to the
-    outer parts of the observed d(h): the steep facets a few incidence angles never show still
-    cast shadows. Length per bin ℓ(θh) = P2(tan θh)·Δh/cos³θh ∝ exp(−tan²θh/2σ²)/cos³θh.
-    Returns an array like ``d``, non-zero only in the extrapolated bins."""
+    ``max_zenith`` degrees from the vertical): the steep facets that a few incidence angles never
+    show still cast shadows. The slope density P2(p) (length per bin ℓ(θh) = P2(tan θh)·Δh /
+    cos³θh) is fitted on the outer half of the observed bins by a Gaussian,
+    log P2 = c − p²/(2σ²), and by a heavy-tailed (Student/GGX-like) law,
+    log P2 = c − β·log(1 + p²/a²); the better fit is extended. Returns an array like ``d``,
+    non-zero only in the extrapolated bins."""
     out = np.zeros_like(d)
     m = np.arange(d.size)
     th = np.radians(m * step_deg / 2.0 - 90.0)
@@ -120,16 +135,28 @@ def gaussian_tails(d: np.ndarray, observed: np.ndarray, step_deg: float, max_zen
         return out
     p = np.tan(th[occ])
     y = np.log(d[occ] * np.cos(th[occ]) ** 3)
-    # the outer half of the occupied bins by |slope|: where the tail's decay shows
     outer = np.abs(p) >= np.median(np.abs(p))
-    A = np.stack([np.ones(int(outer.sum())), -0.5 * p[outer] ** 2], 1)
-    coef, *_ = np.linalg.lstsq(A, y[outer], rcond=None)
-    if not coef[1] > 0:
+    po, yo = p[outer], y[outer]
+    if po.size < 3:
         return out
-    inv_s2 = coef[1]
+    fits = []
+    A = np.stack([np.ones(po.size), -0.5 * po**2], 1)
+    coef, *_ = np.linalg.lstsq(A, yo, rcond=None)
+    if coef[1] > 0:
+        res = float(np.sum((A @ coef - yo) ** 2))
+        fits.append((res, lambda q, c=coef: c[0] - 0.5 * c[1] * q**2))
+    for a in np.geomspace(0.01, 2.0, 30):
+        A = np.stack([np.ones(po.size), -np.log1p((po / a) ** 2)], 1)
+        coef, *_ = np.linalg.lstsq(A, yo, rcond=None)
+        if coef[1] > 0.5:  # a density that integrates
+            res = float(np.sum((A @ coef - yo) ** 2))
+            fits.append((res, lambda q, c=coef, a=a: c[0] - c[1] * np.log1p((q / a) ** 2)))
+    if not fits:
+        return out
+    law = min(fits, key=lambda f: f[0])[1]
     lo, hi = observed.min(), observed.max()
     ext = ((m < lo) | (m > hi)) & (np.abs(np.degrees(th)) <= max_zenith)
-    val = np.exp(coef[0] - 0.5 * inv_s2 * np.tan(th[ext]) ** 2) / np.cos(th[ext]) ** 3
+    val = np.exp(law(np.tan(th[ext]))) / np.cos(th[ext]) ** 3
     val[val < 1e-4 * d.max()] = 0.0
     out[ext] = val
     return out
@@ -190,7 +217,11 @@ def build_structure(d, step_deg, n_target, max_facets, process, seed) -> _Struct
 
 def structure_profile(st: _Structure, lengths_by_bin: np.ndarray) -> Profile:
     """The unit-width profile of the structure with per-bin total lengths ``lengths_by_bin``."""
-    L = lengths_by_bin[st.bins] * st.share
+    return facets_profile(st, lengths_by_bin[st.bins] * st.share)
+
+
+def facets_profile(st: _Structure, L: np.ndarray) -> Profile:
+    """The unit-width profile of the structure with facet lengths ``L`` (profile order)."""
     dx = L * st.sin_a
     dz = -L * st.cos_a
     W = float(dx.sum())
@@ -263,7 +294,7 @@ def fit_rough(
     hm = hm[(hm * step_deg / 2 > 0) & (hm * step_deg / 2 < 180)]
     observed = (float(hm.min() * step_deg / 2), float(hm.max() * step_deg / 2))
     if occupied == 0:
-        raise ValueError("no half vector holds a facet above the noise")
+        raise InputError("no half vector holds a facet above the noise")
 
     # every half vector the data hold starts with some length: the fixed point can only scale
     # a bin's length, so a bin left at zero (its signal under the floor's first guess) could
@@ -271,7 +302,7 @@ def fit_rough(
     seed_len = np.zeros_like(d0)
     seed_len[hm] = 1e-3 * d0.max()
     d_start = np.maximum(d0, seed_len)
-    tails = gaussian_tails(d0, hm, step_deg)
+    tails = extrapolated_tails(d0, hm, step_deg)
     d_start = np.where(tails > 0, tails, d_start)
 
     best: RoughFit | None = None
@@ -300,7 +331,7 @@ def fit_rough(
                     model = c * A + rho * lam
                     misfit = float(np.sum(w * (model - yz) ** 2))
                     if cand is None or misfit < cand[0]:
-                        cand = (misfit, prof, c, rho, model, its)
+                        cand = (misfit, prof, c, rho, model, its, st, L[st.bins] * st.share)
                     if budget is not None and budget.exhausted():
                         break
                     # the fixed point: each bin's length times data/model in that bin
@@ -318,11 +349,118 @@ def fit_rough(
                 {"process": list(process), "seed": seed, "misfit": cand[0], "iterations": cand[5]}
             )
             if best is None or cand[0] < best.misfit:
-                misfit, prof, c, rho, model, its = cand
+                misfit, prof, c, rho, model, its, st_c, L_c = cand
                 best = RoughFit(prof, c, rho, model, misfit, process, seed, its, occupied, observed)
+                best.structure, best.lengths = st_c, L_c
             if budget is not None and budget.exhausted():
                 break
         if budget is not None and budget.exhausted():
             break
     best.candidates = summaries
+    if opts.polish_iterations:
+        _polish(best, yz, mask, w, lam, K0, quantity, step_deg, opts, budget)
     return best
+
+
+def _facet_visibility(prof: Profile, step_deg: float, fac: np.ndarray, ii, jj) -> np.ndarray:
+    """Fraction of facet ``fac[p]`` lit from grid index ``ii[p]`` and seen from ``jj[p]``: the
+    forward model's per-facet terms (estimation._kernels.grid_scatter), for chosen pairs."""
+    _, sin_phi, cos_phi, past = grid_directions(float(step_deg))
+    x, z = prof.x, prof.z
+    cT = lit_boundaries(x - x[0], z - z[0], sin_phi, cos_phi, past, False, prof.width)
+    work.charge_forward(prof.n_facets, sin_phi.size)
+    c1, r1 = cT[fac, ii], past[ii]
+    c2, r2 = cT[fac, jj], past[jj]
+    lo = np.maximum(np.where(r1, c1, 0.0), np.where(r2, c2, 0.0))
+    hi = np.minimum(np.where(r1, 1.0, c1), np.where(r2, 1.0, c2))
+    return np.clip(hi - lo, 0.0, None)
+
+
+def _polish(fit, yz, mask, w, lam, K0, quantity, step_deg, opts, budget) -> None:
+    """Per-facet lengths fitted to the samples of their bin (beyond the per-bin fixed point).
+
+    A bin holds a few facets at different places, so at each measured pair its reading is the sum
+    of their lit-and-seen lengths — a linear model in the facets' lengths for a fixed geometry:
+    y'(i, j) = c·K(i, j)·Σ_k L_k·vis_k(i, j). For each bin a non-negative least-squares solve,
+    with a ridge toward the current lengths (a trust region, as the geometry moves with the
+    lengths), then the geometry is recomputed; a few rounds. This removes most of the scatter
+    that the random placement of a bin's few facets leaves between incidence angles. Work is
+    charged as one forward model per round."""
+    from scipy.optimize import nnls
+
+    st = fit.structure
+    g = yz.shape[0]
+    ii, jj = np.nonzero(mask)
+    m = ii + jj + 2
+    by_bin: dict[int, np.ndarray] = {}
+    order = np.argsort(m, kind="stable")
+    bounds = np.flatnonzero(np.diff(m[order])) + 1
+    for grp in np.split(order, bounds):
+        if grp.size:
+            by_bin[int(m[grp[0]])] = grp
+    facets_of: dict[int, np.ndarray] = {}
+    forder = np.argsort(st.bins, kind="stable")
+    fb = np.flatnonzero(np.diff(st.bins[forder])) + 1
+    for grp in np.split(forder, fb):
+        if grp.size and int(st.bins[grp[0]]) in by_bin:
+            facets_of[int(st.bins[grp[0]])] = grp
+    if not facets_of:
+        return
+    pairs_f, pairs_s, spans = [], [], {}
+    at = 0
+    for b, fs in facets_of.items():
+        ss = by_bin[b]
+        pairs_f.append(np.repeat(fs, ss.size))
+        pairs_s.append(np.tile(ss, fs.size))
+        spans[b] = (at, at + fs.size * ss.size)
+        at += fs.size * ss.size
+    pf, ps = np.concatenate(pairs_f), np.concatenate(pairs_s)
+    W = fit.profile.width
+    L = fit.lengths.copy()
+    yv, wv, lamv = yz[ii, jj], w[ii, jj], lam[ii, jj]
+    best = (fit.misfit, fit.profile, fit.scale, fit.diffuse, fit.model, L.copy())
+    for _ in range(opts.polish_iterations):
+        if budget is not None and budget.exhausted():
+            break
+        prof = facets_profile(st, L)
+        K = K0 / rms_slope(prof) if quantity == "brdf3d" else K0
+        vis = _facet_visibility(prof, step_deg, pf, ii[ps], jj[ps])
+        # lengths in the unit-width frame of this profile
+        scale_L = 1.0 / float(np.sum(L * st.sin_a))
+        Kv = K[ii, jj]
+        pred = np.bincount(ps, vis * (L[pf] * scale_L), minlength=ii.size) * Kv
+        c, rho = fit_scale_diffuse(pred, lamv, yv, wv, opts.fit_diffuse)
+        misfit = float(np.sum(wv * (c * pred + rho * lamv - yv) ** 2))
+        if misfit < best[0]:
+            model = np.zeros_like(yz)
+            model[ii, jj] = c * pred + rho * lamv
+            best = (misfit, prof, c, rho, model, L.copy())
+        target = yv - rho * lamv
+        newL = L.copy()
+        for b, fs in facets_of.items():
+            ss = by_bin[b]
+            a0, a1 = spans[b]
+            A = vis[a0:a1].reshape(fs.size, ss.size).T  # (samples, facets)
+            sw = np.sqrt(wv[ss])
+            A = A * (c * Kv[ss] * scale_L * sw)[:, None]
+            rhs = target[ss] * sw
+            lam_r = POLISH_RIDGE * np.sqrt(max(float(np.sum(A * A)) / fs.size, 1e-300))
+            Aa = np.vstack([A, lam_r * np.eye(fs.size)])
+            ba = np.concatenate([rhs, lam_r * L[fs]])
+            sol, _ = nnls(Aa, ba, maxiter=50 * fs.size)
+            newL[fs] = sol
+        newL = np.maximum(newL, 1e-6 * newL.max())
+        L = L**0.3 * newL**0.7  # damped: the geometry moves with the lengths
+    misfit, prof, c, rho, model, L = best
+    if prof is not fit.profile:
+        # the full forward model of the chosen profile, not the per-pair sums
+        Vp = visible_measure(prof, step_deg)
+        K = K0 / rms_slope(prof) if quantity == "brdf3d" else K0
+        A = np.where(mask, K * Vp, 0.0)
+        c, rho = fit_scale_diffuse(A[mask], lam[mask], yz[mask], w[mask], opts.fit_diffuse)
+        model = c * A + rho * lam
+        misfit = float(np.sum(w * (model - yz) ** 2))
+        if misfit < fit.misfit:
+            fit.profile, fit.scale, fit.diffuse, fit.model, fit.misfit = prof, c, rho, model, misfit
+            fit.polished = True
+    del W, g
