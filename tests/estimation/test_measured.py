@@ -193,3 +193,32 @@ def test_convert_writes_phi_columns_on_the_grid(tmp_path):
         (120.0, 100.0, 1.0),
         (135.0, 45.0, 3.0),
     ]
+
+
+def _field(n, corr_x, corr_y, rms_x, seed, second=None):
+    from scipy.ndimage import gaussian_filter
+
+    rng = np.random.default_rng(seed)
+    z = gaussian_filter(rng.standard_normal((n, n)), (corr_y, corr_x), mode="wrap")
+    if second is not None:  # a second, finer scale on top
+        z = z / np.std(np.diff(z, axis=1)) + second * gaussian_filter(
+            rng.standard_normal((n, n)), 1.5, mode="wrap"
+        ) / np.std(np.diff(gaussian_filter(rng.standard_normal((n, n)), 1.5, mode="wrap"), axis=1))
+    return z * rms_x / np.std(np.diff(z, axis=1))
+
+
+def test_rms_slope_of_a_3d_height_field_in_the_plane():
+    """A 3-D Gaussian height field (128 × 128, 32k mirror triangles) through the 3-D ray caster
+    (forward3d), in the xz plane: the estimate's rms slope is the field's in x within 10 %, and
+    the fitted absolute scale is near 1 (the brdf3d map's Gaussian case, docs/brdf3d.md).
+    Anisotropic and two-scale fields: benchmarks/measured.py."""
+    from estimation.forward3d import HeightField, brdf3d
+    from estimation.measured import MeasuredOptions, estimate_measured
+
+    z = _field(128, 4.0, 4.0, 0.2, seed=7)
+    truth = float(np.sqrt(np.mean(np.diff(z, axis=1) ** 2)))
+    f3 = brdf3d(HeightField(z), 90.0, 1.0)
+    est = estimate_measured(f3, 1.0, MeasuredOptions(quantity="brdf3d", time_budget_s=10))
+    assert est.regime == "rough"
+    assert rms_slope(est.profile) == pytest.approx(truth, rel=0.10)
+    assert est.profile.width == pytest.approx(1.0, abs=1e-12)
