@@ -84,17 +84,20 @@ class MeasuredEstimate:
 def sample_noise(y: np.ndarray, mask: np.ndarray) -> tuple[float, float]:
     """(relative, absolute) σ of one sample.
 
-    From Helmholtz reciprocity where >= 20 pairs were measured in both orders (estimation.faces;
-    0 for exact data); otherwise from second differences along φr within each incidence row,
-    e = (y[k−1] − 2y[k] + y[k+1])/√6, which has the noise's σ where the signal is locally linear:
-    the absolute part from samples below 2 % of the maximum, the relative part from those above
-    20 %, each a robust (MAD) estimate. Exact piecewise-constant data give 0; a smooth exact lobe
-    gives an upper bound (its curvature)."""
+    From Helmholtz reciprocity where >= 20 pairs were measured in both orders and they include
+    the signal's top (estimation.faces; 0 for exact data). Otherwise from second differences
+    along φr within each incidence row, e = (y[k−1] − 2y[k] + y[k+1])/√6, which has the noise's
+    σ where the signal is locally linear: the absolute part from samples below 2 % of the
+    maximum, the relative part from those above 20 %, each a robust (MAD) estimate. Exact
+    piecewise-constant data give 0; a smooth exact lobe gives an upper bound (its curvature)."""
     from estimation.faces import _reciprocity_noise
 
-    rec = _reciprocity_noise(np.where(mask, y, np.nan))
-    if rec is not None:  # both orders of ≥ 20 pairs: Helmholtz reciprocity gives the noise
-        return rec[1], rec[0]
+    both = mask & mask.T
+    if both.sum() >= 40 and np.max(np.where(both, y, -np.inf)) >= 0.5 * np.nanmax(y):
+        # both orders of >= 20 pairs, the signal's top among them: reciprocity gives the noise
+        rec = _reciprocity_noise(np.where(mask, y, np.nan))
+        if rec is not None:
+            return rec[1], rec[0]
     ok = mask[:, :-2] & mask[:, 1:-1] & mask[:, 2:]
     if ok.sum() < 20:
         return 0.0, 0.0
@@ -226,16 +229,14 @@ def _estimate(y, mask, top, step_deg, opts, budget) -> MeasuredEstimate:
         return c, rho, c * K * Vp + rho * lam
 
     if regime == "paper":
-        eopts = EstimateOptions(
-            noise_rel=None if auto_noise else rel,
-            noise_abs=None if auto_noise else ab / float(np.median(K0[mask])),
-            refine=opts.refine,
-            time_budget_s=opts.time_budget_s,
-        )
-        try:
-            paper = estimate_profile(v, step_deg, eopts)
-        except InputError:
-            raise
+        paper = _paper(v, step_deg, opts, auto_noise, rel, ab, K0, mask)
+        if paper.profile.n_facets > opts.max_facets:
+            notes.append(
+                f"the paper's join gave {paper.profile.n_facets} facets, more than --max-facets "
+                f"{opts.max_facets}: the rough regime instead"
+            )
+            regime, paper = "rough", None
+    if regime == "paper":
         prof = paper.profile.normalised()
         if q != "visible":
             prof = prof.scaled(1.0 / prof.width)
@@ -377,6 +378,16 @@ def _estimate(y, mask, top, step_deg, opts, budget) -> MeasuredEstimate:
     return MeasuredEstimate(
         prof, regime, q, model, scale, rho, (rel, ab), flags, extra, paper, notes
     )
+
+
+def _paper(v, step_deg, opts, auto_noise, rel, ab, K0, mask):
+    eopts = EstimateOptions(
+        noise_rel=None if auto_noise else rel,
+        noise_abs=None if auto_noise else ab / float(np.median(K0[mask])),
+        refine=opts.refine,
+        time_budget_s=opts.time_budget_s,
+    )
+    return estimate_profile(v, step_deg, eopts)
 
 
 def _filler_vertices(est, step_deg: float) -> list[int]:

@@ -89,6 +89,7 @@ class RoughFit:
     structure: object = None  # the chosen candidate's facets (rough._Structure)
     lengths: np.ndarray | None = None  # its facet lengths (profile order)
     polished: bool = False
+    pruned: int = 0  # facets whose bins never rise above the noise
 
 
 def half_vector_index(g: int) -> np.ndarray:
@@ -155,7 +156,12 @@ def extrapolated_tails(
         return out
     law = min(fits, key=lambda f: f[0])[1]
     lo, hi = observed.min(), observed.max()
-    ext = ((m < lo) | (m > hi)) & (np.abs(np.degrees(th)) <= max_zenith)
+    # a side is extended only where the data are cut off there: the last observed bins still
+    # hold a share of the peak (a lobe that decays inside the range needs no tail)
+    edge = 1e-3 * d.max()
+    cut_lo = float(np.max(d[lo : lo + 4])) > edge
+    cut_hi = float(np.max(d[max(hi - 3, 0) : hi + 1])) > edge
+    ext = ((cut_lo & (m < lo)) | (cut_hi & (m > hi))) & (np.abs(np.degrees(th)) <= max_zenith)
     val = np.exp(law(np.tan(th[ext]))) / np.cos(th[ext]) ** 3
     val[val < 1e-4 * d.max()] = 0.0
     out[ext] = val
@@ -299,9 +305,17 @@ def fit_rough(
     # every half vector the data hold starts with some length: the fixed point can only scale
     # a bin's length, so a bin left at zero (its signal under the floor's first guess) could
     # never be revived; one the data do not want fades to nothing
+    # (seeded only where the data stand above the noise: summed over the bin's samples, the
+    # floor-free data must be 3 σ of that sum above zero, or noise becomes steep facets)
+    if sigma_y is not None and np.any(sig[mask] > 0):
+        z = np.bincount(mb, (yz - rho0 * lam)[mask] / np.maximum(sig[mask], 1e-300), 2 * g + 2)
+        cnt = np.bincount(mb, minlength=2 * g + 2)
+        supported = z >= 3.0 * np.sqrt(np.maximum(cnt, 1))
+    else:
+        supported = np.ones(2 * g + 2, bool)
     seed_len = np.zeros_like(d0)
-    seed_len[hm] = 1e-3 * d0.max()
-    d_start = np.maximum(d0, seed_len)
+    seed_len[hm] = 1e-6 * d0.max()
+    d_start = np.where(supported, np.maximum(d0, seed_len), 0.0)
     tails = extrapolated_tails(d0, hm, step_deg)
     d_start = np.where(tails > 0, tails, d_start)
 
@@ -357,9 +371,44 @@ def fit_rough(
         if budget is not None and budget.exhausted():
             break
     best.candidates = summaries
+    if sigma_y is not None:
+        _prune_below_noise(best, yz, mask, w, lam, K0, sig, hm, quantity, step_deg, opts)
     if opts.polish_iterations:
         _polish(best, yz, mask, w, lam, K0, quantity, step_deg, opts, budget)
     return best
+
+
+def _prune_below_noise(fit, yz, mask, w, lam, K0, sig, observed, quantity, step_deg, opts):
+    """Facets of observed bins whose reading never reaches twice the noise σ of any of their
+    bin's samples are not supported by the data: their length goes to ~0 (1e-9 of the largest;
+    a facet stays so that x increases), so noise does not enter d(h) nor the rms slope. Kept
+    when the misfit does not grow by more than 1 %."""
+    st, L = fit.structure, fit.lengths
+    g = yz.shape[0]
+    prof = facets_profile(st, L)
+    Vp = visible_measure(prof, step_deg)
+    K = K0 / rms_slope(prof) if quantity == "brdf3d" else K0
+    A = np.where(mask, fit.scale * K * Vp, 0.0)
+    mb = half_vector_index(g)
+    snr = np.zeros(2 * g + 2)
+    np.maximum.at(snr, mb[mask], A[mask] / np.maximum(sig[mask], 1e-300))
+    obs = np.zeros(2 * g + 2, bool)
+    obs[observed] = True
+    weak = obs & (snr < 2.0)
+    if not weak[st.bins].any():
+        return
+    L2 = np.where(weak[st.bins], 1e-9 * L.max(), L)
+    prof2 = facets_profile(st, L2)
+    Vp2 = visible_measure(prof2, step_deg)
+    K2 = K0 / rms_slope(prof2) if quantity == "brdf3d" else K0
+    A2 = np.where(mask, K2 * Vp2, 0.0)
+    c, rho = fit_scale_diffuse(A2[mask], lam[mask], yz[mask], w[mask], opts.fit_diffuse)
+    model = c * A2 + rho * lam
+    misfit = float(np.sum(w * (model - yz) ** 2))
+    if misfit <= 1.01 * fit.misfit:
+        fit.profile, fit.scale, fit.diffuse, fit.model, fit.misfit = prof2, c, rho, model, misfit
+        fit.lengths = L2
+        fit.pruned = int(np.count_nonzero(weak[st.bins]))
 
 
 def _facet_visibility(prof: Profile, step_deg: float, fac: np.ndarray, ii, jj) -> np.ndarray:
@@ -462,5 +511,5 @@ def _polish(fit, yz, mask, w, lam, K0, quantity, step_deg, opts, budget) -> None
         misfit = float(np.sum(w * (model - yz) ** 2))
         if misfit < fit.misfit:
             fit.profile, fit.scale, fit.diffuse, fit.model, fit.misfit = prof, c, rho, model, misfit
-            fit.polished = True
+            fit.lengths, fit.polished = L, True
     del W, g

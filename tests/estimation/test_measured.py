@@ -32,7 +32,7 @@ def _gaussian_profile(sigma: float, step: float, n: int = 1900):
     m = np.arange(2 * g + 2)
     th = np.radians(m * step / 2 - 90)
     ok = np.abs(np.degrees(th)) < 80
-    d = np.where(ok, np.exp(-np.tan(th) ** 2 / (2 * sigma**2)) / np.cos(th) ** 3, 0.0)
+    d = np.where(ok, np.exp(-(np.tan(th) ** 2) / (2 * sigma**2)) / np.cos(th) ** 3, 0.0)
     d[d < 1e-6 * d.max()] = 0
     st = build_structure(d, step, n, n + 400, ("stationary", 4.0), 0)
     return structure_profile(st, d)
