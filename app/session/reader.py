@@ -18,7 +18,7 @@ from typing import Any
 import h5py
 import numpy as np
 
-from app.session.layout import FORMAT_VERSION, POINT_DTYPE, POINT_FIELDS
+from app.session.layout import FORMAT_VERSION, LIBVER, POINT_DTYPE, POINT_FIELDS
 from app.session.superblock import read_superblock
 from estimation.errors import InputError
 
@@ -57,8 +57,13 @@ class Session:
     thetas_deg: tuple[float, ...] = ()
     metadata: dict[str, Any] = field(default_factory=dict)
     sample: dict[str, Any] = field(default_factory=dict)
+    #: the sample's profile embedded in the file ({"x", "z", "file_name"}), None if absent
+    sample_profile: dict[str, Any] | None = None
     instrument_attrs: dict[str, Any] = field(default_factory=dict)
     calibration: dict[str, dict[str, Any]] = field(default_factory=dict)
+    #: conversions of the raw readings into brdf and V, oldest first (date, program_version,
+    #: source, reference, dark: see app.session.writer.applied_record)
+    calibration_applied: list[dict[str, Any]] = field(default_factory=list)
     planned: dict[str, np.ndarray] = field(default_factory=dict)
     points: np.ndarray = field(default_factory=lambda: np.empty(0, POINT_DTYPE))
     log: list[tuple[float, str, str]] = field(default_factory=list)
@@ -108,7 +113,7 @@ def open_session_file(path: str | Path, swmr: bool | None = None) -> h5py.File:
             raise InputError(f"{p}: cannot read session file ({exc.strerror or exc})") from None
         swmr = sb is None or sb.flags != 0
     try:
-        return h5py.File(p, "r", libver="latest", swmr=swmr)
+        return h5py.File(p, "r", libver=LIBVER, swmr=swmr)
     except OSError as exc:
         detail = str(exc).split("(", 1)[0].strip() or "unreadable"
         size = p.stat().st_size
@@ -204,7 +209,7 @@ def _read(f: h5py.File, path: str, version: int, lenient: bool) -> Session:
         "instrument attrs",
         {},
     )
-    s.sample = get(lambda: {k: _py(v[()]) for k, v in e["sample"].items()}, "sample", {})
+    s.sample = get(lambda: _read_sample(e["sample"], s), "sample", {})
     s.plan_name = get(lambda: _text(e["plan/name"][()]), "plan/name", "")
     s.plan_toml = get(lambda: _text(e["plan/toml"][()]), "plan/toml", "")
     s.step_deg = get(lambda: float(e["plan/step"][()]), "plan/step", math.nan)
@@ -220,6 +225,7 @@ def _read(f: h5py.File, path: str, version: int, lenient: bool) -> Session:
 
     s.planned = get(planned, "plan table", {})
     s.calibration = get(lambda: _read_calibration(e["calibration"]), "calibration", {})
+    s.calibration_applied = get(lambda: _read_applied(e, s), "calibration_applied", [])
     if lenient:
         s.points = _read_points_lenient(e["data"], s)
     else:
@@ -237,6 +243,41 @@ def _py(v: Any) -> Any:
     if isinstance(v, np.ndarray):
         return v.tolist()
     return v
+
+
+def _read_sample(g: h5py.Group, s: Session) -> dict[str, Any]:
+    """Scalars of /entry/sample; the embedded profile (format 2) goes to ``s.sample_profile``
+    and its file name to ``sample["profile"]`` (format 1 stored the path there)."""
+    out: dict[str, Any] = {}
+    for k, v in g.items():
+        if isinstance(v, h5py.Group):
+            if k == "profile" and "x" in v and "z" in v:
+                name = _text(v.attrs.get("file_name", ""))
+                s.sample_profile = {"x": v["x"][()], "z": v["z"][()], "file_name": name}
+                out["profile"] = name
+            continue
+        out[k] = _py(v[()])
+    return out
+
+
+def _read_applied(e: h5py.Group, s: Session) -> list[dict[str, Any]]:
+    """The calibration history; for a format-1 file with a reference record, the acquisition
+    itself (the only way such a file got its BRDF and V)."""
+    if "calibration_applied" in e:
+        return list(json.loads(_text(e["calibration_applied/history"][()])))
+    ref = s.calibration.get("reference")
+    if ref is None:
+        return []
+    dark = s.calibration.get("dark", {}).get("attrs", {})
+    return [
+        {
+            "date": s.start_time,
+            "program_version": s.program_version,
+            "source": "acquisition",
+            "reference": str(ref["attrs"].get("created", "")),
+            "dark": str(dark.get("created", "")),
+        }
+    ]
 
 
 def _read_calibration(g: h5py.Group) -> dict[str, dict[str, Any]]:

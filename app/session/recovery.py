@@ -17,6 +17,7 @@ from pathlib import Path
 
 import h5py
 
+from app.session.layout import LIBVER
 from app.session.reader import Session, _read, check_version
 from app.session.superblock import clear_consistency_flags, read_superblock
 from app.session.writer import write_session
@@ -56,7 +57,7 @@ def recover_session(src: str | Path, dst: str | Path) -> RecoveryReport:
             padded = sb.eof - size
         clear_consistency_flags(work)  # so that damage fails fast instead of SWMR retries
         try:
-            f = h5py.File(work, "r", libver="latest")
+            f = h5py.File(work, "r", libver=LIBVER)
         except OSError as exc:
             raise InputError(
                 f"{src}: cannot recover: HDF5 cannot open it even padded to its recorded size "

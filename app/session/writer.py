@@ -26,11 +26,15 @@ from app.documents import Document, EstimateDoc, LogDoc, PointDoc, StartDoc, Sto
 from app.plans.check import Limits, point_reasons
 from app.plans.model import Plan
 from app.session.layout import (
+    LIBVER,
     LOG_LEN,
     POINT_FIELDS,
     REASON_LEN,
     create_layout,
     encode_fixed,
+    map_cell,
+    map_grid,
+    map_values,
 )
 from app.session.reader import Session, read_session
 from estimation.errors import InputError
@@ -45,6 +49,37 @@ def iso_time(t: float | None = None) -> str:
     """ISO 8601 local time with offset, seconds precision."""
     t = time.time() if t is None else t
     return datetime.fromtimestamp(t, tz=UTC).astimezone().isoformat(timespec="seconds")
+
+
+def profile_record(path: str | Path) -> dict[str, Any] | None:
+    """The profile file at ``path`` as data to embed ({"x", "z", "file_name"}); None when it
+    cannot be read (the session then names the file only)."""
+    from estimation.csvio import read_profile
+
+    try:
+        prof = read_profile(path)
+    except (InputError, OSError):
+        return None
+    return {"x": np.asarray(prof.x, float), "z": np.asarray(prof.z, float),
+            "file_name": Path(path).name}  # fmt: skip
+
+
+def applied_record(
+    calibration: Mapping[str, Mapping[str, Any]], source: str, t: float | None = None
+) -> dict[str, Any]:
+    """One entry of ``/entry/calibration_applied/history``: when, by which program version,
+    from where, and which reference and dark records (by their creation times)."""
+
+    def created(name: str) -> str:
+        return str(calibration.get(name, {}).get("attrs", {}).get("created", ""))
+
+    return {
+        "date": iso_time(t),
+        "program_version": __version__,
+        "source": source,
+        "reference": created("reference"),
+        "dark": created("dark"),
+    }
 
 
 def planned_table(plan: Plan, limits: Limits | None) -> dict[str, np.ndarray]:
@@ -75,6 +110,9 @@ class SessionWriter:
         self._order = [k for k in POINT_FIELDS if k != "plan_index"] + ["plan_index"]
         self._log = {k: e["log"][k] for k in ("time", "level", "message")}
         self._est = {k: e["estimates"][k] for k in e["estimates"]}
+        self._maps = {k: e[f"{k}_map"][k] for k in ("V", "brdf") if f"{k}_map" in e}
+        self._step = float(e["plan/step"][()])
+        self._grid = map_grid(self._step, e["plan/theta_planes"][()])
         self._status = e["exit_status"]
         self._reason = e["exit_reason"]
         self._end = e["end_time"]
@@ -103,10 +141,19 @@ class SessionWriter:
     ) -> SessionWriter:
         """A new session file for ``plan``. An existing file is refused unless ``overwrite``.
         ``limits`` decide the planned table's ``reachable``/``reason`` columns (None: all
-        marked reachable); ``calibration``: name → {"attrs": {...}, "arrays": {...}}."""
+        marked reachable); ``calibration``: name → {"attrs": {...}, "arrays": {...}} (with a
+        ``reference``, the points' brdf and V are recorded as converted at acquisition);
+        ``sample["profile"]``: the profile file, embedded as data under its file name."""
         p = Path(path)
+        sample = dict(sample or {})
+        profile = None
+        if isinstance(sample.get("profile"), str | Path) and sample["profile"]:
+            profile = profile_record(sample["profile"])
+            sample["profile"] = Path(sample["profile"]).name
+        calibration = dict(calibration or {})
+        applied = [applied_record(calibration, "acquisition")] if "reference" in calibration else []
         try:
-            f = h5py.File(p, "w" if overwrite else "w-", libver="latest")
+            f = h5py.File(p, "w" if overwrite else "w-", libver=LIBVER)
         except FileExistsError:
             raise InputError(
                 f"{p}: session file exists (resume it or choose another name)"
@@ -130,7 +177,9 @@ class SessionWriter:
                 config_toml=config_toml,
                 instrument_attrs=instrument_attrs,
                 sample=sample,
+                sample_profile=profile,
                 calibration=calibration,
+                calibration_applied=applied,
                 metadata=metadata,
             )
             f.flush()
@@ -163,7 +212,7 @@ class SessionWriter:
         tmp = p.with_name(p.name + ".resume-tmp")
         write_session(s, tmp, exit_status="running", exit_reason="")
         os.replace(tmp, p)
-        f = h5py.File(p, "r+", libver="latest")
+        f = h5py.File(p, "r+", libver=LIBVER)
         w = cls(f, p, set(int(i) for i in s.points["plan_index"]), len(s.points))
         w._resumed_from = s
         return w
@@ -272,11 +321,20 @@ class SessionWriter:
             "V": doc.visible,
         }
         n = self._n
+        cell = None
+        if self._grid is not None and self._maps:
+            cell = map_cell(
+                self._step, self._grid[1], doc.theta_deg,
+                doc.commanded["light"], doc.commanded["detector"],
+            )  # fmt: skip
         try:
             for k in self._order:
                 ds = self._data[k]
                 ds.resize((n + 1,))
                 ds[n] = row[k]
+            if cell is not None and doc.status == 0:
+                for k, ds in self._maps.items():
+                    ds[cell] = row[k]
             self.f.flush()
         except Exception as exc:
             self.broken = exc
@@ -364,7 +422,11 @@ def write_session(
 ) -> None:
     """Write a whole :class:`Session` into a new, closed file at ``path`` (resume, recovery)."""
     p = Path(path)
-    with h5py.File(p, "w", libver="latest") as f:
+    sample, profile = dict(s.sample), s.sample_profile
+    if profile is None and isinstance(sample.get("profile"), str) and sample["profile"]:
+        profile = profile_record(sample["profile"])  # a format-1 session named its path
+        sample["profile"] = Path(sample["profile"]).name
+    with h5py.File(p, "w", libver=LIBVER) as f:
         planned = s.planned or {k: np.empty(0) for k in ("index", "theta", "phi_i", "phi_r")}
         create_layout(
             f,
@@ -377,8 +439,10 @@ def write_session(
             planned=planned,
             config_toml=s.config_toml,
             instrument_attrs=s.instrument_attrs,
-            sample=s.sample,
+            sample=sample,
+            sample_profile=profile,
             calibration=s.calibration,
+            calibration_applied=s.calibration_applied,
             metadata=s.metadata,
         )
         e = f["entry"]
@@ -390,6 +454,10 @@ def write_session(
             ds.resize((n,))
             if n:
                 ds[:] = s.points[k]
+        grid = map_grid(s.step_deg, s.thetas_deg)
+        if grid is not None and n:
+            for k in ("V", "brdf"):
+                e[f"{k}_map"][k][...] = map_values(s.points, s.step_deg, grid[1], k)
         if s.log:
             t, lv, msg = zip(*s.log, strict=True)
             for k, v in (

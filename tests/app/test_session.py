@@ -122,9 +122,18 @@ def test_nexus_layout(tmp_path):
         assert f["entry/sample"].attrs["NX_class"] == "NXsample"
         data = f["entry/data"]
         assert data.attrs["NX_class"] == "NXdata" and data.attrs["signal"] == "signal"
-        assert list(data.attrs["axes"]) == ["phi_i", "phi_r"]
+        assert list(data.attrs["axes"]) == ["."]  # one row a point, phi_* as coordinates
+        assert data.attrs["phi_i_indices"] == 0 and data.attrs["phi_r_indices"] == 0
         assert data["signal"].attrs["units"] == "A" and data["signal"].maxshape == (None,)
         assert data["signal"].chunks is not None
+        # the default plot: V on theta x phi_i x phi_r (format 2)
+        assert f["entry"].attrs["default"] == "V_map"
+        vmap = f["entry/V_map"]
+        assert vmap.attrs["signal"] == "V"
+        assert list(vmap.attrs["axes"]) == ["theta", "phi_i", "phi_r"]
+        assert vmap["V"].shape == (1, 35, 35) and vmap["phi_i"].attrs["units"] == "deg"
+        # the map holds each stored point's V at its grid cell (NaN here: no reference)
+        assert "without a reference" in vmap["V"].attrs["description"]
 
 
 def test_engine_and_writer_together(tmp_path):
@@ -327,7 +336,7 @@ def test_newer_format_version_is_refused(tmp_path):
     _write(path, 5)
     with h5py.File(path, "r+") as f:
         f["entry"].attrs["format_version"] = FORMAT_VERSION + 1
-    with pytest.raises(InputError, match=r"format version 2 is newer .* \(1\)"):
+    with pytest.raises(InputError, match=rf"format version {FORMAT_VERSION + 1} is newer .* \({FORMAT_VERSION}\)"):
         read_session(path)
 
 
