@@ -266,7 +266,7 @@ def run(args: argparse.Namespace) -> int:
         if records["reference"] is None:
             _say(
                 "calibration: no reference record: BRDF and V are stored as NaN "
-                "(run `microbrdf calibrate reference`, then convert)"
+                f"(afterwards: `microbrdf session calibrate {out}`)"
             )
         converter = PointConverter(records["reference"], step, ior)
         dark_a = dark_current(records["dark"])

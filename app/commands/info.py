@@ -13,8 +13,13 @@ from datetime import datetime
 from pathlib import Path
 from typing import Any
 
+import numpy as np
+
 from app.plans.check import format_duration
 from app.session import read_session
+
+#: the calibrations BRDF and V need: the dark current and the reference standard's constant
+NEEDED = ("dark", "reference")
 
 
 def register(sub: argparse._SubParsersAction) -> None:
@@ -62,7 +67,38 @@ def summary(path: Path) -> dict[str, Any]:
         "duration_s": _duration(s.start_time, s.end_time) if s.end_time else None,
         "estimates": len(s.estimates),
         "calibration": sorted(s.calibration),
+        "calibration_missing": [k for k in NEEDED if k not in s.calibration],
+        "calibration_applied": s.calibration_applied,
+        "calibrated_points": int(np.isfinite(s.points["V"]).sum()) if len(s.points) else 0,
     }
+
+
+def _calibration_rows(info: dict[str, Any]) -> list[tuple[str, str]]:
+    """What a session has and lacks: its records, the last conversion applied, the missing."""
+    rows = []
+    has = ", ".join(info["calibration"]) or "none"
+    applied = info["calibration_applied"]
+    if applied:
+        last = applied[-1]
+        when = "at acquisition" if last.get("source") == "acquisition" else (
+            f"afterwards ({last.get('source', '')})"
+        )
+        has += (
+            f"; BRDF and V from the reference of {last.get('reference') or '?'}, applied {when} "
+            f"on {last.get('date') or '?'} ({info['calibrated_points']} of {info['points']} "
+            "points)"
+        )
+    rows.append(("calibration", has))
+    missing = info["calibration_missing"]
+    if missing:
+        what = ", ".join(missing)
+        if "reference" in missing:
+            what += (
+                f": BRDF and V are NaN; `microbrdf session calibrate {info['file']}` computes "
+                "them from a reference record"
+            )
+        rows.append(("missing", what))
+    return rows
 
 
 def run(args: argparse.Namespace) -> int:
@@ -103,8 +139,7 @@ def run(args: argparse.Namespace) -> int:
     ]
     if info["estimates"]:
         rows.append(("estimates", str(info["estimates"])))
-    if info["calibration"]:
-        rows.append(("calibration", ", ".join(info["calibration"])))
+    rows.extend(_calibration_rows(info))
     for k, v in rows:
         print(f"{k:<11} {v}")
     return 0
