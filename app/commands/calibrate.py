@@ -3,17 +3,23 @@
     microbrdf calibrate dark|reference|mirror-zero|detector-range|direct-beam|all
                         (--simulated [--speed fast|real] [--zero-error L D] | --config FILE)
                         [--rho R] [--light-zero home|amplitude] [--store DIR]
+                        [--yes | --standard-in-place | --mirror-in-place]
 
 Each record is saved to the store (``$MICROBRDF_DATA_DIR/calibrations`` or the user data folder,
 or ``--store DIR``) and printed with its uncertainties. ``all`` runs dark, mirror-zero, reference
 (with the arm errors just found) and detector-range. On hardware the operator is asked to place
-the standard and the mirror (Enter to go on). The physics and the equations:
+the standard and the mirror (Enter to go on); on a terminal without an operator each question has
+a flag that answers it (``--standard-in-place``, ``--mirror-in-place``, ``--yes`` for all), and a
+closed standard input is one line of error (exit 2) naming the flag. The physics and the equations:
 docs/calibration.md. Exit status: 0 done, 1 a device fault (lamp off), 2 bad input.
 """
 
 from __future__ import annotations
 
 import argparse
+import math
+import sys
+from collections.abc import Callable
 from pathlib import Path
 from typing import Any
 
@@ -53,7 +59,18 @@ def register(sub: argparse._SubParsersAction) -> None:
     p.add_argument("--mirror-reflectance", type=float, default=1.0,
                    help="direct-beam: reflectance of the reference mirror")  # fmt: skip
     p.add_argument("--store", type=Path, default=None, help="calibration store folder")
+    ask = p.add_argument_group("without an operator at the terminal (hardware)")
+    ask.add_argument("--yes", action="store_true",
+                     help="answer every placement question: the artefact is in place")  # fmt: skip
+    ask.add_argument("--standard-in-place", action="store_true",
+                     help="the diffuse standard is already in the beam: do not ask")  # fmt: skip
+    ask.add_argument("--mirror-in-place", action="store_true",
+                     help="the (reference) mirror is already in the beam: do not ask")  # fmt: skip
     p.set_defaults(func=run)
+
+
+#: calibrations that need the detector's acceptance
+NEEDS_ACCEPTANCE = ("reference", "mirror-zero", "direct-beam", "all")
 
 
 def _instrument(args: argparse.Namespace) -> Any:
@@ -78,8 +95,56 @@ def _instrument(args: argparse.Namespace) -> Any:
     return open_instrument(args.config)
 
 
-def _prompt(message: str) -> None:
-    input(f"calibration: {message}, then press Enter ")
+def _answer_flag(message: str) -> str:
+    """The flag that answers a placement question."""
+    if "standard" in message:
+        return "--standard-in-place"
+    if "mirror" in message:
+        return "--mirror-in-place"
+    return "--yes"
+
+
+def make_prompt(args: argparse.Namespace) -> Callable[[str], None]:
+    """Ask the operator (Enter to go on), unless a flag answers the question; a closed standard
+    input (no terminal) → InputError naming the flag that would answer it."""
+
+    def prompt(message: str) -> None:
+        flag = _answer_flag(message)
+        if args.yes or getattr(args, flag[2:].replace("-", "_"), False):
+            print(f"calibration: {message}: in place ({'--yes' if args.yes else flag})")
+            return
+        stdin = sys.stdin
+        if stdin is None or stdin.closed:
+            _no_operator(message, flag)
+        try:
+            input(f"calibration: {message}, then press Enter ")
+        except EOFError:
+            print(file=sys.stderr)
+            _no_operator(message, flag)
+
+    return prompt
+
+
+def _no_operator(message: str, flag: str) -> None:
+    raise InputError(
+        f"calibration: cannot ask the operator to {message}: standard input is closed (no "
+        f"terminal); do it, then pass {flag} (or --yes)"
+    )
+
+
+def _check_acceptance(args: argparse.Namespace, inst: Any) -> None:
+    """The acceptance the calibration needs, named by its flag when it is missing or bad."""
+    from calibration import procedures as P
+
+    if args.acceptance_deg is not None or args.what not in NEEDS_ACCEPTANCE:
+        return
+    try:
+        P.acceptance_of(inst, None)
+    except InputError:
+        raise InputError(
+            "--acceptance-deg: the detector's angular acceptance is not known for this "
+            "instrument; give it in degrees (the grid step of the plans it will measure)"
+        ) from None
 
 
 def run(args: argparse.Namespace) -> int:
@@ -88,11 +153,19 @@ def run(args: argparse.Namespace) -> int:
 
     if not 0 < args.rho <= 1:
         raise InputError(f"--rho: must be in (0, 1], not {args.rho}")
+    if not args.u_rho >= 0:
+        raise InputError(f"--u-rho: must be >= 0, not {args.u_rho}")
+    if not 0 < args.mirror_reflectance <= 1:
+        raise InputError(f"--mirror-reflectance: must be in (0, 1], not {args.mirror_reflectance}")
+    acc = args.acceptance_deg
+    if acc is not None and not (math.isfinite(acc) and acc > 0):
+        raise InputError(f"--acceptance-deg: must be a positive number of degrees, not {acc}")
     store = CalibrationStore(args.store)
     inst = _instrument(args)
-    prompt = None if args.simulated else _prompt
+    prompt = None if args.simulated else make_prompt(args)
     common = {"prompt": prompt, "acceptance_deg": args.acceptance_deg}
     with inst:
+        _check_acceptance(args, inst)
         iid = P.instrument_id(inst)
         steps = (
             ["dark", "mirror-zero", "reference", "detector-range"]

@@ -80,8 +80,10 @@ def _calibration_rows(info: dict[str, Any]) -> list[tuple[str, str]]:
     applied = info["calibration_applied"]
     if applied:
         last = applied[-1]
-        when = "at acquisition" if last.get("source") == "acquisition" else (
-            f"afterwards ({last.get('source', '')})"
+        when = (
+            "at acquisition"
+            if last.get("source") == "acquisition"
+            else (f"afterwards ({last.get('source', '')})")
         )
         has += (
             f"; BRDF and V from the reference of {last.get('reference') or '?'}, applied {when} "

@@ -336,7 +336,8 @@ def test_newer_format_version_is_refused(tmp_path):
     _write(path, 5)
     with h5py.File(path, "r+") as f:
         f["entry"].attrs["format_version"] = FORMAT_VERSION + 1
-    with pytest.raises(InputError, match=rf"format version {FORMAT_VERSION + 1} is newer .* \({FORMAT_VERSION}\)"):
+    newer = rf"format version {FORMAT_VERSION + 1} is newer .* \({FORMAT_VERSION}\)"
+    with pytest.raises(InputError, match=newer):
         read_session(path)
 
 
