@@ -19,6 +19,7 @@ from app.engine import RunEngine
 from app.instrument import SimulatedInstrument
 from app.plans import paper_plan
 from app.session import SessionWriter, read_session
+from app.session.calibrate import _doc
 from calibration.records import CalibrationStore
 from estimation.csvio import read_profile
 
@@ -181,3 +182,33 @@ def test_format1_session_still_reads_and_upgrades(tmp_path, capsys):
     # the old absolute profile path is now only a file name
     assert new.sample["profile"] == "facets-half-degree.csv"
     capsys.readouterr()
+
+
+def test_format1_session_resumes_in_format2(tmp_path):
+    """An interrupted format-1 session resumes: the writer copies it into format 2 (maps filled
+    from the stored points) and appends the points still missing."""
+    import h5py
+
+    from app.plans.loader import parse_plan
+
+    work = tmp_path / "old.h5"
+    shutil.copy(FORMAT1, work)
+    with h5py.File(work, "r+") as f:  # cut it to 10 points, as a run stopped there
+        for k in f["entry/data"]:
+            f["entry/data"][k].resize((10,))
+        f["entry/exit_status"][()] = np.bytes_(b"aborted")
+    old = read_session(work)
+    full = read_session(FORMAT1)
+    plan = parse_plan(old.plan_toml, "test")
+    w = SessionWriter.resume(work, plan)
+    assert len(w.completed) == 10
+    for row in full.points[10:]:
+        doc = _doc(row)
+        w.write_point(PointDoc(**{**doc.__dict__, "brdf": row["brdf"], "visible": row["V"]}))
+    w.finish("success")
+    s = read_session(work)
+    assert s.format_version == 2 and len(s.completed) == 28 and s.duplicates == 0
+    for k in RAW + ["brdf", "V"]:
+        np.testing.assert_array_equal(s.points[k], full.points[k], err_msg=k)
+    with h5py.File(work, "r") as f:
+        assert np.isfinite(f["entry/V_map/V"][()]).sum() == 28
