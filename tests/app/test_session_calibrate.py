@@ -212,3 +212,23 @@ def test_format1_session_resumes_in_format2(tmp_path):
         np.testing.assert_array_equal(s.points[k], full.points[k], err_msg=k)
     with h5py.File(work, "r") as f:
         assert np.isfinite(f["entry/V_map/V"][()]).sum() == 28
+
+
+def test_another_dark_replaces_the_dark_column_and_says_so(sessions, tmp_path):
+    from calibration.records import CalibrationRecord
+
+    work = tmp_path / "s.h5"
+    shutil.copy(sessions["tmp"] / "without.h5", work)
+    before = read_session(work).points["dark"].copy()
+    dark = CalibrationRecord(kind="dark", instrument="simulated", values={"dark_A": 5e-13})
+    path = CalibrationStore(tmp_path / "st").save(dark)
+    rc = main(["session", "calibrate", str(work), "--reference", str(sessions["ref_file"]),
+               "--dark", str(path)])  # fmt: skip
+    assert rc == 0
+    s = read_session(work)
+    assert np.all(s.points["dark"] == 5e-13)
+    entry = s.calibration_applied[-1]
+    assert entry["dark"] == dark.created
+    assert entry["dark_replaced_A"] == sorted({float(v) for v in before})
+    assert s.calibration["dark"]["attrs"]["created"] == dark.created
+    assert "dark of" in s.log[-1][2]

@@ -7,6 +7,7 @@ from __future__ import annotations
 import subprocess
 import sys
 
+import numpy as np
 import pytest
 
 from app.cli import main
@@ -64,3 +65,41 @@ def test_bad_values_name_the_flag(tmp_path, capsys, args, flag):
     rc = main(["calibrate", "reference", "--simulated", "--store", str(tmp_path), *args])
     assert rc == 2
     assert capsys.readouterr().err.startswith(f"microbrdf: {flag}:")
+
+
+def test_hardware_session_without_reference_then_calibrated(tmp_path, server):
+    """The dead end of issue 17: `acquire --config` with no reference stored says how to go on,
+    `info` names the missing reference, and `session calibrate` makes the session estimable."""
+    import json
+
+    from app.session import read_session
+
+    env = {**_env(tmp_path), "MICROBRDF_DATA_DIR": str(tmp_path / "empty")}
+    out = tmp_path / "s.h5"
+
+    def cli(*args: str) -> subprocess.CompletedProcess:
+        return subprocess.run([sys.executable, "-m", "app", *args], cwd=ROOT, env=env,
+                              capture_output=True, text=True, timeout=120)  # fmt: skip
+
+    r = cli("acquire", "--config", server.info["config"], "--step-deg", "20", "--out", str(out),
+            "--no-progress")  # fmt: skip
+    assert r.returncode == 0, r.stderr
+    assert f"afterwards: `microbrdf session calibrate {out}`" in r.stdout
+    info = json.loads(cli("info", str(out), "--json").stdout)
+    assert info["calibration_missing"] == ["dark", "reference"]
+    assert cli("estimate", str(out), "--out", str(tmp_path / "e.csv")).returncode == 2
+    # a reference taken at the step's acceptance (here on the simulated instrument)
+    store = tmp_path / "store"
+    assert main(["calibrate", "reference", "--simulated", "--acceptance-deg", "20",
+                 "--store", str(store)]) == 0  # fmt: skip
+    ref = next(store.rglob("reference_*.json"))
+    r = cli("session", "calibrate", str(out), "--reference", str(ref))
+    assert r.returncode == 0, r.stderr
+    s = read_session(out)
+    ok = s.points["status"] == 0
+    assert ok.any() and np.isfinite(s.points["V"][ok]).all()
+    info = json.loads(cli("info", str(out), "--json").stdout)
+    assert info["calibration_missing"] == ["dark"]  # still none: the stored dark column is kept
+    assert info["calibration_applied"][-1]["source"] == f"--reference {ref.name}"
+    r = cli("estimate", str(out), "--out", str(tmp_path / "e.csv"), "--no-refine")
+    assert r.returncode == 0, r.stderr
