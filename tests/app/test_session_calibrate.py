@@ -115,11 +115,12 @@ def test_calibrated_afterwards_equals_calibrated_before(sessions, tmp_path, caps
         assert np.isfinite(f["entry/V_map/V"][()]).sum() == 136
         assert "reference" in f["entry/data/V"].attrs["description"]
         assert "NaN" not in f["entry/data/V"].attrs["description"]
-    # and the same estimate (the paper's estimate: the refinement runs against a wall-clock
-    # budget, so only its deterministic part can be compared exactly)
+    # and the same estimate: the paper's estimate, with a time budget no wall-clock guard
+    # reaches (the first estimate in a process also compiles the kernels)
     ea, eb = tmp_path / "a.csv", tmp_path / "b.csv"
-    assert main(["estimate", str(tmp / "before.h5"), "--out", str(ea), "--no-refine"]) == 0
-    assert main(["estimate", str(work), "--out", str(eb), "--no-refine"]) == 0
+    opts = ["--no-refine", "--time-budget", "600"]
+    assert main(["estimate", str(tmp / "before.h5"), "--out", str(ea), *opts]) == 0
+    assert main(["estimate", str(work), "--out", str(eb), *opts]) == 0
     pa, pb = read_profile(ea), read_profile(eb)
     assert pa.x.size == pb.x.size >= 3
     np.testing.assert_allclose(pb.x, pa.x, atol=1e-12)
