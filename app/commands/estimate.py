@@ -8,13 +8,13 @@ from pathlib import Path
 
 import numpy as np
 
-from estimation.brdf import brdf_factor
 from estimation.csvio import read_brdf, write_profile
 from estimation.errors import InputError
 from estimation.estimator import EstimateOptions
 from estimation.fresnel import parse_index
 from estimation.grid import grid_angles
 from estimation.measured import REGIMES, MeasuredOptions, estimate_measured
+from estimation.quantities import quantity_factor
 
 
 def register(sub: argparse._SubParsersAction) -> None:
@@ -225,16 +225,14 @@ def _json_default(o):
 
 
 def _as_visible(table, quantity: str, ior_text):
-    """The table with its values as V (per unit width for a physical BRDF)."""
-    if quantity != "brdf":
+    """The table with its values as V (per unit width for a physical BRDF; for ``brdf3d`` up to
+    the profile's rms slope, one constant per plane: docs/brdf3d.md)."""
+    if quantity == "visible":
         return table
     from dataclasses import replace
 
-    try:
-        n = parse_index(ior_text)
-    except ValueError:
-        raise InputError(f"--ior: {ior_text!r} is not a refractive index") from None
-    K = brdf_factor(table.phi_i, table.phi_r, table.step_deg, 1.0, n)
+    n = _index(ior_text)
+    K = quantity_factor(quantity, table.phi_i, table.phi_r, table.step_deg, 1.0, n, 1.0)
     return replace(table, value=table.value / K)
 
 
