@@ -93,6 +93,7 @@ print(json.dumps({
     "lobe_worst": r["lobe_relative_l2"]["worst"], "scale": est.scale,
     "rms_slope": rms_slope(est.profile), "rms_truth": truth,
     "diffuse": est.diffuse_albedo, "diffuse_truth": rho_true, "flags": len(est.flags),
+    "peak": float(np.nanmax(y)),
     "deterministic": same, "guard": r["budget"]["wall_clock_guard_fired"],
 }))
 """
@@ -118,7 +119,7 @@ def main() -> None:
     head = (
         f"{'case':34s} {'samples':>7s} {'cells':>6s} {'regime':6s} {'facets':>6s} {'wall s':>6s} "
         f"{'cpu s':>6s} {'RSS MB':>6s} {'lobe':>6s} {'scale':>6s} {'slope err':>9s} "
-        f"{'floor err':>9s} {'det':>4s}"
+        f"{'floor fit/true':>15s} {'det':>4s}"
     )
     print(head)
     for model, alpha, step, ninc, ior, floor in labs:
@@ -139,7 +140,7 @@ def _row(name: str, r: dict) -> None:
     print(
         f"{name:34s} {r['samples']:7d} {r['cells']:6d} {r['regime']:6s} {r['facets']:6d} "
         f"{r['wall_s']:6.1f} {r['cpu_s']:6.1f} {r['rss_mb']:6.0f} {r['lobe_worst']:6.1%} "
-        f"{r['scale']:6.3f} {slope:>9s} {floor:>9s} {'yes' if r['deterministic'] else 'NO':>4s}"
+        f"{r['scale']:6.3f} {slope:>9s} {floor:>15s} {'yes' if r['deterministic'] else 'NO':>4s}"
         + (" guard!" if r["guard"] else "")
     )
 

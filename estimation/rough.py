@@ -170,9 +170,13 @@ def extrapolated_tails(
 
 def _reference_slopes(n: int, process: tuple[str, float], seed: int) -> np.ndarray:
     rng = np.random.default_rng(seed)
-    kind, ell = process
+    kind, ell = process[0], process[1]
     if kind == "walk":
         return rng.standard_normal(n)
+    if kind == "mix":  # a stationary part and a random-walk part of relative weight process[2]
+        st = _reference_slopes(n, ("stationary", ell), seed)
+        iid = np.random.default_rng(seed + 1000).standard_normal(n)
+        return st / np.std(st) + process[2] * iid
     xi = rng.standard_normal(n + 1 + 8 * int(np.ceil(ell)))
     z = gaussian_filter1d(xi, ell, mode="wrap") if ell > 0 else xi
     lo = 4 * int(np.ceil(ell))
@@ -302,72 +306,83 @@ def fit_rough(
     if occupied == 0:
         raise InputError("no half vector holds a facet above the noise")
 
-    # every half vector the data hold starts with some length: the fixed point can only scale
-    # a bin's length, so a bin left at zero (its signal under the floor's first guess) could
-    # never be revived; one the data do not want fades to nothing
-    # (seeded only where the data stand above the noise: summed over the bin's samples, the
-    # floor-free data must be 3 σ of that sum above zero, or noise becomes steep facets)
-    if sigma_y is not None and np.any(sig[mask] > 0):
-        z = np.bincount(mb, (yz - rho0 * lam)[mask] / np.maximum(sig[mask], 1e-300), 2 * g + 2)
-        cnt = np.bincount(mb, minlength=2 * g + 2)
-        supported = z >= 3.0 * np.sqrt(np.maximum(cnt, 1))
-    else:
-        supported = np.ones(2 * g + 2, bool)
-    seed_len = np.zeros_like(d0)
-    seed_len[hm] = 1e-6 * d0.max()
-    d_start = np.where(supported, np.maximum(d0, seed_len), 0.0)
-    tails = extrapolated_tails(d0, hm, step_deg)
-    d_start = np.where(tails > 0, tails, d_start)
+    def start_lengths(rho_first: float) -> np.ndarray:
+        """Every half vector the data hold starts with some length (the fixed point can only
+        scale a bin's length, so a bin left at zero could never be revived; one the data do not
+        want fades) — but only where the data, less the floor's first guess, stand 3 σ above
+        zero summed over the bin's samples, or noise becomes steep facets."""
+        vv = np.where(mask, (yz - rho_first * lam) / K0, 0.0)
+        dd = initial_lengths(vv, mask, sig / K0 + 1e-300, opts.occupied_sigma)
+        if not dd.any():
+            dd = d0
+        if sigma_y is not None and np.any(sig[mask] > 0):
+            zz = (yz - rho_first * lam)[mask] / np.maximum(sig[mask], 1e-300)
+            cnt = np.bincount(mb, minlength=2 * g + 2)
+            supported = np.bincount(mb, zz, 2 * g + 2) >= 3.0 * np.sqrt(np.maximum(cnt, 1))
+        else:
+            supported = np.ones(2 * g + 2, bool)
+        seed_len = np.zeros_like(dd)
+        seed_len[hm] = 1e-6 * dd.max()
+        out = np.where(supported, np.maximum(dd, seed_len), 0.0)
+        tails = extrapolated_tails(dd, hm, step_deg)
+        return np.where(tails > 0, tails, out)
+
+    # two starts: the floor's first guess taken out first (a narrow lobe on a diffuse floor),
+    # or none (a heavy-tailed lobe whose tails reach every sample, which a floor taken out first
+    # would cut off and then imitate); the misfit decides between them
+    starts = [("floor first", start_lengths(rho0))]
+    if rho0 > 0:
+        starts.append(("tails first", start_lengths(0.0)))
 
     best: RoughFit | None = None
     summaries = []
     stages = (opts.iterations // 2, opts.iterations - opts.iterations // 2)
-    for process in opts.processes:
-        for seed in opts.seeds:
-            L = d_start.copy()
-            cand = None
-            its = 0
-            for stage_its in stages:
-                # the pieces are laid out again from the current lengths at each stage, so a
-                # bin that grew gets its share of pieces
-                st = build_structure(
-                    L, step_deg, opts.target_facets, opts.max_facets, process, seed
-                )
-                for _ in range(stage_its):
-                    its += 1
-                    prof = structure_profile(st, L)
-                    Vp = visible_measure(prof, step_deg)
-                    K = K0 / rms_slope(prof) if quantity == "brdf3d" else K0  # K0: σ = 1
-                    A = np.where(mask, K * Vp, 0.0)
-                    c, rho = fit_scale_diffuse(
-                        A[mask], lam[mask], yz[mask], w[mask], opts.fit_diffuse
-                    )
-                    model = c * A + rho * lam
-                    misfit = float(np.sum(w * (model - yz) ** 2))
-                    if cand is None or misfit < cand[0]:
-                        cand = (misfit, prof, c, rho, model, its, st, L[st.bins] * st.share)
-                    if budget is not None and budget.exhausted():
-                        break
-                    # the fixed point: each bin's length times data/model in that bin
-                    target = (yz - rho * lam)[mask]
-                    cA = c * A[mask]
-                    num = np.bincount(mb, w[mask] * target * cA, minlength=2 * g + 2)
-                    den = np.bincount(mb, w[mask] * cA * cA, minlength=2 * g + 2)
-                    ok = (den > 0) & (L > 0)
-                    r = np.ones_like(L)
-                    r[ok] = np.clip(num[ok] / den[ok], 0.2, 5.0)
-                    L = L * r**RATE_EXP
-                    # a bin the data do not want fades, but stays a facet (x must increase)
-                    L = np.where(L > 0, np.maximum(L, 1e-6 * L.max()), 0.0)
-            summaries.append(
-                {"process": list(process), "seed": seed, "misfit": cand[0], "iterations": cand[5]}
-            )
-            if best is None or cand[0] < best.misfit:
-                misfit, prof, c, rho, model, its, st_c, L_c = cand
-                best = RoughFit(prof, c, rho, model, misfit, process, seed, its, occupied, observed)
-                best.structure, best.lengths = st_c, L_c
-            if budget is not None and budget.exhausted():
-                break
+    combos = [(sl, p, sd) for sl in starts for p in opts.processes for sd in opts.seeds]
+    for (start_name, d_start), process, seed in combos:
+        L = d_start.copy()
+        cand = None
+        its = 0
+        for stage_its in stages:
+            # the pieces are laid out again from the current lengths at each stage, so a
+            # bin that grew gets its share of pieces
+            st = build_structure(L, step_deg, opts.target_facets, opts.max_facets, process, seed)
+            for _ in range(stage_its):
+                its += 1
+                prof = structure_profile(st, L)
+                Vp = visible_measure(prof, step_deg)
+                K = K0 / rms_slope(prof) if quantity == "brdf3d" else K0  # K0: σ = 1
+                A = np.where(mask, K * Vp, 0.0)
+                c, rho = fit_scale_diffuse(A[mask], lam[mask], yz[mask], w[mask], opts.fit_diffuse)
+                model = c * A + rho * lam
+                misfit = float(np.sum(w * (model - yz) ** 2))
+                if cand is None or misfit < cand[0]:
+                    cand = (misfit, prof, c, rho, model, its, st, L[st.bins] * st.share)
+                if budget is not None and budget.exhausted():
+                    break
+                # the fixed point: each bin's length times data/model in that bin
+                target = (yz - rho * lam)[mask]
+                cA = c * A[mask]
+                num = np.bincount(mb, w[mask] * target * cA, minlength=2 * g + 2)
+                den = np.bincount(mb, w[mask] * cA * cA, minlength=2 * g + 2)
+                ok = (den > 0) & (L > 0)
+                r = np.ones_like(L)
+                r[ok] = np.clip(num[ok] / den[ok], 0.2, 5.0)
+                L = L * r**RATE_EXP
+                # a bin the data do not want fades, but stays a facet (x must increase)
+                L = np.where(L > 0, np.maximum(L, 1e-6 * L.max()), 0.0)
+        summaries.append(
+            {
+                "start": start_name,
+                "process": list(process),
+                "seed": seed,
+                "misfit": cand[0],
+                "iterations": cand[5],
+            }
+        )
+        if best is None or cand[0] < best.misfit:
+            misfit, prof, c, rho, model, its, st_c, L_c = cand
+            best = RoughFit(prof, c, rho, model, misfit, process, seed, its, occupied, observed)
+            best.structure, best.lengths = st_c, L_c
         if budget is not None and budget.exhausted():
             break
     best.candidates = summaries
@@ -467,40 +482,48 @@ def _polish(fit, yz, mask, w, lam, K0, quantity, step_deg, opts, budget) -> None
     W = fit.profile.width
     L = fit.lengths.copy()
     yv, wv, lamv = yz[ii, jj], w[ii, jj], lam[ii, jj]
-    best = (fit.misfit, fit.profile, fit.scale, fit.diffuse, fit.model, L.copy())
-    for _ in range(opts.polish_iterations):
-        if budget is not None and budget.exhausted():
-            break
+
+    def evaluate(L):
         prof = facets_profile(st, L)
         K = K0 / rms_slope(prof) if quantity == "brdf3d" else K0
         vis = _facet_visibility(prof, step_deg, pf, ii[ps], jj[ps])
-        # lengths in the unit-width frame of this profile
-        scale_L = 1.0 / float(np.sum(L * st.sin_a))
+        scale_L = 1.0 / float(np.sum(L * st.sin_a))  # lengths in the unit-width frame
         Kv = K[ii, jj]
         pred = np.bincount(ps, vis * (L[pf] * scale_L), minlength=ii.size) * Kv
         c, rho = fit_scale_diffuse(pred, lamv, yv, wv, opts.fit_diffuse)
         misfit = float(np.sum(wv * (c * pred + rho * lamv - yv) ** 2))
-        if misfit < best[0]:
-            model = np.zeros_like(yz)
-            model[ii, jj] = c * pred + rho * lamv
-            best = (misfit, prof, c, rho, model, L.copy())
-        target = yv - rho * lamv
-        newL = L.copy()
+        return {"L": L, "prof": prof, "vis": vis, "scale_L": scale_L, "Kv": Kv, "pred": pred,
+                "c": c, "rho": rho, "misfit": misfit}  # fmt: skip
+
+    cur = evaluate(L)
+    for _ in range(opts.polish_iterations):
+        if budget is not None and budget.exhausted():
+            break
+        target = yv - cur["rho"] * lamv
+        newL = cur["L"].copy()
         for b, fs in facets_of.items():
             ss = by_bin[b]
             a0, a1 = spans[b]
-            A = vis[a0:a1].reshape(fs.size, ss.size).T  # (samples, facets)
+            A = cur["vis"][a0:a1].reshape(fs.size, ss.size).T  # (samples, facets)
             sw = np.sqrt(wv[ss])
-            A = A * (c * Kv[ss] * scale_L * sw)[:, None]
+            A = A * (cur["c"] * cur["Kv"][ss] * cur["scale_L"] * sw)[:, None]
             rhs = target[ss] * sw
             lam_r = POLISH_RIDGE * np.sqrt(max(float(np.sum(A * A)) / fs.size, 1e-300))
             Aa = np.vstack([A, lam_r * np.eye(fs.size)])
-            ba = np.concatenate([rhs, lam_r * L[fs]])
+            ba = np.concatenate([rhs, lam_r * cur["L"][fs]])
             sol, _ = nnls(Aa, ba, maxiter=50 * fs.size)
             newL[fs] = sol
         newL = np.maximum(newL, 1e-6 * newL.max())
-        L = L**0.3 * newL**0.7  # damped: the geometry moves with the lengths
-    misfit, prof, c, rho, model, L = best
+        # the geometry moves with the lengths: a step is taken only where it lowers the misfit
+        # (backtracking), else the polish stops
+        for t in (0.7, 0.35, 0.15):
+            trial = evaluate(cur["L"] ** (1 - t) * newL**t)
+            if trial["misfit"] < cur["misfit"]:
+                cur = trial
+                break
+        else:
+            break
+    prof, L = cur["prof"], cur["L"]
     if prof is not fit.profile:
         # the full forward model of the chosen profile, not the per-pair sums
         Vp = visible_measure(prof, step_deg)
