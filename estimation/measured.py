@@ -237,7 +237,16 @@ def _estimate(y, mask, top, step_deg, opts, budget) -> MeasuredEstimate:
             )
             regime, paper = "rough", None
     if regime == "paper":
-        prof = paper.profile.normalised()
+        raw = paper.profile
+        bottoms = _filler_vertices(paper, step_deg) if raw.n_facets > len(paper.faces) else []
+        if bottoms:
+            raw, bottoms, raised = _shallowest_fillers(raw, bottoms, v, mask, step_deg, sigma / K0)
+            if raised:
+                notes.append(
+                    f"{raised} hidden groove bottom(s) raised to the shallowest depth that keeps "
+                    "the residual (V does not fix their depth)"
+                )
+        prof = raw.normalised()
         if q != "visible":
             prof = prof.scaled(1.0 / prof.width)
         # V input: the profile is in V's unit, no scale to fit; a BRDF: the unit-width profile's
@@ -248,13 +257,17 @@ def _estimate(y, mask, top, step_deg, opts, budget) -> MeasuredEstimate:
         scale, rho, model = fitted
         notes += list(paper.notes)
         extra.update(paper.report())
-        if paper.profile.n_facets > len(paper.faces):
-            k = paper.profile.n_facets - len(paper.faces)
+        extra["profile"] = {"x": prof.x.tolist(), "z": prof.z.tolist()}
+        if bottoms:
             flags.append(
-                f"{k} hidden filler facet(s) where no light reaches: the data do not fix their "
-                "depth (those vertices' uncertainty is unbounded)"
+                f"{len(bottoms)} hidden groove bottom(s) where no light reaches: the data do not "
+                "fix their depth (shown at the shallowest that fits; uncertainty unbounded)"
             )
-            extra["vertex_uncertainty_unbounded"] = _filler_vertices(paper, step_deg)
+            extra["vertex_uncertainty_unbounded"] = bottoms
+            std = extra.get("vertex_std")
+            if std is not None and len(std) == prof.n_facets + 1:
+                for j in bottoms:
+                    std[j] = None
     else:
         ropts = RoughOptions(max_facets=opts.max_facets, fit_diffuse=opts.fit_diffuse)
         fit = fit_rough(y, step_deg, q, n, sigma, ropts, budget)
@@ -388,6 +401,58 @@ def _paper(v, step_deg, opts, auto_noise, rel, ab, K0, mask):
         time_budget_s=opts.time_budget_s,
     )
     return estimate_profile(v, step_deg, eopts)
+
+
+def _shallowest_fillers(prof: Profile, bottoms, V, mask, step_deg, sigma_v):
+    """Raise each hidden groove bottom (a vertex only fillers touch) toward the line between its
+    neighbours, to the shallowest depth at which the residual against ``V`` stays as it is (exact
+    data: max |residual| <= max(now, 1e-6 of max V); noisy: rms within 0.1 σ of now). A bottom
+    raised all the way is removed. Returns (profile, the bottoms left, how many were raised)."""
+    top = float(np.nanmax(V))
+    exact = not np.any(sigma_v[mask] > 0)
+    s_bar = float(np.sqrt(np.mean(sigma_v[mask] ** 2))) if not exact else 0.0
+
+    def resid(p: Profile):
+        r = (visible_measure(p, step_deg) - V)[mask]
+        return float(np.max(np.abs(r))), float(np.sqrt(np.mean(r**2)))
+
+    rmax0, rrms0 = resid(prof)
+
+    def acceptable(p):
+        a, b = resid(p)
+        return a <= max(rmax0, 1e-6 * top) if exact else b <= rrms0 + 0.1 * s_bar
+
+    x, z = prof.x.copy(), prof.z.copy()
+    raised, removed = 0, []
+    for j in bottoms:
+        ax, az, bx, bz = x[j - 1], z[j - 1], x[j + 1], z[j + 1]
+        rim = min(az, bz)
+        depth_now = rim - z[j]
+        done = False
+        # on the line between the neighbours (no groove), then ever deeper bottoms at a few
+        # places across the span: the shallowest that keeps the residual wins
+        for frac in (0.0, 0.02, 0.05, 0.1, 0.2, 0.35, 0.5, 0.7):
+            for u in (0.5, 0.3, 0.7, 0.15, 0.85):
+                tx = ax + u * (bx - ax)
+                line = az + u * (bz - az)
+                tz = line if frac == 0.0 else rim - frac * depth_now
+                if tz <= z[j] or not (ax < tx < bx):
+                    continue
+                xt, zt = x.copy(), z.copy()
+                xt[j], zt[j] = tx, tz
+                if acceptable(Profile(xt, zt)):
+                    x, z, done = xt, zt, True
+                    raised += 1
+                    if frac == 0.0:
+                        removed.append(j)
+                    break
+            if done:
+                break
+    if removed:
+        keep = np.setdiff1d(np.arange(x.size), removed)
+        x, z = x[keep], z[keep]
+    left = [j - sum(r < j for r in removed) for j in bottoms if j not in removed]
+    return Profile(x, z), left, raised
 
 
 def _filler_vertices(est, step_deg: float) -> list[int]:

@@ -222,3 +222,23 @@ def test_rms_slope_of_a_3d_height_field_in_the_plane():
     assert est.regime == "rough"
     assert rms_slope(est.profile) == pytest.approx(truth, rel=0.10)
     assert est.profile.width == pytest.approx(1.0, abs=1e-12)
+
+
+def test_a_hidden_crevasse_is_raised_to_the_shallowest_depth_the_data_allow():
+    """A deep slot no light reaches leaves V unchanged, so V cannot fix its depth: the output
+    shows the shallowest depth that keeps the residual (here: none at all)."""
+    from estimation.experiment import instrument_mask
+    from estimation.measured import _shallowest_fillers
+    from estimation.profile import Profile
+
+    x = np.array([0.0, 1.0, 2.0, 2.00001, 2.00002, 3.0, 4.0])
+    z = np.array([0.0, -0.6, -0.6, -6.0, -0.6, -0.6, 0.0])  # a slot 5.4 deep, 2e-5 wide
+    slot = Profile(x, z)
+    truth = Profile(np.delete(x, 3), np.delete(z, 3))
+    mask = instrument_mask(1.0)
+    V = np.where(mask, visible_measure(truth, 1.0), np.nan)
+    assert np.nanmax(np.abs(visible_measure(slot, 1.0) - V)) <= 2e-5 * np.nanmax(V)
+    out, left, raised = _shallowest_fillers(slot, [3], V, mask, 1.0, np.zeros_like(V))
+    assert raised == 1 and left == []
+    assert out.n_facets == truth.n_facets
+    assert float(out.z.min()) == pytest.approx(-0.6)
