@@ -20,6 +20,8 @@ import subprocess
 import sys
 from pathlib import Path
 
+import numpy as np
+
 ROOT = Path(__file__).resolve().parents[1]
 METAL, GLASS = "1.2+7.3j", "1.5"
 
@@ -136,7 +138,12 @@ def _row(name: str, r: dict) -> None:
         print(f"{name:34s} ERROR {r['error']}")
         return
     slope = f"{r['rms_slope'] / r['rms_truth'] - 1:+.1%}" if r["rms_truth"] is not None else "-"
-    floor = f"{r['diffuse'] / r['diffuse_truth'] - 1:+.0%}" if r.get("diffuse_truth") else "-"
+    # the floor as a fraction of the peak (rho/pi / max f): fitted / true
+    floor = (
+        f"{r['diffuse'] / np.pi / r['peak']:.1e}/{r['diffuse_truth'] / np.pi / r['peak']:.0e}"
+        if r.get("diffuse_truth") is not None
+        else "-"
+    )
     print(
         f"{name:34s} {r['samples']:7d} {r['cells']:6d} {r['regime']:6s} {r['facets']:6d} "
         f"{r['wall_s']:6.1f} {r['cpu_s']:6.1f} {r['rss_mb']:6.0f} {r['lobe_worst']:6.1%} "
