@@ -240,6 +240,17 @@ def facets_profile(st: _Structure, L: np.ndarray) -> Profile:
     return Profile(x, z)
 
 
+def _model(prof: Profile, step_deg, K0, quantity, mask, lam, yz, w, fit_diffuse: bool):
+    """The profile's exact quantity on the measured cells with the scale and the floor fitted:
+    (misfit, scale, albedo, model, K·V). ``K0`` is the quantity factor for unit width (σ = 1)."""
+    Vp = visible_measure(prof, step_deg)
+    K = K0 / rms_slope(prof) if quantity == "brdf3d" else K0  # K0 was computed with σ = 1
+    A = np.where(mask, K * Vp, 0.0)
+    c, rho = fit_scale_diffuse(A[mask], lam[mask], yz[mask], w[mask], fit_diffuse)
+    model = c * A + rho * lam
+    return float(np.sum(w * (model - yz) ** 2)), c, rho, model, A
+
+
 def fit_scale_diffuse(A, lam, y, w, fit_diffuse: bool) -> tuple[float, float]:
     """min Σ w (c·A + ρ·lam − y)² over c ≥ 0, ρ ≥ 0 (2-parameter NNLS, closed form)."""
     aa, ll, al = float(np.sum(w * A * A)), float(np.sum(w * lam * lam)), float(np.sum(w * A * lam))
@@ -349,12 +360,9 @@ def fit_rough(
             for _ in range(stage_its):
                 its += 1
                 prof = structure_profile(st, L)
-                Vp = visible_measure(prof, step_deg)
-                K = K0 / rms_slope(prof) if quantity == "brdf3d" else K0  # K0: σ = 1
-                A = np.where(mask, K * Vp, 0.0)
-                c, rho = fit_scale_diffuse(A[mask], lam[mask], yz[mask], w[mask], opts.fit_diffuse)
-                model = c * A + rho * lam
-                misfit = float(np.sum(w * (model - yz) ** 2))
+                misfit, c, rho, model, A = _model(
+                    prof, step_deg, K0, quantity, mask, lam, yz, w, opts.fit_diffuse
+                )
                 if cand is None or misfit < cand[0]:
                     cand = (misfit, prof, c, rho, model, its, st, L[st.bins] * st.share)
                 if budget is not None and budget.exhausted():
@@ -414,12 +422,9 @@ def _prune_below_noise(fit, yz, mask, w, lam, K0, sig, observed, quantity, step_
         return
     L2 = np.where(weak[st.bins], 1e-9 * L.max(), L)
     prof2 = facets_profile(st, L2)
-    Vp2 = visible_measure(prof2, step_deg)
-    K2 = K0 / rms_slope(prof2) if quantity == "brdf3d" else K0
-    A2 = np.where(mask, K2 * Vp2, 0.0)
-    c, rho = fit_scale_diffuse(A2[mask], lam[mask], yz[mask], w[mask], opts.fit_diffuse)
-    model = c * A2 + rho * lam
-    misfit = float(np.sum(w * (model - yz) ** 2))
+    misfit, c, rho, model, _ = _model(
+        prof2, step_deg, K0, quantity, mask, lam, yz, w, opts.fit_diffuse
+    )
     if misfit <= 1.01 * fit.misfit:
         fit.profile, fit.scale, fit.diffuse, fit.model, fit.misfit = prof2, c, rho, model, misfit
         fit.lengths = L2
@@ -526,12 +531,9 @@ def _polish(fit, yz, mask, w, lam, K0, quantity, step_deg, opts, budget) -> None
     prof, L = cur["prof"], cur["L"]
     if prof is not fit.profile:
         # the full forward model of the chosen profile, not the per-pair sums
-        Vp = visible_measure(prof, step_deg)
-        K = K0 / rms_slope(prof) if quantity == "brdf3d" else K0
-        A = np.where(mask, K * Vp, 0.0)
-        c, rho = fit_scale_diffuse(A[mask], lam[mask], yz[mask], w[mask], opts.fit_diffuse)
-        model = c * A + rho * lam
-        misfit = float(np.sum(w * (model - yz) ** 2))
+        misfit, c, rho, model, _ = _model(
+            prof, step_deg, K0, quantity, mask, lam, yz, w, opts.fit_diffuse
+        )
         if misfit < fit.misfit:
             fit.profile, fit.scale, fit.diffuse, fit.model, fit.misfit = prof, c, rho, model, misfit
             fit.lengths, fit.polished = L, True
