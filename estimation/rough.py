@@ -69,6 +69,8 @@ class RoughOptions:
     occupied_sigma: float = 4.0
     fit_diffuse: bool = True
     polish_iterations: int = 8
+    swap_proposals: int = 2500
+    swap_reach: int = 40
 
 
 @dataclass
@@ -90,6 +92,7 @@ class RoughFit:
     lengths: np.ndarray | None = None  # its facet lengths (profile order)
     polished: bool = False
     pruned: int = 0  # facets whose bins never rise above the noise
+    swaps: int = 0  # accepted swaps of the order search
 
 
 def half_vector_index(g: int) -> np.ndarray:
@@ -398,7 +401,59 @@ def fit_rough(
         _prune_below_noise(best, yz, mask, w, lam, K0, sig, hm, quantity, step_deg, opts)
     if opts.polish_iterations:
         _polish(best, yz, mask, w, lam, K0, quantity, step_deg, opts, budget)
+    if opts.swap_proposals:
+        _swap_search(best, yz, mask, w, lam, K0, quantity, step_deg, opts, budget)
     return best
+
+
+def _swap_search(fit, yz, mask, w, lam, K0, quantity, step_deg, opts, budget) -> None:
+    """Local search on the order: swap two facets up to ``swap_reach`` apart (which moves the
+    heights between them, and so the shadows), kept when the exact forward model's misfit falls.
+    The fixed point sets each bin's total; this sets where its facets sit, which is what the
+    incidence-to-incidence pattern of a bin's readings (its shadowing) depends on. A seeded
+    generator and a fixed number of proposals: the same input gives the same order. Works on
+    the measured cells only (a vector), the full grid rebuilt once at the end."""
+    st, L = fit.structure, fit.lengths
+    rng = np.random.default_rng(12345)
+    order = np.arange(L.size)
+    K0m, lamm, ym, wm = K0[mask], lam[mask], yz[mask], w[mask]
+
+    def profile_of(o):
+        s2 = _Structure(st.bins[o], st.sin_a[o], st.cos_a[o], st.share[o])
+        return facets_profile(s2, L[o])
+
+    def misfit_of(prof):
+        Vm = visible_measure(prof, step_deg)[mask]
+        A = (K0m / rms_slope(prof) if quantity == "brdf3d" else K0m) * Vm
+        c, rho = fit_scale_diffuse(A, lamm, ym, wm, opts.fit_diffuse)
+        return float(np.sum(wm * (c * A + rho * lamm - ym) ** 2))
+
+    best_m, best_prof = fit.misfit, fit.profile
+    accepted = 0
+    for _ in range(opts.swap_proposals):
+        if budget is not None and budget.exhausted():
+            break
+        i = int(rng.integers(0, L.size))
+        j = int(np.clip(i + rng.integers(-opts.swap_reach, opts.swap_reach + 1), 0, L.size - 1))
+        if i == j or st.bins[order[i]] == st.bins[order[j]]:
+            continue
+        o2 = order.copy()
+        o2[i], o2[j] = o2[j], o2[i]
+        prof = profile_of(o2)
+        m = misfit_of(prof)
+        if m < best_m:
+            best_m, best_prof, order = m, prof, o2
+            accepted += 1
+    if accepted:
+        m, c, rho, model, _ = _model(
+            best_prof, step_deg, K0, quantity, mask, lam, yz, w, opts.fit_diffuse
+        )
+        fit.misfit, fit.profile, fit.scale, fit.diffuse, fit.model = m, best_prof, c, rho, model
+        fit.structure = _Structure(
+            st.bins[order], st.sin_a[order], st.cos_a[order], st.share[order]
+        )
+        fit.lengths = L[order]
+    fit.swaps = accepted
 
 
 def _prune_below_noise(fit, yz, mask, w, lam, K0, sig, observed, quantity, step_deg, opts):
