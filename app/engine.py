@@ -49,7 +49,7 @@ from app.plans.check import (
     point_targets,
 )
 from app.plans.model import Plan, PlanPoint
-from drivers.base import Detector, Goniometer, LightSource
+from drivers.base import Detector, Goniometer, LightSource, check_lamp
 from drivers.errors import DeviceError
 
 log = logging.getLogger(__name__)
@@ -167,6 +167,8 @@ class RunEngine:
         self._t_start = math.nan
         self.stop_doc: StopDoc | None = None
         self.subscriber_errors: list[str] = []
+        self._stopped = False  # the stop document is out: nothing more is published
+        self._before_stop: list[Callable[[], object]] = []
 
     # ---------------------------------------------------------------- subscribers
     def subscribe(self, callback: Subscriber, *, critical: bool = False) -> int:
@@ -190,9 +192,12 @@ class RunEngine:
         x: Iterable[float],
         z: Iterable[float],
         residual_rms: float = math.nan,
-    ) -> None:
-        """Put a live estimate into the stream (callable from any thread)."""
+    ) -> bool:
+        """Put a live estimate into the stream (callable from any thread). False when the run
+        has already stopped (the session is closed): the estimate is dropped."""
         with self._dispatch_lock:
+            if self._stopped:
+                return False
             doc = EstimateDoc(
                 self.uid,
                 self._next_seq(),
@@ -209,8 +214,16 @@ class RunEngine:
                 with self._lock:
                     self._fatal = exc
                     self._wake.notify_all()
+            return True
+
+    def before_stop(self, fn: Callable[[], object]) -> None:
+        """Run ``fn`` on the engine's thread after the last point (devices finished, lamp off)
+        and before the stop document: a live estimator's final estimate goes in there."""
+        self._before_stop.append(fn)
 
     def _next_seq(self) -> int:
+        """The next sequence number: called with the dispatch lock held, so numbers are unique
+        and documents are delivered in their order."""
         s = self._seq
         self._seq += 1
         return s
@@ -420,20 +433,8 @@ class RunEngine:
             with self._lock:
                 self._route = route
                 self._remaining_model = self._model_remaining(route)
-            self._dispatch(
-                StartDoc(
-                    self.uid,
-                    self._next_seq(),
-                    s.clock(),
-                    self.plan.name,
-                    self.plan.to_toml(),
-                    s.config_toml,
-                    dict(s.metadata),
-                    planned=len(self.plan),
-                    to_do=len(route),
-                    resumed=bool(s.skip),
-                )
-            )
+            with self._dispatch_lock:  # the number and the delivery in one step
+                self._dispatch(self._start_doc(route))
             if route:
                 self._checkpoint()
                 self.lamp.on(s.lamp_intensity)
@@ -463,10 +464,19 @@ class RunEngine:
             log.exception("run engine error")
             status, reason = "failed", f"internal error: {type(exc).__name__}: {one_line(exc)}"
             self._safe_stop()
-        stop = StopDoc(self.uid, self._next_seq(), s.clock(), status, reason, self._done)
-        self.stop_doc = stop
+        if status != "failed" or not reason.startswith("session writer failed"):
+            for fn in self._before_stop:
+                try:
+                    fn()
+                except Exception as exc:  # a consumer's last word must not touch the stop
+                    log.exception("before-stop hook failed")
+                    self.subscriber_errors.append(f"before-stop hook failed: {exc}")
         try:
-            self._dispatch(stop)
+            with self._dispatch_lock:
+                stop = StopDoc(self.uid, self._next_seq(), s.clock(), status, reason, self._done)
+                self.stop_doc = stop
+                self._stopped = True
+                self._dispatch(stop)
         except _CriticalSubscriberError as exc:
             log.error("critical subscriber failed on the stop document: %s", exc)
             if status == "success":
@@ -476,17 +486,25 @@ class RunEngine:
             self._state = "done" if stop.exit_status in ("success", "aborted") else "failed"
             self._wake.notify_all()
 
+    def _start_doc(self, route: list[PlanPoint]) -> StartDoc:
+        s = self.settings
+        return StartDoc(
+            self.uid,
+            self._next_seq(),
+            s.clock(),
+            self.plan.name,
+            self.plan.to_toml(),
+            s.config_toml,
+            dict(s.metadata),
+            planned=len(self.plan),
+            to_do=len(route),
+            resumed=bool(s.skip),
+        )
+
     def _check_lamp(self, st, when: str) -> None:
-        if st.fault:
-            raise DeviceError("lamp", f"fault reported {when}")
-        if st.interlock_open:
-            raise DeviceError("lamp", f"interlock open {when}")
-        if not st.on:
-            raise DeviceError("lamp", f"off {when}")
-        if when == "after warm-up" and not st.ready:
-            raise DeviceError(
-                "lamp", f"not ready after warm-up ({self.settings.lamp_timeout_s:g} s)"
-            )
+        if when == "after warm-up" and st.on and not st.ready and not st.fault:
+            when = f"after warm-up ({self.settings.lamp_timeout_s:g} s)"
+        check_lamp(st, when)
 
     def _measure(self, p: PlanPoint) -> None:
         s = self.settings
@@ -501,11 +519,16 @@ class RunEngine:
         lamp = self.lamp.status()
         self._check_lamp(lamp, f"at point #{p.index}")
         commanded = {"tilt": p.theta_deg, "light": p.phi_i_deg, "detector": p.phi_r_deg}
-        meas = {
-            k: float(measured.get(k, commanded[k] if k not in axes else math.nan))
-            for k in commanded
-        }
-        doc = PointDoc(
+        # an axis the goniometer does not have is not measured: NaN, never the commanded angle
+        meas = {k: float(measured[k]) if k in measured else math.nan for k in commanded}
+        with self._dispatch_lock:  # the number and the delivery in one step
+            self._dispatch(self._point_doc(p, commanded, meas, reading, lamp))
+        with self._lock:
+            self._done += 1
+
+    def _point_doc(self, p: PlanPoint, commanded, meas, reading, lamp) -> PointDoc:
+        s = self.settings
+        return PointDoc(
             self.uid,
             self._next_seq(),
             s.clock(),
@@ -519,10 +542,7 @@ class RunEngine:
             float(s.dark_a),
             float(lamp.output),
             STATUS_OVERFLOW if reading.overflow else STATUS_OK,
-        )
-        self._dispatch(doc)  # critical subscribers (the writer) first: stored before anyone sees it
-        with self._lock:
-            self._done += 1
+        )  # dispatched to critical subscribers (the writer) first: stored before anyone sees it
 
     def _park_targets(self) -> dict[str, float]:
         if self.settings.park is not None:

@@ -40,7 +40,7 @@ from calibration.fits import (
     fit_zero_sum,
 )
 from calibration.records import CalibrationRecord
-from drivers.base import LampStatus, Reading
+from drivers.base import LampStatus, Reading, check_lamp
 from drivers.errors import DeviceError
 from estimation.errors import InputError
 from estimation.fresnel import fresnel_reflectance
@@ -140,12 +140,7 @@ def _lamp_up(instrument: Any, intensity: float, timeout_s: float) -> LampStatus:
 
 
 def _check_lamp(st: LampStatus, when: str) -> None:
-    if st.fault:
-        raise DeviceError("lamp", f"fault reported {when}")
-    if st.interlock_open:
-        raise DeviceError("lamp", f"interlock open {when}")
-    if not st.on:
-        raise DeviceError("lamp", f"off {when}")
+    check_lamp(st, when)
 
 
 def _read(instrument: Any, n_average: int, what: str) -> Reading:

@@ -11,6 +11,8 @@ from collections.abc import Mapping
 from dataclasses import dataclass
 from typing import Protocol, runtime_checkable
 
+from drivers.errors import DeviceError
+
 
 @dataclass(frozen=True)
 class AxisState:
@@ -55,6 +57,29 @@ class LampStatus:
     output: float
     interlock_open: bool = False
     fault: bool = False
+
+
+def lamp_problem(st: LampStatus, *, need_ready: bool = True) -> str:
+    """What is wrong with a lamp state, '' when nothing: a fault, an open interlock, off, or
+    (``need_ready``) not ready. The one judgement of lamp readiness (engine, calibration,
+    driver)."""
+    if st.fault:
+        return "controller reports a fault"
+    if st.interlock_open:
+        return "safety interlock is open"
+    if not st.on:
+        return "lamp is off"
+    if need_ready and not st.ready:
+        return "lamp is not ready"
+    return ""
+
+
+def check_lamp(st: LampStatus, when: str, *, need_ready: bool = True) -> None:
+    """Raise a lamp :class:`DeviceError` naming :func:`lamp_problem` and ``when`` (e.g.
+    ``"after warm-up"``), or return."""
+    problem = lamp_problem(st, need_ready=need_ready)
+    if problem:
+        raise DeviceError("lamp", f"{problem} {when}")
 
 
 @runtime_checkable

@@ -24,7 +24,7 @@ from typing import Any
 from pymodbus.client import ModbusSerialClient, ModbusTcpClient
 from pymodbus.exceptions import ModbusException
 
-from drivers.base import LampStatus
+from drivers.base import LampStatus, lamp_problem
 from drivers.errors import DeviceError, DeviceTimeout
 from estimation.errors import InputError
 
@@ -315,7 +315,7 @@ class ModbusLightSource:
     def _raise_on_safety(self, st: LampStatus) -> None:
         if not (st.interlock_open or st.fault):
             return
-        reason = "safety interlock is open" if st.interlock_open else "controller reports a fault"
+        reason = lamp_problem(st, need_ready=False)
         try:
             self.off()
         except DeviceError as exc:
@@ -363,7 +363,7 @@ class ModbusLightSource:
             if not st.on:
                 raise DeviceError(DEVICE, "lamp is off: switch it on before waiting for ready")
             now = time.monotonic()
-            if st.ready:
+            if not lamp_problem(st, need_ready=True):
                 window.append((now, st.output))
                 # Keep the newest sample at or before the window's start, so the span can reach
                 # it, and never fewer than stability_min_samples: when a poll takes longer than
