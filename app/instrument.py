@@ -19,6 +19,7 @@ from __future__ import annotations
 
 import atexit
 import logging
+import math
 from collections.abc import Callable, Mapping
 from pathlib import Path
 from typing import Any
@@ -156,6 +157,17 @@ class Instrument:
         kw.update(overrides)
         return RunSettings(**kw)
 
+    def prepare_for(self, plan: Any) -> None:
+        """Ready the instrument for a plan before a run (hardware: nothing to do)."""
+
+    def session_metadata(self) -> dict[str, Any]:
+        """What a session records about how this instrument was made."""
+        return {"simulated": False, "config_file": self.config.source}
+
+    def sample_info(self) -> dict[str, Any]:
+        """The session's sample group: the config's ``[sample]`` name."""
+        return {"name": self.config.sample.name or "unnamed"}
+
     def describe(self) -> str:
         c = self.config
         return (
@@ -190,6 +202,7 @@ class SimulatedInstrument(Instrument):
         base: Mapping[str, Any] | None = None,
         use_pty: bool | None = None,
         sample_name: str = "",
+        sample_path: str | Path | None = None,
     ) -> None:
         from app.simserve import SimDevices, SimOptions, load_sample, simulator_base
 
@@ -210,9 +223,14 @@ class SimulatedInstrument(Instrument):
             if speed is not None:
                 d["simulator"]["speed"] = speed
         if sample is None:
-            prof, name = load_sample(None)
+            from app.simserve import DEFAULT_SAMPLE
+
+            sample_path = sample_path or DEFAULT_SAMPLE
+            prof, name = load_sample(sample_path)
             sample = prof
             sample_name = sample_name or name
+        self.sample_path = Path(sample_path).resolve() if sample_path else None
+        self.sample_name = sample_name
         self.sample_under_test: VirtualSample = (
             ProfileSample(sample) if isinstance(sample, Profile) else sample
         )
@@ -262,6 +280,32 @@ class SimulatedInstrument(Instrument):
     def sleep(self) -> Callable[[float], None] | None:
         # fast: the settle passes in virtual time (what the devices' clock measures)
         return self.devices.clock.advance if self.devices.options.speed == "fast" else None
+
+    def prepare_for(self, plan: Any) -> None:
+        """The emulated detector's acceptance is set to the plan's step (the grid convention)."""
+        step = plan.step_deg
+        if step is not None and math.isfinite(step):
+            self.set_acceptance(float(step))
+
+    def session_metadata(self) -> dict[str, Any]:
+        o = self.devices.options
+        meta: dict[str, Any] = {
+            "simulated": True,
+            "speed": o.speed,
+            "noise_rel": o.noise_rel,
+            "seed": o.seed,
+            "zero_error_deg": dict(o.zero_error_deg),
+            "acceptance_deg": float(self.devices.world.acceptance_deg),
+        }
+        if self.sample_path is not None:
+            meta["sample_profile"] = str(self.sample_path)
+        return meta
+
+    def sample_info(self) -> dict[str, Any]:
+        info: dict[str, Any] = {"name": self.sample_name or "unnamed"}
+        if self.sample_path is not None:
+            info["profile"] = str(self.sample_path)
+        return info
 
     def set_sample(self, sample: Profile | VirtualSample) -> None:
         """Put a simulated mirror / standard / profile in the beam."""

@@ -1,8 +1,9 @@
 """``microbrdf estimate SESSION.h5 --out PROFILE.csv``: a cross-section from a session's stored V.
 
-The session's points (status ok, V finite) are put on the plan's grid (CONVENTIONS.md §3; NaN
-where nothing was measured; repeated points averaged), one grid per plane theta, and estimated
-with :func:`estimation.estimator.estimate_profile`. V in a session is per unit width (the BRDF
+The session's points are put on the one V grid (:class:`app.run.vgrid.VGrid`: status ok and V
+finite, NaN where nothing was measured, repeated points averaged), one grid per plane theta, and
+estimated with :func:`app.run.estimate_job.estimate_plane` — the call a live estimator makes for
+its final estimate. V in a session is per unit width (the BRDF
 gives V/W only), so the profile comes out with unit width (CONVENTIONS.md §5).
 """
 
@@ -11,15 +12,18 @@ from __future__ import annotations
 import argparse
 import json
 import math
+from collections.abc import Callable
 from pathlib import Path
 
 import numpy as np
 
+from app.run.estimate_job import estimate_plane
+from app.run.vgrid import VGrid
 from app.session import read_session
 from app.session.reader import Session
 from estimation.csvio import BrdfTable, write_profile
 from estimation.errors import InputError
-from estimation.estimator import EstimateOptions, estimate_profile
+from estimation.estimator import EstimateOptions
 from estimation.grid import check_step, grid_angles
 
 SESSION_SUFFIXES = (".h5", ".hdf5", ".nxs")
@@ -30,37 +34,21 @@ def is_session_path(path: Path) -> bool:
 
 
 def session_grids(s: Session) -> tuple[float, dict[float, np.ndarray]]:
-    """(step, {theta: V grid}) from a session's points (InputError if none carry V)."""
+    """(step, {theta: V grid}) from a session's points on the one V grid
+    (:class:`app.run.vgrid.VGrid`: status ok and finite V, repeated points averaged); InputError
+    if none carry V."""
     step = s.step_deg
     if not (isinstance(step, float) and math.isfinite(step)):
         raise InputError(f"{s.path}: the plan has no grid step (a point list cannot be estimated)")
-    n = check_step(step)
+    check_step(step)
     pts = s.points
-    ok = (pts["status"] == 0) & np.isfinite(pts["V"])
-    if not ok.any():
+    grid = VGrid.from_points(step, pts)
+    if grid.points == 0:
         raise InputError(
             f"{s.path}: no calibrated V in the session ({len(pts)} points, none with V: "
             "it was measured without a reference calibration)"
         )
-    pts = pts[ok]
-    sums: dict[float, np.ndarray] = {}
-    counts: dict[float, np.ndarray] = {}
-    i = np.rint(pts["phi_i"] / step).astype(int) - 1
-    j = np.rint(pts["phi_r"] / step).astype(int) - 1
-    inside = (i >= 0) & (i < n) & (j >= 0) & (j < n)
-    for theta in np.unique(np.round(pts["theta"], 6)):
-        sel = inside & (np.round(pts["theta"], 6) == theta)
-        S = np.zeros((n, n))
-        C = np.zeros((n, n))
-        np.add.at(S, (i[sel], j[sel]), pts["V"][sel])
-        np.add.at(C, (i[sel], j[sel]), 1.0)
-        sums[float(theta)] = S
-        counts[float(theta)] = C
-    grids = {}
-    for t in sums:
-        with np.errstate(invalid="ignore", divide="ignore"):
-            grids[t] = np.where(counts[t] > 0, sums[t] / counts[t], np.nan)
-    return float(step), grids
+    return float(step), grid.grids()
 
 
 def session_table(path: Path, step: float, grids: dict[float, np.ndarray]) -> BrdfTable:
@@ -75,16 +63,17 @@ def session_table(path: Path, step: float, grids: dict[float, np.ndarray]) -> Br
     return BrdfTable(cat[0], cat[1], cat[2], cat[3], step, str(path))
 
 
-def run_session(args: argparse.Namespace) -> int:
-    """The ``estimate`` command on a session file (arguments as in app/commands/estimate.py)."""
+def run_session(
+    args: argparse.Namespace, run_structure: Callable[[argparse.Namespace, BrdfTable], int]
+) -> int:
+    """The ``estimate`` command on a session file (arguments as in app/commands/estimate.py;
+    ``run_structure`` writes a 3-D structure from a table, the command's own)."""
     path = Path(args.brdf)
     if getattr(args, "quantity", "visible") != "visible":
         raise InputError(f"{path}: --quantity is for CSV input; a session stores V itself")
     s = read_session(path)
     step, grids = session_grids(s)
     if Path(args.out).suffix.lower() in (".ply", ".stl"):
-        from app.commands.estimate import run_structure
-
         return run_structure(args, session_table(path, step, grids))
     if len(grids) > 1:
         planes = ", ".join(f"{t:g}" for t in grids)
@@ -105,7 +94,7 @@ def run_session(args: argparse.Namespace) -> int:
         time_budget_s=getattr(args, "time_budget", 20.0),
     )
     try:
-        est = estimate_profile(grid, step, opts)
+        est = estimate_plane(grid, step, opts)
     except InputError as exc:
         raise InputError(f"{path}: {exc}") from None
     if est.profile is None:

@@ -33,7 +33,6 @@ from app.plans.model import Plan
 from app.progress import ProgressConsumer
 from drivers.errors import DeviceError
 from estimation.errors import InputError
-from estimation.fresnel import parse_index
 
 EXIT_OK, EXIT_FAULT, EXIT_INPUT, EXIT_INTERRUPTED = 0, 1, 2, 130
 
@@ -101,15 +100,6 @@ def _step(plan: Plan) -> float:
     return float(s) if s is not None and math.isfinite(s) else math.nan
 
 
-def _ior(text: str | None) -> Any:
-    if not text:
-        return None
-    try:
-        return parse_index(text)
-    except ValueError:
-        raise InputError(f"--ior: {text!r} is not a refractive index") from None
-
-
 def _simulated(args: argparse.Namespace, step: float, meta: dict[str, Any] | None = None):
     from app.instrument import SimulatedInstrument
     from app.simserve import DEFAULT_SAMPLE, load_sample
@@ -134,18 +124,9 @@ def _simulated(args: argparse.Namespace, step: float, meta: dict[str, Any] | Non
         acceptance_deg=acceptance,
         seed=args.seed if args.seed is not None else m.get("seed"),
         sample_name=name,
+        sample_path=sample_path,
     )
-    o = inst.options
-    meta_out = {
-        "simulated": True,
-        "sample_profile": str(Path(sample_path).resolve()),
-        "speed": o.speed,
-        "noise_rel": o.noise_rel,
-        "seed": o.seed,
-        "zero_error_deg": dict(o.zero_error_deg),
-        "acceptance_deg": o.acceptance_deg,
-    }
-    return inst, name, meta_out
+    return inst, name, inst.session_metadata()
 
 
 def _hardware(config_path: Path | None, config_text: str = ""):
@@ -188,19 +169,8 @@ def _setup_logging() -> None:
 
 def run(args: argparse.Namespace) -> int:
     _setup_logging()
-    from app.calibration_use import (
-        CalibratedRunEngine,
-        PointConverter,
-        calibrate_simulated,
-        dark_current,
-        records_from_session,
-        session_calibration,
-        stored_records,
-    )
-    from app.live_estimate import LiveEstimator
-    from app.session import SessionWriter, read_session
-    from calibration.convert import reference_constants
-    from calibration.records import CalibrationStore
+    from app.run.service import RunRequest, prepare_run
+    from app.session import read_session
 
     resumed = args.resume is not None
     session = None
@@ -213,10 +183,9 @@ def run(args: argparse.Namespace) -> int:
         meta = dict(session.metadata)
         out = Path(args.resume)
         if meta.get("simulated") and args.config is None:
-            inst, sample_name, meta = _simulated(args, step, meta)
+            inst, _, meta = _simulated(args, step, meta)
         else:
             inst, meta = _hardware(args.config, session.config_toml)
-            sample_name = str(session.sample.get("name", ""))
     else:
         if args.out is None and not args.dry_run:
             raise InputError("--out SESSION.h5 is required")
@@ -228,90 +197,41 @@ def run(args: argparse.Namespace) -> int:
         if out is not None and out.exists() and not args.force and not args.dry_run:
             raise InputError(f"{out}: session file exists (resume it, --force, or another name)")
         if args.simulated:
-            inst, sample_name, meta = _simulated(args, step)
+            inst, _, meta = _simulated(args, step)
         else:
             inst, meta = _hardware(args.config)
-            sample_name = inst.config.sample.name
+    writer = None
     try:
-        ior = _ior(args.ior or inst.config.sample.ior or meta.get("ior"))
         skip = frozenset(int(i) for i in session.completed) if session is not None else frozenset()
         _print_dry_run(plan, inst, skip)
         if args.dry_run:
             return EXIT_OK
         _say(f"connecting: {inst.describe()}")
         inst.connect()
-        # ---- calibration
-        if session is not None and session.calibration:
-            records = records_from_session(session.calibration)
-            _say("calibration: using the records stored in the session")
-        else:
-            store = CalibrationStore()
-            records = stored_records(inst.name, store)
-            ref = records["reference"]
-            if inst.simulated and ref is not None and math.isfinite(step):
-                if abs(reference_constants(ref)["acceptance_deg"] - step) > 1e-9:
-                    records = {"dark": records["dark"], "reference": None}  # other acceptance
-            found = [k for k, r in records.items() if r is not None]
-            if found:
-                _say(
-                    "calibration: stored "
-                    + ", ".join(f"{k} of {records[k].created}" for k in found)  # type: ignore[union-attr]
-                )
-            if inst.simulated and (records["dark"] is None or records["reference"] is None):
-                made = calibrate_simulated(inst, _say)
-                for rec in made.values():
-                    store.save(rec)
-                _say(f"calibration: saved in {store.root}")
-                records = {**records, **made}
-        if records["reference"] is None:
-            _say(
-                "calibration: no reference record: BRDF and V are stored as NaN "
-                "(run `microbrdf calibrate reference`, then convert)"
-            )
-        converter = PointConverter(records["reference"], step, ior)
-        dark_a = dark_current(records["dark"])
-        every = args.estimate_every or inst.config.run.estimate_every
-        meta = {**meta, "ior": args.ior or inst.config.sample.ior or ""}
-        # ---- session
-        if resumed:
-            writer = SessionWriter.resume(out, plan)
-            skip = writer.completed
-        else:
-            writer = SessionWriter.create(
-                out,
-                plan,
-                limits=inst.config.limits(),
-                config_toml=inst.config.text,
-                instrument_attrs={"name": inst.name, "simulated": bool(inst.simulated)},
-                sample={"name": sample_name or "unnamed", **_sample_extra(meta)},
-                calibration=session_calibration(records),
-                metadata=meta,
-                overwrite=args.force,
-            )
-        settings = inst.run_settings(dark_a=dark_a, skip=skip, metadata=meta)
-        engine = CalibratedRunEngine(
-            inst.gonio, inst.lamp, inst.detector, plan, settings, converter=converter
+        request = RunRequest(
+            plan,
+            out,
+            calibration="session" if session is not None and session.calibration else "stored",
+            resume=session,
+            overwrite=args.force,
+            metadata={k: v for k, v in meta.items() if k == "config_file"},
+            ior=args.ior or str(meta.get("ior", "") if resumed else ""),
+            estimate_every=args.estimate_every,
         )
-        engine.subscribe(writer, critical=True)
-        live = None
-        if every and math.isfinite(step) and records["reference"] is not None:
-            live = LiveEstimator(engine.publish_estimate, every=every, step_deg=step)
-            engine.subscribe(live)
+        run_ = prepare_run(inst, request, say=_say)
+        writer = run_.writer
         progress = ProgressConsumer(
-            eta=lambda: engine.progress().eta_s, enabled=not args.no_progress
+            eta=lambda: run_.engine.progress().eta_s, enabled=not args.no_progress
         )
-        engine.subscribe(progress)
-        status = _run_engine(engine, progress)
-        if live is not None:
-            live.close()
-        stop = engine.stop_doc
+        run_.subscribe(progress)
+        try:
+            status = _run_engine(run_.engine, progress)
+        finally:
+            run_.close()
+        stop = run_.engine.stop_doc
     finally:
         inst.close()
     return _report(stop, status, out, writer)
-
-
-def _sample_extra(meta: dict[str, Any]) -> dict[str, Any]:
-    return {k: v for k, v in (("profile", meta.get("sample_profile", "")),) if v}
 
 
 def _run_engine(engine, progress: ProgressConsumer) -> str:

@@ -66,7 +66,7 @@ def run(args: argparse.Namespace) -> int:
     from app.session_estimate import is_session_path, run_session
 
     if is_session_path(args.brdf):
-        return run_session(args)
+        return run_session(args, run_structure)
     table = read_brdf(args.brdf)
     planes = table.planes
     three_d = args.out.suffix.lower() in (".ply", ".stl")

@@ -1,7 +1,8 @@
 """``microbrdf gui``: the desktop application (app/gui, docs/gui.md).
 
 microbrdf gui [SESSION.h5] [--simulated] [--config FILE] [--plan SPEC]
-microbrdf gui --simulated --screenshot PNG --after-points N
+microbrdf gui --simulated [--plan P] [--sample P.csv] [--out S.h5] --screenshot PNG
+              --after-points N|end
 """
 
 from __future__ import annotations
@@ -37,11 +38,13 @@ def register(sub: argparse._SubParsersAction) -> None:
     )
     p.add_argument(
         "--after-points",
-        type=int,
-        default=100,
-        metavar="N",
-        help="points to wait for before --screenshot (default 100)",
+        default="100",
+        metavar="N|end",
+        help="points to wait for before --screenshot (default 100); 'end': run the plan to "
+        "its end, grab once the session is closed, exit 0 when the run succeeded",
     )
+    p.add_argument("--sample", default=None, help="profile CSV of the simulated sample")
+    p.add_argument("--out", default=None, help="session file of the run (.h5)")
     p.add_argument(
         "--timeout",
         type=float,
@@ -53,17 +56,24 @@ def register(sub: argparse._SubParsersAction) -> None:
 
 def run(args: argparse.Namespace) -> int:
     from app.gui.app import run_gui
+    from estimation.errors import InputError
 
-    if args.after_points < 1:
-        from estimation.errors import InputError
-
-        raise InputError("--after-points: must be at least 1")
+    after: int | str = args.after_points
+    if after != "end":
+        try:
+            after = int(after)
+        except ValueError:
+            raise InputError(f"--after-points: a number or 'end', not {after!r}") from None
+        if after < 1:
+            raise InputError("--after-points: must be at least 1")
     return run_gui(
         args.session,
         simulated=args.simulated,
         config=args.config,
         plan=args.plan,
         screenshot=args.screenshot,
-        after_points=args.after_points,
+        after_points=after,
         timeout_s=args.timeout,
+        sample=args.sample,
+        out=args.out,
     )

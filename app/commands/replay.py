@@ -1,8 +1,9 @@
 """``microbrdf replay SESSION.h5 [--rate X]``: stream a stored session through the live consumers.
 
 The session's points go, as documents, through the same consumers as a live run: the progress
-display and the live estimator (which estimates every ``--estimate-every`` points and once at
-the end). ``--rate X`` plays X times faster than recorded (default: as fast as possible).
+display and the live estimator (which estimates every ``--estimate-every`` points and, at the
+end, makes the final estimate of all points: the same as ``estimate SESSION.h5``). ``--rate X``
+plays X times faster than recorded (default: as fast as possible).
 """
 
 from __future__ import annotations
@@ -13,9 +14,9 @@ import math
 from pathlib import Path
 
 from app.documents import EstimateDoc
-from app.live_estimate import LiveEstimator
 from app.progress import ProgressConsumer
 from app.replay import SessionReplay
+from app.run.live_estimate import LiveEstimator
 from estimation.errors import InputError
 
 
@@ -52,14 +53,9 @@ def run(args: argparse.Namespace) -> int:
         live = LiveEstimator(replay.publish_estimate, every=args.estimate_every)
         replay.subscribe(live)
 
-    def final() -> None:
-        if live is not None:
-            live.request()
-            live.wait_idle(60.0)
-
     try:
         with progress:
-            stop = replay.run(before_stop=final)
+            stop = replay.run(before_stop=live.finish if live is not None else None)
     finally:
         if live is not None:
             live.close()

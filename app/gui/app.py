@@ -1,8 +1,12 @@
 """Start the desktop application: ``run_gui(...)`` behind ``microbrdf gui``.
 
-``screenshot`` mode (for docs and CI, works with ``QT_QPA_PLATFORM=offscreen``): connect the
-simulated instrument, start the plan, and once ``after_points`` points are in, pause, let the
-estimator finish (≤ 10 s), grab the main window to the PNG, abort the run and exit 0.
+Headless mode (for docs, CI and the comparison with ``acquire``; works with
+``QT_QPA_PLATFORM=offscreen``): ``--screenshot PNG`` connects the simulated instrument (with
+``--sample PROFILE.csv`` in the beam), starts the plan (into ``--out SESSION.h5`` when given)
+and, once ``after_points`` points are in, pauses, lets the live estimator finish (≤ 10 s), grabs
+the main window (at least 1280 × 800) to the PNG, aborts the run and exits 0. With
+``after_points`` ``"end"`` the plan runs to its end (the final estimate included), the window is
+grabbed once the session is closed, and the exit status is 0 when the run succeeded.
 """
 
 from __future__ import annotations
@@ -35,20 +39,30 @@ def run_gui(
     config: str | None = None,
     plan: str = "paper@5",
     screenshot: str | None = None,
-    after_points: int = 100,
+    after_points: int | str = 100,
     timeout_s: float = 120.0,
+    sample: str | None = None,
+    out: str | None = None,
 ) -> int:
     """Run the window (blocking); returns the exit status (2: bad input, 1: a failure)."""
+    from functools import partial
+
     from PySide6.QtCore import QTimer
 
-    from app.gui.main_window import MainWindow
+    from app.gui.main_window import MainWindow, default_instrument_factory
 
     if config and not Path(config).is_file():
         raise InputError(f"{config}: config file not found")
     if session and not Path(session).is_file():
         raise InputError(f"{session}: session file not found")
+    if sample and not Path(sample).is_file():
+        raise InputError(f"{sample}: sample profile not found")
+    if out and Path(out).exists():
+        raise InputError(f"{out}: session file exists (choose another name)")
     app = _application()
-    win = MainWindow()
+    win = MainWindow(instrument_factory=partial(default_instrument_factory, sample=sample))
+    if out:
+        win.next_session_path = Path(out).resolve()
     win.show()
     if config:
         win.instrument_panel.config_path.setText(config)
@@ -67,11 +81,21 @@ def run_gui(
     return status["code"]
 
 
-def _screenshot_mode(win, png: Path, after_points: int, timeout_s: float, status: dict) -> None:
+#: The smallest window a screenshot is grabbed at (a 1280 x 800 laptop screen).
+SHOT_SIZE = (1280, 800)
+
+
+def _screenshot_mode(
+    win, png: Path, after_points: int | str, timeout_s: float, status: dict
+) -> None:
     from PySide6.QtCore import QTimer
 
+    to_end = after_points == "end"
     t0 = time.monotonic()
     state = {"phase": "connect", "t": t0}
+    w, h = win.width(), win.height()
+    if w < SHOT_SIZE[0] or h < SHOT_SIZE[1]:
+        win.resize(max(w, SHOT_SIZE[0]), max(h, SHOT_SIZE[1]))
     win.connect_instrument(
         True,
         win.instrument_panel.config_path.text().strip()
@@ -109,13 +133,16 @@ def _screenshot_mode(win, png: Path, after_points: int, timeout_s: float, status
                     + (win.messages[-1][2] if win.messages else "?")
                 )
                 return
-            elif win.points_seen >= after_points or not win.run.active:
+            elif to_end:
+                if win.last_stop is not None and win.run_closed:
+                    state["phase"], state["t"] = "estimate", now
+            elif win.points_seen >= int(after_points) or not win.run.active:
                 win.pause_run()
-                win._request_estimates(force=True)
+                win.live.request()
                 state["phase"], state["t"] = "estimate", now
         elif ph == "estimate":
             have = bool(win.views.results)
-            if (have and win.estimator.idle) or now - state["t"] > 10.0:
+            if (have and win.live.idle) or now - state["t"] > 10.0:
                 win.views.redraw(force=True)
                 state["phase"], state["t"] = "grab", now
         elif ph == "grab":
@@ -124,7 +151,13 @@ def _screenshot_mode(win, png: Path, after_points: int, timeout_s: float, status
                 fail(f"{png}: cannot write the screenshot")
                 return
             print(f"screenshot of {win.points_seen} points written to {png}")
-            win.abort_run()
+            if to_end:
+                stop = win.last_stop
+                if stop.exit_status != "success":
+                    fail(f"run {stop.exit_status}: {stop.reason}")
+                    return
+            else:
+                win.abort_run()
             state["phase"] = "close"
         elif ph == "close":
             if win.run is None or not win.run.active:

@@ -1,8 +1,10 @@
 """The main window: run bar, tabs (Instrument, Plan, Views, Calibration, Session), Log dock.
 
 Threads: the engine runs the plan on its own thread and calls :class:`DocumentBridge`, whose
-signal Qt queues into the GUI thread; the estimator (:class:`EstimatorWorker`) and every
-blocking device call, dry run or file read (:class:`BackgroundTasks`) run on worker threads.
+signal Qt queues into the GUI thread; the live estimator
+(:class:`app.run.live_estimate.LiveEstimator`, the same as ``acquire``'s, in its own process,
+results through :class:`LiveBridge`) and every blocking device call, dry run or file read
+(:class:`BackgroundTasks`) run on worker threads.
 The GUI thread only stores documents (cheap) and redraws on a QTimer (~15 Hz) when something
 changed, so the event loop stays responsive during a run.
 
@@ -43,8 +45,12 @@ from PySide6.QtWidgets import (
 
 from app.documents import EstimateDoc, LogDoc, PointDoc, StartDoc, StopDoc
 from app.gui.calibration_panel import CalibrationPanel
-from app.gui.controller import InstrumentLink, RunController, default_session_path
-from app.gui.estimator_worker import EstimateResult, EstimatorWorker
+from app.gui.controller import (
+    InstrumentLink,
+    LiveBridge,
+    RunController,
+    default_session_path,
+)
 from app.gui.instrument_panel import InstrumentPanel
 from app.gui.log_panel import LogPanel
 from app.gui.plan_panel import PlanPanel
@@ -52,7 +58,9 @@ from app.gui.rundata import RunData, from_session
 from app.gui.tasks import BackgroundTasks
 from app.gui.views import LiveViews
 from app.plans import Limits, MotionParams, Plan, check_plan, dry_run, format_duration
+from app.run.live_estimate import LiveEstimator, LiveResult
 from estimation.errors import InputError
+from estimation.estimator import EstimateOptions
 
 log = logging.getLogger("app.gui")
 
@@ -62,18 +70,26 @@ MAX_RECENT = 8
 ORGANISATION = "microbrdf"
 
 
-def default_instrument_factory(simulated: bool, config_path: str) -> Any:
+def default_instrument_factory(
+    simulated: bool, config_path: str, sample: str | Path | None = None
+) -> Any:
     """A connected instrument: :class:`app.instrument.SimulatedInstrument` (with the config's
-    tables when a path is given) or :class:`app.instrument.Instrument` from the config file."""
+    tables when a path is given; ``sample``: the profile CSV in its beam, None: the bundled one)
+    or :class:`app.instrument.Instrument` from the config file."""
     from app.instrument import Instrument, SimulatedInstrument
 
     if simulated:
+        from app.simserve import DEFAULT_SAMPLE, load_sample
+
+        profile, name = load_sample(sample)
+        base = None
         if config_path:
             from app.config import read_toml
 
-            inst = SimulatedInstrument(base=read_toml(config_path))
-        else:
-            inst = SimulatedInstrument()
+            base = read_toml(config_path)
+        inst = SimulatedInstrument(
+            profile, base=base, sample_name=name, sample_path=sample or DEFAULT_SAMPLE
+        )
     else:
         if not config_path:
             raise InputError("instrument: choose a config file (or the simulated instrument)")
@@ -140,10 +156,20 @@ class MainWindow(QMainWindow):
         self._prompter = OperatorPrompt(self)
         self.last_stop: StopDoc | None = None
         self.last_session_path: Path | None = None
+        #: the session file of the next run (None: a new name in the session folder)
+        self.next_session_path: Path | None = None
+        #: the last run's engine thread has ended and its session file is closed
+        self.run_closed = False
 
         self.tasks = BackgroundTasks(parent=self)
-        self.estimator = EstimatorWorker(parent=self)
-        self.estimator.finished.connect(self._on_estimate)
+        #: the live estimator of every run (and of a replayed session's timeline), in one
+        #: spawned process kept for the window's life
+        self.live = LiveEstimator(
+            None, options=EstimateOptions(time_budget_s=3.0, uncertainty=False), process=True
+        )
+        self.live_bridge = LiveBridge(self)
+        self.live.on_result.append(self.live_bridge)
+        self.live_bridge.result.connect(self._on_estimate)
 
         self._build_ui()
         self._build_actions()
@@ -523,9 +549,12 @@ class MainWindow(QMainWindow):
                 f" points are outside the soft limits and will not be measured: {first}"
                 + (f"; and {len(outside) - 3} more" if len(outside) > 3 else ""),
             )
-        directory = self.session_dir or default_session_dir()
-        path = default_session_path(Path(directory), plan.name)
-        run = RunController(self.link, self)
+        if self.next_session_path is not None:
+            path, self.next_session_path = self.next_session_path, None
+        else:
+            directory = self.session_dir or default_session_dir()
+            path = default_session_path(Path(directory), plan.name).resolve()
+        run = RunController(self.link, self, live=self.live)
         run.bridge.document.connect(self._on_document)
         self._starting = True
         self.state_label.setText("  preparing the run (calibration, session file)…")
@@ -552,6 +581,7 @@ class MainWindow(QMainWindow):
         self.run = run
         self.last_session_path = path
         self.last_stop = None
+        self.run_closed = False
         self._stop_tail()
         self.mode = "live"
         self.timeline_bar.setVisible(False)
@@ -632,7 +662,6 @@ class MainWindow(QMainWindow):
     def _run_finished(self, stop: StopDoc) -> None:
         self.last_stop = stop
         run = self.run
-        self._request_estimates(force=True)
         text = f"run {stop.exit_status}: {stop.points} points"
         if stop.reason:
             text += f" ({stop.reason})"
@@ -648,43 +677,39 @@ class MainWindow(QMainWindow):
         if self.last_session_path is not None and self.last_session_path.exists():
             self._add_recent(str(self.last_session_path))
         if run is not None:
-            self.tasks.submit(lambda: run.wait(30.0), lambda _: self._after_run())
+            self.tasks.submit(lambda: (run.wait(30.0), run.finished()), lambda _: self._after_run())
         self._update_controls()
 
     def _after_run(self) -> None:
+        self.run_closed = True
         self._update_controls()
         self._poll()
 
     # ================================================================ estimates
-    def _request_estimates(self, force: bool = False) -> None:
+    def _request_estimates(self) -> None:
+        """Browsing a session: estimate the shown data when it changed (the live estimator
+        estimates a run by itself, from the stream)."""
         data = self.data
-        if data is None:
+        if data is None or self.mode != "replay" or not self.live.idle:
             return
         now = time.monotonic()
-        if not force and (
-            now - self._last_estimate_t < self.estimate_interval_s or not self.estimator.idle
-        ):
+        if now - self._last_estimate_t < self.estimate_interval_s:
             return
-        for theta, g in data.planes.items():
-            if self._estimated_at.get(theta) == g.count or g.count == 0:
-                continue
-            if self.estimator.request(
-                theta, g.V, g.step_deg, len(data), key=(self._generation, theta)
-            ):
-                self._estimated_at[theta] = g.count
-                self._last_estimate_t = now
+        if self._estimated_at.get(self._generation) == len(data):
+            return
+        self._estimated_at[self._generation] = len(data)
+        self._last_estimate_t = now
+        self.live.estimate_now(data.vgrid, len(data), key=self._generation)
 
-    def _on_estimate(self, res: EstimateResult) -> None:
-        gen, theta = res.key
-        if gen != self._generation:
-            return  # made for data no longer shown
-        self.views.set_result(res)
+    def _on_estimate(self, res: LiveResult) -> None:
+        """A live estimator result (GUI thread): shown if made for the data shown now."""
         run = self.run
-        est = res.estimate
-        if self.mode == "live" and run is not None and est is not None and est.profile is not None:
-            self.tasks.submit(
-                lambda: run.publish(res.point_count, res.theta_deg, est.profile, est.residual_rms)
-            )
+        if self.mode == "live":
+            if run is None or run.engine is None or res.key != run.engine.uid:
+                return
+        elif res.key != self._generation:
+            return
+        self.views.set_result(res)
 
     # ================================================================ the tick
     redraws = 0
@@ -950,7 +975,7 @@ class MainWindow(QMainWindow):
         if self.link is not None:
             self.link.close()
             self.link = None
-        self.estimator.close()
+        self.live.close()
         self._stop_tail()
         logging.getLogger().removeHandler(self.log_panel.handler)
         for b in list(self._boxes):

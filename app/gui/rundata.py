@@ -2,13 +2,12 @@
 
 :class:`RunData` collects points in arrival order (from live :class:`app.documents.PointDoc`
 documents or from a session's rows) and keeps, per plane ``theta`` (degrees), the grid
-``phi = s, 2s, … < 180`` (CONVENTIONS.md §3) with
+``phi = s, 2s, … < 180`` (docs/conventions.md) with
 
-- ``V``: the visible measure — the point's ``visible`` when a calibration filled it, else a
-  *relative* V from the net current, ``net_a / (lamp_output · cos theta_d)`` (F = 1; the
-  responsivity and irradiance are unknown before calibration, and geometric optics is scale-free,
-  so the estimator's shape does not depend on that factor);
-- ``signal``: the net detector current (A).
+- ``V``: the visible measure on the one V grid (:class:`app.run.vgrid.VGrid`: status ok, V
+  finite, repeated points averaged) — the grid the live estimator, ``estimate SESSION.h5`` and
+  replay see; NaN before a calibration gave V (the heat map then shows the signal);
+- ``signal``: the net detector current (A), the newest reading of a cell.
 
 ``upto(n)`` is the data as it was after the first ``n`` points (the replay timeline).
 Estimates (the stream's estimate documents or a session's stored ones) are kept too, with the
@@ -23,6 +22,9 @@ from dataclasses import dataclass, field
 import numpy as np
 
 from app.documents import STATUS_OK, EstimateDoc, PointDoc
+from app.run.vgrid import PlaneV, VGrid, plane_key
+from estimation.errors import InputError
+from estimation.grid import check_step
 
 #: One arrived point: plane, angles (deg), V (relative or calibrated), net current (A), status.
 ROW_DTYPE = np.dtype(
@@ -35,15 +37,6 @@ ROW_DTYPE = np.dtype(
         ("status", "<i1"),
     ]
 )
-
-
-def relative_visible(net_a: float, lamp_output: float, phi_i_deg: float, phi_r_deg: float) -> float:
-    """V up to a constant factor from a net current (A): net / (lamp · cos theta_d), F = 1."""
-    cos_d = math.cos(math.radians(0.5 * (phi_i_deg - phi_r_deg)))
-    lamp = lamp_output if lamp_output > 0 and math.isfinite(lamp_output) else 1.0
-    if cos_d <= 0:
-        return math.nan
-    return net_a / (lamp * cos_d)
 
 
 @dataclass
@@ -59,33 +52,36 @@ class StoredEstimate:
 
 @dataclass
 class PlaneGrid:
-    """The grids of one plane: ``V`` and ``signal`` indexed [phi_i, phi_r] (NaN: not measured)."""
+    """The grids of one plane, indexed [phi_i, phi_r] (NaN: not measured): ``V`` (the
+    :class:`app.run.vgrid.PlaneV` mean), ``signal``; ``count``: points that arrived."""
 
-    theta_deg: float
-    step_deg: float
-    phi: np.ndarray
-    V: np.ndarray
+    vplane: PlaneV
     signal: np.ndarray
     count: int = 0
 
     @classmethod
     def empty(cls, theta_deg: float, step_deg: float) -> PlaneGrid:
-        n = max(int(math.ceil(180.0 / step_deg - 1e-9)) - 1, 1)
-        phi = np.round(np.arange(1, n + 1) * step_deg, 9)
-        nan = np.full((n, n), np.nan)
-        return cls(float(theta_deg), float(step_deg), phi, nan, nan.copy())
+        vp = PlaneV.empty(theta_deg, step_deg)
+        return cls(vp, np.full(vp.V.shape, np.nan))
+
+    @property
+    def theta_deg(self) -> float:
+        return self.vplane.theta_deg
+
+    @property
+    def step_deg(self) -> float:
+        return self.vplane.step_deg
+
+    @property
+    def phi(self) -> np.ndarray:
+        return self.vplane.phi
+
+    @property
+    def V(self) -> np.ndarray:  # noqa: N802 - the paper's symbol
+        return self.vplane.V
 
     def cell(self, phi_i_deg: float, phi_r_deg: float) -> tuple[int, int] | None:
-        """Grid indices of a point, or None when it is off the grid."""
-        i = int(round(phi_i_deg / self.step_deg)) - 1
-        j = int(round(phi_r_deg / self.step_deg)) - 1
-        n = len(self.phi)
-        if not (0 <= i < n and 0 <= j < n):
-            return None
-        tol = 1e-6 * self.step_deg + 1e-9
-        if abs(self.phi[i] - phi_i_deg) > tol or abs(self.phi[j] - phi_r_deg) > tol:
-            return None
-        return i, j
+        return self.vplane.cell(phi_i_deg, phi_r_deg)
 
 
 @dataclass
@@ -102,16 +98,20 @@ class RunData:
     off_grid: int = 0
 
     def __post_init__(self) -> None:
-        if not (self.step_deg > 0 and math.isfinite(self.step_deg)):
+        try:
+            check_step(self.step_deg)
+        except InputError:
             self.step_deg = 1.0
+        self.vgrid = VGrid(self.step_deg)
         for t in self.thetas_deg:
             self.plane(t)
 
     def plane(self, theta_deg: float) -> PlaneGrid:
-        key = round(float(theta_deg), 6)
+        key = plane_key(theta_deg)
         g = self.planes.get(key)
         if g is None:
-            g = self.planes[key] = PlaneGrid.empty(key, self.step_deg)
+            vp = self.vgrid.plane(key)
+            g = self.planes[key] = PlaneGrid(vp, np.full(vp.V.shape, np.nan))
             self.thetas_deg = tuple(sorted(self.planes))
         return g
 
@@ -130,14 +130,10 @@ class RunData:
         status: int = STATUS_OK,
     ) -> None:
         """Add one point: angles (deg), net current (A), lamp output (fraction), V if known."""
-        if math.isfinite(visible):
-            v = float(visible)
+        if math.isfinite(visible) and status == STATUS_OK:
             self.calibrated = True
-        elif status != STATUS_OK:
-            v = math.nan  # an overflowed reading is never used
-        else:
-            v = relative_visible(signal_a, lamp_output, phi_i, phi_r)
-        self._put((float(theta), float(phi_i), float(phi_r), v, float(signal_a), int(status)))
+        self._put((float(theta), float(phi_i), float(phi_r), float(visible), float(signal_a),
+                   int(status)))  # fmt: skip
 
     def _put(self, row: tuple) -> None:
         theta, phi_i, phi_r, v, signal_a, status = row
@@ -147,7 +143,7 @@ class RunData:
         if c is None:
             self.off_grid += 1
             return
-        g.V[c] = v
+        self.vgrid.add(theta, phi_i, phi_r, v, status)
         g.signal[c] = signal_a if status == STATUS_OK else math.nan
         g.count += 1
 

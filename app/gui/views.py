@@ -31,8 +31,8 @@ from PySide6.QtWidgets import (
     QWidget,
 )
 
-from app.gui.estimator_worker import EstimateResult
 from app.gui.rundata import PlaneGrid, RunData
+from app.run.live_estimate import LiveResult as EstimateResult
 from estimation.faces import half_vector_lines
 
 pg.setConfigOptions(background="w", foreground="k", antialias=True, imageAxisOrder="col-major")

@@ -26,6 +26,7 @@ import logging
 import math
 import threading
 import time
+import uuid
 from collections.abc import Callable
 from dataclasses import dataclass, field
 
@@ -126,6 +127,17 @@ class LiveEstimator:
             log.warning("live estimate off: step %s does not divide 180", step)
             return
         self.step_deg = float(step)
+
+    def reset(self, step_deg: float | None) -> None:
+        """Forget the last stream (a new run): an empty grid of ``step_deg``, no count; an
+        estimate still running for the old stream is never published into the new one."""
+        with self._lock:
+            self._pending = self._browse = None
+            self._stopped = False
+            self._stream = uuid.uuid4().hex
+            self.results = []
+        self._count = 0
+        self._set_step(step_deg)
 
     def preload(self, points: np.ndarray) -> None:
         """The points a resumed session already holds (its point rows), before the run starts:
@@ -273,16 +285,16 @@ class LiveEstimator:
             if self._closing:
                 return
             stopped = self._stopped
-            keep = req.publish and not stopped and len(x) > 0
+            keep = req.publish and not stopped and len(x) > 0 and req.key == self._stream
             publish = self.publish if keep else None
             if keep:
                 self.results.append(res)
-        if req.publish and stopped:
+        if req.publish and not keep and (stopped or req.key != self._stream):
             return
-        if publish is not None:
-            publish(req.count, theta, x.tolist(), z.tolist(), rms)
         for cb in list(self.on_result):
             cb(res)
+        if publish is not None:
+            publish(req.count, theta, x.tolist(), z.tolist(), rms)
 
     def wait_idle(self, timeout: float = 30.0) -> bool:
         """Wait until no estimate is running or waiting (tests, replay, the end of a run)."""

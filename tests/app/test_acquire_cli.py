@@ -274,8 +274,8 @@ def test_live_estimator_never_blocks_and_publishes():
     import math
 
     from app.documents import PointDoc, StartDoc, StopDoc
-    from app.live_estimate import LiveEstimator
     from app.plans import paper_plan
+    from app.run.live_estimate import LiveEstimator
     from estimation.forward import visible_measure
     from estimation.profile import Profile
 

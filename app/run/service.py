@@ -1,0 +1,225 @@
+"""The one run service: instrument, plan, session path and calibration policy in; a run out.
+
+``microbrdf acquire`` and the GUI both call :func:`prepare_run`, so a run is prepared the same
+way whatever starts it:
+
+1. the instrument is readied for the plan (:meth:`app.instrument.Instrument.prepare_for`: the
+   simulated detector's acceptance is set to the plan's step);
+2. the calibration records are picked by the :data:`CalibrationPolicy`:
+   ``"stored"`` — the newest stored dark and reference of the instrument; on the simulated
+   instrument, those missing (or made with another acceptance) are measured now and saved to the
+   store; ``"session"`` — the records stored in the resumed session; ``"measure"`` — measured now
+   (simulated instrument) and saved;
+3. the session file is created (or reopened to resume) with the same plan, limits, config,
+   instrument attributes, sample, calibration and metadata;
+4. the engine gets the point converter (BRDF and V), the session writer (critical) and the live
+   estimator (:class:`app.run.live_estimate.LiveEstimator`, which sees every point of a resumed
+   session and makes its final estimate before the stop document).
+
+:class:`Run` is the result: ``subscribe`` more consumers (progress bar, Qt bridge), ``start``,
+``wait``, ``close``.
+"""
+
+from __future__ import annotations
+
+import logging
+import math
+from collections.abc import Callable, Mapping
+from dataclasses import dataclass, field
+from pathlib import Path
+from typing import Any, Literal
+
+from app.engine import RunEngine, RunSettings
+from app.plans.model import Plan
+from app.run.live_estimate import LiveEstimator
+from estimation.errors import InputError
+
+log = logging.getLogger(__name__)
+
+CalibrationPolicy = Literal["stored", "session", "measure"]
+POLICIES = ("stored", "session", "measure")
+
+
+@dataclass
+class RunRequest:
+    """What to run. ``resume``: the :class:`app.session.Session` to complete (written in place
+    at ``session_path``); ``ior``: the sample's refractive index as text ('' : the config's);
+    ``estimate_every``: points between live estimates (None: the config's ``[run]``; 0: none);
+    ``live``: a live estimator to reuse (the GUI keeps one with its process for the whole
+    window); ``settings_hook``: applied to the run settings last (benchmarks pace with it)."""
+
+    plan: Plan
+    session_path: Path
+    calibration: CalibrationPolicy = "stored"
+    resume: Any = None
+    overwrite: bool = False
+    metadata: Mapping[str, Any] = field(default_factory=dict)
+    ior: str = ""
+    estimate_every: int | None = None
+    live: LiveEstimator | None = None
+    settings_hook: Callable[[RunSettings], RunSettings] | None = None
+
+
+@dataclass
+class Run:
+    """A prepared run: the engine with the session writer and the live estimator subscribed."""
+
+    engine: RunEngine
+    writer: Any
+    records: dict[str, Any]
+    live: LiveEstimator | None
+    path: Path
+    plan: Plan
+    owns_live: bool = True
+
+    def subscribe(self, callback: Callable[[Any], object]) -> int:
+        return self.engine.subscribe(callback)
+
+    def start(self) -> None:
+        self.engine.start()
+
+    def wait(self, timeout: float | None = None) -> str:
+        return self.engine.wait(timeout)
+
+    def close(self) -> None:
+        """After the run (or instead of it): the live estimator stopped (when this run made
+        it) and the session file closed if the stop document did not close it."""
+        if self.live is not None and self.owns_live:
+            self.live.close()
+        if self.writer is not None:
+            self.writer.close()
+
+
+def _step(plan: Plan) -> float:
+    s = plan.step_deg
+    return float(s) if s is not None and math.isfinite(s) else math.nan
+
+
+def pick_records(
+    instrument: Any,
+    plan: Plan,
+    policy: CalibrationPolicy,
+    *,
+    session: Any = None,
+    store: Any = None,
+    say: Callable[[str], None] = log.info,
+) -> dict[str, Any]:
+    """The dark and reference records for a run (see the module docstring)."""
+    from app.calibration_use import calibrate_simulated, records_from_session, stored_records
+    from calibration.convert import reference_constants
+    from calibration.records import CalibrationStore
+
+    if policy not in POLICIES:
+        raise InputError(f"calibration policy: {policy!r} is not one of {', '.join(POLICIES)}")
+    if policy == "session":
+        if session is None or not session.calibration:
+            raise InputError("calibration policy 'session': the session stores no calibration")
+        say("calibration: using the records stored in the session")
+        return records_from_session(session.calibration)
+    store = store if store is not None else CalibrationStore()
+    step = _step(plan)
+    records: dict[str, Any] = {"dark": None, "reference": None}
+    if policy == "stored":
+        records = stored_records(instrument.name, store)
+        ref = records["reference"]
+        if instrument.simulated and ref is not None and math.isfinite(step):
+            if abs(reference_constants(ref)["acceptance_deg"] - step) > 1e-9:
+                records = {"dark": records["dark"], "reference": None}  # another acceptance
+        found = [k for k, r in records.items() if r is not None]
+        if found:
+            say("calibration: stored " + ", ".join(f"{k} of {records[k].created}" for k in found))
+    if instrument.simulated and (records["dark"] is None or records["reference"] is None):
+        made = calibrate_simulated(instrument, say)
+        for rec in made.values():
+            store.save(rec)
+        say(f"calibration: saved in {store.root}")
+        records = {**records, **made}
+    if records["reference"] is None:
+        say(
+            "calibration: no reference record: BRDF and V are stored as NaN "
+            "(run `microbrdf calibrate reference`, then convert)"
+        )
+    return records
+
+
+def prepare_run(
+    instrument: Any,
+    request: RunRequest,
+    *,
+    store: Any = None,
+    say: Callable[[str], None] = log.info,
+) -> Run:
+    """Everything before the start (blocking: calibration may measure): see the module
+    docstring. ``instrument`` is a connected :class:`app.instrument.Instrument`."""
+    from app.calibration_use import (
+        CalibratedRunEngine,
+        PointConverter,
+        dark_current,
+        session_calibration,
+    )
+    from app.session import SessionWriter
+    from estimation.fresnel import parse_index
+
+    plan = request.plan
+    step = _step(plan)
+    instrument.prepare_for(plan)
+    records = pick_records(
+        instrument, plan, request.calibration, session=request.resume, store=store, say=say
+    )
+    cfg = instrument.config
+    ior_text = request.ior or cfg.sample.ior or ""
+    try:
+        ior = parse_index(ior_text) if ior_text else None
+    except ValueError:
+        raise InputError(f"--ior: {ior_text!r} is not a refractive index") from None
+    meta = {**instrument.session_metadata(), "ior": ior_text, **dict(request.metadata)}
+    path = Path(request.session_path)
+    if request.resume is not None:
+        writer = SessionWriter.resume(path, plan)
+        skip = writer.completed
+    else:
+        path.parent.mkdir(parents=True, exist_ok=True)
+        writer = SessionWriter.create(
+            path,
+            plan,
+            limits=cfg.limits(),
+            config_toml=cfg.text,
+            instrument_attrs={"name": instrument.name, "simulated": bool(instrument.simulated)},
+            sample=instrument.sample_info(),
+            calibration=session_calibration(records),
+            metadata=meta,
+            overwrite=request.overwrite,
+        )
+        skip = frozenset()
+    try:
+        settings = instrument.run_settings(
+            dark_a=dark_current(records["dark"]), skip=skip, metadata=meta
+        )
+        if request.settings_hook is not None:
+            settings = request.settings_hook(settings)
+        converter = PointConverter(records["reference"], step, ior)
+        engine = CalibratedRunEngine(
+            instrument.gonio, instrument.lamp, instrument.detector, plan, settings,
+            converter=converter,
+        )  # fmt: skip
+        engine.subscribe(writer, critical=True)
+        every = request.estimate_every
+        if every is None:
+            every = cfg.run.estimate_every
+        live, owns = None, True
+        if every and math.isfinite(step) and records["reference"] is not None:
+            if request.live is not None:
+                live, owns = request.live, False
+                live.every = int(every)
+                live.reset(step)
+            else:
+                live = LiveEstimator(None, every=every, step_deg=step)
+            live.publish = engine.publish_estimate
+            if request.resume is not None:
+                live.preload(request.resume.points)
+            engine.subscribe(live)
+            engine.before_stop(live.finish)
+    except Exception:
+        writer.close()
+        raise
+    return Run(engine, writer, records, live, path, plan, owns)
