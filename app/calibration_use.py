@@ -86,27 +86,18 @@ class PointConverter:
         self.ior = ior
         self.acceptance_deg = math.nan
         if reference is not None:
-            c = reference_constants(reference)
-            self.acceptance_deg = c["acceptance_deg"]
-            if math.isfinite(self.step_deg) and abs(self.acceptance_deg - self.step_deg) > 1e-9:
-                log.warning(
-                    "grid step %g deg differs from the reference's detector acceptance %g deg: "
-                    "V bins will not match the forward model's",
-                    self.step_deg,
-                    self.acceptance_deg,
-                )
+            self.acceptance_deg = reference_constants(reference)["acceptance_deg"]
 
     def values(self, doc: PointDoc) -> tuple[float, float]:
         """(f in 1/rad, V per unit width) of a point; NaN where they cannot be had."""
         if self.reference is None or doc.status != STATUS_OK or not math.isfinite(doc.signal_a):
             return math.nan, math.nan
         pi, pr = doc.phi_i_deg, doc.phi_r_deg
+        # the grid step, checked against the reference's acceptance (a point list has none)
+        step = self.step_deg if math.isfinite(self.step_deg) else self.acceptance_deg
         f = float(
-            signal_to_brdf(
-                doc.signal_a, doc.dark_a, pi, pr, doc.lamp_output, self.reference,
-                self.acceptance_deg,
-            )
-        )  # fmt: skip
+            signal_to_brdf(doc.signal_a, doc.dark_a, pi, pr, doc.lamp_output, self.reference, step)
+        )
         if not math.isfinite(self.step_deg):
             return f, math.nan
         V = float(np.asarray(brdf_to_visible(f, pi, pr, self.step_deg, self.ior)))

@@ -39,7 +39,6 @@ from app.documents import (
     StartDoc,
     StopDoc,
 )
-from app.ordering import order_points
 from app.plans.check import (
     Limits,
     MotionParams,
@@ -49,6 +48,7 @@ from app.plans.check import (
     point_targets,
 )
 from app.plans.model import Plan, PlanPoint
+from app.plans.ordering import order_points
 from drivers.base import Detector, Goniometer, LightSource, check_lamp
 from drivers.errors import DeviceError
 

@@ -75,10 +75,17 @@ def _denominator(phi_i_deg, phi_r_deg, lamp_output, c: dict[str, float], sample_
     return c["K_A"] * (lamp / c["lamp_ref"]) * width_ratio * np.sin(pi) * np.sin(pr) * delta
 
 
+#: (step, acceptance) pairs already warned about: a run converts every point, and one line
+#: says it (a line per point would flood the log)
+_WARNED: set[tuple[float, float]] = set()
+
+
 def _check_step(step_deg: float, c: dict[str, float]) -> None:
     if not (math.isfinite(step_deg) and step_deg > 0):
         raise InputError(f"step_deg must be a positive number, not {step_deg!r}")
-    if abs(step_deg - c["acceptance_deg"]) > 1e-9 * max(1.0, step_deg):
+    pair = (float(step_deg), float(c["acceptance_deg"]))
+    if abs(step_deg - c["acceptance_deg"]) > 1e-9 * max(1.0, step_deg) and pair not in _WARNED:
+        _WARNED.add(pair)
         log.warning(
             "grid step %g° differs from the detector acceptance %g° of the reference: f uses "
             "the acceptance; V binned at %g° will not match the forward model's bins",

@@ -502,7 +502,7 @@ class MainWindow(QMainWindow):
         self.plan_panel.summary.setText("dry run…")
 
         def work():
-            from app.ordering import order_points
+            from app.plans.ordering import order_points
 
             check = check_plan(plan, limits)
             route = list(order_points(list(check.reachable), motion, limits).points)

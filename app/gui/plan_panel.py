@@ -29,7 +29,7 @@ from PySide6.QtWidgets import (
 )
 
 from app.plans import GridSweep, HalfVectorSweep, Plan, format_duration, load_plan
-from app.plans.check import DryRun
+from app.plans.dryrun import DryRun
 from app.plans.model import PlanPoint
 from estimation.errors import InputError
 

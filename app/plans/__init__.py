@@ -3,13 +3,11 @@
 from app.plans.check import (
     AXES,
     AxisMotion,
-    DryRun,
     Limits,
     MotionParams,
     PlanCheck,
     check_plan,
     coords,
-    dry_run,
     format_duration,
     move_costs,
     move_crosses,
@@ -17,6 +15,7 @@ from app.plans.check import (
     point_targets,
     route_time,
 )
+from app.plans.dryrun import DryRun, dry_run
 from app.plans.loader import BUILTIN_PLANS, load_plan, parse_plan, plan_from_dict, resolve_plan
 from app.plans.model import (
     PLANNED_DTYPE,

@@ -1,11 +1,11 @@
-"""Checks and the dry run of a plan, before any motion: pure functions of small dataclasses.
+"""Checks of a plan, before any motion: pure functions of small dataclasses.
 
 - :func:`check_plan` — every point against the soft limits (per axis, degrees) and the arm
   separation (|phi_i − phi_r| ≥ ``min_separation_deg``); unreachable points are *listed* with a
   reason each, never dropped silently.
-- :func:`dry_run` — point count, reachable count, total motion per axis (degrees) and an ETA from
-  the servo motion model (drivers/motion.py): a move starts all axes together and lasts as long as
-  its slowest axis; each point then costs ``settle_s`` + ``integration_s``.
+- move costs and route times from the servo motion model (drivers/motion.py): a move starts all
+  axes together and lasts as long as its slowest axis; each point then costs ``settle_s`` +
+  ``integration_s``. The dry run that uses them is :mod:`app.plans.dryrun`.
 
 Axis names follow drivers/base.py: ``light`` = phi_i, ``detector`` = phi_r, ``tilt`` = theta.
 """
@@ -167,37 +167,6 @@ def move_crosses(a: np.ndarray, b: np.ndarray, limits: Limits, motion: MotionPar
     return bad
 
 
-@dataclass(frozen=True)
-class DryRun:
-    """What a run of the plan in a given order would do, before any motion.
-
-    ``motion_deg``: total travel per axis (degrees); ``move_s``: total move time (s);
-    ``eta_s``: moves + per-point settle/integration/overhead (s); ``side_changes``: moves in the
-    route where the arms would have to pass each other (a goniometer whose arms cannot pass
-    refuses them: run each side as its own plan).
-    """
-
-    points: int
-    reachable: int
-    unreachable: tuple[tuple[PlanPoint, str], ...]
-    skipped: int
-    motion_deg: dict[str, float]
-    move_s: float
-    eta_s: float
-    side_changes: int
-
-    def summary(self) -> str:
-        motion = ", ".join(f"{k} {v:.0f} deg" for k, v in self.motion_deg.items())
-        text = (
-            f"{self.points} points, {self.reachable} reachable, {len(self.unreachable)} "
-            f"unreachable, {self.skipped} already done; motion: {motion}; "
-            f"ETA {format_duration(self.eta_s)}"
-        )
-        if self.side_changes:
-            text += f"; {self.side_changes} side change(s) where the arms must pass each other"
-        return text
-
-
 def route_time(
     route: Sequence[PlanPoint], motion: MotionParams, start: Mapping[str, float] | None = None
 ) -> tuple[float, dict[str, float]]:
@@ -212,42 +181,6 @@ def route_time(
     d = np.abs(np.diff(c, axis=0))
     t = float(move_costs(c[:-1], c[1:], motion).sum())
     return t, {a: float(d[:, j].sum()) for j, a in enumerate(AXES)}
-
-
-def dry_run(
-    plan: Plan,
-    limits: Limits,
-    motion: MotionParams,
-    *,
-    order: Sequence[int] | None = None,
-    skip: Iterable[int] = (),
-    start: Mapping[str, float] | None = None,
-) -> DryRun:
-    """Dry run of ``plan``: the reachable points not in ``skip``, visited in ``order`` (plan
-    indices; default: the optimised order of :func:`app.ordering.order_points`)."""
-    from app.ordering import order_points
-
-    check = check_plan(plan, limits)
-    skip_set = set(skip)
-    todo = [p for p in check.reachable if p.index not in skip_set]
-    if order is None:
-        route = order_points(todo, motion, limits, start=start).points
-    else:
-        by_index = {p.index: p for p in todo}
-        route = [by_index[i] for i in order if i in by_index]
-    move_s, travel = route_time(route, motion, start)
-    c = coords(route)
-    crossings = int(move_crosses(c[:-1], c[1:], limits, motion).sum()) if len(c) > 1 else 0
-    return DryRun(
-        points=check.total,
-        reachable=len(check.reachable),
-        unreachable=check.unreachable,
-        skipped=len(check.reachable) - len(todo),
-        motion_deg=travel,
-        move_s=move_s,
-        eta_s=move_s + len(route) * motion.per_point_s,
-        side_changes=crossings,
-    )
 
 
 def format_duration(seconds: float) -> str:

@@ -10,7 +10,7 @@ from pathlib import Path
 import numpy as np
 import pytest
 
-from app.ordering import order_points, raster
+from app.plans.ordering import order_points, raster
 from app.plans import (
     AxisMotion,
     HalfVectorSweep,

@@ -23,7 +23,15 @@ from dataclasses import dataclass
 import numpy as np
 from scipy.spatial import cKDTree
 
-from app.plans.check import AXES, Limits, MotionParams, coords, move_crosses, route_time
+from app.plans.check import (
+    AXES,
+    Limits,
+    MotionParams,
+    coords,
+    move_costs,
+    move_crosses,
+    route_time,
+)
 from app.plans.model import PlanPoint
 
 
@@ -260,7 +268,5 @@ def _orient(seq: list[PlanPoint], anchor, motion: MotionParams) -> list[PlanPoin
         return seq
     a = np.array(anchor, dtype=float)
     ends = coords([seq[0], seq[-1]])
-    from app.plans.check import move_costs
-
     t0, t1 = move_costs(np.vstack([a, a]), ends, motion)
     return seq[::-1] if t1 < t0 else seq
