@@ -162,6 +162,12 @@ def test_kill9_then_resume_completes_without_duplicates(tmp_path):
     old = {int(p["plan_index"]): float(p["signal"]) for p in before.points}
     new = {int(p["plan_index"]): float(p["signal"]) for p in after.points}
     assert all(new[k] == v for k, v in old.items())
+    # the live estimator of the resumed run saw every point of the session, not only the new
+    # ones: its final estimate counts them all and equals the offline estimate
+    assert after.estimates and after.estimates[-1].point_count == len(after.points) == 136
+    est = tmp_path / "k.csv"
+    assert main(["estimate", str(out), "--out", str(est)]) == 0
+    np.testing.assert_allclose(read_profile(est).x, after.estimates[-1].x, atol=1e-12)
 
 
 def test_ctrl_c_aborts_safely(tmp_path):

@@ -10,7 +10,6 @@ from pathlib import Path
 import numpy as np
 import pytest
 
-from app.plans.ordering import order_points, raster
 from app.plans import (
     AxisMotion,
     HalfVectorSweep,
@@ -27,6 +26,7 @@ from app.plans import (
     points_plan,
     resolve_plan,
 )
+from app.plans.ordering import order_points, raster
 from drivers.motion import simultaneous_move_time
 from estimation.errors import InputError
 
