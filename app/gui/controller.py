@@ -15,7 +15,6 @@
 from __future__ import annotations
 
 import logging
-import math
 import threading
 import time
 from collections.abc import Callable
@@ -267,7 +266,3 @@ def default_session_path(directory: Path, plan_name: str, when: float | None = N
         p = directory / f"{stamp}-{safe}-{k}.h5"
         k += 1
     return p
-
-
-def nan_to_text(x: float, fmt: str = "{:.3f}") -> str:
-    return "—" if x is None or (isinstance(x, float) and math.isnan(x)) else fmt.format(x)

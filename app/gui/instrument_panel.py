@@ -145,19 +145,6 @@ class InstrumentPanel(QWidget):
             self._error(self.detector_label, st["reading_error"])
         self.updated.setText(time.strftime("%H:%M:%S", time.localtime(st.get("time"))))
 
-    def show_point(self, measured: dict[str, float], signal_a: float, lamp_output: float) -> None:
-        """Values from a point document during a run."""
-        import time
-
-        for key, lab in self.axis_labels.items():
-            if key in measured:
-                lab.setText(f"{measured[key]:.2f} deg")
-        self.detector_label.setStyleSheet("")
-        self.detector_label.setText(f"{signal_a:.4g} A")
-        self.lamp_label.setStyleSheet("")
-        self.lamp_label.setText(f"on, output {lamp_output:.3f} (run)")
-        self.updated.setText(time.strftime("%H:%M:%S") + " (run)")
-
     def show_lamp(self, on: bool, ready: bool, output: float, interlock: bool, fault: bool) -> None:
         text = ("on" if on else "off") + (", ready" if ready else "") + f", output {output:.3f}"
         if interlock:

@@ -7,7 +7,6 @@ Qt signal, so the text is appended in the GUI thread.
 from __future__ import annotations
 
 import logging
-import time
 
 from PySide6.QtCore import QObject, Signal
 from PySide6.QtGui import QFontDatabase
@@ -57,11 +56,6 @@ class LogPanel(QWidget):
             self.text.appendHtml(f'<span style="color:{colour}">{_escape(text)}</span>')
         else:
             self.text.appendPlainText(text)
-
-    def append_run_log(self, level: str, message: str, t: float | None = None) -> None:
-        """A line from the run's document stream (not from Python logging)."""
-        stamp = time.strftime("%H:%M:%S", time.localtime(t if t is not None else time.time()))
-        self.append(level.upper(), f"{stamp} {level.upper():7s} run: {message}")
 
     def lines(self) -> list[str]:
         return self.text.toPlainText().splitlines()

@@ -10,7 +10,6 @@ from __future__ import annotations
 import json
 import math
 import time
-from collections.abc import Iterator
 from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
@@ -367,9 +366,3 @@ class SessionTail:
 
     def __exit__(self, *exc: object) -> None:
         self.close()
-
-
-def iter_points(session: Session) -> Iterator[dict[str, Any]]:
-    """The stored points as dicts (for replay into a document stream)."""
-    for row in session.points:
-        yield {k: row[k].item() for k in POINT_DTYPE.names}

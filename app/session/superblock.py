@@ -96,16 +96,6 @@ def read_superblock(path: str | Path) -> Superblock | None:
     return Superblock(pos, version, head[pos + 11], int(eof), 12 + 4 * 8 + 4)
 
 
-def checksum_ok(path: str | Path) -> bool:
-    sb = read_superblock(path)
-    if sb is None:
-        return False
-    with open(path, "rb") as fh:
-        fh.seek(sb.offset)
-        raw = fh.read(sb.size)
-    return lookup3(raw[:-4]) == int.from_bytes(raw[-4:], "little")
-
-
 def clear_consistency_flags(path: str | Path) -> bool:
     """Zero the consistency flags of ``path`` in place (fixing the checksum); True if changed.
     Only ever on a copy, or on a file no process has open."""

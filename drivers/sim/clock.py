@@ -41,7 +41,3 @@ class SimClock:
         else:
             with self._lock:
                 self._virtual += seconds
-
-    def advance_to(self, t: float) -> None:
-        """Let time pass until ``now() >= t``."""
-        self.advance(t - self.now())

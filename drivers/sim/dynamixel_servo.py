@@ -361,11 +361,6 @@ class EmulatedServo:
                 return value
         return self._load(BY_NAME[name])
 
-    def check_write(self, address: int, data: bytes) -> None:
-        """Raise :class:`ServoError` if WRITE(address, data) would be refused (REG_WRITE)."""
-        with self._lock:
-            self._check_write(address, data)
-
     def write(self, address: int, data: bytes) -> None:
         """WRITE: all-or-nothing; raises :class:`ServoError` with the status error number."""
         with self._lock:

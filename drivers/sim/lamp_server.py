@@ -260,11 +260,6 @@ class LampControllerEmulator:
             self._fault = True
             self._force_off()
 
-    def clear_fault(self) -> None:
-        """Clear the fault latch (as writing the fault-reset coil does)."""
-        with self._lock:
-            self._fault = False
-
     def disconnect_for(self, seconds: float) -> None:
         """Drop every connection and stop listening for ``seconds`` of wall time, then come back
         on the same port (the lamp state is kept, as a controller behind a flaky network)."""
