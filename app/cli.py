@@ -17,6 +17,7 @@ import sys
 from collections.abc import Sequence
 
 from app import __version__
+from common.blas import pin_blas
 from estimation.errors import InputError
 
 
@@ -52,6 +53,7 @@ def build_parser() -> argparse.ArgumentParser:
 
 def main(argv: Sequence[str] | None = None) -> int:
     """Entry point of the console script; returns the exit status."""
+    pin_blas()  # before any command loads numpy's BLAS (an entry point, not an import, pins)
     try:
         parser = build_parser()
         args = parser.parse_args(argv)

@@ -22,6 +22,9 @@ from pathlib import Path
 import numpy as np
 
 sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
+from common.blas import pin_blas  # noqa: E402
+
+pin_blas()
 
 from app.calibration_use import CalibratedRunEngine, PointConverter, calibrate_simulated  # noqa: E402
 from app.documents import LogDoc, PointDoc  # noqa: E402

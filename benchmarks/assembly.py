@@ -20,6 +20,9 @@ from pathlib import Path
 import numpy as np
 
 sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
+from common.blas import pin_blas  # noqa: E402
+
+pin_blas()
 
 from estimation.assembly import (  # noqa: E402
     PlaneEstimates,

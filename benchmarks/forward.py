@@ -14,6 +14,9 @@ from pathlib import Path
 import numpy as np
 
 sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
+from common.blas import pin_blas  # noqa: E402
+
+pin_blas()
 
 from estimation.forward import visible_measure  # noqa: E402
 from estimation.grid import grid_angles  # noqa: E402

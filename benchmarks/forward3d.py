@@ -20,6 +20,9 @@ import numpy as np
 from scipy.ndimage import gaussian_filter, gaussian_filter1d
 
 sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
+from common.blas import pin_blas  # noqa: E402
+
+pin_blas()
 
 from estimation.forward import visible_measure  # noqa: E402
 from estimation.forward3d import (  # noqa: E402

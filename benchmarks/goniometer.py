@@ -17,6 +17,9 @@ from pathlib import Path
 import numpy as np
 
 sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
+from common.blas import pin_blas  # noqa: E402
+
+pin_blas()
 
 from drivers.errors import LimitError  # noqa: E402
 from drivers.goniometer import AxisConfig, DynamixelGoniometer, GoniometerConfig  # noqa: E402

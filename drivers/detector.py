@@ -34,9 +34,9 @@ from typing import Any, TypeVar
 
 import serial
 
+from common.errors import InputError
 from drivers.base import Reading
 from drivers.errors import DeviceError, DeviceTimeout
-from estimation.errors import InputError
 
 log = logging.getLogger(__name__)
 

@@ -33,12 +33,12 @@ from typing import Any
 
 from dynamixel_sdk import PortHandler
 
+from common.errors import InputError
 from drivers.base import AxisState
 from drivers.dynamixel_port import ERR_ALERT, DynamixelBus, WaitingPortHandler, to_signed
 from drivers.errors import DeviceError, DeviceTimeout, LimitError
 from drivers.goniometer_path import AxisMove, difference_range
 from drivers.motion import ACCEL_UNIT_DEG_S2, VELOCITY_UNIT_DEG_S
-from estimation.errors import InputError
 
 log = logging.getLogger("drivers.goniometer")
 

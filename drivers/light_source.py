@@ -24,9 +24,9 @@ from typing import Any
 from pymodbus.client import ModbusSerialClient, ModbusTcpClient
 from pymodbus.exceptions import ModbusException
 
+from common.errors import InputError
 from drivers.base import LampStatus, lamp_problem
 from drivers.errors import DeviceError, DeviceTimeout
-from estimation.errors import InputError
 
 log = logging.getLogger(__name__)
 

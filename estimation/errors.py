@@ -1,8 +1,6 @@
-"""Errors that mean "the input is wrong" (a user error, not a bug)."""
+"""Errors that mean "the input is wrong" (a user error, not a bug): :class:`InputError`, defined
+in the neutral :mod:`common.errors` and re-exported here (the same class)."""
 
+from common.errors import InputError
 
-class InputError(ValueError):
-    """Bad user input: a file, a value or an option. The message is one line for the user.
-
-    The command line turns it into ``microbrdf: <message>`` and exit status 2, with no traceback.
-    """
+__all__ = ["InputError"]

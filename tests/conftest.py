@@ -16,6 +16,10 @@ os.environ.setdefault("MICROBRDF_DATA_DIR", os.path.join(_HOME, "microbrdf-data"
 
 from hypothesis import HealthCheck, settings  # noqa: E402
 
+from common.blas import pin_blas  # noqa: E402
+
+pin_blas()  # as every entry point does
+
 settings.register_profile(
     "ci", max_examples=40, deadline=None, suppress_health_check=[HealthCheck.too_slow]
 )

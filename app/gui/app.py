@@ -47,6 +47,10 @@ def run_gui(
     """Run the window (blocking); returns the exit status (2: bad input, 1: a failure)."""
     from functools import partial
 
+    from common.blas import pin_blas
+
+    pin_blas()
+
     from PySide6.QtCore import QTimer
 
     from app.gui.main_window import MainWindow, default_instrument_factory

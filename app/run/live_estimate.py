@@ -256,7 +256,11 @@ class LiveEstimator:
             import multiprocessing as mp
             from concurrent.futures import ProcessPoolExecutor
 
-            self._pool = ProcessPoolExecutor(1, mp_context=mp.get_context("spawn"))
+            from common.blas import pin_blas
+
+            self._pool = ProcessPoolExecutor(
+                1, mp_context=mp.get_context("spawn"), initializer=pin_blas
+            )
         return self._pool.submit(estimate_job, V, step, self.options, key, final).result()
 
     def _estimate(self, req: _Request, theta: float, V: np.ndarray) -> None:

@@ -1,0 +1,67 @@
+"""Rooms keep to themselves (issue 14): the drivers do not import the science, importing the
+science changes nothing process-wide (the entry points pin BLAS), and the production code reaches
+the simulator only where the instrument is built."""
+
+from __future__ import annotations
+
+import json
+import os
+import subprocess
+import sys
+from pathlib import Path
+
+ROOT = Path(__file__).resolve().parents[2]
+
+
+def _python(code: str) -> str:
+    env = {k: v for k, v in os.environ.items() if not k.endswith("_NUM_THREADS")}
+    env["PYTHONPATH"] = str(ROOT)
+    r = subprocess.run([sys.executable, "-c", code], cwd=ROOT, env=env, capture_output=True,
+                       text=True, timeout=120, check=True)  # fmt: skip
+    return r.stdout.strip()
+
+
+def test_drivers_do_not_import_the_science():
+    out = _python(
+        "import sys, json\n"
+        "import drivers.base, drivers.errors, drivers.goniometer, drivers.light_source\n"
+        "import drivers.detector\n"
+        "print(json.dumps(sorted(m for m in sys.modules if m.split('.')[0] == 'estimation')))"
+    )
+    assert json.loads(out) == []
+
+
+def test_importing_the_science_pins_nothing():
+    out = _python(
+        "import os, json\n"
+        "import estimation, estimation.errors\n"
+        "print(json.dumps([v for v in ('OPENBLAS_NUM_THREADS', 'MKL_NUM_THREADS') "
+        "if v in os.environ]))"
+    )
+    assert json.loads(out) == []
+
+
+def test_the_entry_point_pins_blas():
+    out = _python(
+        "import os\nfrom app.cli import main\n"
+        "main(['config', 'check', 'config/simulated.toml'])\n"
+        "print(os.environ.get('OPENBLAS_NUM_THREADS'))"
+    )
+    assert out.splitlines()[-1] == "1"
+
+
+def test_input_error_is_one_class():
+    import common.errors
+    import estimation.errors
+
+    assert estimation.errors.InputError is common.errors.InputError
+
+
+def test_production_code_imports_the_simulator_only_where_the_instrument_is_built():
+    out = _python(
+        "import sys, json\n"
+        "import app.instrument, app.engine, app.run.service, app.calibration_use\n"
+        "import calibration.procedures, app.gui.controller\n"
+        "print(json.dumps(sorted(m for m in sys.modules if m.startswith('drivers.sim'))))"
+    )
+    assert json.loads(out) == []
