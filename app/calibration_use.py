@@ -58,13 +58,9 @@ def calibrate_simulated(
     calibration procedures; the sample under test is put back in the beam afterwards."""
     from calibration import procedures
 
-    try:
-        say("calibration: no stored dark/reference for the simulated instrument; measuring them")
-        dark = procedures.run_dark(inst)
-        ref = procedures.run_reference(inst)
-    finally:
-        if hasattr(inst, "restore_sample"):
-            inst.restore_sample()
+    say("calibration: no stored dark/reference for the simulated instrument; measuring them")
+    dark = procedures.run_dark(inst)
+    ref = procedures.run_reference(inst)  # its sample changer puts the sample back
     say(
         f"calibration: dark {dark_current(dark):.3g} A, reference K = "
         f"{reference_constants(ref)['K_A']:.4g} A"

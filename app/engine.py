@@ -382,7 +382,7 @@ class RunEngine:
     def _plan_route(self) -> tuple[list[PlanPoint], int]:
         s = self.settings
         limits = s.limits
-        if "tilt" not in getattr(self.gonio, "axes", ("tilt",)):
+        if "tilt" not in self.gonio.axes:
             limits = replace(limits, axes={**dict(limits.axes), "tilt": (90.0, 90.0)})
         check = check_plan(self.plan, limits)
         skip = set(s.skip)
@@ -508,7 +508,7 @@ class RunEngine:
 
     def _measure(self, p: PlanPoint) -> None:
         s = self.settings
-        axes = tuple(getattr(self.gonio, "axes", ("tilt", "light", "detector")))
+        axes = tuple(self.gonio.axes)
         targets = {k: v for k, v in point_targets(p).items() if k in axes}
         measured = self.gonio.move(targets, timeout_s=s.move_timeout_s)
         missing = [k for k in targets if k not in measured]
@@ -564,7 +564,7 @@ class RunEngine:
             return
         if park:
             try:
-                axes = getattr(self.gonio, "axes", ())
+                axes = self.gonio.axes
                 targets = {k: v for k, v in self._park_targets().items() if k in axes}
                 if targets:
                     self.gonio.move(targets, timeout_s=self.settings.move_timeout_s)

@@ -7,31 +7,29 @@
   exit too (``atexit``) if nobody called it.
   The drivers are seen through :class:`DeviceGuard`, which turns an I/O error escaping a driver
   unwrapped into a DeviceError naming the device.
-- :class:`SimulatedInstrument` — starts the emulators in this process
-  (:class:`app.simserve.SimDevices`: Dynamixel bus on a pty, Modbus lamp on 127.0.0.1, SCPI meter
-  on a pty), writes their ports into a config and then builds the SAME real drivers from it. Only
-  :meth:`~SimulatedInstrument.set_sample` (what is in the beam) and the settle clock differ; the
-  drivers cannot tell. ``zero_error_deg`` puts a deliberate true zero error on the arms (the true
-  angle is the configured one plus the error) for a mirror-zero calibration to find.
+  Its capabilities are checked once, here: the sample changer (:class:`drivers.base.SampleChanger`:
+  the operator on hardware) and, when the goniometer has them, the servo diagnostics
+  (:class:`drivers.base.ServoDiagnostics`, or None).
+
+The simulated instrument (:class:`app.sim_instrument.SimulatedInstrument`) is built only where
+the command line or the GUI builds an instrument; nothing here imports the simulator.
 """
 
 from __future__ import annotations
 
 import atexit
 import logging
-import math
-from collections.abc import Callable, Mapping
+from collections.abc import Callable
 from pathlib import Path
 from typing import Any
 
-from app.config import InstrumentConfig, config_from_dict, dump_toml
+from app.config import InstrumentConfig
 from app.engine import RunSettings
+from drivers.base import OperatorSampleChanger, SampleChanger, ServoDiagnostics
 from drivers.detector import ScpiDetector
 from drivers.errors import DeviceError
 from drivers.goniometer import DynamixelGoniometer
 from drivers.light_source import ModbusLightSource
-from drivers.sim.virtual_sample import ProfileSample, VirtualSample
-from estimation.profile import Profile
 
 log = logging.getLogger(__name__)
 
@@ -89,6 +87,13 @@ class Instrument:
         )
         self.lamp = DeviceGuard(ModbusLightSource(config.light_source), "light source")
         self.detector = DeviceGuard(ScpiDetector(config.detector), "detector")
+        self.sample_changer: SampleChanger = self._sample_changer()
+        if not isinstance(self.sample_changer, SampleChanger):
+            raise TypeError(f"{type(self.sample_changer).__name__} is not a sample changer")
+        #: the servos' diagnostics and torque switch (None: this goniometer has none)
+        self.servo_diagnostics: ServoDiagnostics | None = (
+            self.gonio if isinstance(self.gonio.driver, ServoDiagnostics) else None
+        )
         self._connected: list[str] = []
         self._closed = False
         atexit.register(self.close)
@@ -131,6 +136,14 @@ class Instrument:
 
     def __exit__(self, *exc: object) -> None:
         self.close()
+
+    def _sample_changer(self) -> SampleChanger:
+        """Hardware: the operator places calibration artefacts."""
+        return OperatorSampleChanger()
+
+    #: The detector's angular acceptance (deg) when the instrument knows it (hardware: the
+    #: calibration is given it).
+    acceptance_deg: float | None = None
 
     # ------------------------------------------------------------------ running
     @property
@@ -177,156 +190,6 @@ class Instrument:
         )
 
 
-class SimulatedInstrument(Instrument):
-    """The emulated devices started in this process, reached through the real drivers.
-
-    ``sample``: a profile (or any virtual sample; None: the bundled default); ``speed``:
-    ``fast`` (virtual time) or ``real``; ``noise_rel``: relative photocurrent noise;
-    ``zero_error_deg``: axis → true minus configured zero (deg); ``acceptance_deg``: detector
-    acceptance s (deg; set it to the plan's step); ``base``: a config dict
-    (default config/simulated.toml); ``use_pty``: None → a pty where the OS has them, else the
-    in-process port handler.
-    """
-
-    simulated = True
-
-    def __init__(
-        self,
-        sample: Profile | VirtualSample | None = None,
-        *,
-        speed: str | None = None,
-        noise_rel: float | None = None,
-        zero_error_deg: Mapping[str, float] | None = None,
-        acceptance_deg: float | None = None,
-        seed: int | None = None,
-        base: Mapping[str, Any] | None = None,
-        use_pty: bool | None = None,
-        sample_name: str = "",
-        sample_path: str | Path | None = None,
-    ) -> None:
-        from app.simserve import SimDevices, SimOptions, load_sample, simulator_base
-
-        over: dict[str, Any] = {}
-        for k, v in (
-            ("noise_rel", noise_rel),
-            ("zero_error_deg", dict(zero_error_deg) if zero_error_deg else None),
-            ("acceptance_deg", acceptance_deg),
-            ("seed", seed),
-        ):
-            if v is not None:
-                over[k] = v
-        if base is None:
-            d = simulator_base(speed=speed, overrides=over)
-        else:
-            d = dict(base)
-            d["simulator"] = {**dict(d.get("simulator", {})), **over}
-            if speed is not None:
-                d["simulator"]["speed"] = speed
-        if sample is None:
-            from app.simserve import DEFAULT_SAMPLE
-
-            sample_path = sample_path or DEFAULT_SAMPLE
-            prof, name = load_sample(sample_path)
-            sample = prof
-            sample_name = sample_name or name
-        self.sample_path = Path(sample_path).resolve() if sample_path else None
-        self.sample_name = sample_name
-        self.sample_under_test: VirtualSample = (
-            ProfileSample(sample) if isinstance(sample, Profile) else sample
-        )
-        d.setdefault("sample", {})
-        if sample_name:
-            d["sample"]["name"] = sample_name
-        options = SimOptions.from_dict(d.get("simulator", {}))
-        self.devices = SimDevices(d, self.sample_under_test, options, use_pty=use_pty)
-        self.devices.start()
-        try:
-            cfg_dict = self.devices.config_dict()
-            config = config_from_dict(cfg_dict, "<simulated instrument>", dump_toml(cfg_dict))
-            handler = None
-            if not self.devices.use_pty:
-                from drivers.sim.dynamixel_inprocess import InProcessPortHandler
-
-                handler = InProcessPortHandler(self.devices.bus)
-            super().__init__(config, port_handler=handler)
-        except Exception:
-            self.devices.stop()
-            raise
-
-    @property
-    def options(self):
-        return self.devices.options
-
-    @property
-    def clock(self):
-        return self.devices.clock
-
-    @property
-    def world(self):
-        """The virtual world (sample, acceptance) the emulated detector measures."""
-        return self.devices.world
-
-    @property
-    def sample(self) -> VirtualSample:
-        """What is in the beam now."""
-        return self.devices.sample
-
-    @property
-    def acceptance_deg(self) -> float:
-        """The emulated detector's acceptance s (deg)."""
-        return float(self.devices.world.acceptance_deg)
-
-    @property
-    def sleep(self) -> Callable[[float], None] | None:
-        # fast: the settle passes in virtual time (what the devices' clock measures)
-        return self.devices.clock.advance if self.devices.options.speed == "fast" else None
-
-    def prepare_for(self, plan: Any) -> None:
-        """The emulated detector's acceptance is set to the plan's step (the grid convention)."""
-        step = plan.step_deg
-        if step is not None and math.isfinite(step):
-            self.set_acceptance(float(step))
-
-    def session_metadata(self) -> dict[str, Any]:
-        o = self.devices.options
-        meta: dict[str, Any] = {
-            "simulated": True,
-            "speed": o.speed,
-            "noise_rel": o.noise_rel,
-            "seed": o.seed,
-            "zero_error_deg": dict(o.zero_error_deg),
-            "acceptance_deg": float(self.devices.world.acceptance_deg),
-        }
-        if self.sample_path is not None:
-            meta["sample_profile"] = str(self.sample_path)
-        return meta
-
-    def sample_info(self) -> dict[str, Any]:
-        info: dict[str, Any] = {"name": self.sample_name or "unnamed"}
-        if self.sample_path is not None:
-            info["profile"] = str(self.sample_path)
-        return info
-
-    def set_sample(self, sample: Profile | VirtualSample) -> None:
-        """Put a simulated mirror / standard / profile in the beam."""
-        self.devices.set_sample(ProfileSample(sample) if isinstance(sample, Profile) else sample)
-
-    def restore_sample(self) -> None:
-        """Put the sample under test back in the beam (after a calibration)."""
-        self.devices.set_sample(self.sample_under_test)
-
-    def set_acceptance(self, acceptance_deg: float) -> None:
-        self.devices.set_acceptance(acceptance_deg)
-
-    def close(self) -> None:
-        if self._closed:
-            return
-        try:
-            super().close()
-        finally:
-            self.devices.stop()
-
-
 def open_instrument(config_path: str | Path) -> Instrument:
     """An (unconnected) instrument from a config file."""
     from app.config import load_config
@@ -334,4 +197,4 @@ def open_instrument(config_path: str | Path) -> Instrument:
     return Instrument(load_config(config_path))
 
 
-__all__ = ["DeviceError", "DeviceGuard", "Instrument", "SimulatedInstrument", "open_instrument"]
+__all__ = ["DeviceError", "DeviceGuard", "Instrument", "open_instrument"]

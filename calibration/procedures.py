@@ -1,16 +1,16 @@
 """Calibration procedures on an instrument (docs/calibration.md).
 
-An *instrument* is anything with ``.gonio`` (:class:`drivers.base.Goniometer`), ``.lamp``
-(:class:`drivers.base.LightSource`) and ``.detector`` (:class:`drivers.base.Detector`); the
-simulated one also has ``.set_sample(sample)`` (and optionally ``.sample``, ``.acceptance_deg``
-or ``.world.acceptance_deg``, ``.instrument_id``). Every procedure
+An *instrument* has ``.gonio``
+(:class:`drivers.base.Goniometer`), ``.lamp`` (:class:`drivers.base.LightSource`), ``.detector``
+(:class:`drivers.base.Detector`), a ``.sample_changer`` (:class:`drivers.base.SampleChanger`: the
+operator on hardware, the simulator's own on the simulated instrument), ``.name``,
+``.acceptance_deg`` (None when unknown) and ``.sleep`` (None: wall time). Every procedure
 
 - moves only through ``gonio.move()`` (soft limits and the arm-separation rule apply; the
   light arm stays on the side of the detector arm it starts on: all default geometries have
   φi < φr);
-- places its artefact (the diffuse standard, the mirror) with ``instrument.set_sample(...)`` when
-  the instrument has it (the previous ``instrument.sample`` is put back at the end), else asks
-  the operator through ``prompt(message)``;
+- places its artefact (the diffuse standard, the mirror) with the sample changer (the sample
+  is put back at the end);
 - switches the lamp off at the end and on any error;
 - returns a :class:`~calibration.records.CalibrationRecord` (not saved: the caller decides).
 
@@ -40,14 +40,13 @@ from calibration.fits import (
     fit_zero_sum,
 )
 from calibration.records import CalibrationRecord
-from drivers.base import LampStatus, Reading, check_lamp
+from drivers.base import Artefact, LampStatus, Prompt, Reading, check_lamp
 from drivers.errors import DeviceError
 from estimation.errors import InputError
 from estimation.fresnel import fresnel_reflectance
 
 log = logging.getLogger("calibration")
 
-Prompt = Callable[[str], None]
 
 #: (φi, φr) pairs for the diffuse reference, all with φi < φr − 6° and 40° ≤ φ ≤ 140°: away
 #: from grazing, where sin φ is flat, so an arm zero error of δ biases K by only ~cot φ·δ.
@@ -65,43 +64,33 @@ DEFAULT_INTENSITIES: tuple[float, ...] = (
 
 # ---------------------------------------------------------------------------- helpers
 def instrument_id(instrument: Any, given: str | None = None) -> str:
-    """The id records are filed under: ``given``, else ``instrument.instrument_id`` / ``.id`` /
-    ``.name``, else ``"simulated"`` for an instrument with ``set_sample``, else ``"default"``."""
-    if given:
-        return given
-    for attr in ("instrument_id", "id", "name"):
-        v = getattr(instrument, attr, None)
-        if isinstance(v, str) and v:
-            return v
-    return "simulated" if hasattr(instrument, "set_sample") else "default"
+    """The id records are filed under: ``given``, else ``instrument.name``."""
+    return given or instrument.name or "default"
 
 
 def acceptance_of(instrument: Any, given: float | None = None) -> float:
-    """The detector's angular acceptance s (deg): ``given``, ``instrument.acceptance_deg`` or
-    ``instrument.world.acceptance_deg``; InputError if none is known."""
-    candidates = [given, getattr(instrument, "acceptance_deg", None)]
-    world = getattr(instrument, "world", None)
-    candidates.append(getattr(world, "acceptance_deg", None))
-    for v in candidates:
-        if v is not None:
-            v = float(v)
-            if not (math.isfinite(v) and v > 0):
-                raise InputError(f"acceptance_deg must be a positive number, not {v!r}")
-            return v
-    raise InputError("the detector's angular acceptance is unknown: pass acceptance_deg (degrees)")
+    """The detector's angular acceptance s (deg): ``given``, else ``instrument.acceptance_deg``;
+    InputError if none is known."""
+    v = given if given is not None else instrument.acceptance_deg
+    if v is None:
+        raise InputError(
+            "the detector's angular acceptance is unknown: pass acceptance_deg (degrees)"
+        )
+    v = float(v)
+    if not (math.isfinite(v) and v > 0):
+        raise InputError(f"acceptance_deg must be a positive number, not {v!r}")
+    return v
 
 
 def _sleep_fn(instrument: Any) -> Callable[[float], None]:
     """How to wait a settle time: ``instrument.sleep`` (the simulated clock), else wall time."""
-    sleep = getattr(instrument, "sleep", None)
-    return sleep if callable(sleep) else time.sleep
+    return instrument.sleep or time.sleep
 
 
 @contextmanager
 def _safe(instrument: Any) -> Iterator[None]:
     """Lamp off at the end and on any error (an error switching off is logged, not raised over
-    the original one); the simulated sample that was in the beam is put back."""
-    previous = getattr(instrument, "sample", None) if hasattr(instrument, "set_sample") else None
+    the original one); the sample changer puts the sample back."""
     try:
         yield
     finally:
@@ -109,22 +98,15 @@ def _safe(instrument: Any) -> Iterator[None]:
             instrument.lamp.off()
         except Exception as exc:  # noqa: BLE001 - report, keep the original error
             log.error("calibration: switching the lamp off failed: %s", exc)
-        if previous is not None:
-            try:
-                instrument.set_sample(previous)
-            except Exception as exc:  # noqa: BLE001
-                log.error("calibration: restoring the simulated sample failed: %s", exc)
+        try:
+            instrument.sample_changer.restore()
+        except Exception as exc:  # noqa: BLE001
+            log.error("calibration: putting the sample back failed: %s", exc)
 
 
-def _place(instrument: Any, sample_factory: Callable[[], Any], prompt: Prompt | None, msg: str):
-    """Put the artefact in the beam: the simulated instrument gets the virtual one, a real
-    operator is asked."""
-    if hasattr(instrument, "set_sample"):
-        instrument.set_sample(sample_factory())
-        return
-    if prompt is None:
-        raise InputError(f"calibration needs an operator: {msg} (no prompt was given)")
-    prompt(msg)
+def _place(instrument: Any, artefact: Artefact, prompt: Prompt | None, msg: str) -> None:
+    """Put the artefact in the beam through the instrument's sample changer."""
+    instrument.sample_changer.place(artefact, msg, prompt)
 
 
 def _configure(instrument: Any, configure_detector: bool, nplc: float | None) -> None:
@@ -279,11 +261,7 @@ def run_reference(
         _configure(instrument, configure_detector, nplc)
         dark_A, u_dark = _dark(instrument, dark, n_average)
 
-        def standard():
-            from drivers.sim.virtual_sample import LambertianStandard
-
-            return LambertianStandard(rho, width=standard_width)
-
+        standard = Artefact("standard", rho=rho, width=standard_width)
         _place(instrument, standard, prompt, f"place the diffuse standard (rho = {rho:g})")
         _lamp_up(instrument, lamp_intensity, lamp_timeout_s)
         for phi_i, phi_r in geometry:
@@ -363,20 +341,14 @@ def _mirror_peaks(
     return peaks, scans
 
 
-def _mirror_sample(divergence_deg: float, ior):
-    def make():
-        from drivers.sim.virtual_sample import MirrorSample
-
-        return MirrorSample(width=1.0, beam_divergence_deg=divergence_deg, ior=ior)
-
-    return make
+def _mirror_sample(divergence_deg: float, ior) -> Artefact:
+    return Artefact("mirror", width=1.0, beam_divergence_deg=divergence_deg, ior=ior)
 
 
 def _zero_offset(instrument: Any, axis: str) -> float | None:
-    cfg = getattr(instrument.gonio, "config", None)
     try:
-        return float(cfg.axis(axis).zero_offset_deg)  # type: ignore[union-attr]
-    except (AttributeError, KeyError, TypeError):
+        return float(instrument.gonio.config.axis(axis).zero_offset_deg)
+    except KeyError:
         return None
 
 
@@ -610,11 +582,7 @@ def run_detector_range(
         _configure(instrument, configure_detector, nplc)
         dark_A, u_dark = _dark(instrument, dark, n_average)
 
-        def standard():
-            from drivers.sim.virtual_sample import LambertianStandard
-
-            return LambertianStandard(rho)
-
+        standard = Artefact("standard", rho=rho)
         _place(instrument, standard, prompt, f"place the diffuse standard (rho = {rho:g})")
         _lamp_up(instrument, max(levels), lamp_timeout_s)
         _move(instrument, *geometry)

@@ -7,9 +7,9 @@ a real port or socket, never a different code path.
 
 from __future__ import annotations
 
-from collections.abc import Mapping
+from collections.abc import Callable, Mapping
 from dataclasses import dataclass
-from typing import Protocol, runtime_checkable
+from typing import Any, Literal, Protocol, runtime_checkable
 
 from drivers.errors import DeviceError
 
@@ -114,3 +114,56 @@ class Detector(Protocol):
     def read(self, n_average: int = 1) -> Reading: ...
 
     def close(self) -> None: ...
+
+
+@runtime_checkable
+class ServoDiagnostics(Protocol):
+    """A goniometer whose servos report hardware errors and switch torque (the Dynamixel one)."""
+
+    torque_enabled: bool | None
+
+    def hardware_errors(self) -> dict[str, int]: ...
+
+    def torque(self, on: bool) -> None: ...
+
+
+@dataclass(frozen=True)
+class Artefact:
+    """A calibration artefact to put in the beam: ``standard`` (diffuse, reflectance ``rho``,
+    ``width``) or ``mirror`` (flat, ``beam_divergence_deg``, refractive index ``ior``)."""
+
+    kind: Literal["standard", "mirror"]
+    rho: float = 1.0
+    width: float = 1.0
+    beam_divergence_deg: float = 0.0
+    ior: Any = None
+
+
+Prompt = Callable[[str], None]
+
+
+@runtime_checkable
+class SampleChanger(Protocol):
+    """Puts a calibration artefact in the beam and the sample back: the operator on hardware
+    (:class:`OperatorSampleChanger`), the simulator's own in ``drivers/sim/``."""
+
+    def place(self, artefact: Artefact, message: str, prompt: Prompt | None = None) -> None:
+        """Put ``artefact`` in the beam (``message`` says what to the operator)."""
+
+    def restore(self) -> None:
+        """Put the sample under test back (after a calibration)."""
+
+
+class OperatorSampleChanger:
+    """Hardware: the operator places the artefact when ``prompt(message)`` asks; without a
+    prompt that is bad input (nobody to ask)."""
+
+    def place(self, artefact: Artefact, message: str, prompt: Prompt | None = None) -> None:
+        if prompt is None:
+            from common.errors import InputError
+
+            raise InputError(f"calibration needs an operator: {message} (no prompt was given)")
+        prompt(message)
+
+    def restore(self) -> None:
+        """The operator puts the sample back when the next run asks for it: nothing to do."""

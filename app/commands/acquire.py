@@ -101,7 +101,7 @@ def _step(plan: Plan) -> float:
 
 
 def _simulated(args: argparse.Namespace, step: float, meta: dict[str, Any] | None = None):
-    from app.instrument import SimulatedInstrument
+    from app.sim_instrument import SimulatedInstrument
     from app.simserve import DEFAULT_SAMPLE, load_sample
 
     m = meta or {}
@@ -149,7 +149,7 @@ def _say(msg: str) -> None:
 def _print_dry_run(plan: Plan, inst, skip: frozenset[int]) -> None:
     d = dry_run(plan, inst.config.limits(), inst.config.motion(), skip=skip)
     _say(f"plan '{plan.name}': {d.summary()}")
-    if getattr(inst, "simulated", False) and inst.options.speed == "fast":
+    if inst.simulated and inst.options.speed == "fast":
         _say("  (the ETA is instrument time; the fast simulated clock runs it much faster)")
     for p, why in d.unreachable[:5]:
         _say(f"  unreachable #{p.index} ({p.theta_deg:g}, {p.phi_i_deg:g}, {p.phi_r_deg:g}): {why}")

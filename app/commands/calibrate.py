@@ -58,7 +58,7 @@ def register(sub: argparse._SubParsersAction) -> None:
 
 def _instrument(args: argparse.Namespace) -> Any:
     if args.simulated:
-        from app.instrument import SimulatedInstrument
+        from app.sim_instrument import SimulatedInstrument
 
         if args.noise is not None and not 0 <= args.noise < 1:
             raise InputError(f"--noise: must be in [0, 1), not {args.noise}")
@@ -121,8 +121,6 @@ def run(args: argparse.Namespace) -> int:
             path = store.save(rec)
             print(P.describe(rec))
             print(f"  saved {path}")
-        if hasattr(inst, "restore_sample"):
-            inst.restore_sample()
     if "mirror-zero" in done and not args.simulated:
         z = done["mirror-zero"].values
         if "light_zero_offset_deg" in z:

@@ -65,9 +65,9 @@ class InstrumentLink:
         out: dict[str, Any] = {"time": time.time()}
         g = self.goniometer
         out["positions"] = g.positions()
-        hw = getattr(g, "hardware_errors", None)
-        out["servo_errors"] = hw() if callable(hw) else {}
-        out["torque"] = getattr(g, "torque_enabled", None)
+        diag = self.instrument.servo_diagnostics
+        out["servo_errors"] = diag.hardware_errors() if diag is not None else {}
+        out["torque"] = diag.torque_enabled if diag is not None else None
         st = self.lamp.status()
         out["lamp"] = st
         try:
@@ -77,11 +77,11 @@ class InstrumentLink:
         return out
 
     def torque(self, on: bool) -> None:
-        f = getattr(self.goniometer, "torque", None)
-        if not callable(f):
+        diag = self.instrument.servo_diagnostics
+        if diag is None:
             raise RuntimeError("this goniometer has no torque control")
         with self.lock:
-            f(on)
+            diag.torque(on)
 
     def lamp_on(self, intensity: float = 1.0) -> None:
         with self.lock:

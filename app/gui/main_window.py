@@ -73,10 +73,11 @@ ORGANISATION = "microbrdf"
 def default_instrument_factory(
     simulated: bool, config_path: str, sample: str | Path | None = None
 ) -> Any:
-    """A connected instrument: :class:`app.instrument.SimulatedInstrument` (with the config's
+    """A connected instrument: :class:`app.sim_instrument.SimulatedInstrument` (with the config's
     tables when a path is given; ``sample``: the profile CSV in its beam, None: the bundled one)
     or :class:`app.instrument.Instrument` from the config file."""
-    from app.instrument import Instrument, SimulatedInstrument
+    from app.instrument import Instrument
+    from app.sim_instrument import SimulatedInstrument
 
     if simulated:
         from app.simserve import DEFAULT_SAMPLE, load_sample
@@ -928,11 +929,7 @@ class MainWindow(QMainWindow):
                 kw["dark"] = store.latest("dark", iid)
                 kw["zero"] = store.latest("mirror_zero", iid)
             with link.lock:
-                try:
-                    rec = fn(inst, **kw)
-                finally:
-                    if hasattr(inst, "restore_sample"):
-                        inst.restore_sample()
+                rec = fn(inst, **kw)  # the instrument's sample changer puts the sample back
             return rec, store.save(rec)
 
         def done(result) -> None:

@@ -7,7 +7,7 @@ import threading
 
 import pytest
 
-from app.instrument import SimulatedInstrument
+from app.sim_instrument import SimulatedInstrument
 from drivers.sim.virtual_sample import LambertianStandard, MirrorSample
 
 
@@ -43,7 +43,7 @@ def test_simulated_instrument_moves_reads_and_closes_lamp_off():
             * lamp_emu.output()
         )
         assert r.value == pytest.approx(expect, rel=0.02)
-        inst.restore_sample()
+        inst.set_sample(inst.sample_under_test)
     assert not lamp_emu.is_on  # switched off by close
     assert _threads() <= before | {"MainThread"}
 

@@ -23,6 +23,7 @@ from drivers.light_source import LampConfig, ModbusLightSource
 from drivers.sim.clock import SimClock
 from drivers.sim.dynamixel_bus import DynamixelBusEmulator
 from drivers.sim.lamp_server import LampControllerEmulator, LampPhysics
+from drivers.sim.sample_changer import SimSampleChanger
 from drivers.sim.scpi_detector import DetectorEmulatorConfig, ScpiDetectorEmulator
 from drivers.sim.virtual_sample import LambertianStandard
 from drivers.sim.world import SimWorld
@@ -43,7 +44,7 @@ def axes(zero_error: dict[str, float] | None = None) -> tuple[AxisConfig, ...]:
 class Rig:
     """The assembled instrument (see the module docstring)."""
 
-    instrument_id = "test-rig"
+    name = "test-rig"
 
     def __init__(
         self,
@@ -69,6 +70,7 @@ class Rig:
             responsivity=0.5, irradiance=1e-3, acceptance_deg=1.0,
         )  # fmt: skip
         self.response = response
+        self.sample_changer = SimSampleChanger(lambda: self.world.sample, self.set_sample)
         emu_cfg = DetectorEmulatorConfig(seed=seed)
         self.meter = ScpiDetectorEmulator(
             self.clock, self._signal, emu_cfg.quiet() if quiet else emu_cfg

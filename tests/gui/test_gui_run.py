@@ -129,7 +129,11 @@ def test_live_estimates_reach_views_and_session(qtbot, window, messages):
     s = read_session(w.last_session_path)
     assert [e.point_count for e in s.estimates] == [e.point_count for e in w.data.estimates]
     np.testing.assert_allclose(s.estimates[-1].x, doc_est.x)
-    # drawn: the profile view holds the estimate, the residual map has values
+    # the final estimate of the points measured (made before the stop document) is stored last
+    assert s.estimates[-1].point_count == len(s.points)
+    # drawn: the profile view holds the newest estimate, the residual map has values
+    qtbot.waitUntil(lambda: w.views.results[90.0].point_count == len(s.points), timeout=10_000)
+    res = w.views.results[90.0]
     w.views.redraw(force=True)
     x, _ = w.views.i_prof.getData()
     np.testing.assert_allclose(x, res.estimate.profile.x)

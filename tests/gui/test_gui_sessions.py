@@ -105,9 +105,9 @@ def test_newer_format_version_refused(qtbot, window, messages, session_file, tmp
 def test_follow_session_being_written(qtbot, window, messages, tmp_path):
     """A session open while its run is still writing it grows in the window (SessionTail)."""
     from app.engine import RunEngine
-    from app.instrument import SimulatedInstrument
     from app.plans import resolve_plan
     from app.session import SessionWriter
+    from app.sim_instrument import SimulatedInstrument
 
     w = window
     path = tmp_path / "live.h5"
