@@ -14,6 +14,8 @@ docs/calibration.md. Exit status: 0 done, 1 a device fault (lamp off), 2 bad inp
 from __future__ import annotations
 
 import argparse
+import sys
+from functools import partial
 from pathlib import Path
 from typing import Any
 
@@ -82,7 +84,36 @@ def _prompt(message: str) -> None:
     input(f"calibration: {message}, then press Enter ")
 
 
+def _through_engine(inst: Any, step: str, fn: Any) -> Any:
+    """One step run by the engine (app/run/procedure.py); Ctrl-C or SIGTERM aborts it at the
+    next device command: lamp off, arms parked."""
+    import signal
+    import threading
+
+    from app.run.procedure import ProcedureAborted, run_procedure
+
+    engines: list[Any] = []
+
+    def on_signal(signum, _frame) -> None:
+        for e in engines:
+            e.abort(f"interrupted ({signal.Signals(signum).name})")
+
+    old = {}
+    if threading.current_thread() is threading.main_thread():
+        for sig in (signal.SIGINT, signal.SIGTERM):
+            old[sig] = signal.signal(sig, on_signal)
+    try:
+        return run_procedure(inst, step.replace("-", "_"), fn, on_engine=engines.append)
+    except ProcedureAborted as exc:
+        print(f"microbrdf: {exc}: lamp off, arms parked", file=sys.stderr)
+        raise KeyboardInterrupt from None
+    finally:
+        for sig, h in old.items():
+            signal.signal(sig, h)
+
+
 def run(args: argparse.Namespace) -> int:
+    from app.run.procedure import SEQUENCE
     from calibration import procedures as P
     from calibration.records import CalibrationStore
 
@@ -95,7 +126,7 @@ def run(args: argparse.Namespace) -> int:
     with inst:
         iid = P.instrument_id(inst)
         steps = (
-            ["dark", "mirror-zero", "reference", "detector-range"]
+            [k.replace("_", "-") for k in SEQUENCE] + ["detector-range"]  # the GUI's order too
             if args.what == "all"
             else [args.what]
         )
@@ -104,19 +135,21 @@ def run(args: argparse.Namespace) -> int:
             dark = done.get("dark") or store.latest("dark", iid)
             zero = done.get("mirror-zero")
             if step == "dark":
-                rec = P.run_dark(inst)
+                fn = P.run_dark
             elif step == "reference":
-                rec = P.run_reference(inst, rho=args.rho, dark=dark, zero=zero, u_rho=args.u_rho,
-                                      **common)  # fmt: skip
+                fn = partial(P.run_reference, rho=args.rho, dark=dark, zero=zero,
+                             u_rho=args.u_rho, **common)  # fmt: skip
             elif step == "mirror-zero":
-                rec = P.run_mirror_zero(inst, light_zero=args.light_zero, **common)
+                fn = partial(P.run_mirror_zero, light_zero=args.light_zero, **common)
             elif step == "direct-beam":
                 zero = store.latest("mirror_zero", iid)
-                rec = P.run_direct_beam(
-                    inst, mirror_reflectance=args.mirror_reflectance, zero=zero, **common
-                )
+                fn = partial(
+                    P.run_direct_beam, mirror_reflectance=args.mirror_reflectance, zero=zero,
+                    **common,
+                )  # fmt: skip
             else:
-                rec = P.run_detector_range(inst, rho=args.rho, dark=dark, prompt=prompt)
+                fn = partial(P.run_detector_range, rho=args.rho, dark=dark, prompt=prompt)
+            rec = _through_engine(inst, step, fn)  # documents, Ctrl-C aborts safely
             done[step] = rec
             path = store.save(rec)
             print(P.describe(rec))

@@ -1,6 +1,7 @@
-"""The Calibration tab: a guided dark → reference → mirror-zero sequence, with the records.
+"""The Calibration tab: a guided dark → mirror-zero → reference sequence, with the records.
 
-The steps call ``calibration.procedures`` (``run_dark``, ``run_reference``, ``run_mirror_zero``)
+The steps call ``calibration.procedures`` (``run_dark``, ``run_mirror_zero``, ``run_reference``),
+run by the engine (:mod:`app.run.procedure`: documents, pause, abort, safe stop),
 when that module exists; without it the tab says "calibration package not available" and the
 buttons stay disabled. The main window runs each step in a worker thread and hands the result
 (a :class:`calibration.records.CalibrationRecord`) to :meth:`CalibrationPanel.show_record`.
@@ -28,18 +29,18 @@ from PySide6.QtWidgets import (
 STEPS = (
     ("dark", "1. Dark", "run_dark", "lamp off (or beam blocked): the detector's dark current"),
     (
-        "reference",
-        "2. Reference",
-        "run_reference",
-        "a reference standard in the beam: the instrument constant K",
-    ),
-    (
         "mirror_zero",
-        "3. Mirror zero",
+        "2. Mirror zero",
         "run_mirror_zero",
         "a flat mirror: the arms' zero errors from the specular peak",
     ),
-)
+    (
+        "reference",
+        "3. Reference",
+        "run_reference",
+        "a reference standard in the beam: the instrument constant K (corrected by the zero)",
+    ),
+)  # the order of app.run.procedure.SEQUENCE, as `microbrdf calibrate all`
 
 
 def procedures_module() -> Any | None:

@@ -155,6 +155,7 @@ class MainWindow(QMainWindow):
         self._calibrating = False
         self._closing = False
         self._prompter = OperatorPrompt(self)
+        self._procedure = None  # the engine of a calibration step in progress
         self.last_stop: StopDoc | None = None
         self.last_session_path: Path | None = None
         #: the session file of the next run (None: a new name in the session folder)
@@ -611,16 +612,23 @@ class MainWindow(QMainWindow):
             self.pause_run()
 
     def pause_run(self) -> None:
+        if self._procedure is not None:
+            self._procedure.pause()
         if self.run is not None and self.run.active:
             self.run.pause()
             self._update_controls()
 
     def resume_run(self) -> None:
+        if self._procedure is not None:
+            self._procedure.resume()
         if self.run is not None and self.run.active:
             self.run.resume()
             self._update_controls()
 
     def abort_run(self) -> None:
+        proc = self._procedure
+        if proc is not None:
+            proc.abort("calibration aborted by the user")
         if self.run is not None and self.run.active:
             self.run.abort()
             self._update_controls()
@@ -632,6 +640,8 @@ class MainWindow(QMainWindow):
             return
         log.warning("EMERGENCY STOP")
         fn = run.emergency_stop if run is not None else link.emergency_stop
+        if self._procedure is not None:
+            self._procedure.emergency_stop()
 
         def done(errors: list[str]) -> None:
             for e in errors:
@@ -744,7 +754,7 @@ class MainWindow(QMainWindow):
     def _update_controls(self) -> None:
         connected = self.link is not None
         state = self.run.state() if self.run is not None else "idle"
-        active = state in ("running", "paused", "aborting") or self._starting
+        active = state in ("running", "paused", "aborting") or self._starting or self._calibrating
         self.act_start.setEnabled(connected and not active)
         self.act_pause.setEnabled(state == "running")
         self.act_pause.setEnabled(active and state != "aborting")
@@ -928,8 +938,13 @@ class MainWindow(QMainWindow):
             if kind == "reference":
                 kw["dark"] = store.latest("dark", iid)
                 kw["zero"] = store.latest("mirror_zero", iid)
-            with link.lock:
-                rec = fn(inst, **kw)  # the instrument's sample changer puts the sample back
+            from functools import partial
+
+            from app.run.procedure import run_procedure
+
+            with link.lock:  # run by the engine: the run bar's pause / abort / stop apply
+                rec = run_procedure(inst, kind, partial(fn, **kw), on_engine=self._set_procedure)
+            self._procedure = None
             return rec, store.save(rec)
 
         def done(result) -> None:
@@ -947,6 +962,10 @@ class MainWindow(QMainWindow):
             self._update_controls()
 
         self.tasks.submit(work, done, failed)
+
+    def _set_procedure(self, engine) -> None:
+        """The engine running a calibration step (worker thread): the run bar acts on it."""
+        self._procedure = engine
 
     # ================================================================ closing
     def closeEvent(self, event) -> None:  # noqa: N802 - Qt API

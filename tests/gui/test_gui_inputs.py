@@ -136,13 +136,21 @@ def test_calibration_sequence(qtbot, window, messages, tmp_path):
     panel.buttons["dark"].click()
     qtbot.waitUntil(lambda: "done" in panel.results["dark"].text(), timeout=10_000)
     assert "dark_A" in panel.results["dark"].text()
+    # the order of `calibrate all`: dark, mirror zero, then the reference corrected by it
+    assert [panel.buttons[k].text()[:2] for k in ("dark", "mirror_zero", "reference")] == [
+        "1.", "2.", "3.",
+    ]  # fmt: skip
+    panel.buttons["mirror_zero"].click()
+    qtbot.waitUntil(lambda: "done" in panel.results["mirror_zero"].text(), timeout=20_000)
     panel.buttons["reference"].click()
     qtbot.waitUntil(lambda: "done" in panel.results["reference"].text(), timeout=10_000)
     recs = CalibrationStore(tmp_path / "data" / "calibrations").list(instrument="simulated")
-    assert [r.kind for r in recs] == ["dark", "reference"]
-    ref = recs[1]
+    assert sorted(r.kind for r in recs) == ["dark", "mirror_zero", "reference"]
+    zero = next(r for r in recs if r.kind == "mirror_zero")
+    assert abs(zero.value("detector_zero_error_deg")) < 0.02  # the simulator's true zero is 0
+    ref = next(r for r in recs if r.kind == "reference")
     assert ref.value("K_A") > 0 and ref.created in panel.results["reference"].text()
-    qtbot.waitUntil(lambda: panel.table.rowCount() == 2, timeout=5_000)
+    qtbot.waitUntil(lambda: panel.table.rowCount() == 3, timeout=5_000)
     assert panel.table.item(0, 0).text() == "reference"  # newest first, with its date
     assert panel.table.item(0, 1).text() == ref.created
     assert not messages, messages.texts()
