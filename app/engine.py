@@ -165,6 +165,7 @@ class RunEngine:
         self._remaining_model: np.ndarray = np.zeros(1)
         self._done = 0
         self._t_start = math.nan
+        self._t_end = math.nan  # the run's end: the elapsed time stops there
         self.stop_doc: StopDoc | None = None
         self.subscriber_errors: list[str] = []
         self._stopped = False  # the stop document is out: nothing more is published
@@ -327,7 +328,8 @@ class RunEngine:
         """Done/total this run and the ETA (motion model, scaled by the pace so far)."""
         with self._lock:
             done, total = self._done, len(self._route)
-            elapsed = time.monotonic() - self._t_start if math.isfinite(self._t_start) else 0.0
+            end = self._t_end if math.isfinite(self._t_end) else time.monotonic()
+            elapsed = end - self._t_start if math.isfinite(self._t_start) else 0.0
             if total == 0:
                 return Progress(self._state, done, total, elapsed, 0.0)
             remaining = float(self._remaining_model[min(done, total)])
@@ -483,6 +485,7 @@ class RunEngine:
                 stop = replace(stop, exit_status="failed", reason=str(exc))
                 self.stop_doc = stop
         with self._lock:
+            self._t_end = time.monotonic()
             self._state = "done" if stop.exit_status in ("success", "aborted") else "failed"
             self._wake.notify_all()
 

@@ -192,9 +192,10 @@ class DynamixelBus:
                 if last_id is None:
                     last_id = dxl_id
                 reply = self.ph.getTxRxResult(result)
-                # a retried fault is logged in full but quietly; the final failure is an error
+                # a retried fault is logged in full but at DEBUG (a busy bus retries often: at
+                # INFO it flooded the GUI's log panel); the final failure is an error
                 log.log(
-                    logging.INFO if result in _RETRYABLE and k < self.retries else logging.WARNING,
+                    logging.DEBUG if result in _RETRYABLE and k < self.retries else logging.WARNING,
                     "%s: %s: %s: %s (result %d), attempt %d of %d",
                     self.device, self._who(last_id), request, reply, result, k + 1,
                     self.retries + 1,

@@ -6,6 +6,10 @@ set -euo pipefail
 cd "$(dirname "$0")/.."
 out=demo-output
 mkdir -p "$out"
+# everything the demo writes stays in demo-output/: a fresh calibration store (so the simulated
+# instrument is calibrated, dark and reference, as the README says) and the sessions
+rm -rf "$out/data" "$out/gui-session.h5"
+export MICROBRDF_DATA_DIR="$PWD/$out/data" MICROBRDF_SESSION_DIR="$PWD/$out/sessions"
 bin=.venv/bin/microbrdf
 sample=config/examples/facets-half-degree.csv
 step=${DEMO_STEP_DEG:-1}
@@ -23,6 +27,7 @@ $bin estimate "$out/session.h5" --out "$out/estimate.csv" --report "$out/estimat
   --plot "$out/estimate.png"
 
 echo "== 4. the application, offscreen, after 200 points"
-QT_QPA_PLATFORM=offscreen $bin gui --simulated --screenshot "$out/gui.png" --after-points 200
+QT_QPA_PLATFORM=offscreen $bin gui --simulated --sample "$sample" --out "$out/gui-session.h5" \
+  --screenshot "$out/gui.png" --after-points 200
 
 echo "wrote: $(cd "$out" && ls | tr '\n' ' ')"

@@ -81,8 +81,39 @@ def run_gui(
         win.connect_instrument(simulated, config or "")
     if session and not screenshot:
         QTimer.singleShot(0, win, lambda: win.open_session(session))
-    app.exec()
+    restore = _close_on_signals(win, status)
+    try:
+        app.exec()
+    finally:
+        restore()
     return status["code"]
+
+
+def _close_on_signals(win, status: dict):
+    """SIGTERM and SIGINT close the window as its Quit does: the run is aborted (lamp off, arms
+    parked) and the session closed with its status, never left 'running'; exit status 130.
+    Python runs signal handlers only between bytecodes, so a timer gives it the chance while
+    Qt's event loop waits. Returns the function that puts the old handlers back."""
+    import signal
+
+    from PySide6.QtCore import QTimer
+
+    def on_signal(signum, _frame) -> None:
+        log.warning("%s: closing (the run is aborted safely)", signal.Signals(signum).name)
+        status["code"] = 130
+        QTimer.singleShot(0, win, win.close)
+
+    old = {s: signal.signal(s, on_signal) for s in (signal.SIGTERM, signal.SIGINT)}
+    tick = QTimer(win)
+    tick.timeout.connect(lambda: None)
+    tick.start(200)
+
+    def restore() -> None:
+        tick.stop()
+        for s, h in old.items():
+            signal.signal(s, h)
+
+    return restore
 
 
 #: The smallest window a screenshot is grabbed at (a 1280 x 800 laptop screen).

@@ -105,6 +105,15 @@ def default_instrument_factory(
     return inst
 
 
+def default_size(screen) -> tuple[int, int]:
+    """The first window size: 90 % of the screen's free area, at most 1600 × 1000 (1920 × 1080:
+    1600 × 1000; a 1280 × 800 laptop: about 1150 × 700)."""
+    if screen is None:
+        return 1280, 800
+    g = screen.availableGeometry()
+    return min(1600, int(0.9 * g.width())), min(1000, int(0.9 * g.height()))
+
+
 def default_session_dir() -> Path:
     env = os.environ.get("MICROBRDF_SESSION_DIR")
     if env:
@@ -341,7 +350,7 @@ class MainWindow(QMainWindow):
         if geo is not None:
             self.restoreGeometry(geo)
         else:
-            self.resize(1600, 1000)
+            self.resize(*default_size(self.screen()))
         self.instrument_panel.config_path.setText(str(s.value("instrument/config", "")))
         if str(s.value("instrument/simulated", "true")) == "false":
             self.instrument_panel.real.setChecked(True)
@@ -378,6 +387,7 @@ class MainWindow(QMainWindow):
         return [str(x) for x in (v or [])]
 
     def _add_recent(self, path: str) -> None:
+        path = str(Path(path).resolve())  # a relative path means nothing once the folder changes
         files = [path] + [p for p in self.recent_files() if p != path]
         self.settings.setValue("sessions/recent", files[:MAX_RECENT])
         self._rebuild_recent()
@@ -529,7 +539,6 @@ class MainWindow(QMainWindow):
             return
         limits = self.link.limits()
         check = check_plan(plan, limits)
-        outside = [(p, r) for p, r in check.unreachable if "soft limits" in r]
         if not check.reachable:
             first = "; ".join(f"#{p.index}: {r}" for p, r in check.unreachable[:3])
             self.message(
@@ -538,19 +547,21 @@ class MainWindow(QMainWindow):
                 f"plan {plan.name}: no point is reachable ({first})",
             )
             return
-        if outside:
+        if check.unreachable:
+            # one line in the log and the plan tab, with the engine's count (all unreachable
+            # points, whatever the reason); no pop-up over the plots on every start
             first = "; ".join(
                 f"#{p.index} (theta {p.theta_deg:g}, phi_i {p.phi_i_deg:g}, "
                 f"phi_r {p.phi_r_deg:g}): {r}"
-                for p, r in outside[:3]
+                for p, r in check.unreachable[:3]
             )
-            self.message(
-                "warning",
-                "Plan outside the limits",
-                f"plan {plan.name}: {len(outside)} of {check.total}"
-                f" points are outside the soft limits and will not be measured: {first}"
-                + (f"; and {len(outside) - 3} more" if len(outside) > 3 else ""),
+            n = len(check.unreachable)
+            text = (
+                f"plan {plan.name}: {n} of {check.total} points are unreachable and will not "
+                f"be measured: {first}" + (f"; and {n - 3} more" if n > 3 else "")
             )
+            log.warning("%s", text)
+            self.plan_panel.show_warning(text)
         if self.next_session_path is not None:
             path, self.next_session_path = self.next_session_path, None
         else:
@@ -728,6 +739,10 @@ class MainWindow(QMainWindow):
 
     def _tick(self) -> None:
         self._request_estimates()
+        busy = not self.live.idle
+        if busy != self.views.estimating:
+            self.views.estimating = busy
+            self.views.mark_dirty()
         t0 = time.perf_counter()
         if self.views.redraw():
             self.redraws += 1

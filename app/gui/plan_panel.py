@@ -247,3 +247,6 @@ class PlanPanel(QWidget):
 
     def show_error(self, text: str) -> None:
         self.summary.setText(f'<span style="color:#c00000">{text}</span>')
+
+    def show_warning(self, text: str) -> None:
+        self.summary.setText(f'<span style="color:#a06000">{text}</span>')

@@ -32,6 +32,7 @@ from PySide6.QtWidgets import (
 )
 
 from app.gui.rundata import PlaneGrid, RunData
+from app.run.live_estimate import MIN_SAMPLES
 from app.run.live_estimate import LiveResult as EstimateResult
 from estimation.faces import half_vector_lines
 
@@ -55,6 +56,18 @@ def colour(k: int) -> tuple[int, int, int]:
     return _COLOURS[k % len(_COLOURS)]
 
 
+#: The smallest V range a V plot shows (V per unit width of a unit-width sample is 0.01–1): pure
+#: noise then looks flat, as it is, instead of being auto-scaled into something like data.
+MIN_V_RANGE = 1e-3
+
+
+def _plain_axes(w: pg.PlotWidget) -> None:
+    """Tick labels in the plotted unit: no automatic SI prefix (an empty plot would say
+    "phi_i (deg) (x0.001)", a noise trace "V (x1e-12)")."""
+    for name in ("left", "bottom"):
+        w.getAxis(name).enableAutoSIPrefix(False)
+
+
 def _plot(title: str, x: str, y: str) -> pg.PlotWidget:
     w = pg.PlotWidget()
     w.setTitle(title, size="10pt")
@@ -62,7 +75,24 @@ def _plot(title: str, x: str, y: str) -> pg.PlotWidget:
     w.setLabel("left", y)
     w.showGrid(x=True, y=True, alpha=0.25)
     w.setMinimumSize(220, 180)
+    _plain_axes(w)
     return w
+
+
+def _key(*items: tuple[str, tuple[int, int, int]]) -> str:
+    """A legend in the title line (legends inside the plot sat on the data)."""
+    return "  ".join(
+        f'<span style="color:#{r:02x}{g:02x}{b:02x}">■</span> {t}' for t, (r, g, b) in items
+    )
+
+
+def _v_range(w: pg.PlotWidget, values: np.ndarray, top: float) -> None:
+    """y from min(0, data) to at least ``top`` (the grid's largest V) and :data:`MIN_V_RANGE`."""
+    v = np.asarray(values, dtype=float)
+    v = v[np.isfinite(v)]
+    lo = min(0.0, float(v.min())) if v.size else 0.0
+    hi = max(float(v.max()) if v.size else 0.0, top if np.isfinite(top) else 0.0, MIN_V_RANGE)
+    w.setYRange(lo, hi, padding=0.05)
 
 
 class HeatMap(pg.PlotWidget):
@@ -71,8 +101,10 @@ class HeatMap(pg.PlotWidget):
     def __init__(self, title: str, cmap: str = "viridis", symmetric: bool = False) -> None:
         super().__init__()
         self.setTitle(title, size="10pt")
-        self.setLabel("bottom", "phi_i (deg)")
-        self.setLabel("left", "phi_r (deg)")
+        # phi_r across, phi_i up: the plan's "lower" side (phi_i < phi_r) is the lower triangle
+        self.setLabel("bottom", "phi_r (deg)")
+        self.setLabel("left", "phi_i (deg)")
+        _plain_axes(self)
         self.setAspectLocked(True)
         self.image = pg.ImageItem()
         self.addItem(self.image)
@@ -95,7 +127,8 @@ class HeatMap(pg.PlotWidget):
             lo, hi = -m, m
         if hi <= lo:
             hi = lo + (abs(lo) or 1.0) * 1e-6
-        self.image.setImage(np.asarray(grid, dtype=float), autoLevels=False, levels=(lo, hi))
+        # grid[i, j] is (phi_i, phi_r); the image is indexed [x, y] = [phi_r, phi_i]
+        self.image.setImage(np.asarray(grid, dtype=float).T, autoLevels=False, levels=(lo, hi))
         self.bar.setLevels((lo, hi))
         if self._shape != grid.shape:
             self._shape = grid.shape
@@ -137,28 +170,35 @@ class LiveViews(QWidget):
             top.addWidget(w)
         top.addWidget(self.summary, 1)
 
-        self.heat = HeatMap("V over (phi_i, phi_r)", "viridis")
+        self.heat = HeatMap("V", "viridis")
         self.slice = _plot("half-vector slice", "phi_i (deg)", "V")
-        self.slice.addLegend(offset=(5, 5))
         self.dh = _plot("d(h) = max V along h", "h (deg)", "d(h)")
-        self.dm = _plot("d_m = d(h) - V (shadowed length)", "phi_i (deg)", "d_m")
+        self.dm = _plot("shadowed length d(h) - V", "phi_i (deg)", "d_m")
         self.inter = _plot("grazing-line intersections", "x", "z")
         self.inter.setAspectLocked(True)
-        self.profile = _plot("estimated cross-section", "x", "z")
+        self.profile = _plot("cross-section", "x", "z")
         self.profile.setAspectLocked(True)
-        self.profile.addLegend(offset=(5, 5))
+        # a diverging map for the signed residual, centred on 0
         self.resid = HeatMap("residual V_model - V", "CET-D1", symmetric=True)
 
+        # the two heat maps get the wide first column (they are square, aspect-locked)
         grid = QGridLayout()
         grid.setSpacing(4)
-        views = [self.heat, self.slice, self.dh, self.dm, self.inter, self.profile, self.resid]
-        for k, w in enumerate(views):
-            grid.addWidget(w, k // 4, k % 4)
+        grid.addWidget(self.heat, 0, 0)
+        grid.addWidget(self.resid, 1, 0)
+        for k, w in enumerate([self.slice, self.dh, self.dm, self.inter, self.profile]):
+            grid.addWidget(w, k // 3, 1 + k % 3)
         self.info = QLabel()
         self.info.setWordWrap(True)
         self.info.setAlignment(Qt.AlignmentFlag.AlignTop | Qt.AlignmentFlag.AlignLeft)
         self.info.setTextInteractionFlags(Qt.TextInteractionFlag.TextSelectableByMouse)
+        self.info.setMinimumWidth(200)
         grid.addWidget(self.info, 1, 3)
+        grid.setColumnStretch(0, 3)
+        for c in (1, 2, 3):
+            grid.setColumnStretch(c, 2)
+        #: set by the window while the estimator works on the data shown
+        self.estimating = False
         lay = QVBoxLayout(self)
         lay.setContentsMargins(2, 2, 2, 2)
         lay.addLayout(top)
@@ -305,7 +345,7 @@ class LiveViews(QWidget):
             self.heat.set_grid(g.phi, g.signal)
         else:
             calibrated = self.data is not None and self.data.calibrated
-            kind = "V" if calibrated else "V (relative, uncalibrated)"
+            kind = "V" if calibrated else "V (no calibration yet: see net current)"
             self.heat.setTitle(f"{kind}, theta {g.theta_deg:g} deg", size="10pt")
             self.heat.set_grid(g.phi, g.V)
 
@@ -321,7 +361,10 @@ class LiveViews(QWidget):
         s = g.step_deg
         m = int(round(2 * h / s))
         h = m * s / 2
-        self.slice.setTitle(f"half-vector slice h = {h:g} deg", size="10pt")
+        self.slice.setTitle(
+            f"slice h = {h:g} deg  " + _key(("measured", colour(0)), ("model", colour(3))),
+            size="10pt",
+        )
         i = np.arange(len(g.phi))
         j = m - 2 - i  # phi_i + phi_r = m·s with phi = (k+1)·s
         ok = (j >= 0) & (j < len(g.phi))
@@ -333,6 +376,7 @@ class LiveViews(QWidget):
             self.i_slice_model.setData(g.phi[i], est.V_model[i, j])
         else:
             self.i_slice_model.setData([], [])
+        _v_range(self.slice, v, float(np.nanmax(g.V)) if np.isfinite(g.V).any() else 0.0)
 
     def _lines(self, g: PlaneGrid):
         return half_vector_lines(g.V, g.step_deg)
@@ -344,6 +388,7 @@ class LiveViews(QWidget):
             h = np.array([ln.h_deg for ln in lines])
             d = np.array([np.max(ln.value) for ln in lines])
             self.i_dh.setData(h, d)
+            _v_range(self.dh, d, float(d.max()))
         if est is not None and est.faces:
             self.i_faces.setData([f.alpha_deg for f in est.faces], [f.length for f in est.faces])
         else:
@@ -374,6 +419,8 @@ class LiveViews(QWidget):
                 item.setData(*curves[k])
             else:
                 item.setData([], [])
+        if curves:
+            _v_range(self.dm, np.concatenate([c[1] for c in curves]), 0.0)
 
     def _draw_intersections(self, est) -> None:
         if est is None or est.profile is None:
@@ -422,6 +469,14 @@ class LiveViews(QWidget):
             self.i_stored.setData(stored.x, stored.z)
         else:
             self.i_stored.setData([], [])
+        self.profile.setTitle(
+            "cross-section  "
+            + _key(
+                ("estimate", colour(0)), ("stored", colour(2)), ("normals", colour(1)),
+                ("occluders", colour(3)),
+            ),
+            size="9pt",
+        )  # fmt: skip
         if est is None or est.profile is None:
             for it in (self.i_prof, self.i_normals, self.i_occ):
                 it.setData([], [])
@@ -446,6 +501,23 @@ class LiveViews(QWidget):
         r = res.estimate.V_model - res.V
         self.resid.set_grid(g.phi, np.where(np.isfinite(res.V), r, np.nan))
 
+    def _no_result_text(self, g: PlaneGrid) -> str:
+        """What to say while no estimate of the shown data is here."""
+        stored = self.data.latest_estimate(g.theta_deg) if self.data is not None else None
+        parts = []
+        if self.estimating:
+            parts.append(f"estimating from {g.vplane.measured} samples…")
+        elif g.vplane.measured < MIN_SAMPLES:
+            parts.append(f"none yet (needs at least {MIN_SAMPLES} samples with V)")
+        else:
+            parts.append("waiting for the estimator")
+        if stored is not None:
+            parts.append(
+                f"stored estimate after {stored.point_count} points: {len(stored.x) - 1} facets, "
+                f"residual rms {stored.residual_rms:.3g} (dashed)"
+            )
+        return "<br>".join(parts)
+
     def _draw_info(self, g: PlaneGrid | None, res: EstimateResult | None) -> None:
         if g is None:
             self.summary.setText("no data")
@@ -458,7 +530,7 @@ class LiveViews(QWidget):
             f"{g.step_deg:g} deg grid"
         )
         if res is None:
-            self.info.setText("<b>Estimate</b><br>none yet (needs more points)")
+            self.info.setText("<b>Estimate</b><br>" + self._no_result_text(g))
             return
         if res.estimate is None:
             self.info.setText(

@@ -42,6 +42,9 @@ log = logging.getLogger(__name__)
 
 Publish = Callable[[int, float, list[float], list[float], float], object]
 
+#: Fewer V samples than this in a plane: no estimate is attempted.
+MIN_SAMPLES = 12
+
 
 @dataclass
 class LiveResult:
@@ -83,7 +86,7 @@ class LiveEstimator:
         every: int = 500,
         step_deg: float | None = None,
         options: EstimateOptions | None = None,
-        min_points: int = 12,
+        min_points: int = MIN_SAMPLES,
         process: bool = False,
     ) -> None:
         if every < 1:

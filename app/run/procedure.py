@@ -18,6 +18,7 @@ dark → mirror zero → reference (corrected by that zero).
 from __future__ import annotations
 
 import logging
+import time
 from collections.abc import Callable
 from typing import Any
 
@@ -94,6 +95,7 @@ class ProcedureEngine(RunEngine):
 
     def _worker(self) -> None:
         status, reason = "success", ""
+        self._t_start = time.monotonic()
         try:
             with self._dispatch_lock:
                 self._dispatch(self._start_doc([]))
@@ -125,6 +127,7 @@ class ProcedureEngine(RunEngine):
             except _CriticalSubscriberError as exc:
                 log.error("critical subscriber failed on the stop document: %s", exc)
         with self._lock:
+            self._t_end = time.monotonic()
             self._state = "done" if status in ("success", "aborted") else "failed"
             self._wake.notify_all()
 

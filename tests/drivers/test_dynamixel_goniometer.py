@@ -206,9 +206,11 @@ def test_corrupt_reply_is_retried_and_logged(dxl_emulator_fast, gonio_fast, capl
     emu, g = dxl_emulator_fast, gonio_fast
     expected = g.positions()
     emu.faults.corrupt_replies(1)
-    with caplog.at_level(logging.INFO, logger="drivers.goniometer"):
+    with caplog.at_level(logging.DEBUG, logger="drivers.goniometer"):
         assert g.positions() == expected
     (rec,) = [r for r in caplog.records if "Incorrect status packet" in r.getMessage()]
+    assert rec.levelno == logging.DEBUG  # retried and answered: not for the log panel
+    assert not [r for r in caplog.records if r.levelno >= logging.INFO]
     assert "axis 'light' (ID 1)" in rec.getMessage() and "sync read" in rec.getMessage()
     assert "-3002" in rec.getMessage()
 
@@ -216,10 +218,11 @@ def test_corrupt_reply_is_retried_and_logged(dxl_emulator_fast, gonio_fast, capl
 def test_dropped_reply_is_retried(dxl_emulator_fast, gonio_fast, caplog):
     emu, g = dxl_emulator_fast, gonio_fast
     emu.faults.drop_replies(2)  # the light's and detector's replies to the first poll
-    with caplog.at_level(logging.INFO, logger="drivers.goniometer"):
+    with caplog.at_level(logging.DEBUG, logger="drivers.goniometer"):
         got = g.move({"light": 50.0})
     assert got["light"] == pytest.approx(50.0, abs=DEG)
     (rec,) = [r for r in caplog.records if "There is no status packet" in r.getMessage()]
+    assert rec.levelno == logging.DEBUG
     assert "axis 'light' (ID 1)" in rec.getMessage() and "attempt 1 of 4" in rec.getMessage()
 
 

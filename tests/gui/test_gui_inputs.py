@@ -81,13 +81,15 @@ def test_plan_outside_limits(qtbot, window, messages):
     assert (level, title) == ("error", "Plan outside the limits")
     assert "no point is reachable" in text and "light 1 deg outside soft limits [5, 175]" in text
 
-    # partly outside: a warning naming the points, and the run goes on with the rest
+    # partly outside: one line in the plan tab (no pop-up over the plots) naming the points,
+    # with the engine's count, and the run goes on with the rest
     for wdg, v in zip(pp.grid_pi + pp.grid_pr, (1, 31, 10, 150, 170, 20), strict=True):
         wdg.setValue(v)
+    n_messages = len(messages)
     w.start_run()
-    level, title, text = messages[-1]
-    assert (level, title) == ("warning", "Plan outside the limits")
-    assert "2 of 8 points" in text and "#0 (theta 90, phi_i 1, phi_r 150)" in text
+    assert len(messages) == n_messages  # no message box
+    text = pp.summary.text()
+    assert "2 of 8 points are unreachable" in text and "#0 (theta 90, phi_i 1, phi_r 150)" in text
     qtbot.waitUntil(lambda: w.last_stop is not None, timeout=15_000)
     assert w.last_stop.exit_status == "success" and w.last_stop.points == 6
     qtbot.waitUntil(lambda: not w.run.active, timeout=10_000)

@@ -1,0 +1,164 @@
+"""The GUI's lifecycle and looks (issue 14), each checked with a test that failed before the fix:
+SIGTERM closes the session with its status, the recent-files list holds absolute paths, the
+elapsed time stops with the run, a sensible first size on 1920 x 1080 and 1280 x 800 screens,
+plain axis labels, no flooding, and the screenshot of a whole headless run."""
+
+from __future__ import annotations
+
+import os
+import signal
+import subprocess
+import sys
+import time
+from pathlib import Path
+
+import numpy as np
+from PySide6.QtGui import QImage
+
+from app.session import read_session
+from tests.gui.conftest import connect_simulated
+
+ROOT = Path(__file__).resolve().parents[2]
+
+
+def _env(tmp_path: Path) -> dict[str, str]:
+    return {**os.environ, "QT_QPA_PLATFORM": "offscreen",
+            "MICROBRDF_DATA_DIR": str(tmp_path / "data"),
+            "XDG_CONFIG_HOME": str(tmp_path / "config")}  # fmt: skip
+
+
+def _points(path: Path) -> int:
+    try:
+        return len(read_session(path).points)
+    except Exception:  # noqa: BLE001 - not created yet
+        return 0
+
+
+def test_sigterm_closes_the_session_aborted(tmp_path):
+    out = tmp_path / "s.h5"
+    proc = subprocess.Popen(
+        [sys.executable, "-m", "app", "gui", "--simulated", "--plan", "paper@2", "--out",
+         str(out), "--screenshot", str(tmp_path / "x.png"), "--after-points", "end"],
+        cwd=ROOT, env=_env(tmp_path), stdout=subprocess.PIPE, stderr=subprocess.PIPE,
+    )  # fmt: skip
+    try:
+        deadline = time.monotonic() + 60
+        while _points(out) < 20 and time.monotonic() < deadline:
+            assert proc.poll() is None, proc.communicate()
+            time.sleep(0.2)
+        proc.send_signal(signal.SIGTERM)
+        rc = proc.wait(60)
+    finally:
+        if proc.poll() is None:
+            proc.kill()
+        proc.communicate()
+    assert rc == 130
+    s = read_session(out)
+    assert s.closed and s.exit_status == "aborted", (s.exit_status, s.exit_reason)
+    assert 20 <= len(s.points) < 3403
+
+
+def test_headless_whole_plan_screenshot(tmp_path):
+    """`gui --simulated --plan paper@5 --sample P.csv --out S.h5 --screenshot PNG
+    --after-points end` runs the plan to its end, grabs at least 1280 x 800 and exits 0."""
+    out, png = tmp_path / "s.h5", tmp_path / "shot.png"
+    sample = ROOT / "config" / "examples" / "facets-half-degree.csv"
+    r = subprocess.run(
+        [sys.executable, "-m", "app", "gui", "--simulated", "--plan", "paper@5", "--sample",
+         str(sample), "--out", str(out), "--screenshot", str(png), "--after-points", "end"],
+        cwd=ROOT, env=_env(tmp_path), capture_output=True, text=True, timeout=180,
+    )  # fmt: skip
+    assert r.returncode == 0, r.stderr
+    s = read_session(out)
+    assert s.closed and s.exit_status == "success" and len(s.points) == 561
+    assert s.sample["name"] == "facets-half-degree"
+    img = QImage(str(png))
+    assert img.width() >= 1280 and img.height() >= 800
+
+
+def test_recent_files_are_absolute(qtbot, window, monkeypatch, tmp_path):
+    monkeypatch.chdir(tmp_path)
+    window._add_recent("relative.h5")
+    assert window.recent_files()[0] == str(tmp_path / "relative.h5")
+
+
+def test_default_size_fits_the_screen():
+    from PySide6.QtCore import QRect
+
+    from app.gui.main_window import default_size
+
+    class Screen:
+        def __init__(self, w: int, h: int) -> None:
+            self.rect = QRect(0, 0, w, h)
+
+        def availableGeometry(self) -> QRect:  # noqa: N802 - Qt API
+            return self.rect
+
+    assert default_size(Screen(1920, 1040)) == (1600, 936)
+    w, h = default_size(Screen(1280, 770))
+    assert w <= 1280 and h <= 770 and w >= 1100 and h >= 650
+
+
+def test_elapsed_time_stops_with_the_run(qtbot, window):
+    w = window
+    connect_simulated(qtbot, w)
+    w.plan_panel.select_builtin("paper@10")
+    w.start_run()
+    qtbot.waitUntil(lambda: w.last_stop is not None and w.run_closed, timeout=30_000)
+    e1 = w.run.progress().elapsed_s
+    qtbot.wait(400)
+    assert w.run.progress().elapsed_s == e1
+    w._update_progress()
+    assert "done" in w.state_label.text()
+
+
+def test_plain_axis_labels_and_noise_not_magnified(qtbot, window):
+    from app.gui.rundata import RunData
+
+    views = window.views
+    views.redraw(force=True)
+    for plot in (views.slice, views.dh, views.dm, views.heat):
+        for name in ("left", "bottom"):
+            assert "x0.0" not in plot.getAxis(name).labelString()
+    data = RunData(10.0, (90.0,), 136)
+    rng = np.random.default_rng(0)
+    for i in range(1, 18):
+        for j in range(i + 1, 18):
+            data.add(90.0, 10.0 * i, 10.0 * j, 1e-12, 1.0, visible=1e-12 * rng.normal())
+    views.show_data(data)
+    views.set_slice_h(90.0)
+    views.redraw(force=True)
+    lo, hi = views.slice.getViewBox().viewRange()[1]
+    assert hi - lo >= 1e-3  # pure noise stays flat, it is not scaled up to look like data
+    assert "e-12" not in views.slice.getAxis("left").labelString()
+
+
+def test_estimate_text_while_estimating_and_stored(qtbot, window):
+    from app.gui.rundata import RunData, StoredEstimate
+
+    views = window.views
+    data = RunData(10.0, (90.0,), 136)
+    for i in range(1, 18):
+        for j in range(i + 1, 18):
+            data.add(90.0, 10.0 * i, 10.0 * j, 1e-6, 1.0, visible=0.1)
+    data.estimates.append(StoredEstimate(100, 90.0, np.array([0.0, 1.0]), np.zeros(2), 0.01))
+    views.show_data(data)
+    views.estimating = True
+    views.redraw(force=True)
+    text = views.info.text()
+    assert "estimating" in text and "needs" not in text
+    assert "stored estimate after 100 points" in text
+
+
+def test_heat_map_puts_the_lower_side_in_the_lower_triangle(qtbot, window):
+    from app.gui.rundata import RunData
+
+    views = window.views
+    data = RunData(10.0, (90.0,), 136)
+    data.add(90.0, 20.0, 150.0, 1e-6, 1.0, visible=0.2)  # phi_i < phi_r: the "lower" side
+    views.show_data(data)
+    views.redraw(force=True)
+    img = views.heat.image.image  # indexed [x, y]
+    x, y = np.argwhere(np.isfinite(img))[0]
+    assert x > y  # below the diagonal
+    assert views.heat.getAxis("bottom").labelText == "phi_r (deg)"
