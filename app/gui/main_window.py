@@ -254,6 +254,8 @@ class MainWindow(QMainWindow):
         )
         self.addDockWidget(Qt.DockWidgetArea.BottomDockWidgetArea, dock)
         self.log_dock = dock
+        # a few lines of log by default: the views get the height
+        self.resizeDocks([dock], [110], Qt.Orientation.Vertical)
         logging.getLogger().addHandler(self.log_panel.handler)
         if logging.getLogger().level > logging.INFO or logging.getLogger().level == 0:
             logging.getLogger().setLevel(logging.INFO)

@@ -80,10 +80,11 @@ def _plot(title: str, x: str, y: str) -> pg.PlotWidget:
 
 
 def _key(*items: tuple[str, tuple[int, int, int]]) -> str:
-    """A legend in the title line (legends inside the plot sat on the data)."""
-    return "  ".join(
+    """A legend as a second title line (legends inside the plot sat on the data)."""
+    keys = "  ".join(
         f'<span style="color:#{r:02x}{g:02x}{b:02x}">■</span> {t}' for t, (r, g, b) in items
     )
+    return f'<br><span style="font-size:7pt">{keys}</span>'
 
 
 def _v_range(w: pg.PlotWidget, values: np.ndarray, top: float) -> None:
@@ -112,6 +113,7 @@ class HeatMap(pg.PlotWidget):
         cm = pg.colormap.get(cmap)
         self.bar = pg.ColorBarItem(values=(0, 1), colorMap=cm, interactive=False, width=12)
         self.bar.setImageItem(self.image, insert_in=self.getPlotItem())
+        self.bar.axis.setWidth(54)  # room for tick labels like -0.005 (45 cut them)
         self.setMinimumSize(240, 200)
         self._shape: tuple[int, int] | None = None
 
@@ -181,22 +183,25 @@ class LiveViews(QWidget):
         # a diverging map for the signed residual, centred on 0
         self.resid = HeatMap("residual V_model - V", "CET-D1", symmetric=True)
 
-        # the two heat maps get the wide first column (they are square, aspect-locked)
+        # the V heat map spans both rows and the wide first column (it is square and
+        # aspect-locked); the six other views share three columns; the estimate's text below
         grid = QGridLayout()
         grid.setSpacing(4)
-        grid.addWidget(self.heat, 0, 0)
-        grid.addWidget(self.resid, 1, 0)
-        for k, w in enumerate([self.slice, self.dh, self.dm, self.inter, self.profile]):
+        grid.addWidget(self.heat, 0, 0, 2, 1)
+        small = [self.slice, self.dh, self.dm, self.inter, self.profile, self.resid]
+        for k, w in enumerate(small):
             grid.addWidget(w, k // 3, 1 + k % 3)
         self.info = QLabel()
         self.info.setWordWrap(True)
         self.info.setAlignment(Qt.AlignmentFlag.AlignTop | Qt.AlignmentFlag.AlignLeft)
         self.info.setTextInteractionFlags(Qt.TextInteractionFlag.TextSelectableByMouse)
-        self.info.setMinimumWidth(200)
-        grid.addWidget(self.info, 1, 3)
-        grid.setColumnStretch(0, 3)
+        self.info.setMaximumHeight(56)
+        grid.addWidget(self.info, 2, 0, 1, 4)
+        grid.setColumnStretch(0, 5)
         for c in (1, 2, 3):
-            grid.setColumnStretch(c, 2)
+            grid.setColumnStretch(c, 3)
+        grid.setRowStretch(0, 1)
+        grid.setRowStretch(1, 1)
         #: set by the window while the estimator works on the data shown
         self.estimating = False
         lay = QVBoxLayout(self)
@@ -362,7 +367,7 @@ class LiveViews(QWidget):
         m = int(round(2 * h / s))
         h = m * s / 2
         self.slice.setTitle(
-            f"slice h = {h:g} deg  " + _key(("measured", colour(0)), ("model", colour(3))),
+            f"slice h = {h:g} deg" + _key(("measured", colour(0)), ("model", colour(3))),
             size="10pt",
         )
         i = np.arange(len(g.phi))
@@ -470,12 +475,9 @@ class LiveViews(QWidget):
         else:
             self.i_stored.setData([], [])
         self.profile.setTitle(
-            "cross-section  "
-            + _key(
-                ("estimate", colour(0)), ("stored", colour(2)), ("normals", colour(1)),
-                ("occluders", colour(3)),
-            ),
-            size="9pt",
+            "cross-section, normals"
+            + _key(("estimate", colour(0)), ("stored", colour(2)), ("occluders", colour(3))),
+            size="10pt",
         )  # fmt: skip
         if est is None or est.profile is None:
             for it in (self.i_prof, self.i_normals, self.i_occ):
@@ -516,7 +518,7 @@ class LiveViews(QWidget):
                 f"stored estimate after {stored.point_count} points: {len(stored.x) - 1} facets, "
                 f"residual rms {stored.residual_rms:.3g} (dashed)"
             )
-        return "<br>".join(parts)
+        return "; ".join(parts)
 
     def _draw_info(self, g: PlaneGrid | None, res: EstimateResult | None) -> None:
         if g is None:
@@ -530,24 +532,24 @@ class LiveViews(QWidget):
             f"{g.step_deg:g} deg grid"
         )
         if res is None:
-            self.info.setText("<b>Estimate</b><br>" + self._no_result_text(g))
+            self.info.setText("<b>Estimate</b>: " + self._no_result_text(g))
             return
         if res.estimate is None:
             self.info.setText(
-                f"<b>Estimate</b> after {res.point_count} points<br>not possible: {res.error}"
+                f"<b>Estimate</b> after {res.point_count} points: not possible: {res.error}"
             )
             return
         e = res.estimate
         faces = ", ".join(f"{f.alpha_deg:.1f}" for f in sorted(e.faces, key=lambda f: f.h_deg))
         self.info.setText(
-            f"<b>Estimate</b> after {res.point_count} points ({res.seconds:.2f} s)<br>"
-            f"{len(e.faces)} facets, {len(e.occluders_abs)} occluding vertices<br>"
-            f"normals (deg): {faces}<br>"
-            f"residual max {e.residual_max:.3g}, rms {e.residual_rms:.3g}<br>"
+            f"<b>Estimate</b> after {res.point_count} points ({res.seconds:.2f} s): "
+            f"{len(e.faces)} facets, {len(e.occluders_abs)} occluding vertices; "
+            f"normals (deg): {faces}; "
+            f"residual max {e.residual_max:.3g}, rms {e.residual_rms:.3g}; "
             f"joins reproducing V: {e.joins_reproducing}"
             + (" (ambiguous)" if e.joins_reproducing > 1 else "")
-            + ("<br>refined by least squares" if e.refined else "")
-            + "".join(f"<br><i>{_esc(n)}</i>" for n in e.notes[:3])
+            + ("; refined by least squares" if e.refined else "")
+            + "".join(f"<br><i>{_esc(n)}</i>" for n in e.notes[:2])
         )
 
 
