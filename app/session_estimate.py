@@ -4,7 +4,7 @@ The session's points are put on the one V grid (:class:`app.run.vgrid.VGrid`: st
 finite, NaN where nothing was measured, repeated points averaged), one grid per plane theta, and
 estimated with :func:`app.run.estimate_job.estimate_plane` — the call a live estimator makes for
 its final estimate. V in a session is per unit width (the BRDF
-gives V/W only), so the profile comes out with unit width (CONVENTIONS.md §5).
+gives V/W only), so the profile comes out with unit width (docs/conventions.md §5).
 """
 
 from __future__ import annotations

@@ -17,9 +17,9 @@ degrees it was taken with). Then for any sample of the same width
 
     f = (I − dark) / (K · (lamp / lamp_ref) · sin φi · sin φr · Δ)         (1/rad)
 
-and V per unit width follows from CONVENTIONS.md §3 (:func:`brdf_to_visible`).
+and V per unit width follows from docs/conventions.md §3 (:func:`brdf_to_visible`).
 
-Δ is the detector's acceptance. CONVENTIONS.md §3 makes it equal to the grid step s; the
+Δ is the detector's acceptance. docs/conventions.md §3 makes it equal to the grid step s; the
 conversion uses the acceptance the reference was taken with (``acceptance_deg`` in the record),
 which is what the detector physically has, and logs a warning when ``step_deg`` differs (f is then
 still right, but V per bin of width ``step_deg`` is not what the forward model bins).
@@ -149,7 +149,7 @@ def brdf_uncertainty(
 
 
 def brdf_to_visible(f, phi_i_deg, phi_r_deg, step_deg: float, ior=None) -> np.ndarray:
-    """V per unit width (CONVENTIONS.md §3 inverted with W = 1): divides out F(θd)·cos θd and
+    """V per unit width (docs/conventions.md §3 inverted with W = 1): divides out F(θd)·cos θd and
     the 1/(sin φi sin φr Δ) of the flatland BRDF. ``ior``: the sample's refractive index
     (None: F = 1, an ideal mirror)."""
     return visible_from_brdf(f, phi_i_deg, phi_r_deg, step_deg, width=1.0, n=ior)

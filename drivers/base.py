@@ -26,7 +26,7 @@ class AxisState:
 @runtime_checkable
 class Goniometer(Protocol):
     """The light arm (``light``, phi_i), the detector arm (``detector``, phi_r), the sample
-    ``tilt`` (plane theta) and optionally ``azimuth``. Angles in degrees, CONVENTIONS.md §1."""
+    ``tilt`` (plane theta) and optionally ``azimuth``. Angles in degrees, docs/conventions.md §1."""
 
     axes: tuple[str, ...]
 

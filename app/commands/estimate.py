@@ -24,7 +24,7 @@ def register(sub: argparse._SubParsersAction) -> None:
             "Estimate a cross-section whose visible measure reproduces the input (the paper's "
             "method: d(h) from maxima, shadowed parts, occluding vertices, join; then a "
             "least-squares refinement). The profile is translated to start at (0, 0); from a "
-            "physical BRDF it has unit width (CONVENTIONS.md §5)."
+            "physical BRDF it has unit width (docs/conventions.md §5)."
         ),
     )
     p.add_argument(

@@ -22,7 +22,7 @@ def register(sub: argparse._SubParsersAction) -> None:
         description=(
             "Compute the visible measure V(phi_i, phi_r) of a cross-section (the paper's f_r, "
             "eq. 2/8) on the grid phi = s, 2s, ... < 180, or the flatland BRDF (1/rad) from it "
-            "(CONVENTIONS.md §3). Writes every grid pair as a CSV row."
+            "(docs/conventions.md §3). Writes every grid pair as a CSV row."
         ),
     )
     p.add_argument("profile", type=Path, help="profile CSV (x,z) or two-column text")

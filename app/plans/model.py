@@ -1,6 +1,6 @@
 """Measurement plans: which (theta, phi_i, phi_r) points to visit, in a stable canonical order.
 
-Angles in degrees, CONVENTIONS.md §1 and §3. A plan is a list of *sweeps*; its points are the
+Angles in degrees, docs/conventions.md §1 and §3. A plan is a list of *sweeps*; its points are the
 sweeps' points one after another, and a point's ``index`` is its position in that canonical order.
 The index is the point's stable id: sessions store it, and ``--resume`` skips indices already
 measured, so the canonical order of a plan must never depend on limits, motion or ordering.
@@ -57,7 +57,7 @@ class PlanPoint:
 
 
 def grid_values(step_deg: float) -> np.ndarray:
-    """The in-plane grid phi = s, 2s, … < 180 (degrees), CONVENTIONS.md §3."""
+    """The in-plane grid phi = s, 2s, … < 180 (degrees), docs/conventions.md §3."""
     if not (step_deg > 0 and math.isfinite(step_deg)):
         raise ValueError(f"step must be a positive number of degrees, not {step_deg!r}")
     n = math.ceil(180.0 / step_deg - 1e-9) - 1

@@ -2,7 +2,7 @@
 
 Derivation and conventions: docs/drivers-lamp-detector.md.
 
-Flatland geometry (CONVENTIONS.md §1, §3): the beam overfills the sample of width W with an
+Flatland geometry (docs/conventions.md §1, §3): the beam overfills the sample of width W with an
 irradiance E (W per unit length, measured perpendicular to the beam); the detector at phi_r
 accepts a window of s = ``acceptance_deg`` in phi_r. Each sample answers
 ``power(phi_i_deg, phi_r_deg, theta_deg, *, irradiance, acceptance_deg) -> W`` (broadcasting
@@ -13,7 +13,7 @@ over arrays of angles):
   and V the visible measure of the forward model (:func:`estimation.forward.visible_measure_at`,
   the facets with alpha in [h − s/4, h + s/4) lit from phi_i and seen from phi_r). Dividing by
   ``E · W · sin phi_i · sin phi_r · Δ`` (Δ = s in rad) gives exactly the flatland BRDF of
-  CONVENTIONS.md §3, so a calibrated instrument measures f.
+  docs/conventions.md §3, so a calibrated instrument measures f.
 - :class:`MirrorSample` — a flat mirror of width W: the reflected beam (direction
   ``180 − phi_i``) carries ``E · F · W · sin phi_i``, spread by the beam divergence (a Gaussian of
   standard deviation ``beam_divergence_deg``); the detector catches the part inside its window

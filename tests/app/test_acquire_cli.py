@@ -95,7 +95,7 @@ def test_simulated_paper_10deg_stores_calibrated_points(tmp_path):
     assert np.all(np.isfinite(p["brdf"])) and np.all(np.isfinite(p["V"]))
     assert np.all(p["dark"] == pytest.approx(2e-13, rel=0.5))
     assert np.all(np.abs(p["lamp_output"] - 1.0) < 0.01)
-    # V is consistent with the stored f (CONVENTIONS.md §3 with W = 1, F = 1)
+    # V is consistent with the stored f (docs/conventions.md §3 with W = 1, F = 1)
     from estimation.brdf import visible_from_brdf
 
     V = visible_from_brdf(p["brdf"], p["phi_i"], p["phi_r"], 10.0, width=1.0, n=None)
