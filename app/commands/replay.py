@@ -15,8 +15,8 @@ from pathlib import Path
 
 from app.documents import EstimateDoc
 from app.progress import ProgressConsumer
-from app.replay import SessionReplay
 from app.run.live_estimate import LiveEstimator
+from app.session.replay import SessionReplay
 from estimation.errors import InputError
 
 
