@@ -83,6 +83,19 @@ def test_cli_and_gui_sessions_agree(sessions):
     assert infos["cli"]["calibration"] == ["dark", "reference"]
     assert _datasets(paths["cli"]).keys() == _datasets(paths["gui"]).keys()
     assert _datasets(paths["cli"]) == _datasets(paths["gui"])
+    assert infos["gui"]["sample"]["name"] == "p"  # the --sample profile was in the beam
+
+
+def test_gui_headless_run_grabbed_at_least_1280_by_800(sessions):
+    """`gui --simulated --plan P --sample P.csv --out S.h5 --screenshot PNG --after-points end`
+    ran the whole plan (the session is closed, success) and grabbed the window."""
+    from PySide6.QtGui import QImage
+
+    tmp, _, paths = sessions
+    s = read_session(paths["gui"])
+    assert s.closed and s.exit_status == "success"
+    img = QImage(str(tmp / "gui.png"))
+    assert img.width() >= 1280 and img.height() >= 800
 
 
 @pytest.mark.parametrize("which", ["cli", "gui"])

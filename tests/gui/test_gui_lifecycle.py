@@ -1,7 +1,8 @@
 """The GUI's lifecycle and looks (issue 14), each checked with a test that failed before the fix:
 SIGTERM closes the session with its status, the recent-files list holds absolute paths, the
 elapsed time stops with the run, a sensible first size on 1920 x 1080 and 1280 x 800 screens,
-plain axis labels, no flooding, and the screenshot of a whole headless run."""
+plain axis labels, noise, the estimate text and the heat map's triangle. (The whole plan run
+headless is tests/app/test_one_pipeline.py.)"""
 
 from __future__ import annotations
 
@@ -13,7 +14,6 @@ import time
 from pathlib import Path
 
 import numpy as np
-from PySide6.QtGui import QImage
 
 from app.session import read_session
 from tests.gui.conftest import connect_simulated
@@ -56,24 +56,6 @@ def test_sigterm_closes_the_session_aborted(tmp_path):
     s = read_session(out)
     assert s.closed and s.exit_status == "aborted", (s.exit_status, s.exit_reason)
     assert 20 <= len(s.points) < 3403
-
-
-def test_headless_whole_plan_screenshot(tmp_path):
-    """`gui --simulated --plan paper@5 --sample P.csv --out S.h5 --screenshot PNG
-    --after-points end` runs the plan to its end, grabs at least 1280 x 800 and exits 0."""
-    out, png = tmp_path / "s.h5", tmp_path / "shot.png"
-    sample = ROOT / "config" / "examples" / "facets-half-degree.csv"
-    r = subprocess.run(
-        [sys.executable, "-m", "app", "gui", "--simulated", "--plan", "paper@5", "--sample",
-         str(sample), "--out", str(out), "--screenshot", str(png), "--after-points", "end"],
-        cwd=ROOT, env=_env(tmp_path), capture_output=True, text=True, timeout=180,
-    )  # fmt: skip
-    assert r.returncode == 0, r.stderr
-    s = read_session(out)
-    assert s.closed and s.exit_status == "success" and len(s.points) == 561
-    assert s.sample["name"] == "facets-half-degree"
-    img = QImage(str(png))
-    assert img.width() >= 1280 and img.height() >= 800
 
 
 def test_recent_files_are_absolute(qtbot, window, monkeypatch, tmp_path):
