@@ -707,6 +707,18 @@ class MainWindow(QMainWindow):
     def _after_run(self) -> None:
         self.run_closed = True
         self._update_controls()
+        # the session just closed goes to the Session tab, the records the run measured and
+        # saved (calibration before a simulated run) to the Calibration tab
+        path = self.last_session_path
+        if path is not None and path.exists():
+            from app.session import read_session
+
+            self.tasks.submit(
+                lambda: read_session(path),
+                lambda s: self.session_text.setPlainText(describe_session(s)),
+                lambda e: log.warning("session %s: %s", path, e),
+            )
+        self._load_calibration_records()
         self._poll()
 
     # ================================================================ estimates

@@ -92,6 +92,10 @@ def test_elapsed_time_stops_with_the_run(qtbot, window):
     assert w.run.progress().elapsed_s == e1
     w._update_progress()
     assert "done" in w.state_label.text()
+    # after the run: the Session tab describes the session, the Calibration tab lists the dark
+    # and the reference measured (and saved) before it
+    qtbot.waitUntil(lambda: "status: success" in w.session_text.toPlainText(), timeout=10_000)
+    qtbot.waitUntil(lambda: w.calibration_panel.table.rowCount() >= 2, timeout=10_000)
 
 
 def test_plain_axis_labels_and_noise_not_magnified(qtbot, window):
