@@ -1,16 +1,14 @@
 """The Calibration tab: a guided dark → mirror-zero → reference sequence, with the records.
 
 The steps call ``calibration.procedures`` (``run_dark``, ``run_mirror_zero``, ``run_reference``),
-run by the engine (:mod:`app.run.procedure`: documents, pause, abort, safe stop),
-when that module exists; without it the tab says "calibration package not available" and the
-buttons stay disabled. The main window runs each step in a worker thread and hands the result
-(a :class:`calibration.records.CalibrationRecord`) to :meth:`CalibrationPanel.show_record`.
-The table lists the stored records of the connected instrument, newest first, with their dates.
+run by the engine (:mod:`app.run.procedure`: documents, pause, abort, safe stop). The main
+window runs each step in a worker thread and hands the result (a
+:class:`calibration.records.CalibrationRecord`) to :meth:`CalibrationPanel.show_record`. The
+table lists the stored records of the connected instrument, newest first, with their dates.
 """
 
 from __future__ import annotations
 
-import importlib
 from typing import Any
 
 from PySide6.QtCore import Signal
@@ -43,14 +41,6 @@ STEPS = (
 )  # the order of app.run.procedure.SEQUENCE, as `microbrdf calibrate all`
 
 
-def procedures_module() -> Any | None:
-    """``calibration.procedures`` when it is installed, else None."""
-    try:
-        return importlib.import_module("calibration.procedures")
-    except ImportError:
-        return None
-
-
 class CalibrationPanel(QWidget):
     """Guided calibration; emits :attr:`step_requested` with the step kind."""
 
@@ -58,7 +48,6 @@ class CalibrationPanel(QWidget):
 
     def __init__(self, parent: QWidget | None = None) -> None:
         super().__init__(parent)
-        self.module = procedures_module()
         self.state = QLabel()
         self.state.setWordWrap(True)
         box = QGroupBox("Sequence")
@@ -90,34 +79,23 @@ class CalibrationPanel(QWidget):
         lay.addWidget(self.detail)
         self.set_enabled(False)
 
-    @property
-    def available(self) -> bool:
-        return self.module is not None
-
     def function(self, kind: str):
-        name = {k: fn for k, _, fn, _ in STEPS}[kind]
-        return getattr(self.module, name, None) if self.module is not None else None
+        """The procedure of a step (``calibration.procedures.run_*``)."""
+        from calibration import procedures
+
+        return getattr(procedures, {k: fn for k, _, fn, _ in STEPS}[kind])
 
     def set_enabled(self, connected: bool, busy: bool = False) -> None:
-        if not self.available:
-            self.state.setText(
-                '<span style="color:#a06000"><b>calibration package not available</b></span>: '
-                "calibration.procedures is not installed, so the dark / reference / mirror-zero "
-                "steps cannot run here. Stored records are still listed."
-            )
-        elif not connected:
+        if not connected:
             self.state.setText("Connect an instrument to calibrate it.")
         else:
             self.state.setText("Run the steps in order; each result is stored with its date.")
-        for kind, b in self.buttons.items():
-            b.setEnabled(
-                self.available and connected and not busy and self.function(kind) is not None
-            )
+        for b in self.buttons.values():
+            b.setEnabled(connected and not busy)
 
     def show_record(self, kind: str, rec: Any) -> None:
-        lines = rec.summary() if hasattr(rec, "summary") else [str(rec)]
-        created = getattr(rec, "created", "")
-        self.results[kind].setText(f"<b>done {created}</b>: " + "; ".join(lines[:4]))
+        lines = rec.summary()
+        self.results[kind].setText(f"<b>done {rec.created}</b>: " + "; ".join(lines[:4]))
 
     def show_failure(self, kind: str, text: str) -> None:
         self.results[kind].setText(f'<span style="color:#c00000">failed: {text}</span>')

@@ -750,6 +750,7 @@ class MainWindow(QMainWindow):
     # ================================================================ the tick
     redraws = 0
     redraw_s = 0.0
+    _shown_state: str | None = None
 
     def _tick(self) -> None:
         self._request_estimates()
@@ -776,7 +777,7 @@ class MainWindow(QMainWindow):
         self.state_label.setText(
             f"  {p.state}: {p.done}/{p.total}, elapsed {format_duration(p.elapsed_s)}, ETA {eta}"
         )
-        if p.state != getattr(self, "_shown_state", None):
+        if p.state != self._shown_state:
             self._shown_state = p.state
             self._update_controls()
 
@@ -943,12 +944,7 @@ class MainWindow(QMainWindow):
         """One calibration step in a worker (calibration.procedures), saved to the store."""
         fn = self.calibration_panel.function(kind)
         link = self.link
-        if (
-            fn is None
-            or link is None
-            or self._starting
-            or (self.run is not None and self.run.active)
-        ):
+        if link is None or self._starting or (self.run is not None and self.run.active):
             return
         self._calibrating = True
         self.calibration_panel.set_enabled(True, busy=True)

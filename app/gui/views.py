@@ -226,6 +226,7 @@ class LiveViews(QWidget):
 
     _setting_h = False
     _dirty_est = True
+    _items_made = False
 
     def set_slice_h(self, h: float) -> None:
         self._setting_h = True
@@ -322,8 +323,9 @@ class LiveViews(QWidget):
         """Draw if something changed; returns True when it drew."""
         if not (self._dirty or force):
             return False
-        if not hasattr(self, "i_slice"):
+        if not self._items_made:
             self._make_items()
+            self._items_made = True
         est_too = self._dirty_est or force
         self._dirty = self._dirty_est = False
         g = self.current_grid()

@@ -107,11 +107,7 @@ def test_log_panel_settings_and_calibration_tab(qtbot, tmp_path, messages):
         )
         w.plan_panel.paper_step.setValue(2.5)
         w.plan_panel.paper_thetas.setText("60, 90")
-        from app.gui.calibration_panel import procedures_module
-
-        if procedures_module() is None:
-            assert "calibration package not available" in w.calibration_panel.state.text()
-            assert not any(b.isEnabled() for b in w.calibration_panel.buttons.values())
+        assert not any(b.isEnabled() for b in w.calibration_panel.buttons.values())  # none yet
     finally:
         w.shutdown()
     w2 = MainWindow(settings=QSettings(str(tmp_path / "s.ini"), QSettings.Format.IniFormat),
@@ -126,11 +122,8 @@ def test_log_panel_settings_and_calibration_tab(qtbot, tmp_path, messages):
 
 def test_calibration_sequence(qtbot, window, messages, tmp_path):
     """The guided steps on the simulated instrument: each stores a dated record."""
-    from app.gui.calibration_panel import procedures_module
     from calibration.records import CalibrationStore
 
-    if procedures_module() is None:  # the tab then says so (test above)
-        return
     w = window
     connect_simulated(qtbot, w)
     panel = w.calibration_panel
