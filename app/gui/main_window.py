@@ -735,7 +735,8 @@ class MainWindow(QMainWindow):
             return
         self._estimated_at[self._generation] = len(data)
         self._last_estimate_t = now
-        self.live.estimate_now(data.vgrid, len(data), key=self._generation)
+        whole = self.source is not None and len(data) == len(self.source)
+        self.live.estimate_now(data.vgrid, len(data), key=self._generation, final=whole)
 
     def _on_estimate(self, res: LiveResult) -> None:
         """A live estimator result (GUI thread): shown if made for the data shown now."""

@@ -190,13 +190,14 @@ class LiveEstimator:
             return
         self._submit(_Request(self._count, snap, float(self.step_deg), self._stream, True))
 
-    def estimate_now(self, grid: VGrid, point_count: int, key: object) -> None:
+    def estimate_now(self, grid: VGrid, point_count: int, key: object, final: bool = False) -> None:
         """Estimate ``grid`` without publishing (the GUI browsing a session's timeline): the
-        result reaches only the ``on_result`` callbacks; a newer call replaces a waiting one."""
+        result reaches only the ``on_result`` callbacks; a newer call replaces a waiting one.
+        ``final``: the full estimator (a whole session: the same as ``estimate SESSION.h5``)."""
         snap = grid.grids()
         if not snap:
             return
-        req = _Request(int(point_count), snap, grid.step_deg, key, False)
+        req = _Request(int(point_count), snap, grid.step_deg, key, False, final)
         with self._lock:
             if self._closing:
                 return

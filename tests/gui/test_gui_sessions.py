@@ -40,6 +40,15 @@ def test_open_and_replay(qtbot, window, messages, session_file):
     res = w.views.results[90.0]
     assert res.point_count == n and res.estimate is not None, res.error
     assert len(res.estimate.faces) >= 1
+    # the whole session: the full estimator, the same profile as `estimate SESSION.h5`
+    from app.run.estimate_job import estimate_plane
+    from app.session_estimate import session_grids
+
+    step, grids = session_grids(s)
+    offline = estimate_plane(grids[90.0], step).profile.normalised()
+    assert res.final
+    np.testing.assert_allclose(res.x, offline.x, atol=1e-12)
+    np.testing.assert_allclose(res.z, offline.z, atol=1e-12)
 
     # move the timeline back: the data (and the estimate) are as they were at that point
     k = 57
