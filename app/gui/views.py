@@ -79,6 +79,14 @@ def _plot(title: str, x: str, y: str) -> pg.PlotWidget:
     return w
 
 
+def _title(w: pg.PlotWidget, text: str, size: str = "10pt") -> None:
+    """Set a title only when it changes: a new title re-lays the plot out (~ms each; every
+    redraw doing it cost the event loop tens of ms at 15 redraws a second)."""
+    if getattr(w, "_title_text", None) != (text, size):
+        w._title_text = (text, size)
+        w.setTitle(text, size=size)
+
+
 def _key(*items: tuple[str, tuple[int, int, int]]) -> str:
     """A legend as a second title line (legends inside the plot sat on the data)."""
     keys = "  ".join(
@@ -348,12 +356,12 @@ class LiveViews(QWidget):
             self.heat.set_grid(np.array([1.0]), None)
             return
         if self.quantity.currentIndex() == 1:
-            self.heat.setTitle(f"net current (A), theta {g.theta_deg:g} deg", size="10pt")
+            _title(self.heat, f"net current (A), theta {g.theta_deg:g} deg")
             self.heat.set_grid(g.phi, g.signal)
         else:
             calibrated = self.data is not None and self.data.calibrated
             kind = "V" if calibrated else "V (no calibration yet: see net current)"
-            self.heat.setTitle(f"{kind}, theta {g.theta_deg:g} deg", size="10pt")
+            _title(self.heat, f"{kind}, theta {g.theta_deg:g} deg")
             self.heat.set_grid(g.phi, g.V)
 
     def _draw_slice(self, g: PlaneGrid | None, est) -> None:
@@ -368,9 +376,9 @@ class LiveViews(QWidget):
         s = g.step_deg
         m = int(round(2 * h / s))
         h = m * s / 2
-        self.slice.setTitle(
+        _title(
+            self.slice,
             f"slice h = {h:g} deg" + _key(("measured", colour(0)), ("model", colour(3))),
-            size="10pt",
         )
         i = np.arange(len(g.phi))
         j = m - 2 - i  # phi_i + phi_r = m·s with phi = (k+1)·s
@@ -476,11 +484,11 @@ class LiveViews(QWidget):
             self.i_stored.setData(stored.x, stored.z)
         else:
             self.i_stored.setData([], [])
-        self.profile.setTitle(
+        _title(
+            self.profile,
             "cross-section, normals"
             + _key(("estimate", colour(0)), ("stored", colour(2)), ("occluders", colour(3))),
-            size="10pt",
-        )  # fmt: skip
+        )
         if est is None or est.profile is None:
             for it in (self.i_prof, self.i_normals, self.i_occ):
                 it.setData([], [])
