@@ -22,13 +22,16 @@ from pathlib import Path
 import numpy as np
 
 sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
+from common.blas import pin_blas  # noqa: E402
+
+pin_blas()
 
 from app.calibration_use import CalibratedRunEngine, PointConverter, calibrate_simulated  # noqa: E402
 from app.documents import LogDoc, PointDoc  # noqa: E402
-from app.instrument import SimulatedInstrument  # noqa: E402
 from app.plans import resolve_plan  # noqa: E402
 from app.plans.check import coords, move_costs  # noqa: E402
 from app.session import SessionWriter  # noqa: E402
+from app.sim_instrument import SimulatedInstrument  # noqa: E402
 
 
 def main() -> None:

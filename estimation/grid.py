@@ -1,4 +1,4 @@
-"""The in-plane measurement grid of CONVENTIONS.md §3.
+"""The in-plane measurement grid of docs/conventions.md §3.
 
 phi = s, 2s, … < 180 (degrees) for a step s that divides 180. A sample (phi_i, phi_r) collects the
 facets whose normal angle alpha lies in [h − s/4, h + s/4), h = (phi_i + phi_r)/2: for a given

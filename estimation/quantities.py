@@ -1,6 +1,6 @@
 """The three in-plane quantities and the maps between them and the visible measure V.
 
-A measured in-plane slice is one of (CONVENTIONS.md §3; derived in docs/brdf3d.md):
+A measured in-plane slice is one of (docs/conventions.md §3; derived in docs/brdf3d.md):
 
 - ``visible``: V itself (the paper's f_r), in the profile's length unit;
 - ``brdf``: the flatland BRDF of a sample whose cross-section is the profile (1/rad),

@@ -3,7 +3,7 @@
 Reads signed zenith angles (``theta_i_deg,theta_o_deg,value``: light at zenith θi on the −x side,
 detector at signed zenith θo toward +x, so the specular pair has θo = θi) or any three columns
 named with ``--columns``, finds the coarsest grid step dividing 180° that holds every angle, and
-writes ``phi_i_deg,phi_r_deg,value[,theta_deg]`` rows (CONVENTIONS.md §3: φi = 90 + θi,
+writes ``phi_i_deg,phi_r_deg,value[,theta_deg]`` rows (docs/conventions.md §3: φi = 90 + θi,
 φr = 90 − θo). Only the measured samples are written; `estimate` reads either form directly.
 """
 

@@ -1,8 +1,10 @@
 """The main window: run bar, tabs (Instrument, Plan, Views, Calibration, Session), Log dock.
 
 Threads: the engine runs the plan on its own thread and calls :class:`DocumentBridge`, whose
-signal Qt queues into the GUI thread; the estimator (:class:`EstimatorWorker`) and every
-blocking device call, dry run or file read (:class:`BackgroundTasks`) run on worker threads.
+signal Qt queues into the GUI thread; the live estimator
+(:class:`app.run.live_estimate.LiveEstimator`, the same as ``acquire``'s, in its own process,
+results through :class:`LiveBridge`) and every blocking device call, dry run or file read
+(:class:`BackgroundTasks`) run on worker threads.
 The GUI thread only stores documents (cheap) and redraws on a QTimer (~15 Hz) when something
 changed, so the event loop stays responsive during a run.
 
@@ -43,8 +45,12 @@ from PySide6.QtWidgets import (
 
 from app.documents import EstimateDoc, LogDoc, PointDoc, StartDoc, StopDoc
 from app.gui.calibration_panel import CalibrationPanel
-from app.gui.controller import InstrumentLink, RunController, default_session_path
-from app.gui.estimator_worker import EstimateResult, EstimatorWorker
+from app.gui.controller import (
+    InstrumentLink,
+    LiveBridge,
+    RunController,
+    default_session_path,
+)
 from app.gui.instrument_panel import InstrumentPanel
 from app.gui.log_panel import LogPanel
 from app.gui.plan_panel import PlanPanel
@@ -52,7 +58,9 @@ from app.gui.rundata import RunData, from_session
 from app.gui.tasks import BackgroundTasks
 from app.gui.views import LiveViews
 from app.plans import Limits, MotionParams, Plan, check_plan, dry_run, format_duration
+from app.run.live_estimate import LiveEstimator, LiveResult
 from estimation.errors import InputError
+from estimation.estimator import EstimateOptions
 
 log = logging.getLogger("app.gui")
 
@@ -62,18 +70,27 @@ MAX_RECENT = 8
 ORGANISATION = "microbrdf"
 
 
-def default_instrument_factory(simulated: bool, config_path: str) -> Any:
-    """A connected instrument: :class:`app.instrument.SimulatedInstrument` (with the config's
-    tables when a path is given) or :class:`app.instrument.Instrument` from the config file."""
-    from app.instrument import Instrument, SimulatedInstrument
+def default_instrument_factory(
+    simulated: bool, config_path: str, sample: str | Path | None = None
+) -> Any:
+    """A connected instrument: :class:`app.sim_instrument.SimulatedInstrument` (with the config's
+    tables when a path is given; ``sample``: the profile CSV in its beam, None: the bundled one)
+    or :class:`app.instrument.Instrument` from the config file."""
+    from app.instrument import Instrument
+    from app.sim_instrument import SimulatedInstrument
 
     if simulated:
+        from app.simserve import DEFAULT_SAMPLE, load_sample
+
+        profile, name = load_sample(sample)
+        base = None
         if config_path:
             from app.config import read_toml
 
-            inst = SimulatedInstrument(base=read_toml(config_path))
-        else:
-            inst = SimulatedInstrument()
+            base = read_toml(config_path)
+        inst = SimulatedInstrument(
+            profile, base=base, sample_name=name, sample_path=sample or DEFAULT_SAMPLE
+        )
     else:
         if not config_path:
             raise InputError("instrument: choose a config file (or the simulated instrument)")
@@ -86,6 +103,15 @@ def default_instrument_factory(simulated: bool, config_path: str) -> Any:
         inst.close()
         raise
     return inst
+
+
+def default_size(screen) -> tuple[int, int]:
+    """The first window size: 90 % of the screen's free area, at most 1600 × 1000 (1920 × 1080:
+    1600 × 1000; a 1280 × 800 laptop: about 1150 × 700)."""
+    if screen is None:
+        return 1280, 800
+    g = screen.availableGeometry()
+    return min(1600, int(0.9 * g.width())), min(1000, int(0.9 * g.height()))
 
 
 def default_session_dir() -> Path:
@@ -138,12 +164,23 @@ class MainWindow(QMainWindow):
         self._calibrating = False
         self._closing = False
         self._prompter = OperatorPrompt(self)
+        self._procedure = None  # the engine of a calibration step in progress
         self.last_stop: StopDoc | None = None
         self.last_session_path: Path | None = None
+        #: the session file of the next run (None: a new name in the session folder)
+        self.next_session_path: Path | None = None
+        #: the last run's engine thread has ended and its session file is closed
+        self.run_closed = False
 
         self.tasks = BackgroundTasks(parent=self)
-        self.estimator = EstimatorWorker(parent=self)
-        self.estimator.finished.connect(self._on_estimate)
+        #: the live estimator of every run (and of a replayed session's timeline), in one
+        #: spawned process kept for the window's life
+        self.live = LiveEstimator(
+            None, options=EstimateOptions(time_budget_s=3.0, uncertainty=False), process=True
+        )
+        self.live_bridge = LiveBridge(self)
+        self.live.on_result.append(self.live_bridge)
+        self.live_bridge.result.connect(self._on_estimate)
 
         self._build_ui()
         self._build_actions()
@@ -217,6 +254,8 @@ class MainWindow(QMainWindow):
         )
         self.addDockWidget(Qt.DockWidgetArea.BottomDockWidgetArea, dock)
         self.log_dock = dock
+        # a few lines of log by default: the views get the height
+        self.resizeDocks([dock], [110], Qt.Orientation.Vertical)
         logging.getLogger().addHandler(self.log_panel.handler)
         if logging.getLogger().level > logging.INFO or logging.getLogger().level == 0:
             logging.getLogger().setLevel(logging.INFO)
@@ -313,7 +352,7 @@ class MainWindow(QMainWindow):
         if geo is not None:
             self.restoreGeometry(geo)
         else:
-            self.resize(1600, 1000)
+            self.resize(*default_size(self.screen()))
         self.instrument_panel.config_path.setText(str(s.value("instrument/config", "")))
         if str(s.value("instrument/simulated", "true")) == "false":
             self.instrument_panel.real.setChecked(True)
@@ -350,6 +389,7 @@ class MainWindow(QMainWindow):
         return [str(x) for x in (v or [])]
 
     def _add_recent(self, path: str) -> None:
+        path = str(Path(path).resolve())  # a relative path means nothing once the folder changes
         files = [path] + [p for p in self.recent_files() if p != path]
         self.settings.setValue("sessions/recent", files[:MAX_RECENT])
         self._rebuild_recent()
@@ -476,7 +516,7 @@ class MainWindow(QMainWindow):
         self.plan_panel.summary.setText("dry run…")
 
         def work():
-            from app.ordering import order_points
+            from app.plans.ordering import order_points
 
             check = check_plan(plan, limits)
             route = list(order_points(list(check.reachable), motion, limits).points)
@@ -501,7 +541,6 @@ class MainWindow(QMainWindow):
             return
         limits = self.link.limits()
         check = check_plan(plan, limits)
-        outside = [(p, r) for p, r in check.unreachable if "soft limits" in r]
         if not check.reachable:
             first = "; ".join(f"#{p.index}: {r}" for p, r in check.unreachable[:3])
             self.message(
@@ -510,22 +549,27 @@ class MainWindow(QMainWindow):
                 f"plan {plan.name}: no point is reachable ({first})",
             )
             return
-        if outside:
+        if check.unreachable:
+            # one line in the log and the plan tab, with the engine's count (all unreachable
+            # points, whatever the reason); no pop-up over the plots on every start
             first = "; ".join(
                 f"#{p.index} (theta {p.theta_deg:g}, phi_i {p.phi_i_deg:g}, "
                 f"phi_r {p.phi_r_deg:g}): {r}"
-                for p, r in outside[:3]
+                for p, r in check.unreachable[:3]
             )
-            self.message(
-                "warning",
-                "Plan outside the limits",
-                f"plan {plan.name}: {len(outside)} of {check.total}"
-                f" points are outside the soft limits and will not be measured: {first}"
-                + (f"; and {len(outside) - 3} more" if len(outside) > 3 else ""),
+            n = len(check.unreachable)
+            text = (
+                f"plan {plan.name}: {n} of {check.total} points are unreachable and will not "
+                f"be measured: {first}" + (f"; and {n - 3} more" if n > 3 else "")
             )
-        directory = self.session_dir or default_session_dir()
-        path = default_session_path(Path(directory), plan.name)
-        run = RunController(self.link, self)
+            log.warning("%s", text)
+            self.plan_panel.show_warning(text)
+        if self.next_session_path is not None:
+            path, self.next_session_path = self.next_session_path, None
+        else:
+            directory = self.session_dir or default_session_dir()
+            path = default_session_path(Path(directory), plan.name).resolve()
+        run = RunController(self.link, self, live=self.live)
         run.bridge.document.connect(self._on_document)
         self._starting = True
         self.state_label.setText("  preparing the run (calibration, session file)…")
@@ -552,6 +596,7 @@ class MainWindow(QMainWindow):
         self.run = run
         self.last_session_path = path
         self.last_stop = None
+        self.run_closed = False
         self._stop_tail()
         self.mode = "live"
         self.timeline_bar.setVisible(False)
@@ -580,16 +625,23 @@ class MainWindow(QMainWindow):
             self.pause_run()
 
     def pause_run(self) -> None:
+        if self._procedure is not None:
+            self._procedure.pause()
         if self.run is not None and self.run.active:
             self.run.pause()
             self._update_controls()
 
     def resume_run(self) -> None:
+        if self._procedure is not None:
+            self._procedure.resume()
         if self.run is not None and self.run.active:
             self.run.resume()
             self._update_controls()
 
     def abort_run(self) -> None:
+        proc = self._procedure
+        if proc is not None:
+            proc.abort("calibration aborted by the user")
         if self.run is not None and self.run.active:
             self.run.abort()
             self._update_controls()
@@ -601,6 +653,8 @@ class MainWindow(QMainWindow):
             return
         log.warning("EMERGENCY STOP")
         fn = run.emergency_stop if run is not None else link.emergency_stop
+        if self._procedure is not None:
+            self._procedure.emergency_stop()
 
         def done(errors: list[str]) -> None:
             for e in errors:
@@ -632,7 +686,6 @@ class MainWindow(QMainWindow):
     def _run_finished(self, stop: StopDoc) -> None:
         self.last_stop = stop
         run = self.run
-        self._request_estimates(force=True)
         text = f"run {stop.exit_status}: {stop.points} points"
         if stop.reason:
             text += f" ({stop.reason})"
@@ -648,50 +701,64 @@ class MainWindow(QMainWindow):
         if self.last_session_path is not None and self.last_session_path.exists():
             self._add_recent(str(self.last_session_path))
         if run is not None:
-            self.tasks.submit(lambda: run.wait(30.0), lambda _: self._after_run())
+            self.tasks.submit(lambda: (run.wait(30.0), run.finished()), lambda _: self._after_run())
         self._update_controls()
 
     def _after_run(self) -> None:
+        self.run_closed = True
         self._update_controls()
+        # the session just closed goes to the Session tab, the records the run measured and
+        # saved (calibration before a simulated run) to the Calibration tab
+        path = self.last_session_path
+        if path is not None and path.exists():
+            from app.session import read_session
+
+            self.tasks.submit(
+                lambda: read_session(path),
+                lambda s: self.session_text.setPlainText(describe_session(s)),
+                lambda e: log.warning("session %s: %s", path, e),
+            )
+        self._load_calibration_records()
         self._poll()
 
     # ================================================================ estimates
-    def _request_estimates(self, force: bool = False) -> None:
+    def _request_estimates(self) -> None:
+        """Browsing a session: estimate the shown data when it changed (the live estimator
+        estimates a run by itself, from the stream)."""
         data = self.data
-        if data is None:
+        if data is None or self.mode != "replay" or not self.live.idle:
             return
         now = time.monotonic()
-        if not force and (
-            now - self._last_estimate_t < self.estimate_interval_s or not self.estimator.idle
-        ):
+        if now - self._last_estimate_t < self.estimate_interval_s:
             return
-        for theta, g in data.planes.items():
-            if self._estimated_at.get(theta) == g.count or g.count == 0:
-                continue
-            if self.estimator.request(
-                theta, g.V, g.step_deg, len(data), key=(self._generation, theta)
-            ):
-                self._estimated_at[theta] = g.count
-                self._last_estimate_t = now
+        if self._estimated_at.get(self._generation) == len(data):
+            return
+        self._estimated_at[self._generation] = len(data)
+        self._last_estimate_t = now
+        whole = self.source is not None and len(data) == len(self.source)
+        self.live.estimate_now(data.vgrid, len(data), key=self._generation, final=whole)
 
-    def _on_estimate(self, res: EstimateResult) -> None:
-        gen, theta = res.key
-        if gen != self._generation:
-            return  # made for data no longer shown
-        self.views.set_result(res)
+    def _on_estimate(self, res: LiveResult) -> None:
+        """A live estimator result (GUI thread): shown if made for the data shown now."""
         run = self.run
-        est = res.estimate
-        if self.mode == "live" and run is not None and est is not None and est.profile is not None:
-            self.tasks.submit(
-                lambda: run.publish(res.point_count, res.theta_deg, est.profile, est.residual_rms)
-            )
+        if self.mode == "live":
+            if run is None or run.engine is None or res.key != run.engine.uid:
+                return
+        elif res.key != self._generation:
+            return
+        self.views.set_result(res)
 
     # ================================================================ the tick
     redraws = 0
     redraw_s = 0.0
+    _shown_state: str | None = None
 
     def _tick(self) -> None:
         self._request_estimates()
+        busy = not self.live.idle
+        if busy != self.views.estimating:
+            self.views.estimating = busy
+            self.views.mark_dirty()
         t0 = time.perf_counter()
         if self.views.redraw():
             self.redraws += 1
@@ -711,14 +778,14 @@ class MainWindow(QMainWindow):
         self.state_label.setText(
             f"  {p.state}: {p.done}/{p.total}, elapsed {format_duration(p.elapsed_s)}, ETA {eta}"
         )
-        if p.state != getattr(self, "_shown_state", None):
+        if p.state != self._shown_state:
             self._shown_state = p.state
             self._update_controls()
 
     def _update_controls(self) -> None:
         connected = self.link is not None
         state = self.run.state() if self.run is not None else "idle"
-        active = state in ("running", "paused", "aborting") or self._starting
+        active = state in ("running", "paused", "aborting") or self._starting or self._calibrating
         self.act_start.setEnabled(connected and not active)
         self.act_pause.setEnabled(state == "running")
         self.act_pause.setEnabled(active and state != "aborting")
@@ -878,12 +945,7 @@ class MainWindow(QMainWindow):
         """One calibration step in a worker (calibration.procedures), saved to the store."""
         fn = self.calibration_panel.function(kind)
         link = self.link
-        if (
-            fn is None
-            or link is None
-            or self._starting
-            or (self.run is not None and self.run.active)
-        ):
+        if link is None or self._starting or (self.run is not None and self.run.active):
             return
         self._calibrating = True
         self.calibration_panel.set_enabled(True, busy=True)
@@ -902,12 +964,13 @@ class MainWindow(QMainWindow):
             if kind == "reference":
                 kw["dark"] = store.latest("dark", iid)
                 kw["zero"] = store.latest("mirror_zero", iid)
-            with link.lock:
-                try:
-                    rec = fn(inst, **kw)
-                finally:
-                    if hasattr(inst, "restore_sample"):
-                        inst.restore_sample()
+            from functools import partial
+
+            from app.run.procedure import run_procedure
+
+            with link.lock:  # run by the engine: the run bar's pause / abort / stop apply
+                rec = run_procedure(inst, kind, partial(fn, **kw), on_engine=self._set_procedure)
+            self._procedure = None
             return rec, store.save(rec)
 
         def done(result) -> None:
@@ -925,6 +988,10 @@ class MainWindow(QMainWindow):
             self._update_controls()
 
         self.tasks.submit(work, done, failed)
+
+    def _set_procedure(self, engine) -> None:
+        """The engine running a calibration step (worker thread): the run bar acts on it."""
+        self._procedure = engine
 
     # ================================================================ closing
     def closeEvent(self, event) -> None:  # noqa: N802 - Qt API
@@ -950,7 +1017,7 @@ class MainWindow(QMainWindow):
         if self.link is not None:
             self.link.close()
             self.link = None
-        self.estimator.close()
+        self.live.close()
         self._stop_tail()
         logging.getLogger().removeHandler(self.log_panel.handler)
         for b in list(self._boxes):

@@ -29,7 +29,7 @@ def calibrated_store(tmp_path_factory):
     """A calibration store holding a dark and a reference of the simulated instrument at 10 deg
     acceptance (what a first run measures and saves), so real-speed runs start at once."""
     from app.calibration_use import calibrate_simulated
-    from app.instrument import SimulatedInstrument
+    from app.sim_instrument import SimulatedInstrument
     from calibration.records import CalibrationStore
 
     root = tmp_path_factory.mktemp("data")
@@ -95,7 +95,7 @@ def test_simulated_paper_10deg_stores_calibrated_points(tmp_path):
     assert np.all(np.isfinite(p["brdf"])) and np.all(np.isfinite(p["V"]))
     assert np.all(p["dark"] == pytest.approx(2e-13, rel=0.5))
     assert np.all(np.abs(p["lamp_output"] - 1.0) < 0.01)
-    # V is consistent with the stored f (CONVENTIONS.md §3 with W = 1, F = 1)
+    # V is consistent with the stored f (docs/conventions.md §3 with W = 1, F = 1)
     from estimation.brdf import visible_from_brdf
 
     V = visible_from_brdf(p["brdf"], p["phi_i"], p["phi_r"], 10.0, width=1.0, n=None)
@@ -162,6 +162,12 @@ def test_kill9_then_resume_completes_without_duplicates(tmp_path):
     old = {int(p["plan_index"]): float(p["signal"]) for p in before.points}
     new = {int(p["plan_index"]): float(p["signal"]) for p in after.points}
     assert all(new[k] == v for k, v in old.items())
+    # the live estimator of the resumed run saw every point of the session, not only the new
+    # ones: its final estimate counts them all and equals the offline estimate
+    assert after.estimates and after.estimates[-1].point_count == len(after.points) == 136
+    est = tmp_path / "k.csv"
+    assert main(["estimate", str(out), "--out", str(est)]) == 0
+    np.testing.assert_allclose(read_profile(est).x, after.estimates[-1].x, atol=1e-12)
 
 
 def test_ctrl_c_aborts_safely(tmp_path):
@@ -274,8 +280,8 @@ def test_live_estimator_never_blocks_and_publishes():
     import math
 
     from app.documents import PointDoc, StartDoc, StopDoc
-    from app.live_estimate import LiveEstimator
     from app.plans import paper_plan
+    from app.run.live_estimate import LiveEstimator
     from estimation.forward import visible_measure
     from estimation.profile import Profile
 
