@@ -67,7 +67,7 @@ class RunSettings:
     ``lamp_timeout_s``: warm-up limit (s); ``move_timeout_s``: per-move limit (s, None: driver's);
     ``park``: axis → degrees to park the arms at on abort/finish (None: 20/160 deg, mirrored on
     the upper side); ``skip``: plan indices already measured (resume); ``order``: plan indices
-    in visiting order (None: :func:`app.ordering.order_points`); ``sleep``: how to wait
+    in visiting order (None: :func:`app.plans.ordering.order_points`); ``sleep``: how to wait
     ``settle_s`` (None: an interruptible wall-clock wait; a simulated clock's ``advance`` for
     emulators); ``clock``: time stamps (epoch s).
     """
