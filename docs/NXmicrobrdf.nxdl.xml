@@ -91,6 +91,10 @@
     </group>
     <group type="NXsample" name="sample">
       <field name="name" type="NX_CHAR"/>
+      <field name="profile_file_name" type="NX_CHAR" minOccurs="0">
+        <doc>the profile file's name when its data could not be read to embed them (a
+        format-1 session upgraded on a machine without the file)</doc>
+      </field>
       <group type="NXdata" name="profile" minOccurs="0">
         <doc>the sample's cross-section, embedded from its profile file</doc>
         <attribute name="file_name"><doc>the profile file's name (no folder)</doc></attribute>

@@ -12,6 +12,7 @@ from __future__ import annotations
 import json
 import math
 from collections.abc import Mapping
+from pathlib import PurePath
 from typing import Any
 
 import h5py
@@ -254,8 +255,12 @@ def _sample_group(
 ) -> None:
     smp = _group(e, "sample", "NXsample")
     sample = dict(sample)
-    sample.pop("profile", None)
+    named = sample.pop("profile", None)
     smp.create_dataset("name", data=str(sample.pop("name", "")))
+    if profile is None and isinstance(named, str) and named:
+        # the profile file could not be read (a format-1 session's path on another machine):
+        # its name is kept, the data cannot be
+        smp.create_dataset("profile_file_name", data=PurePath(named).name)
     for k, v in sample.items():
         if isinstance(v, str | int | float | bool | np.number):
             smp.create_dataset(str(k), data=v)

@@ -255,6 +255,9 @@ def _read_sample(g: h5py.Group, s: Session) -> dict[str, Any]:
                 s.sample_profile = {"x": v["x"][()], "z": v["z"][()], "file_name": name}
                 out["profile"] = name
             continue
+        if k == "profile_file_name":  # the profile's data could not be embedded, only its name
+            out.setdefault("profile", _text(v[()]))
+            continue
         out[k] = _py(v[()])
     return out
 
