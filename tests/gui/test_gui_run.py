@@ -128,7 +128,11 @@ def test_live_estimates_reach_views_and_session(qtbot, window, messages):
     qtbot.waitUntil(lambda: w.last_stop is not None and not w.run.active, timeout=10_000)
     s = read_session(w.last_session_path)
     assert [e.point_count for e in s.estimates] == [e.point_count for e in w.data.estimates]
-    np.testing.assert_allclose(s.estimates[-1].x, doc_est.x)
+    # the estimate drawn before the abort is stored as it was drawn (the final estimate after
+    # the pause may have more points than it, so it is found by its point count)
+    stored = [e for e in s.estimates if e.point_count == doc_est.point_count]
+    assert stored
+    np.testing.assert_allclose(stored[-1].x, doc_est.x)
     # the final estimate of the points measured (made before the stop document) is stored last
     assert s.estimates[-1].point_count == len(s.points)
     # drawn: the profile view holds the newest estimate, the residual map has values
