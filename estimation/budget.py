@@ -31,6 +31,14 @@ WORK_SHARE = 0.6
 #: Fixed cost of one forward-model call, and facet-directions per unit.
 _CALL_UNITS = 20.0
 _FACET_DIRECTIONS_PER_UNIT = 180.0
+#: Units of one node of the join search (estimation._join_kernel; benchmarks/budget.py).
+NODE_UNITS = 6.0
+#: One least-squares evaluation of estimation.refine besides its forward model: a fixed part
+#: (scipy's bookkeeping), and per residual row and free parameter (the trust region's linear
+#: algebra, amortised over the Jacobian's columns); and a fit's setup, per grid cell.
+EVAL_UNITS = 60.0
+ROW_UNITS = 0.0008
+FIT_CELL_UNITS = 0.05
 
 
 def forward_cost(n_facets: int, n_directions: int, evaluations: int = 1) -> float:
@@ -52,7 +60,10 @@ class WorkBudget:
     guard_s: float | None = None
     used: float = 0.0
     guard_fired: bool = False
+    #: units used per stage of the estimate (:meth:`split`), for the report
+    stages: dict = field(default_factory=dict)
     _t0: float = field(default_factory=time.perf_counter, repr=False)
+    _split_at: float = field(default=0.0, repr=False)
 
     @property
     def limit(self) -> float:
@@ -80,10 +91,26 @@ class WorkBudget:
         """Is ``fraction`` of the work limit used, or has the wall-clock guard fired?"""
         return self.used >= fraction * self.limit or self.guard()
 
+    def mark(self, fraction: float) -> float:
+        """The work level (units) ``fraction`` of the limit from now: a stop relative to the
+        work already done, for :meth:`past`."""
+        return self.used + fraction * self.limit
+
+    def past(self, level: float) -> bool:
+        """Is the work used at or past ``level`` (units, e.g. from :meth:`mark`), or has the
+        wall-clock guard fired?"""
+        return self.used >= level or self.guard()
+
+    def split(self, stage: str) -> None:
+        """Record the units used since the last split as ``stage``'s (added up if repeated)."""
+        self.stages[stage] = self.stages.get(stage, 0.0) + self.used - self._split_at
+        self._split_at = self.used
+
     def report(self) -> dict:
         return {
             "work_units": self.used,
             "work_limit": self.limit,
+            "work_units_by_stage": dict(self.stages),
             "time_budget_s": self.seconds,
             "wall_clock_guard_fired": self.guard_fired,
             "wall_s": time.perf_counter() - self._t0,

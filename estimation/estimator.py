@@ -20,12 +20,15 @@ from dataclasses import dataclass, field, replace
 
 import numpy as np
 
+from estimation import budget as work
 from estimation._kernels import max_abs_diff, residuals_of, slide_scan
+from estimation.budget import WorkBudget
 from estimation.errors import InputError
 from estimation.faces import HalfVectorLine, estimate_noise, half_vector_lines
 from estimation.forward import grid_directions, visible_measure
 from estimation.grid import check_step, half_vector_bin
-from estimation.join import JoinFace, JoinResult, search_joins, vertices_of
+from estimation.join import JoinFace, JoinResult, vertices_of
+from estimation.join import search_joins as _search_joins
 from estimation.occluders import (
     GrazingLine,
     Occluder,
@@ -50,7 +53,12 @@ class EstimateOptions:
     max_nodes: int = 100_000
     max_search_faces: int = 16  # above this many main faces, skip the join search
     uncertainty: bool = True
-    time_budget_s: float = 30.0  # for the join search, annealing and refinement together
+    # for the join search, annealing and refinement together: turned into counted work
+    # (estimation.budget.WorkBudget), so the result does not depend on the clock
+    time_budget_s: float = 30.0
+    # the wall-clock outer guard (s; None: the time budget): only when it fires does the clock
+    # stop the estimate, and the report says so (the experiment passes a looser one)
+    guard_s: float | None = None
 
 
 @dataclass
@@ -88,6 +96,14 @@ class Estimate:
     timings: dict[str, float]
     notes: list[str]
     faces_measured: list[FaceEstimate] = field(default_factory=list)  # before join/refinement
+    # the work budget's report (estimation.budget.WorkBudget.report): units used, the limit,
+    # whether the wall-clock guard fired
+    work: dict = field(default_factory=dict)
+
+    @property
+    def guard_fired(self) -> bool:
+        """Did the wall-clock outer guard stop the estimate (so the output may depend on load)?"""
+        return bool(self.work.get("wall_clock_guard_fired", False))
 
     def report(self) -> dict:
         """A JSON-ready summary (the REPORT.json of `microbrdf estimate`)."""
@@ -137,6 +153,7 @@ class Estimate:
                 "grid": self.total_samples,
             },
             "timings_s": self.timings,
+            "work": self.work,
             "notes": self.notes,
         }
 
@@ -397,11 +414,41 @@ def join_faces(faces: list[FaceEstimate], noise, step_deg: float) -> list[JoinFa
     return jfaces
 
 
+def search_joins(budget: WorkBudget, stop: float, faces, max_joins, max_nodes, **kw) -> JoinResult:
+    """The join search (estimation.join.search_joins) inside the work budget: its node budget is
+    the smaller of ``max_nodes`` and what the work left until the level ``stop`` (units) buys,
+    so where it stops is counted, never timed. The wall-clock guard is its deadline (an outer
+    guard only); the nodes visited are charged."""
+    nodes = int(min(max_nodes, max(0.0, (stop - budget.used) / work.NODE_UNITS)))
+    res = _search_joins(faces, max_joins, nodes, deadline=budget.guard_at, **kw)
+    budget.charge(res.nodes * work.NODE_UNITS)
+    if not res.exhausted:
+        budget.guard()  # remembered if the deadline was the guard's
+    return res
+
+
 def estimate_profile(
     V: np.ndarray, step_deg: float, options: EstimateOptions | None = None
 ) -> Estimate:
-    """Estimate a cross-section from V on the grid of step ``step_deg`` (degrees)."""
+    """Estimate a cross-section from V on the grid of step ``step_deg`` (degrees).
+
+    Deterministic: every stop counts work (estimation.budget) from ``options.time_budget_s``;
+    the wall clock stops the estimate only when its outer guard (``options.guard_s``, default
+    the time budget) fires, and the estimate's ``work`` report and notes then say so."""
     opts = options or EstimateOptions()
+    budget = WorkBudget(float(opts.time_budget_s), opts.guard_s)
+    with work.active(budget):
+        est = _estimate(V, step_deg, opts, budget)
+    est.work = budget.report()
+    if budget.guard_fired:
+        est.notes.append(
+            f"the wall-clock guard fired after {budget.guard_at - budget._t0:g} s (machine "
+            "slow or loaded): the estimate stopped early and may differ from run to run"
+        )
+    return est
+
+
+def _estimate(V: np.ndarray, step_deg: float, opts: EstimateOptions, budget: WorkBudget):
     t0 = time.perf_counter()
     g = check_step(step_deg)
     V = np.asarray(V, dtype=float)
@@ -430,6 +477,7 @@ def estimate_profile(
     timings = {}
     faces = extract_faces(V, step_deg, noise, top, lines)
     measured = [replace(f) for f in faces]  # as extracted; the join and refinement change faces
+    budget.split("faces_and_occluders")
     timings["faces_and_occluders"] = time.perf_counter() - t0
     missing = int(g * g - mask.sum())
     if not faces:
@@ -442,7 +490,7 @@ def estimate_profile(
     n_occ = sum(len(f.occluders) for f in faces)
     result = JoinResult([], [], 0, True)
     misses = 0
-    deadline = t1 + 0.3 * opts.time_budget_s
+    join_stop = budget.mark(0.3)
     many = len(faces) > opts.max_search_faces
     if many:
         # a rough surface: no join search can finish, and one facet per bin is too coarse —
@@ -461,18 +509,19 @@ def estimate_profile(
         )
     for misses in range(0, 0 if many else n_occ + 1):
         result = search_joins(
-            jfaces, opts.max_joins, opts.max_nodes, allow_misses=misses, deadline=deadline
+            budget, join_stop, jfaces, opts.max_joins, opts.max_nodes, allow_misses=misses
         )
-        if result.orders or time.perf_counter() > deadline:
+        if result.orders or budget.past(join_stop):
             break
         if exact:
             # a facet the light never reaches leaves a hole in the chain: allow fillers
             result = search_joins(
+                budget,
+                join_stop,
                 jfaces,
                 opts.max_joins,
                 opts.max_nodes,
                 allow_misses=misses,
-                deadline=deadline,
                 max_gaps=2,
             )
             if result.orders:
@@ -488,6 +537,7 @@ def estimate_profile(
             notes.append("the join search found no order within its budget")
     if misses:
         notes.append(_misses_note(misses))
+    budget.split("join_search")
     timings["join_search"] = time.perf_counter() - t1
 
     t2 = time.perf_counter()
@@ -513,16 +563,17 @@ def estimate_profile(
         ok = rmax <= tol_max if exact else rrms <= 1.5 * float(np.sqrt(np.mean(sig_all**2)))
         reproducing += ok
         candidates.append((rrms, rmax, order, prof, Vm, ext))
-    if not exact and not reproducing and not many and time.perf_counter() < deadline:
+    if not exact and not reproducing and not many and not budget.past(join_stop):
         # with noise the search tries fillers only now: no join without one fits V within the
         # noise, so a facet the light never reaches may be what is missing
         for gap_misses in range(0, min(n_occ, 2) + 1):
             gap_result = search_joins(
+                budget,
+                join_stop,
                 jfaces,
                 opts.max_joins,
                 opts.max_nodes,
                 allow_misses=gap_misses,
-                deadline=deadline,
                 max_gaps=2,
             )
             if gap_result.orders:
@@ -532,14 +583,15 @@ def estimate_profile(
         ):
             if verts.shape[0] == len(faces) + 1:
                 continue  # no filler: already among the candidates
-            if time.perf_counter() > t0 + 0.5 * opts.time_budget_s:
-                break  # each relaxation costs ~300 forward models: the rest is out of time
+            if budget.exhausted(0.5):
+                break  # each relaxation costs ~300 forward models: the rest is out of budget
             prof = Profile(verts[:, 0], verts[:, 1])
             trial_faces = [replace(f, length=f.length + ext[k]) for k, f in enumerate(faces)]
             prof, Vm = _relax_fillers(prof, trial_faces, order, V, mask, step_deg, ext)
             rmax, rrms = _residual(Vm, V, mask)
             candidates.append((rrms, rmax, order, prof, Vm, ext))
     candidates.sort(key=lambda c: c[0])
+    budget.split("confirm")
     timings["confirm"] = time.perf_counter() - t2
     rrms, rmax, order, prof, Vm, ext = candidates[0]
     refined = False
@@ -552,7 +604,7 @@ def estimate_profile(
         t5 = time.perf_counter()
         start = [(f.length, f.alpha_deg) for f in faces]
         for _, _, c_order, c_prof, _, c_ext in candidates[:4]:
-            if time.perf_counter() > t0 + 0.5 * opts.time_budget_s:
+            if budget.exhausted(0.5):
                 continue
             trial = [
                 replace(f, length=start[k][0] + c_ext[k], alpha_deg=start[k][1])
@@ -577,7 +629,7 @@ def estimate_profile(
                 noise,
                 uncertainty=False,
                 max_nfev=12,
-                deadline=t0 + 0.5 * opts.time_budget_s,
+                stop=0.5 * budget.limit,
                 hold_known=exact and not many,
             )
             f_max, f_rrms = _residual(fit.V_model, V, mask)
@@ -596,6 +648,7 @@ def estimate_profile(
                 refined = True
             if rmax <= tol_max:
                 break
+        budget.split("refine_candidates")
         timings["refine_candidates"] = time.perf_counter() - t5
     if (
         exact
@@ -605,7 +658,18 @@ def estimate_profile(
     ):
         t6 = time.perf_counter()
         hit = _second_chance(
-            candidates, seen, jfaces, measured, misses, V, mask, step_deg, tol_max, scale, opts
+            candidates,
+            seen,
+            jfaces,
+            measured,
+            misses,
+            V,
+            mask,
+            step_deg,
+            tol_max,
+            scale,
+            opts,
+            budget,
         )
         if hit is not None:
             hit, hit_misses = hit
@@ -620,20 +684,22 @@ def estimate_profile(
                     notes.append(_misses_note(misses))
             reproducing += 1
             refined = False
+        budget.split("second_chance")
         timings["second_chance"] = time.perf_counter() - t6
     measured_lengths = [f.length for f in faces]
     for k, dk in enumerate(ext):
         faces[k].length += dk
     if rmax > tol_max and not fillers_in(prof, faces) and len(faces) > 2:
         # the occluders did not pin a join that reproduces V: search orders on V itself
-        from estimation.anneal import anneal_order
+        from estimation.anneal import anneal_order, anneal_steps
 
         t4 = time.perf_counter()
         # with exact data the occluders leave few orders to anneal over (it rescued 2 of 3000
         # noise-free sections, and spent 2 s on each of 5 it did not): a tenth of the budget
         share = 0.1 if exact and not many else 0.4
-        budget = min(t0 + 0.75 * opts.time_budget_s, t4 + share * opts.time_budget_s)
-        new_order, _, steps = anneal_order(vectors, V, step_deg, order, budget)
+        units = min(budget.left(0.75), share * budget.limit)
+        steps = anneal_steps(units, len(vectors), g)
+        new_order, _, steps = anneal_order(vectors, V, step_deg, order, steps)
         verts = vertices_of(new_order, vectors)
         cand = Profile(verts[:, 0], verts[:, 1])
         Vc = visible_measure(cand, step_deg)
@@ -641,6 +707,7 @@ def estimate_profile(
         if crms < rrms:
             order, prof, Vm, rmax, rrms = new_order, cand, Vc, cmax, crms
             notes.append(f"order searched on V by simulated annealing ({steps} steps)")
+        budget.split("anneal")
         timings["anneal"] = time.perf_counter() - t4
     need_refine = opts.refine if opts.refine is not None else (rmax > tol_max or not exact)
     if refined and rmax <= tol_max:
@@ -649,12 +716,12 @@ def estimate_profile(
     if fillers and rmax > tol_max:
         prof, Vm = _relax_fillers(prof, faces, order, V, mask, step_deg, ext)
         rmax, rrms = _residual(Vm, V, mask)
-    if exact and fillers and rmax > tol_max and time.perf_counter() < t0 + 0.6 * opts.time_budget_s:
+    if exact and fillers and rmax > tol_max and not budget.exhausted(0.6):
         # the filler did not close the residual: maybe it stood in for an occluder that a normal
         # known only to its bin put slightly off. Try the joins with one more missed occluder and
         # no filler, each refined, and keep the best if it fits V better
         alt = _joins_without_fillers(
-            jfaces, faces, measured_lengths, misses + 1, V, mask, step_deg, noise, opts, t0
+            jfaces, faces, measured_lengths, misses + 1, V, mask, step_deg, noise, opts, budget
         )
         if alt is not None and alt[0] < rmax:
             rmax, rrms, order, prof, Vm, lengths, alphas = alt
@@ -680,7 +747,7 @@ def estimate_profile(
             items,
             noise,
             uncertainty=opts.uncertainty,
-            deadline=t0 + opts.time_budget_s,
+            stop=budget.limit,
             hold_known=exact and not many,
         )
         if fit.rms < rrms:
@@ -691,6 +758,7 @@ def estimate_profile(
             for k, f in enumerate(order):
                 faces[f].length = float(fit.lengths[pos[k]])
                 faces[f].alpha_deg = float(fit.alphas[pos[k]])
+        budget.split("refine")
         timings["refine"] = time.perf_counter() - t3
     occ_abs = _absolute_occluders(
         faces,
@@ -699,6 +767,7 @@ def estimate_profile(
         step_deg,
         [f.length for f in measured] if len(measured) == len(faces) else None,
     )
+    budget.split("total")
     timings["total"] = time.perf_counter() - t0
     if reproducing > 1:
         notes.append(f"{reproducing} joins reproduce V: the BRDF does not decide between them")
@@ -733,7 +802,7 @@ def _misses_note(misses: int) -> str:
 
 
 def _second_chance(
-    candidates, seen, jfaces, measured, misses, V, mask, step_deg, tol_max, scale, opts
+    candidates, seen, jfaces, measured, misses, V, mask, step_deg, tol_max, scale, opts, budget
 ):
     """When no join reproduces V after the leading few were refined (exact data, fillers among
     the joins; at most half the time budget more): (1) every join with fillers, its fillers
@@ -752,7 +821,7 @@ def _second_chance(
             c_rrms, _, c_order, c_prof, _, c_ext = candidates[i]
             if c_prof.n_facets <= n:
                 continue
-            if time.perf_counter() > stop:
+            if budget.past(stop):
                 break
             trial = [replace(f, length=f.length + c_ext[k]) for k, f in enumerate(measured)]
             r_prof, r_Vm = _relax_fillers(c_prof, trial, c_order, V, mask, step_deg, c_ext)
@@ -763,21 +832,21 @@ def _second_chance(
                 return candidates[i], found_misses.get(i)
         return None
 
-    budget = opts.time_budget_s
-    hit = relax(0, time.perf_counter() + 0.15 * budget)
+    hit = relax(0, budget.mark(0.15))
     if hit is not None:
         return hit
-    stop = time.perf_counter() + 0.2 * budget
+    stop = budget.mark(0.2)
     first = len(candidates)
     for e_misses in range(0, misses + 1):
         found = False
         for gaps in (0, 1, 2):
             more = search_joins(
+                budget,
+                stop,
                 jfaces,
                 opts.max_joins,
                 opts.max_nodes,
                 allow_misses=e_misses,
-                deadline=stop,
                 max_gaps=gaps,
                 min_gaps=gaps,
                 either_left=True,
@@ -799,18 +868,18 @@ def _second_chance(
                 found_misses[len(candidates) - 1] = j_miss
                 if rmax <= tol_max:
                     return candidates[-1], j_miss
-        if found or time.perf_counter() > stop:
+        if found or budget.past(stop):
             break
-    return relax(first, time.perf_counter() + 0.15 * budget)
+    return relax(first, budget.mark(0.15))
 
 
-def _joins_without_fillers(jfaces, faces, lengths0, misses, V, mask, step_deg, noise, opts, t0):
+def _joins_without_fillers(jfaces, faces, lengths0, misses, V, mask, step_deg, noise, opts, budget):
     """Best refined join (no fillers) allowing ``misses`` unmet occluders: (rmax, rrms, order,
     profile, V_model, lengths, alphas) or None."""
     from estimation.refine import refine_profile
 
-    stop = t0 + 0.75 * opts.time_budget_s
-    res = search_joins(jfaces, opts.max_joins, opts.max_nodes, allow_misses=misses, deadline=stop)
+    stop = 0.75 * budget.limit
+    res = search_joins(budget, stop, jfaces, opts.max_joins, opts.max_nodes, allow_misses=misses)
     ranked = []
     for order, ext, verts in zip(res.orders, res.extensions, res.vertices, strict=True):
         if verts.shape[0] != len(faces) + 1:
@@ -820,7 +889,7 @@ def _joins_without_fillers(jfaces, faces, lengths0, misses, V, mask, step_deg, n
     ranked.sort(key=lambda c: c[0])
     best = None
     for _, order, ext in ranked[:4]:
-        if time.perf_counter() > stop:
+        if budget.past(stop):
             break
         trial = [replace(faces[k], length=lengths0[k] + ext[k]) for k in order]
         fit = refine_profile(
@@ -830,7 +899,7 @@ def _joins_without_fillers(jfaces, faces, lengths0, misses, V, mask, step_deg, n
             noise,
             uncertainty=False,
             max_nfev=30,
-            deadline=stop,
+            stop=stop,
             hold_known=noise == (0.0, 0.0),
         )
         rmax, rrms = _residual(fit.V_model, V, mask)
@@ -935,6 +1004,7 @@ def _groove_fillers(prof: Profile, faces, order, V, mask, step_deg):
                 past,
                 float(step_deg),
             )
+            work.charge_forward(T.shape[1] - 1, sin_phi.size, T.shape[0])
             i = int(np.argmin(r))  # the first of equal ones, as before
             best = (float(r[i]), trials[i])
         if best is not None and best[0] < 0.5 * r0:
@@ -991,6 +1061,7 @@ def _slide_fillers(prof: Profile, faces, order, V, mask, step_deg, pinned=frozen
                     past,
                     float(step_deg),
                 )
+                work.charge_forward(len(verts) - 1, sin_phi.size, len(ts))
                 if r < best[0]:
                     best = (r, t)
             verts[j] += best[1] * e

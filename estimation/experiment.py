@@ -93,6 +93,7 @@ class SectionOutcome:
     seconds: float
     ambiguous: bool
     error: str = ""
+    guard_fired: bool = False  # the estimator's wall-clock guard stopped it (load-dependent)
 
 
 def run_section(
@@ -105,10 +106,13 @@ def run_section(
     brdf_tol=1e-6,
     time_budget_s: float = 2.0,
     normals_on_grid: bool = True,
+    guard_s: float | None = None,
 ) -> SectionOutcome:
     """Estimate one section from its V (with the noise and gaps asked for) and compare.
     ``normals_on_grid=False`` (the off-grid generator): a section counts as determined only if
-    V also pins every normal inside its bin (normals_pinned)."""
+    V also pins every normal inside its bin (normals_pinned). The estimator's work budget comes
+    from ``time_budget_s``; its wall-clock guard from ``guard_s`` (default 4× the budget, so
+    that on a loaded machine the table still depends on counted work only)."""
     V = visible_measure(profile, step_deg)
     top = V.max()
     data = V.copy()
@@ -126,6 +130,7 @@ def run_section(
             step_deg,
             EstimateOptions(
                 time_budget_s=time_budget_s,
+                guard_s=4.0 * time_budget_s if guard_s is None else guard_s,
                 noise_rel=None if noise == (0.0, 0.0) else noise[0],
                 noise_abs=None if noise == (0.0, 0.0) else noise[1] * top,
             ),
@@ -160,7 +165,14 @@ def run_section(
     if determined and not normals_on_grid:
         determined = normals_pinned(profile, V, step_deg)
     return SectionOutcome(
-        profile.n_facets, recovered, reproduced, determined, res, dt, est.joins_reproducing > 1
+        profile.n_facets,
+        recovered,
+        reproduced,
+        determined,
+        res,
+        dt,
+        est.joins_reproducing > 1,
+        guard_fired=est.guard_fired,
     )
 
 

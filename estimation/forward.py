@@ -18,6 +18,7 @@ from functools import lru_cache
 import numpy as np
 
 from estimation._kernels import grid_scatter, lit_boundaries
+from estimation.budget import charge_forward
 from estimation.grid import grid_angles, half_vector_bin
 from estimation.profile import Profile
 from estimation.visibility import both_lit, lit_boundary
@@ -72,6 +73,7 @@ def _accumulate(profile: Profile, step_deg: float, parts: bool):
     )
     hbin = half_vector_bin(np.degrees(np.arctan2(dx, -dz)), step_deg)
     out = grid_scatter(cT, past, np.hypot(dx, dz), hbin, parts)
+    charge_forward(dx.size, phi.size)  # the estimator's work budget (estimation.budget)
     return phi, out
 
 

@@ -17,12 +17,12 @@ chi-square, or 1 when the weights are absolute), propagated linearly to the vert
 
 from __future__ import annotations
 
-import time
 from dataclasses import dataclass
 
 import numpy as np
 from scipy.optimize import least_squares
 
+from estimation import budget as work
 from estimation._kernels import grid_visible, masked_rss
 from estimation.forward import grid_directions, visible_measure
 from estimation.profile import Profile
@@ -84,7 +84,7 @@ def refine_profile(
     noise,
     uncertainty=True,
     max_nfev=60,
-    deadline: float | None = None,
+    stop: float | None = None,
     hold_known: bool = False,
 ) -> RefineResult:
     """Refine the facets ``faces`` (in profile order; objects with ``length``, ``alpha_deg`` and
@@ -94,7 +94,12 @@ def refine_profile(
     seen whole (``partial`` false: d(h) is its length) and the normal of a face whose grazing
     lines fixed it (``alpha_refined``). Left free, those only give the fit directions in which
     to wander (V is not smooth where a shadow changes its caster), and the normals known only
-    to their bins are then not found."""
+    to their bins are then not found.
+
+    ``stop``: a work level (units) of the active work budget (estimation.budget) at which the fit
+    stops and keeps the best point evaluated so far; every evaluation of the model is charged to
+    that budget, so where it stops depends on the work done, never on the clock (only the
+    budget's wall-clock guard, when it fires, stops it too)."""
     ii, jj = np.indices(V.shape)
     is_face = np.array([not isinstance(f, Filler) for f in faces])
     main = [f for f in faces if not isinstance(f, Filler)]
@@ -156,10 +161,23 @@ def refine_profile(
         )
 
     best = {"cost": np.inf, "p": x0[free]}
+    budget = work.current()
+    # an evaluation: its forward model, and the residual's rows times the free parameters for
+    # the least squares' linear algebra (a Jacobian of p columns costs p evaluations and
+    # O(rows·p²) algebra: O(rows·p) an evaluation; estimation.budget.ROW_UNITS)
+    eval_units = (
+        work.EVAL_UNITS
+        + work.forward_cost(n, sin_phi.size)
+        + data.size * (1 + int(free.sum())) * work.ROW_UNITS
+    )
+    if budget is not None:
+        budget.charge(work.FIT_CELL_UNITS * V.size)
 
     def residual(q):
-        if deadline is not None and time.perf_counter() > deadline:
-            raise _OutOfTime(q)
+        if budget is not None:
+            if stop is not None and budget.past(stop):
+                raise _OutOfTime(q)
+            budget.charge(eval_units)
         Vm = model(q)
         r = (Vm.ravel().take(sel) - data) / sigma
         if outside is not None:

@@ -222,10 +222,11 @@ def test_noise_estimate_one_sided_plan():
     assert np.median(got) == pytest.approx(0.01, rel=0.25)
 
 
-def test_refinement_cut_by_its_deadline_keeps_its_best_point(monkeypatch):
-    """A refinement stopped by its deadline returns the best parameters it evaluated, not its
-    starting point. The clock is made to run out after a fixed number of model evaluations."""
+def test_refinement_cut_by_its_work_budget_keeps_its_best_point():
+    """A refinement stopped by its work budget returns the best parameters it evaluated, not its
+    starting point, and stops at the same evaluation on every run (counted work, no clock)."""
     import estimation.refine as refine_mod
+    from estimation.budget import WorkBudget, active
     from estimation.estimator import FaceEstimate
 
     truth = from_facets([60.0, 135.0, 45.0, 120.0], [1.0, 1.2, 0.8, 1.0])
@@ -238,18 +239,21 @@ def test_refinement_cut_by_its_deadline_keeps_its_best_point(monkeypatch):
     start = from_facets(truth.alpha_deg, 1.05 * truth.lengths)
     start_rms = float(np.sqrt(np.mean((visible_measure(start, 1.0) - V) ** 2)))
 
-    calls = {"n": 0}
-
-    class Clock:
-        @staticmethod
-        def perf_counter():
-            calls["n"] += 1
-            return 0.0 if calls["n"] < 20 else 1.0
-
-    monkeypatch.setattr(refine_mod, "time", Clock)
-    cut = refine_mod.refine_profile(V, 1.0, faces, (0.0, 0.0), uncertainty=False, deadline=0.5)
-    assert not cut.success  # the deadline stopped it
+    cuts = []
+    for _ in range(2):
+        budget = WorkBudget(10.0)
+        with active(budget):
+            # ~20 evaluations' work (one evaluation of 4 facets: ~100 units)
+            stop = budget.used + 4000.0
+            cut = refine_mod.refine_profile(V, 1.0, faces, (0.0, 0.0), uncertainty=False, stop=stop)
+        assert not budget.guard_fired
+        assert 4000.0 <= budget.used <= 6000.0
+        cuts.append(cut)
+    cut = cuts[0]
+    assert not cut.success  # the budget stopped it
     assert cut.rms < 0.5 * start_rms
+    np.testing.assert_array_equal(cuts[0].profile.x, cuts[1].profile.x)
+    np.testing.assert_array_equal(cuts[0].profile.z, cuts[1].profile.z)
 
 
 def test_off_bin_centre_normals_are_not_mirrored():
