@@ -160,6 +160,11 @@ def print_table(results, noise, args) -> None:
         f"BRDF reproduced (recovered or not): "
         f"{_pct(sum(r.reproduced for r in allr), len(allr))}; paper: 80.1 % recovered"
     )
+    fired = sum(getattr(r, "guard_fired", False) for r in allr)
+    print(
+        f"wall-clock guard fired in {fired} section(s)"
+        + ("" if not fired else ": those outcomes may depend on the machine's load")
+    )
 
 
 def _pct(k: int, n: int) -> str:
