@@ -9,7 +9,8 @@ lengths uniform in [0.5, 1.5]; facets joined in the drawn order from (0, 0).
 Outcomes per section: *recovered* (same number of vertices, every vertex within ``vertex_tol`` of
 the width after translating both to start at (0, 0)); *BRDF reproduced* (max |V_est − V| within
 ``brdf_tol`` of max V over the measured samples); *determined* (every facet fully visible for
-some grid pair, and exactly one join of the true facets satisfies the occluders and reproduces V).
+some grid pair, and no other order of the true facets gives the same V within 1e-6 of max V:
+an oracle that knows the true facets, independent of the estimator; :func:`determined`).
 """
 
 from __future__ import annotations
@@ -21,7 +22,7 @@ import numpy as np
 
 from estimation._kernels import max_abs_diff
 from estimation.estimator import EstimateOptions, estimate_profile
-from estimation.forward import visible_measure
+from estimation.forward import grid_directions, visible_measure
 from estimation.grid import grid_angles, half_vector_bin
 from estimation.profile import Profile
 from estimation.visibility import both_lit, lit_boundary
@@ -157,18 +158,15 @@ def run_section(
     Vm = visible_measure(ep, step_deg)
     res = max_abs_diff(Vm, V, mask)
     reproduced = res <= brdf_tol * top
-    # the determinedness check reads the exact V: with exact data the estimator's faces are its
-    same = noise == (0.0, 0.0) and not instrument
-    determined = bool(fully_visible(profile, step_deg).all()) and _unique_true_join(
-        profile, V, step_deg, est.faces_measured if same else None
-    )
-    if determined and not normals_on_grid:
-        determined = normals_pinned(profile, V, step_deg)
+    # the determinedness oracle reads the exact V and the true facets, not the estimator's work
+    is_determined = determined(profile, V, step_deg)
+    if is_determined and not normals_on_grid:
+        is_determined = normals_pinned(profile, V, step_deg)
     return SectionOutcome(
         profile.n_facets,
         recovered,
         reproduced,
-        determined,
+        is_determined,
         res,
         dt,
         est.joins_reproducing > 1,
@@ -207,43 +205,50 @@ def normals_pinned(
     return True
 
 
-def _unique_true_join(profile: Profile, V: np.ndarray, step_deg: float, faces=None) -> bool:
-    """Exactly one order of the true facets satisfies the occluders found in V and reproduces
-    V. Uses the estimator's own occluder extraction on the exact V (``faces``, if already
-    extracted from it), with the true facets."""
-    from estimation.estimator import extract_faces
-    from estimation.join import JoinFace, search_joins, vertices_of
+def other_order_matches(
+    profile: Profile, V: np.ndarray, step_deg: float, tol: float = 1e-6, max_nodes: int = 50_000_000
+) -> bool:
+    """Does an order of ``profile``'s facets other than its own (a different profile: identical
+    facets swapped give the same one) give a V within ``tol`` of max V of ``V`` at every grid
+    sample? Every permutation is searched (estimation._oracle: a depth-first search from the
+    left, cut where a prefix already fixes V wrongly on the samples with both angles past 90°),
+    each complete order checked with the forward model. Raises RuntimeError if the search
+    exceeds ``max_nodes`` (never seen for 8 facets)."""
+    from estimation._oracle import prefix_samples, search_other_order
 
-    if faces is None:
-        faces = extract_faces(V, step_deg, (0.0, 0.0), float(V.max()))
-    m_true = np.floor(2 * profile.alpha_deg / step_deg + 0.5 + 1e-9).astype(int)
-    if len(set(m_true)) != profile.n_facets:
+    _, sin_phi, cos_phi, past = grid_directions(float(step_deg))
+    r0 = int(np.argmax(past)) if past.any() else sin_phi.size
+    m = half_vector_bin(profile.alpha_deg, step_deg)
+    slot, total, off, si, sj, st, need = prefix_samples(m, V, r0)
+    w = np.ascontiguousarray(np.stack([profile.dx, profile.dz], 1))
+    found, nodes, _ = search_other_order(
+        w,
+        slot,
+        total,
+        off,
+        si,
+        sj,
+        st,
+        need,
+        np.ascontiguousarray(V, dtype=float),
+        float(tol * V.max()),
+        sin_phi,
+        cos_phi,
+        past,
+        float(step_deg),
+        r0,
+        int(max_nodes),
+    )
+    if not found and nodes > max_nodes:
+        raise RuntimeError(f"the determinedness search passed {max_nodes} nodes")
+    return bool(found)
+
+
+def determined(profile: Profile, V: np.ndarray, step_deg: float, tol: float = 1e-6) -> bool:
+    """Is the section determined by its V (the exact one, ``visible_measure(profile)``)? Every
+    facet fully lit and seen for some grid pair (:func:`fully_visible`), and no other order of
+    its facets gives the same V within ``tol`` of max V (:func:`other_order_matches`). The
+    oracle knows the true facets and uses only the forward model, none of the estimator."""
+    if not bool(fully_visible(profile, step_deg).all()):
         return False
-    by_m = {f.m: f for f in faces}
-    vectors = np.stack([profile.dx, profile.dz], 1)
-    scale = profile.lengths.sum()
-    jf = []
-    for k in range(profile.n_facets):
-        f = by_m.get(int(m_true[k]))
-        occ = f.occluders if f else []
-        jf.append(
-            JoinFace(
-                vectors[k],
-                tuple(o.rel for o in occ if o.side == "right"),
-                tuple(o.rel for o in occ if o.side == "left"),
-                1e-6 * scale,
-                tuple((o.rel, o.rel_alt) for o in occ if o.side == "either"),
-                f.right_hp if f else None,
-                f.left_hp if f else None,
-            )
-        )
-    res = search_joins(jf, max_joins=64, max_nodes=200_000)
-    if not res.exhausted:
-        return False
-    count = 0
-    for order in res.orders:
-        v = vertices_of(order, vectors)
-        Vm = visible_measure(Profile(v[:, 0], v[:, 1]), step_deg)
-        if np.max(np.abs(Vm - V)) <= 1e-6 * V.max():
-            count += 1
-    return count == 1
+    return not other_order_matches(profile, V, step_deg, tol)

@@ -1,0 +1,72 @@
+"""The experiment's determinedness oracle against brute force over every order of the facets."""
+
+import itertools
+
+import numpy as np
+import pytest
+
+from estimation.experiment import (
+    GeneratorSettings,
+    determined,
+    fully_visible,
+    other_order_matches,
+    random_section,
+)
+from estimation.forward import visible_measure
+from estimation.profile import Profile
+
+
+def _brute(profile: Profile, V: np.ndarray, tol: float = 1e-6) -> bool:
+    """Some other order of the facets (a different profile) gives V within tol of max V,
+    every permutation through the ordinary forward model."""
+    w = np.stack([profile.dx, profile.dz], 1)
+    n = len(w)
+    for perm in itertools.permutations(range(n)):
+        if all((w[perm[t]] == w[t]).all() for t in range(n)):
+            continue  # the same profile (identical facets swapped, or no change)
+        v = np.vstack([[0.0, 0.0], np.cumsum(w[list(perm)], 0)])
+        Vp = visible_measure(Profile(v[:, 0], v[:, 1]), 1.0)
+        if np.max(np.abs(Vp - V)) <= tol * V.max():
+            return True
+    return False
+
+
+@pytest.mark.parametrize("on_grid", [True, False])
+def test_oracle_agrees_with_brute_force_over_all_permutations(on_grid):
+    rng = np.random.default_rng(11 if on_grid else 12)
+    gen = GeneratorSettings(n_min=3, n_max=7, on_grid=on_grid)
+    answers = []
+    for _ in range(30):
+        p = random_section(rng, 1.0, gen)
+        V = visible_measure(p, 1.0)
+        got = other_order_matches(p, V, 1.0)
+        assert got == _brute(p, V), (p.alpha_deg, p.lengths)
+        answers.append(got)
+    # both answers occur: the test exercises the pruning and the matches
+    assert 3 <= sum(answers) <= 27
+
+
+def test_identical_facets_swapped_are_the_same_profile():
+    """Two equal facets: swapping them is no other profile; a zigzag of distinct facets whose
+    swap changes nothing lit would be one."""
+    a = np.radians([60.0, 60.0, 130.0])
+    L = np.array([1.0, 1.0, 1.3])
+    w = np.stack([L * np.sin(a), -L * np.cos(a)], 1)
+    v = np.vstack([[0.0, 0.0], np.cumsum(w, 0)])
+    p = Profile(v[:, 0], v[:, 1])
+    V = visible_measure(p, 1.0)
+    assert other_order_matches(p, V, 1.0) == _brute(p, V)
+
+
+def test_determined_needs_every_facet_fully_visible():
+    rng = np.random.default_rng(5)
+    seen = {True: 0, False: 0}
+    for _ in range(40):
+        p = random_section(rng, 1.0)
+        V = visible_measure(p, 1.0)
+        d = determined(p, V, 1.0)
+        if d:
+            assert fully_visible(p, 1.0).all()
+            assert not other_order_matches(p, V, 1.0)
+        seen[d] += 1
+    assert seen[True] >= 5 and seen[False] >= 5
