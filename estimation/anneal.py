@@ -22,7 +22,7 @@ from estimation.profile import Profile
 
 #: Units of one annealing step besides its forward model: the move, the profile, the misfit's
 #: norm over the grid (per grid cell; benchmarks/budget.py).
-_STEP_CELL_UNITS = 0.008
+_STEP_CELL_UNITS = 0.006
 
 
 def step_cost(n_facets: int, n_directions: int) -> float:

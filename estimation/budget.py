@@ -37,7 +37,7 @@ NODE_UNITS = 6.0
 #: (scipy's bookkeeping), and per residual row and free parameter (the trust region's linear
 #: algebra, amortised over the Jacobian's columns); and a fit's setup, per grid cell.
 EVAL_UNITS = 60.0
-ROW_UNITS = 0.0008
+ROW_UNITS = 0.0006
 FIT_CELL_UNITS = 0.05
 
 
