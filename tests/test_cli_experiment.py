@@ -29,6 +29,7 @@ def test_experiment_command_prints_its_table(capsys):
     assert main(["experiment", "--sections", "4", "--seed", "3", "--time-budget", "2"]) == 0
     out = capsys.readouterr().out
     assert "4 sections" in out and "BRDF reproduced" in out
+    assert "wall-clock guard fired in 0 section(s)" in out
     assert main(["experiment", "--sections", "3", "--seed", "3", "--off-grid-normals"]) == 0
     assert "3 sections" in capsys.readouterr().out
 
