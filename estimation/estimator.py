@@ -721,7 +721,17 @@ def _estimate(V: np.ndarray, step_deg: float, opts: EstimateOptions, budget: Wor
         # known only to its bin put slightly off. Try the joins with one more missed occluder and
         # no filler, each refined, and keep the best if it fits V better
         alt = _joins_without_fillers(
-            jfaces, faces, measured_lengths, misses + 1, V, mask, step_deg, noise, opts, budget
+            jfaces,
+            faces,
+            measured_lengths,
+            misses + 1,
+            V,
+            mask,
+            step_deg,
+            noise,
+            opts,
+            budget,
+            tol_max,
         )
         if alt is not None and alt[0] < rmax:
             rmax, rrms, order, prof, Vm, lengths, alphas = alt
@@ -731,6 +741,19 @@ def _estimate(V: np.ndarray, step_deg: float, opts: EstimateOptions, budget: Wor
             fillers = False
             refined = True
             notes.append("a join with one more missed occluder and no filler fits V better")
+            if rmax <= tol_max and opts.refine is None:
+                need_refine = False  # it reproduces V: refining it only wanders (section 2754)
+    if exact and fillers and rmax <= tol_max:
+        # the simplest profile that reproduces V: the faces in the same order without the
+        # fillers, if that reproduces V too (section 1366 of the experiment: the true profile and
+        # three trailing fillers that no light reaches, put there for an occluder that is none)
+        v = vertices_of(order, _vectors(faces))
+        plain = Profile(v[:, 0], v[:, 1])
+        Vp = visible_measure(plain, step_deg)
+        p_max, p_rms = _residual(Vp, V, mask)
+        if p_max <= tol_max:
+            prof, Vm, rmax, rrms, fillers = plain, Vp, p_max, p_rms, False
+            notes.append("the faces alone reproduce V: the fillers the join had are dropped")
     if fillers:
         notes.append(
             f"{prof.n_facets - len(faces)} filler facet(s) where the light never reaches "
@@ -873,9 +896,15 @@ def _second_chance(
     return relax(first, budget.mark(0.15))
 
 
-def _joins_without_fillers(jfaces, faces, lengths0, misses, V, mask, step_deg, noise, opts, budget):
-    """Best refined join (no fillers) allowing ``misses`` unmet occluders: (rmax, rrms, order,
-    profile, V_model, lengths, alphas) or None."""
+def _joins_without_fillers(
+    jfaces, faces, lengths0, misses, V, mask, step_deg, noise, opts, budget, tol_max
+):
+    """Best join (no fillers) allowing ``misses`` unmet occluders, refined or as the search gave
+    it: (rmax, rrms, order, profile, V_model, lengths, alphas) or None. A join that reproduces V
+    as found (max residual ≤ ``tol_max``) is taken unrefined: with exact data the right join
+    matches V to rounding, and refining it only wanders along what V does not fix (section 2754
+    of the experiment: a normal moved 0.0008° off its bin centre, the residual 1.1e-14 → 6e-15,
+    a vertex 1.5e-6 of the width off)."""
     from estimation.refine import refine_profile
 
     stop = 0.75 * budget.limit
@@ -884,11 +913,16 @@ def _joins_without_fillers(jfaces, faces, lengths0, misses, V, mask, step_deg, n
     for order, ext, verts in zip(res.orders, res.extensions, res.vertices, strict=True):
         if verts.shape[0] != len(faces) + 1:
             continue
-        Vm = visible_measure(Profile(verts[:, 0], verts[:, 1]), step_deg)
-        ranked.append((_residual(Vm, V, mask)[1], order, ext))
+        prof = Profile(verts[:, 0], verts[:, 1])
+        Vm = visible_measure(prof, step_deg)
+        rmax, rrms = _residual(Vm, V, mask)
+        ranked.append((rrms, rmax, order, ext, prof, Vm))
     ranked.sort(key=lambda c: c[0])
     best = None
-    for _, order, ext in ranked[:4]:
+    for rrms, rmax, order, _, prof, Vm in ranked:
+        if rmax <= tol_max:
+            return rmax, rrms, order, prof, Vm, prof.lengths, prof.alpha_deg
+    for _, _, order, ext, _, _ in ranked[:4]:
         if budget.past(stop):
             break
         trial = [replace(faces[k], length=lengths0[k] + ext[k]) for k in order]

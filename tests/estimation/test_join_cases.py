@@ -339,3 +339,28 @@ def test_occluders_of_partial_faces_are_reported_on_their_vertices(name):
     assert plain
     gaps = [float(np.min(np.hypot(*(verts - q).T))) for q in est.occluders_abs]
     assert sum(g <= 1e-6 * est.profile.width for g in gaps) >= len(plain), gaps
+
+
+@pytest.mark.parametrize(
+    "index",
+    [
+        1366,  # the true join and three trailing fillers no light reaches: the fillers dropped
+        2754,  # the right join reproduced V as found; refining it moved a normal 0.0008°
+    ],
+)
+def test_determined_sections_whose_simplest_answer_was_passed_over_are_recovered(index):
+    """Two sections of `experiment --seed 0` that the permutation oracle calls determined and
+    whose V the estimator reproduced with another profile: the simplest one that reproduces V
+    is the truth (fillers only when the faces alone do not reproduce V; an exact join not
+    refined)."""
+    from estimation.experiment import determined
+
+    s = np.random.SeedSequence(0).generate_state(index + 1)[index]
+    truth = random_section(np.random.default_rng(int(s)), 1.0)
+    V = visible_measure(truth, 1.0)
+    assert determined(truth, V, 1.0)
+    est = estimate_profile(V, 1.0, EstimateOptions(time_budget_s=5.0, guard_s=60.0))
+    got = np.stack([est.profile.x, est.profile.z], 1)
+    want = np.stack([truth.x - truth.x[0], truth.z - truth.z[0]], 1)
+    assert got.shape == want.shape
+    assert np.max(np.abs(got - got[0] - want)) <= 1e-6 * truth.width
