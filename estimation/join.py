@@ -429,7 +429,8 @@ def search_joins(
 ) -> JoinResult:
     """All orders of ``faces`` (up to ``max_joins``) in which every occluder lies on a vertex and
     no vertex rises above a grazing ray, allowing up to ``allow_misses`` unmet occluders.
-    ``deadline`` (time.perf_counter() value) stops the search like the node budget does.
+    ``deadline`` (time.perf_counter() value) stops the search like the node budget does (the
+    estimator passes only its wall-clock outer guard here: its stops count nodes, not time).
     ``max_gaps`` allows that many filler facets (never lit, so absent from V) between faces,
     each placed where a left occluder of the next face says its start must be; ``min_gaps``
     keeps only the joins with at least that many (a search that allows one more filler than the
@@ -566,7 +567,8 @@ def _search_joins_py(
     """The reference search, in Python (search_joins's arguments). All orders of ``faces`` (up to
     ``max_joins``) in which every occluder lies on a vertex and no vertex rises above a grazing
     ray, allowing up to ``allow_misses`` unmet occluders.
-    ``deadline`` (time.perf_counter() value) stops the search like the node budget does.
+    ``deadline`` (time.perf_counter() value) stops the search like the node budget does (the
+    estimator passes only its wall-clock outer guard here: its stops count nodes, not time).
     ``max_gaps`` allows that many filler facets (never lit, so absent from V) between faces, each
     placed where a left occluder of the next face says its start must be."""
     n = len(faces)
