@@ -441,8 +441,9 @@ def estimate_profile(
         est = _estimate(V, step_deg, opts, budget)
     est.work = budget.report()
     if budget.guard_fired:
+        after = budget.seconds if budget.guard_s is None else budget.guard_s
         est.notes.append(
-            f"the wall-clock guard fired after {budget.guard_at - budget._t0:g} s (machine "
+            f"the wall-clock guard fired after {after:g} s (machine "
             "slow or loaded): the estimate stopped early and may differ from run to run"
         )
     return est
