@@ -120,6 +120,17 @@ def budgets(values: list[float], step: float) -> None:
         )
 
 
+def repeat(b: float, step: float) -> None:
+    """The same input twice: bit-identical unless the guard fired."""
+    V = stylus_v(step)
+    a, c = (estimate_profile(V, step, EstimateOptions(time_budget_s=b)) for _ in range(2))
+    same = bool(
+        np.array_equal(a.profile.x, c.profile.x) and np.array_equal(a.profile.z, c.profile.z)
+    )
+    fired = a.guard_fired or c.guard_fired
+    print(f"\nxy-1 at {step:g}°, {b:g} s twice: identical profiles {same} (guard fired: {fired})")
+
+
 def main() -> int:
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     ap.add_argument("--budgets", type=float, nargs="+", default=[2.0, 5.0, 20.0])
@@ -129,6 +140,7 @@ def main() -> int:
     if not args.skip_calibration:
         calibrate()
     budgets(args.budgets, args.step)
+    repeat(args.budgets[0], args.step)
     return 0
 
 
