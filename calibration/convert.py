@@ -17,9 +17,9 @@ degrees it was taken with). Then for any sample of the same width
 
     f = (I − dark) / (K · (lamp / lamp_ref) · sin φi · sin φr · Δ)         (1/rad)
 
-and V per unit width follows from CONVENTIONS.md §3 (:func:`brdf_to_visible`).
+and V per unit width follows from docs/conventions.md §3 (:func:`brdf_to_visible`).
 
-Δ is the detector's acceptance. CONVENTIONS.md §3 makes it equal to the grid step s; the
+Δ is the detector's acceptance. docs/conventions.md §3 makes it equal to the grid step s; the
 conversion uses the acceptance the reference was taken with (``acceptance_deg`` in the record),
 which is what the detector physically has, and logs a warning when ``step_deg`` differs (f is then
 still right, but V per bin of width ``step_deg`` is not what the forward model bins).
@@ -75,10 +75,17 @@ def _denominator(phi_i_deg, phi_r_deg, lamp_output, c: dict[str, float], sample_
     return c["K_A"] * (lamp / c["lamp_ref"]) * width_ratio * np.sin(pi) * np.sin(pr) * delta
 
 
+#: (step, acceptance) pairs already warned about: a run converts every point, and one line
+#: says it (a line per point would flood the log)
+_WARNED: set[tuple[float, float]] = set()
+
+
 def _check_step(step_deg: float, c: dict[str, float]) -> None:
     if not (math.isfinite(step_deg) and step_deg > 0):
         raise InputError(f"step_deg must be a positive number, not {step_deg!r}")
-    if abs(step_deg - c["acceptance_deg"]) > 1e-9 * max(1.0, step_deg):
+    pair = (float(step_deg), float(c["acceptance_deg"]))
+    if abs(step_deg - c["acceptance_deg"]) > 1e-9 * max(1.0, step_deg) and pair not in _WARNED:
+        _WARNED.add(pair)
         log.warning(
             "grid step %g° differs from the detector acceptance %g° of the reference: f uses "
             "the acceptance; V binned at %g° will not match the forward model's bins",
@@ -142,7 +149,7 @@ def brdf_uncertainty(
 
 
 def brdf_to_visible(f, phi_i_deg, phi_r_deg, step_deg: float, ior=None) -> np.ndarray:
-    """V per unit width (CONVENTIONS.md §3 inverted with W = 1): divides out F(θd)·cos θd and
+    """V per unit width (docs/conventions.md §3 inverted with W = 1): divides out F(θd)·cos θd and
     the 1/(sin φi sin φr Δ) of the flatland BRDF. ``ior``: the sample's refractive index
     (None: F = 1, an ideal mirror)."""
     return visible_from_brdf(f, phi_i_deg, phi_r_deg, step_deg, width=1.0, n=ior)

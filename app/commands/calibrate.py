@@ -3,17 +3,24 @@
     microbrdf calibrate dark|reference|mirror-zero|detector-range|direct-beam|all
                         (--simulated [--speed fast|real] [--zero-error L D] | --config FILE)
                         [--rho R] [--light-zero home|amplitude] [--store DIR]
+                        [--yes | --standard-in-place | --mirror-in-place]
 
 Each record is saved to the store (``$MICROBRDF_DATA_DIR/calibrations`` or the user data folder,
 or ``--store DIR``) and printed with its uncertainties. ``all`` runs dark, mirror-zero, reference
 (with the arm errors just found) and detector-range. On hardware the operator is asked to place
-the standard and the mirror (Enter to go on). The physics and the equations:
+the standard and the mirror (Enter to go on); on a terminal without an operator each question has
+a flag that answers it (``--standard-in-place``, ``--mirror-in-place``, ``--yes`` for all), and a
+closed standard input is one line of error (exit 2) naming the flag. The physics and the equations:
 docs/calibration.md. Exit status: 0 done, 1 a device fault (lamp off), 2 bad input.
 """
 
 from __future__ import annotations
 
 import argparse
+import math
+import sys
+from collections.abc import Callable
+from functools import partial
 from pathlib import Path
 from typing import Any
 
@@ -53,12 +60,23 @@ def register(sub: argparse._SubParsersAction) -> None:
     p.add_argument("--mirror-reflectance", type=float, default=1.0,
                    help="direct-beam: reflectance of the reference mirror")  # fmt: skip
     p.add_argument("--store", type=Path, default=None, help="calibration store folder")
+    ask = p.add_argument_group("without an operator at the terminal (hardware)")
+    ask.add_argument("--yes", action="store_true",
+                     help="answer every placement question: the artefact is in place")  # fmt: skip
+    ask.add_argument("--standard-in-place", action="store_true",
+                     help="the diffuse standard is already in the beam: do not ask")  # fmt: skip
+    ask.add_argument("--mirror-in-place", action="store_true",
+                     help="the (reference) mirror is already in the beam: do not ask")  # fmt: skip
     p.set_defaults(func=run)
+
+
+#: calibrations that need the detector's acceptance
+NEEDS_ACCEPTANCE = ("reference", "mirror-zero", "direct-beam", "all")
 
 
 def _instrument(args: argparse.Namespace) -> Any:
     if args.simulated:
-        from app.instrument import SimulatedInstrument
+        from app.sim_instrument import SimulatedInstrument
 
         if args.noise is not None and not 0 <= args.noise < 1:
             raise InputError(f"--noise: must be in [0, 1), not {args.noise}")
@@ -78,51 +96,159 @@ def _instrument(args: argparse.Namespace) -> Any:
     return open_instrument(args.config)
 
 
-def _prompt(message: str) -> None:
-    input(f"calibration: {message}, then press Enter ")
+def _answer_flag(message: str) -> str:
+    """The flag that answers a placement question."""
+    if "standard" in message:
+        return "--standard-in-place"
+    if "mirror" in message:
+        return "--mirror-in-place"
+    return "--yes"
+
+
+def make_prompt(args: argparse.Namespace) -> Callable[[str], None]:
+    """Ask the operator (Enter to go on), unless a flag answers the question; a closed standard
+    input (no terminal) → InputError naming the flag that would answer it."""
+
+    def prompt(message: str) -> None:
+        flag = _answer_flag(message)
+        if args.yes or getattr(args, flag[2:].replace("-", "_"), False):
+            print(f"calibration: {message}: in place ({'--yes' if args.yes else flag})")
+            return
+        stdin = sys.stdin
+        if stdin is None or stdin.closed:
+            _no_operator(message, flag)
+        try:
+            input(f"calibration: {message}, then press Enter ")
+        except EOFError:
+            print(file=sys.stderr)
+            _no_operator(message, flag)
+
+    return prompt
+
+
+#: The placement question each step asks the operator, and the flag that answers it.
+_QUESTIONS = {
+    "reference": ("place the diffuse standard", "--standard-in-place"),
+    "mirror-zero": ("place the mirror", "--mirror-in-place"),
+}
+
+
+def _preflight(args: argparse.Namespace, steps: list[str]) -> None:
+    """Before any device moves: a step that will ask the operator needs a terminal, or its flag.
+    (Asked inside the engine's procedure, the refusal would come after a safe stop.)"""
+    stdin = sys.stdin
+    interactive = stdin is not None and not stdin.closed and stdin.isatty()
+    if interactive or args.yes:
+        return
+    for step in steps:
+        if step in _QUESTIONS:
+            message, flag = _QUESTIONS[step]
+            if not getattr(args, flag[2:].replace("-", "_"), False):
+                _no_operator(message, flag)
+
+
+def _no_operator(message: str, flag: str) -> None:
+    raise InputError(
+        f"calibration: cannot ask the operator to {message}: standard input is closed (no "
+        f"terminal); do it, then pass {flag} (or --yes)"
+    )
+
+
+def _check_acceptance(args: argparse.Namespace, inst: Any) -> None:
+    """The acceptance the calibration needs, named by its flag when it is missing or bad."""
+    from calibration import procedures as P
+
+    if args.acceptance_deg is not None or args.what not in NEEDS_ACCEPTANCE:
+        return
+    try:
+        P.acceptance_of(inst, None)
+    except InputError:
+        raise InputError(
+            "--acceptance-deg: the detector's angular acceptance is not known for this "
+            "instrument; give it in degrees (the grid step of the plans it will measure)"
+        ) from None
+
+
+def _through_engine(inst: Any, step: str, fn: Any) -> Any:
+    """One step run by the engine (app/run/procedure.py); Ctrl-C or SIGTERM aborts it at the
+    next device command: lamp off, arms parked."""
+    import signal
+    import threading
+
+    from app.run.procedure import ProcedureAborted, run_procedure
+
+    engines: list[Any] = []
+
+    def on_signal(signum, _frame) -> None:
+        for e in engines:
+            e.abort(f"interrupted ({signal.Signals(signum).name})")
+
+    old = {}
+    if threading.current_thread() is threading.main_thread():
+        for sig in (signal.SIGINT, signal.SIGTERM):
+            old[sig] = signal.signal(sig, on_signal)
+    try:
+        return run_procedure(inst, step.replace("-", "_"), fn, on_engine=engines.append)
+    except ProcedureAborted as exc:
+        print(f"microbrdf: {exc}: lamp off, arms parked", file=sys.stderr)
+        raise KeyboardInterrupt from None
+    finally:
+        for sig, h in old.items():
+            signal.signal(sig, h)
 
 
 def run(args: argparse.Namespace) -> int:
+    from app.run.procedure import SEQUENCE
     from calibration import procedures as P
     from calibration.records import CalibrationStore
 
     if not 0 < args.rho <= 1:
         raise InputError(f"--rho: must be in (0, 1], not {args.rho}")
+    if not args.u_rho >= 0:
+        raise InputError(f"--u-rho: must be >= 0, not {args.u_rho}")
+    if not 0 < args.mirror_reflectance <= 1:
+        raise InputError(f"--mirror-reflectance: must be in (0, 1], not {args.mirror_reflectance}")
+    acc = args.acceptance_deg
+    if acc is not None and not (math.isfinite(acc) and acc > 0):
+        raise InputError(f"--acceptance-deg: must be a positive number of degrees, not {acc}")
     store = CalibrationStore(args.store)
     inst = _instrument(args)
-    prompt = None if args.simulated else _prompt
+    prompt = None if args.simulated else make_prompt(args)
     common = {"prompt": prompt, "acceptance_deg": args.acceptance_deg}
     with inst:
+        _check_acceptance(args, inst)
         iid = P.instrument_id(inst)
         steps = (
-            ["dark", "mirror-zero", "reference", "detector-range"]
+            [k.replace("_", "-") for k in SEQUENCE] + ["detector-range"]  # the GUI's order too
             if args.what == "all"
             else [args.what]
         )
+        if prompt is not None:
+            _preflight(args, steps)
         done: dict[str, Any] = {}
         for step in steps:
             dark = done.get("dark") or store.latest("dark", iid)
             zero = done.get("mirror-zero")
             if step == "dark":
-                rec = P.run_dark(inst)
+                fn = P.run_dark
             elif step == "reference":
-                rec = P.run_reference(inst, rho=args.rho, dark=dark, zero=zero, u_rho=args.u_rho,
-                                      **common)  # fmt: skip
+                fn = partial(P.run_reference, rho=args.rho, dark=dark, zero=zero,
+                             u_rho=args.u_rho, **common)  # fmt: skip
             elif step == "mirror-zero":
-                rec = P.run_mirror_zero(inst, light_zero=args.light_zero, **common)
+                fn = partial(P.run_mirror_zero, light_zero=args.light_zero, **common)
             elif step == "direct-beam":
                 zero = store.latest("mirror_zero", iid)
-                rec = P.run_direct_beam(
-                    inst, mirror_reflectance=args.mirror_reflectance, zero=zero, **common
-                )
+                fn = partial(
+                    P.run_direct_beam, mirror_reflectance=args.mirror_reflectance, zero=zero,
+                    **common,
+                )  # fmt: skip
             else:
-                rec = P.run_detector_range(inst, rho=args.rho, dark=dark, prompt=prompt)
+                fn = partial(P.run_detector_range, rho=args.rho, dark=dark, prompt=prompt)
+            rec = _through_engine(inst, step, fn)  # documents, Ctrl-C aborts safely
             done[step] = rec
             path = store.save(rec)
             print(P.describe(rec))
             print(f"  saved {path}")
-        if hasattr(inst, "restore_sample"):
-            inst.restore_sample()
     if "mirror-zero" in done and not args.simulated:
         z = done["mirror-zero"].values
         if "light_zero_offset_deg" in z:
