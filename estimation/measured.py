@@ -20,6 +20,7 @@ Angles in degrees; arrays (G, G) indexed [phi_i, phi_r], NaN = not measured.
 
 from __future__ import annotations
 
+import time
 from dataclasses import dataclass, field
 
 import numpy as np
@@ -285,8 +286,17 @@ def _estimate(y, mask, top, step_deg, opts, budget) -> MeasuredEstimate:
                     alt = estimate_profile(
                         v,
                         step_deg,
-                        EstimateOptions(refine=opts.refine, time_budget_s=0.5 * opts.time_budget_s),
+                        EstimateOptions(
+                            refine=opts.refine,
+                            time_budget_s=min(
+                                0.5 * opts.time_budget_s,
+                                budget.left() / (work.UNITS_PER_SECOND * work.WORK_SHARE),
+                            ),
+                            guard_s=max(0.0, budget.guard_at - time.perf_counter()),
+                        ),
                     )
+                    budget.charge(alt.work["work_units"])
+                    budget.guard_fired |= bool(alt.work["wall_clock_guard_fired"])
                     aprof = alt.profile.normalised()
                     if alt.profile.n_facets <= opts.max_facets:
                         if q != "visible":
