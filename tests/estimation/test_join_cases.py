@@ -222,10 +222,11 @@ def test_noise_estimate_one_sided_plan():
     assert np.median(got) == pytest.approx(0.01, rel=0.25)
 
 
-def test_refinement_cut_by_its_deadline_keeps_its_best_point(monkeypatch):
-    """A refinement stopped by its deadline returns the best parameters it evaluated, not its
-    starting point. The clock is made to run out after a fixed number of model evaluations."""
+def test_refinement_cut_by_its_work_budget_keeps_its_best_point():
+    """A refinement stopped by its work budget returns the best parameters it evaluated, not its
+    starting point, and stops at the same evaluation on every run (counted work, no clock)."""
     import estimation.refine as refine_mod
+    from estimation.budget import WorkBudget, active
     from estimation.estimator import FaceEstimate
 
     truth = from_facets([60.0, 135.0, 45.0, 120.0], [1.0, 1.2, 0.8, 1.0])
@@ -238,18 +239,21 @@ def test_refinement_cut_by_its_deadline_keeps_its_best_point(monkeypatch):
     start = from_facets(truth.alpha_deg, 1.05 * truth.lengths)
     start_rms = float(np.sqrt(np.mean((visible_measure(start, 1.0) - V) ** 2)))
 
-    calls = {"n": 0}
-
-    class Clock:
-        @staticmethod
-        def perf_counter():
-            calls["n"] += 1
-            return 0.0 if calls["n"] < 20 else 1.0
-
-    monkeypatch.setattr(refine_mod, "time", Clock)
-    cut = refine_mod.refine_profile(V, 1.0, faces, (0.0, 0.0), uncertainty=False, deadline=0.5)
-    assert not cut.success  # the deadline stopped it
+    cuts = []
+    for _ in range(2):
+        budget = WorkBudget(10.0)
+        with active(budget):
+            # ~20 evaluations' work (one evaluation of 4 facets: ~100 units)
+            stop = budget.used + 4000.0
+            cut = refine_mod.refine_profile(V, 1.0, faces, (0.0, 0.0), uncertainty=False, stop=stop)
+        assert not budget.guard_fired
+        assert 4000.0 <= budget.used <= 6000.0
+        cuts.append(cut)
+    cut = cuts[0]
+    assert not cut.success  # the budget stopped it
     assert cut.rms < 0.5 * start_rms
+    np.testing.assert_array_equal(cuts[0].profile.x, cuts[1].profile.x)
+    np.testing.assert_array_equal(cuts[0].profile.z, cuts[1].profile.z)
 
 
 def test_off_bin_centre_normals_are_not_mirrored():
@@ -335,3 +339,28 @@ def test_occluders_of_partial_faces_are_reported_on_their_vertices(name):
     assert plain
     gaps = [float(np.min(np.hypot(*(verts - q).T))) for q in est.occluders_abs]
     assert sum(g <= 1e-6 * est.profile.width for g in gaps) >= len(plain), gaps
+
+
+@pytest.mark.parametrize(
+    "index",
+    [
+        1366,  # the true join and three trailing fillers no light reaches: the fillers dropped
+        2754,  # the right join reproduced V as found; refining it moved a normal 0.0008°
+    ],
+)
+def test_determined_sections_whose_simplest_answer_was_passed_over_are_recovered(index):
+    """Two sections of `experiment --seed 0` that the permutation oracle calls determined and
+    whose V the estimator reproduced with another profile: the simplest one that reproduces V
+    is the truth (fillers only when the faces alone do not reproduce V; an exact join not
+    refined)."""
+    from estimation.experiment import determined
+
+    s = np.random.SeedSequence(0).generate_state(index + 1)[index]
+    truth = random_section(np.random.default_rng(int(s)), 1.0)
+    V = visible_measure(truth, 1.0)
+    assert determined(truth, V, 1.0)
+    est = estimate_profile(V, 1.0, EstimateOptions(time_budget_s=5.0, guard_s=60.0))
+    got = np.stack([est.profile.x, est.profile.z], 1)
+    want = np.stack([truth.x - truth.x[0], truth.z - truth.z[0]], 1)
+    assert got.shape == want.shape
+    assert np.max(np.abs(got - got[0] - want)) <= 1e-6 * truth.width
