@@ -1,0 +1,97 @@
+"""The Dask client of a batch: a local cluster by default, or an existing scheduler.
+
+With no address (no ``--scheduler`` and no ``DASK_SCHEDULER_ADDRESS``) a ``LocalCluster`` with
+one single-threaded worker process per core is started and stopped with the command. With an
+address (``tcp://host:8786``) the client connects to a cluster started elsewhere with
+``dask scheduler`` and ``dask worker``. Either way the :class:`WarmNumba` plugin compiles (or
+loads from numba's cache) the estimator's kernels once in each worker process, including
+workers that join later, so no task pays for it.
+"""
+
+from __future__ import annotations
+
+import contextlib
+import io
+import logging
+import os
+from collections.abc import Iterator
+
+from distributed.diagnostics.plugin import WorkerPlugin
+
+from estimation.errors import InputError
+
+SCHEDULER_ENV = "DASK_SCHEDULER_ADDRESS"
+LOCAL = "local"
+
+_warmed = False  # per worker process: the kernels are warm
+
+
+def resolve_address(arg: str | None) -> str | None:
+    """The scheduler to use: ``arg``, else ``$DASK_SCHEDULER_ADDRESS``; None (or ``local``)
+    means a local cluster."""
+    address = arg if arg else os.environ.get(SCHEDULER_ENV, "").strip() or None
+    return None if address == LOCAL else address
+
+
+def warm_kernels() -> bool:
+    """Run :mod:`estimation.warmup` once in this process (quietly); True if it ran now."""
+    global _warmed
+    if _warmed:
+        return False
+    import app.cli
+    from estimation.warmup import main
+
+    app.cli.build_parser()  # imports every command module, so the first task does not
+    with contextlib.redirect_stdout(io.StringIO()):
+        main()
+    _warmed = True
+    return True
+
+
+class WarmNumba(WorkerPlugin):
+    """Warm the estimator's numba kernels on every worker, once per worker process."""
+
+    name = "microbrdf-warm-numba"
+
+    def setup(self, worker) -> None:  # noqa: D102 - WorkerPlugin API
+        warm_kernels()
+
+
+@contextlib.contextmanager
+def open_client(
+    address: str | None, n_workers: int | None = None, timeout_s: float = 30.0
+) -> Iterator:
+    """A connected ``distributed.Client`` with warm workers (closed, and a local cluster
+    stopped, on exit). ``address`` None starts a local cluster of ``n_workers`` processes
+    (default: one per core). An unreachable scheduler is an :class:`InputError`."""
+    from distributed import Client, LocalCluster
+
+    if address is None:
+        n = n_workers or os.cpu_count() or 1
+        with (
+            LocalCluster(
+                n_workers=n,
+                threads_per_worker=1,
+                processes=True,
+                dashboard_address=None,
+                silence_logs=logging.ERROR,
+            ) as cluster,
+            Client(cluster) as client,
+        ):
+            client.register_plugin(WarmNumba())
+            yield client
+        return
+    try:
+        client = Client(address, timeout=timeout_s)
+    except (OSError, TimeoutError) as exc:
+        raise InputError(f"--scheduler {address}: cannot connect ({exc})") from None
+    try:
+        client.register_plugin(WarmNumba())
+        yield client
+    finally:
+        client.close()
+
+
+def worker_count(client) -> int:
+    """The number of workers the scheduler knows now."""
+    return len(client.scheduler_info(n_workers=-1).get("workers", {}))

@@ -1,0 +1,290 @@
+"""``microbrdf batch estimate``: many inputs estimated on a Dask cluster, one task an input.
+
+Results: ``DIR/<name>.csv`` (one plane) or ``DIR/<name>.ply`` (several planes), its report
+``DIR/<name>.report.json``, and ``DIR/<name>.batch.json`` (the content hash of the input and
+options, the time and the worker). A rerun skips an input whose ``.batch.json`` holds the same
+hash and whose result files are there. ``DIR/summary.csv`` and ``DIR/summary.json`` list every
+input: status (ok, skipped, failed), planes, facets, residual, seconds, worker, error.
+
+A failed input (a bad file, a failed estimate) is a line in the summary and one line on stderr;
+the other inputs go on, and their results are written as they arrive. Results are written
+atomically, the ``.batch.json`` last, so an interrupted batch resumes where it stopped.
+"""
+
+from __future__ import annotations
+
+import csv
+import hashlib
+import io
+import json
+import os
+import sys
+from dataclasses import dataclass, field
+from pathlib import Path
+
+from app import __version__
+from app.batch.inputs import BatchInput, expand
+from app.batch.tasks import EstimateResult, EstimateTask, run_estimate
+
+SUMMARY_FIELDS = (
+    "input",
+    "name",
+    "status",
+    "output",
+    "planes",
+    "facets",
+    "residual_max",
+    "residual_rms",
+    "seconds",
+    "worker",
+    "error",
+)
+
+
+@dataclass
+class Row:
+    """One line of the summary."""
+
+    input: str
+    name: str
+    status: str = "failed"
+    output: str = ""
+    planes: int | None = None
+    facets: int | None = None
+    residual_max: float | None = None
+    residual_rms: float | None = None
+    seconds: float | None = None
+    worker: str = ""
+    error: str = ""
+    extra: dict = field(default_factory=dict, repr=False)
+
+
+def content_key(filename: str, data: bytes, options: tuple[str, ...]) -> str:
+    """SHA-256 of what decides a result: the package version, the estimate's options, the
+    input's suffix and its bytes."""
+    h = hashlib.sha256()
+    head = {"v": __version__, "options": list(options), "suffix": Path(filename).suffix.lower()}
+    h.update(json.dumps(head, sort_keys=True).encode())
+    h.update(b"\0")
+    h.update(data)
+    return h.hexdigest()
+
+
+def _write_atomic(path: Path, data: bytes) -> None:
+    tmp = path.with_name(f".{path.name}.part")
+    tmp.write_bytes(data)
+    os.replace(tmp, path)
+
+
+def _figures(report: dict) -> dict:
+    """Facets and residuals from a profile's or a structure's report."""
+    if "facets_found" in report:
+        return {
+            "facets": report.get("facets_found"),
+            "residual_max": report.get("residual_max"),
+            "residual_rms": report.get("residual_rms"),
+        }
+    planes = (report.get("planes") or {}).get("planes") or []
+    if not planes:
+        return {}
+    return {
+        "facets": max(int(p.get("facets_found", 0)) for p in planes),
+        "residual_max": max(float(p.get("residual_max", 0.0)) for p in planes),
+        "residual_rms": max(float(p.get("residual_rms", 0.0)) for p in planes),
+    }
+
+
+def _strip_prog(error: str) -> str:
+    return error.removeprefix("microbrdf: ").strip()
+
+
+class Batch:
+    """The state of one batch: its inputs, the output folder, the options."""
+
+    def __init__(self, inputs: list[BatchInput], out_dir: Path, options: tuple[str, ...]):
+        self.inputs = inputs
+        self.out = out_dir
+        self.options = options
+        self.rows = [Row(str(i.path), i.name, error=i.error) for i in inputs]
+
+    def _meta_path(self, name: str) -> Path:
+        return self.out / f"{name}.batch.json"
+
+    def cached(self, k: int, key: str) -> bool:
+        """Fill row ``k`` from an earlier run's result with this key; False if there is none."""
+        item = self.inputs[k]
+        try:
+            meta = json.loads(self._meta_path(item.name).read_text("utf-8"))
+        except (OSError, ValueError):
+            return False
+        out = self.out / str(meta.get("output", ""))
+        report = self.out / f"{item.name}.report.json"
+        if meta.get("key") != key or not out.is_file() or not report.is_file():
+            return False
+        try:
+            figures = _figures(json.loads(report.read_text("utf-8")))
+        except ValueError:
+            return False
+        row = self.rows[k]
+        row.status, row.output, row.error = "skipped", out.name, ""
+        row.planes, row.seconds, row.worker = meta.get("planes"), meta.get("seconds"), ""
+        for name, value in figures.items():
+            setattr(row, name, value)
+        return True
+
+    def store(self, k: int, key: str, res: EstimateResult) -> None:
+        """Write a worker's result for input ``k`` and fill its summary row."""
+        item, row = self.inputs[k], self.rows[k]
+        row.planes, row.seconds, row.worker = res.planes, round(res.seconds, 3), res.worker
+        if res.status != 0 or res.output is None:
+            row.status, row.error = "failed", _strip_prog(res.error) or f"exit {res.status}"
+            return
+        out = self.out / f"{item.name}{res.suffix}"
+        _write_atomic(out, res.output)
+        if res.report is not None:
+            _write_atomic(self.out / f"{item.name}.report.json", res.report)
+            try:
+                for name, value in _figures(json.loads(res.report)).items():
+                    setattr(row, name, value)
+            except ValueError:
+                pass
+        meta = {
+            "key": key,
+            "input": str(item.path),
+            "output": out.name,
+            "planes": res.planes,
+            "seconds": row.seconds,
+            "worker": res.worker,
+            "message": res.message,
+        }
+        _write_atomic(self._meta_path(item.name), (json.dumps(meta, indent=2) + "\n").encode())
+        row.status, row.output, row.error = "ok", out.name, ""
+
+    def write_summary(self) -> None:
+        rows = [{f: getattr(r, f) for f in SUMMARY_FIELDS} for r in self.rows]
+        text = io.StringIO()
+        w = csv.DictWriter(text, fieldnames=SUMMARY_FIELDS, lineterminator="\n")
+        w.writeheader()
+        for r in rows:
+            w.writerow({k: "" if v is None else v for k, v in r.items()})
+        _write_atomic(self.out / "summary.csv", text.getvalue().encode("utf-8"))
+        doc = {"inputs": rows, "options": list(self.options), "version": __version__}
+        _write_atomic(self.out / "summary.json", (json.dumps(doc, indent=2) + "\n").encode())
+
+
+def run_batch(
+    paths: list[Path],
+    out_dir: Path,
+    options: tuple[str, ...],
+    address: str | None,
+    n_workers: int | None = None,
+    progress: bool = True,
+) -> tuple[int, Batch]:
+    """Estimate every input on the cluster; (exit status, the batch). Exit status 0 when every
+    input is ok or skipped, 2 when some failed (each named on stderr)."""
+    from distributed import as_completed
+
+    from app.batch.cluster import open_client, worker_count
+    from estimation.errors import InputError
+
+    try:
+        out_dir.mkdir(parents=True, exist_ok=True)
+    except OSError as exc:
+        raise InputError(f"{out_dir}: cannot create the output folder ({exc.strerror})") from None
+    batch = Batch(expand(paths), out_dir, options)
+    todo: list[tuple[int, str]] = []  # (input index, content key)
+    for k, item in enumerate(batch.inputs):
+        if item.error:
+            continue
+        try:
+            data = item.path.read_bytes()
+        except OSError as exc:
+            batch.rows[k].error = f"{item.path}: cannot read ({exc.strerror})"
+            continue
+        key = content_key(item.path.name, data, options)
+        if not batch.cached(k, key):
+            todo.append((k, key))
+    done = sum(r.status == "skipped" for r in batch.rows)
+    bar = _progress(progress, len(batch.rows), done)
+    try:
+        if todo:
+            with open_client(address, n_workers) as client:
+                window = max(4, 4 * worker_count(client))  # inputs in flight at once
+                pending = list(reversed(todo))
+                keys = {}
+                ac = as_completed()
+
+                def submit_next() -> None:
+                    k, key = pending.pop()
+                    item = batch.inputs[k]
+                    task = EstimateTask(
+                        item.name, str(item.path), item.path.name, item.path.read_bytes(), options
+                    )
+                    fut = client.submit(run_estimate, task, pure=False, retries=0)
+                    keys[fut.key] = (k, key)
+                    ac.add(fut)
+
+                for _ in range(min(window, len(pending))):
+                    submit_next()
+                for fut in ac:
+                    k, key = keys.pop(fut.key)
+                    try:
+                        batch.store(k, key, fut.result())
+                    except Exception as exc:  # noqa: BLE001 - e.g. KilledWorker: this input only
+                        row = batch.rows[k]
+                        row.status = "failed"
+                        row.error = f"{row.input}: the task failed ({type(exc).__name__}: {exc})"
+                    fut.release()
+                    if pending:
+                        submit_next()
+                    bar.advance()
+    finally:
+        bar.close()
+        batch.write_summary()
+    failed = [r for r in batch.rows if r.status == "failed"]
+    for r in failed:
+        print(f"microbrdf batch: {r.error}", file=sys.stderr)
+    counts = {s: sum(r.status == s for r in batch.rows) for s in ("ok", "skipped", "failed")}
+    print(
+        f"{len(batch.rows)} inputs: {counts['ok']} estimated, {counts['skipped']} unchanged "
+        f"(skipped), {counts['failed']} failed; summary in {out_dir / 'summary.csv'}"
+    )
+    return (2 if failed else 0), batch
+
+
+class _progress:
+    """A rich progress bar on stderr (nothing when off)."""
+
+    def __init__(self, on: bool, total: int, done: int):
+        self._p = None
+        if not on:
+            return
+        from rich.console import Console
+        from rich.progress import (
+            BarColumn,
+            MofNCompleteColumn,
+            Progress,
+            TextColumn,
+            TimeElapsedColumn,
+            TimeRemainingColumn,
+        )
+
+        self._p = Progress(
+            TextColumn("inputs"),
+            BarColumn(),
+            MofNCompleteColumn(),
+            TimeElapsedColumn(),
+            TimeRemainingColumn(),
+            console=Console(stderr=True),
+            transient=True,
+        )
+        self._p.start()
+        self._task = self._p.add_task("inputs", total=total, completed=done)
+
+    def advance(self) -> None:
+        if self._p is not None:
+            self._p.advance(self._task)
+
+    def close(self) -> None:
+        if self._p is not None:
+            self._p.stop()
