@@ -40,7 +40,14 @@ def register(sub: argparse._SubParsersAction) -> None:
         help="drop what a two-arm goniometer cannot measure (|phi_i-phi_r|<6°, "
         "phi outside 5°-175°)",
     )
-    p.add_argument("--jobs", type=int, default=1)
+    p.add_argument("--jobs", type=int, default=1, help="local processes (without --scheduler)")
+    p.add_argument(
+        "--scheduler",
+        metavar="ADDRESS",
+        default=None,
+        help="run the sections on a Dask cluster: a scheduler's address (tcp://host:8786), or "
+        "`local` for a local cluster with one worker process per core (app/batch)",
+    )
     p.add_argument(
         "--time-budget",
         type=float,
@@ -96,7 +103,10 @@ def run(args: argparse.Namespace) -> int:
         def track(it, **_):
             return it
 
-    if args.jobs > 1:
+    if args.scheduler is not None:
+        results, workers = _distributed(jobs, args.scheduler)
+        how = f"{workers} Dask worker(s)"
+    elif args.jobs > 1:
         with ProcessPoolExecutor(args.jobs) as pool:
             results = list(
                 track(
@@ -108,12 +118,23 @@ def run(args: argparse.Namespace) -> int:
             )
     else:
         results = [_one(j) for j in track(jobs, description="sections", transient=True)]
+    if args.scheduler is None:
+        how = f"{args.jobs} job(s)"
     elapsed = time.perf_counter() - t0
     print_table(results, noise, args)
-    print(
-        f"time {elapsed:.1f} s ({1e3 * elapsed / len(results):.1f} ms/section, {args.jobs} job(s))"
-    )
+    print(f"time {elapsed:.1f} s ({1e3 * elapsed / len(results):.1f} ms/section, {how})")
     return 0
+
+
+def _distributed(jobs: list, scheduler: str) -> tuple[list, int]:
+    """The sections on a Dask cluster, with a progress bar; (outcomes, workers)."""
+    from rich.progress import Progress
+
+    from app.batch.sections import map_sections
+
+    with Progress(transient=True) as bar:
+        task = bar.add_task("sections", total=len(jobs))
+        return map_sections(jobs, scheduler, lambda k: bar.advance(task, k))
 
 
 def print_table(results, noise, args) -> None:
