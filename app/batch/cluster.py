@@ -73,7 +73,10 @@ def open_client(
                 n_workers=n,
                 threads_per_worker=1,
                 processes=True,
-                dashboard_address=None,
+                host="127.0.0.1",
+                # the scheduler serves HTTP (health, metrics) even without a dashboard: on a
+                # free port, not 8787, which another cluster may hold
+                dashboard_address=":0",
                 silence_logs=logging.ERROR,
             ) as cluster,
             Client(cluster) as client,
