@@ -22,6 +22,7 @@ from estimation.errors import InputError
 
 SCHEDULER_ENV = "DASK_SCHEDULER_ADDRESS"
 LOCAL = "local"
+CONNECT_TIMEOUT_S = 10.0  # how long to try an existing scheduler before saying it is not there
 
 _warmed = False  # per worker process: the kernels are warm
 
@@ -59,7 +60,7 @@ class WarmNumba(WorkerPlugin):
 
 @contextlib.contextmanager
 def open_client(
-    address: str | None, n_workers: int | None = None, timeout_s: float = 30.0
+    address: str | None, n_workers: int | None = None, timeout_s: float | None = None
 ) -> Iterator:
     """A connected ``distributed.Client`` with warm workers (closed, and a local cluster
     stopped, on exit). ``address`` None starts a local cluster of ``n_workers`` processes
@@ -85,7 +86,7 @@ def open_client(
             yield client
         return
     try:
-        client = Client(address, timeout=timeout_s)
+        client = Client(address, timeout=timeout_s or CONNECT_TIMEOUT_S)
     except (OSError, TimeoutError) as exc:
         raise InputError(f"--scheduler {address}: cannot connect ({exc})") from None
     try:

@@ -47,7 +47,7 @@ class Row:
 
     input: str
     name: str
-    status: str = "failed"
+    status: str = "not run"  # ok, skipped, failed; "not run" if the batch stopped first
     output: str = ""
     planes: int | None = None
     facets: int | None = None
@@ -105,7 +105,10 @@ class Batch:
         self.inputs = inputs
         self.out = out_dir
         self.options = options
-        self.rows = [Row(str(i.path), i.name, error=i.error) for i in inputs]
+        self.rows = [
+            Row(str(i.path), i.name, status="failed" if i.error else "not run", error=i.error)
+            for i in inputs
+        ]
 
     def _meta_path(self, name: str) -> Path:
         return self.out / f"{name}.batch.json"
@@ -199,6 +202,7 @@ def run_batch(
         try:
             data = item.path.read_bytes()
         except OSError as exc:
+            batch.rows[k].status = "failed"
             batch.rows[k].error = f"{item.path}: cannot read ({exc.strerror})"
             continue
         key = content_key(item.path.name, data, options)

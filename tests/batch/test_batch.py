@@ -5,6 +5,7 @@ from __future__ import annotations
 
 import csv
 import json
+import os
 import threading
 import time
 from pathlib import Path
@@ -52,6 +53,13 @@ def single(path: Path, out: Path, options=OPTIONS) -> tuple[bytes, dict]:
     return out.read_bytes(), json.loads(rep.read_text())
 
 
+def batch_argv(inputs, out: Path, scheduler: str | None = None) -> list[str]:
+    """``batch estimate INPUTS --out OUT`` on ``scheduler`` (None: the default local cluster)."""
+    where = [] if scheduler is None else ["--scheduler", scheduler]
+    return ["batch", "estimate", *map(str, inputs), "--out", str(out), *where, "--no-progress",
+            *OPTIONS]  # fmt: skip
+
+
 def summary(out_dir: Path) -> dict[str, dict]:
     with open(out_dir / "summary.csv", newline="") as f:
         rows = list(csv.DictReader(f))
@@ -70,8 +78,6 @@ def assert_same_as_single(path: Path, result: Path, tmp: Path) -> None:
 @pytest.fixture(scope="module")
 def session_file(tmp_path_factory):
     """A one-plane session at 10° acquired on the simulated instrument."""
-    import os
-
     tmp = tmp_path_factory.mktemp("session")
     old = os.environ.get("MICROBRDF_DATA_DIR")
     os.environ["MICROBRDF_DATA_DIR"] = str(tmp / "data")
@@ -94,8 +100,7 @@ def test_batch_on_a_cluster_gives_the_bytes_of_single_estimates(
     (tmp_path / "planes").mkdir()
     planes = write_planes(tmp_path / "planes" / "planes.csv", [60.0, 120.0])
     out = tmp_path / "out"
-    argv = ["batch", "estimate", str(tmp_path / "in"), str(planes), str(session_file),
-            "--out", str(out), "--scheduler", dask_scheduler, "--no-progress", *OPTIONS]  # fmt: skip
+    argv = batch_argv([tmp_path / "in", planes, session_file], out, dask_scheduler)
     assert main(argv) == 0
     rows = summary(out)
     assert set(rows) == {"s00", "s01", "s02", "s03", "planes", "sample"}
@@ -120,8 +125,7 @@ def test_a_rerun_skips_what_is_done_for_the_same_content_and_options(
 ):
     inputs = brdf_inputs(tmp_path / "in", 3)
     out = tmp_path / "out"
-    argv = ["batch", "estimate", *map(str, inputs), "--out", str(out),
-            "--scheduler", dask_scheduler, "--no-progress", *OPTIONS]  # fmt: skip
+    argv = batch_argv(inputs, out, dask_scheduler)
     assert main(argv) == 0
     first = {p.name: p.read_bytes() for p in out.glob("s*.csv")}
     assert main(argv) == 0
@@ -149,9 +153,8 @@ def test_bad_inputs_give_one_line_each_and_lose_no_result(dask_scheduler, tmp_pa
     (tmp_path / "nothing").mkdir()
     missing = tmp_path / "missing.csv"
     out = tmp_path / "out"
-    argv = ["batch", "estimate", str(good[0]), str(empty), str(text), str(missing),
-            str(tmp_path / "nothing"), str(good[1]), "--out", str(out),
-            "--scheduler", dask_scheduler, "--no-progress", *OPTIONS]  # fmt: skip
+    bad = [empty, text, missing, tmp_path / "nothing"]
+    argv = batch_argv([good[0], *bad, good[1]], out, dask_scheduler)
     capsys.readouterr()
     assert main(argv) == 2
     err = [ln for ln in capsys.readouterr().err.splitlines() if ln.strip()]
@@ -188,8 +191,7 @@ def test_killing_a_worker_mid_batch_loses_no_result(dask_scheduler, tmp_path):
                 if w.get("name") == "victim"
             )
             out = tmp_path / "out"
-            argv = ["batch", "estimate", *map(str, inputs), "--out", str(out),
-                    "--scheduler", dask_scheduler, "--no-progress", *OPTIONS]  # fmt: skip
+            argv = batch_argv(inputs, out, dask_scheduler)
             status = []
             run = threading.Thread(target=lambda: status.append(main(argv)))
             run.start()
@@ -228,15 +230,15 @@ def test_the_experiment_on_a_cluster_prints_the_local_table(dask_scheduler, caps
 def test_the_default_is_a_local_cluster_started_and_stopped_with_the_command(tmp_path, capsys):
     inputs = brdf_inputs(tmp_path / "in", 2)
     out = tmp_path / "out"
-    assert main(["batch", "estimate", str(tmp_path / "in"), "--out", str(out), "--no-progress",
-                 *OPTIONS]) == 0  # fmt: skip
+    assert main(batch_argv([tmp_path / "in"], out)) == 0
     rows = summary(out)
-    assert all(r["status"] == "ok" and r["worker"].startswith("tcp://127.0.0.1") for r in
-               rows.values())  # fmt: skip
+    assert all(r["status"] == "ok" for r in rows.values())
+    assert all(r["worker"].startswith("tcp://127.0.0.1:") for r in rows.values())
     for path in inputs:
         assert_same_as_single(path, out / f"{path.stem}.csv", tmp_path)
     assert (
         "experiment"
         and main(["experiment", "--sections", "4", "--seed", "3", "--scheduler", "local"]) == 0
     )
-    assert "Dask worker(s)" in capsys.readouterr().out
+    n = os.cpu_count() or 1
+    assert f"{n} Dask worker(s)" in capsys.readouterr().out  # one worker process a core

@@ -1,0 +1,102 @@
+"""The batch's parts that need no cluster: inputs, names, options, hashes, addresses."""
+
+from __future__ import annotations
+
+import pytest
+
+from app.batch import cluster
+from app.batch.inputs import expand
+from app.batch.runner import content_key
+from app.batch.tasks import count_planes
+from app.cli import build_parser, main
+
+
+def test_folders_expand_to_their_inputs_with_unique_names(tmp_path):
+    (tmp_path / "a" / "deep").mkdir(parents=True)
+    (tmp_path / "b").mkdir()
+    for f in ("a/x.csv", "a/deep/y.h5", "a/notes.txt", "b/x.csv", "summary.csv"):
+        (tmp_path / f).write_text("")
+    got = expand([tmp_path / "a", tmp_path / "b", tmp_path / "summary.csv", tmp_path / "no.csv"])
+    assert [(i.path.relative_to(tmp_path).as_posix(), i.name) for i in got] == [
+        ("a/deep/y.h5", "y"),
+        ("a/x.csv", "x"),
+        ("b/x.csv", "x-2"),
+        ("summary.csv", "summary-2"),  # DIR/summary.csv is the batch's own table
+        ("no.csv", "no"),
+    ]
+    assert [bool(i.error) for i in got] == [False] * 4 + [True]
+    assert "no such file" in got[-1].error
+
+
+def test_estimate_options_are_passed_on_as_given_and_defaults_left_out():
+    from app.commands.batch import estimate_words
+
+    parser = build_parser()
+    args = parser.parse_args(["batch", "estimate", "x.csv", "--out", "d"])
+    assert estimate_words(args) == ()
+    args = parser.parse_args(
+        [
+            "batch",
+            "estimate",
+            "x.csv",
+            "--out",
+            "d",
+            "--noise",
+            "0.01",
+            "0.002",
+            "--no-refine",
+            "--time-budget",
+            "7",
+            "--quantity",
+            "brdf",
+        ]  # fmt: skip
+    )
+    words = estimate_words(args)
+    assert words == ("--quantity", "brdf", "--noise", "0.01", "0.002", "--no-refine",
+                     "--time-budget", "7.0")  # fmt: skip
+    # the words are estimate's own options: its parser takes them
+    est = parser.parse_args(["estimate", "x.csv", "--out", "p.csv", *words])
+    assert est.noise == [0.01, 0.002] and est.no_refine and est.time_budget == 7.0
+
+
+def test_the_content_key_follows_bytes_options_and_kind():
+    k = content_key("a.csv", b"1,2,3", ())
+    assert k == content_key("other-name.csv", b"1,2,3", ())  # the name is not the content
+    assert k != content_key("a.csv", b"1,2,4", ())
+    assert k != content_key("a.csv", b"1,2,3", ("--no-refine",))
+    assert k != content_key("a.h5", b"1,2,3", ())
+
+
+def test_planes_are_counted_from_the_bytes():
+    head = "phi_i_deg,phi_r_deg,value,theta_deg\n"
+    assert count_planes("a.csv", b"phi_i_deg,phi_r_deg,value\n10,20,1\n") == 1
+    assert count_planes("a.csv", (head + "10,20,1,60\n10,20,1,90\n").encode()) == 2
+    assert count_planes("a.csv", b"not a table") == 1  # the estimate says what is wrong
+
+
+def test_the_scheduler_address_comes_from_the_option_then_the_environment(monkeypatch):
+    monkeypatch.delenv(cluster.SCHEDULER_ENV, raising=False)
+    assert cluster.resolve_address(None) is None
+    assert cluster.resolve_address("local") is None
+    monkeypatch.setenv(cluster.SCHEDULER_ENV, "tcp://10.0.0.1:8786")
+    assert cluster.resolve_address(None) == "tcp://10.0.0.1:8786"
+    assert cluster.resolve_address("tcp://h:1") == "tcp://h:1"
+    assert cluster.resolve_address("local") is None
+
+
+def test_an_unreachable_scheduler_is_one_line(tmp_path, capsys, monkeypatch):
+    monkeypatch.setattr(cluster, "CONNECT_TIMEOUT_S", 1.0)
+    src = tmp_path / "x.csv"
+    src.write_text("phi_i_deg,phi_r_deg,value\n90,90,1\n")
+    argv = ["batch", "estimate", str(src), "--out", str(tmp_path / "o"), "--no-progress",
+            "--scheduler", "tcp://127.0.0.1:9"]  # fmt: skip
+    assert main(argv) == 2
+    err = capsys.readouterr().err.strip()
+    assert "\n" not in err and "tcp://127.0.0.1:9" in err and "cannot connect" in err
+
+
+@pytest.mark.parametrize("bad", ["0", "-1"])
+def test_workers_must_be_positive(tmp_path, capsys, bad):
+    argv = ["batch", "estimate", str(tmp_path), "--out", str(tmp_path / "o"), "--workers", bad]
+    assert main(argv) == 2
+    assert "--workers" in capsys.readouterr().err
