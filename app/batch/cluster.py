@@ -65,11 +65,15 @@ def open_client(
     """A connected ``distributed.Client`` with warm workers (closed, and a local cluster
     stopped, on exit). ``address`` None starts a local cluster of ``n_workers`` processes
     (default: one per core). An unreachable scheduler is an :class:`InputError`."""
+    import dask
     from distributed import Client, LocalCluster
 
     if address is None:
         n = n_workers or os.cpu_count() or 1
         with (
+            # the workers' statistical profiler samples each task's stack 100 times a second,
+            # CPU the estimates need (docs/benchmarks.md); the nannies pass this on
+            dask.config.set({"distributed.worker.profile.enabled": False}),
             LocalCluster(
                 n_workers=n,
                 threads_per_worker=1,

@@ -27,6 +27,9 @@ def _env() -> dict[str, str]:
     env = dict(os.environ)
     env["PYTHONPATH"] = os.pathsep.join(p for p in (str(ROOT), env.get("PYTHONPATH")) if p)
     env.pop("DASK_SCHEDULER_ADDRESS", None)
+    # the worker's statistical profiler samples every task's stack 100 times a second: ~10 %
+    # of a core that the estimates need (docs/benchmarks.md)
+    env.setdefault("DASK_DISTRIBUTED__WORKER__PROFILE__ENABLED", "False")
     return env
 
 
