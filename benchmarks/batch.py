@@ -36,19 +36,33 @@ def load() -> str:
     return "load {:.2f} {:.2f} {:.2f}".format(*os.getloadavg())
 
 
-def experiment(sections: int, extra: list[str]) -> tuple[float, list[str]]:
-    """One ``microbrdf experiment`` as its own process: (its wall time, its table)."""
+def experiment(
+    sections: int, extra: list[str], address: str | None = None
+) -> tuple[float, list[str]]:
+    """One ``microbrdf experiment`` as its own process: (its wall time, its table). Its CPU
+    is its own and its children's (pool processes, a local cluster's), and with ``address``
+    that of the existing cluster's workers."""
     env = dict(os.environ, PYTHONPATH=str(ROOT))
     env.pop("DASK_SCHEDULER_ADDRESS", None)
     cmd = [sys.executable, "-m", "app.cli", "experiment", "--sections", str(sections),
            "--seed", "0", *extra]  # fmt: skip
-    t = time.perf_counter()
+    t, c0 = time.perf_counter(), _children_cpu()
+    w0 = cluster_cpu(address)[0] if address else 0.0
     out = subprocess.run(cmd, env=env, cwd=ROOT, capture_output=True, text=True, check=True)
     wall = time.perf_counter() - t
+    cpu = _children_cpu() - c0 + (cluster_cpu(address)[0] - w0 if address else 0.0)
     lines = [ln for ln in out.stdout.splitlines() if ln.strip()]
     m = re.match(r"time ([\d.]+) s", lines[-1])
-    print(f"  {' '.join(extra) or '--jobs 1':34s} {lines[-1]}  (process {wall:.1f} s; {load()})")
+    print(f"  {' '.join(extra) or '--jobs 1':34s} {lines[-1]}  (process {wall:.1f} s, CPU "
+          f"{cpu:.1f} s with its workers; {load()})")  # fmt: skip
     return (float(m.group(1)) if m else wall), lines[:-1]
+
+
+def _children_cpu() -> float:
+    import resource
+
+    r = resource.getrusage(resource.RUSAGE_CHILDREN)
+    return r.ru_utime + r.ru_stime
 
 
 def _noop(x):
@@ -139,6 +153,7 @@ def run() -> int:
     ap.add_argument("--sections", type=int, default=6000)
     ap.add_argument("--files", type=int, default=500)
     ap.add_argument("--skip-experiment", action="store_true")
+    ap.add_argument("--skip-batch", action="store_true")
     args = ap.parse_args()
     print(f"{os.cpu_count()} cores, nice {os.nice(0)}, {load()}")
     with tempfile.TemporaryDirectory(prefix="bench-batch-") as d:
@@ -153,11 +168,18 @@ def run() -> int:
                 print(f"experiment, {args.sections} sections:")
                 t_jobs, table = experiment(args.sections, ["--jobs", "2"])
                 t_local, t1 = experiment(args.sections, ["--scheduler", "local"])
-                t_cl, t2 = experiment(args.sections, ["--scheduler", address])
+                t_cl, t2 = experiment(args.sections, ["--scheduler", address], address)
                 print(f"  tables identical: {t1 == table and t2 == table}; local cluster / "
                       f"--jobs 2 = {t_local / t_jobs:.3f}; existing cluster / --jobs 2 = "
                       f"{t_cl / t_jobs:.3f}")  # fmt: skip
                 c = 2 * t_cl / args.sections
+                if t1 != table or t2 != table:
+                    for name, other in (("local cluster", t1), ("existing cluster", t2)):
+                        diff = [f"{a} | {b}" for a, b in zip(table, other, strict=False) if a != b]
+                        print(f"  --jobs 2 | {name}:", *diff, sep="\n    ")
+            if args.skip_batch:
+                projection(c or 0.02, o, args.sections)
+                return 0
             print(f"batch of {args.files} BRDF files (2° grid, 3-6 facets):")
             (tmp / "in").mkdir()
             paths = brdf_files(tmp / "in", args.files)

@@ -25,6 +25,7 @@ LOCAL = "local"
 CONNECT_TIMEOUT_S = 10.0  # how long to try an existing scheduler before saying it is not there
 
 _warmed = False  # per worker process: the kernels are warm
+warm_runs = 0  # how many times this process ran the warm-up (1 on a worker, whatever its tasks)
 
 
 def resolve_address(arg: str | None) -> str | None:
@@ -36,7 +37,7 @@ def resolve_address(arg: str | None) -> str | None:
 
 def warm_kernels() -> bool:
     """Run :mod:`estimation.warmup` once in this process (quietly); True if it ran now."""
-    global _warmed
+    global _warmed, warm_runs
     if _warmed:
         return False
     import app.cli
@@ -46,6 +47,7 @@ def warm_kernels() -> bool:
     with contextlib.redirect_stdout(io.StringIO()):
         main()
     _warmed = True
+    warm_runs += 1
     return True
 
 

@@ -185,9 +185,7 @@ def run_batch(
 ) -> tuple[int, Batch]:
     """Estimate every input on the cluster; (exit status, the batch). Exit status 0 when every
     input is ok or skipped, 2 when some failed (each named on stderr)."""
-    from distributed import as_completed
-
-    from app.batch.cluster import open_client, worker_count
+    from app.batch.cluster import open_client
     from estimation.errors import InputError
 
     try:
@@ -195,7 +193,7 @@ def run_batch(
     except OSError as exc:
         raise InputError(f"{out_dir}: cannot create the output folder ({exc.strerror})") from None
     batch = Batch(expand(paths), out_dir, options)
-    todo: list[tuple[int, str]] = []  # (input index, content key)
+    todo: list[int] = []  # the inputs to run (indices)
     for k, item in enumerate(batch.inputs):
         if item.error:
             continue
@@ -207,41 +205,13 @@ def run_batch(
             continue
         key = content_key(item.path.name, data, options)
         if not batch.cached(k, key):
-            todo.append((k, key))
-    done = sum(r.status == "skipped" for r in batch.rows)
+            todo.append(k)
+    done = sum(r.status in ("skipped", "failed") for r in batch.rows)
     bar = _progress(progress, len(batch.rows), done)
     try:
         if todo:
             with open_client(address, n_workers) as client:
-                window = max(4, 4 * worker_count(client))  # inputs in flight at once
-                pending = list(reversed(todo))
-                keys = {}
-                ac = as_completed()
-
-                def submit_next() -> None:
-                    k, key = pending.pop()
-                    item = batch.inputs[k]
-                    task = EstimateTask(
-                        item.name, str(item.path), item.path.name, item.path.read_bytes(), options
-                    )
-                    fut = client.submit(run_estimate, task, pure=False, retries=0)
-                    keys[fut.key] = (k, key)
-                    ac.add(fut)
-
-                for _ in range(min(window, len(pending))):
-                    submit_next()
-                for fut in ac:
-                    k, key = keys.pop(fut.key)
-                    try:
-                        batch.store(k, key, fut.result())
-                    except Exception as exc:  # noqa: BLE001 - e.g. KilledWorker: this input only
-                        row = batch.rows[k]
-                        row.status = "failed"
-                        row.error = f"{row.input}: the task failed ({type(exc).__name__}: {exc})"
-                    fut.release()
-                    if pending:
-                        submit_next()
-                    bar.advance()
+                _run_tasks(client, batch, todo, bar, address)
     finally:
         bar.close()
         batch.write_summary()
@@ -254,6 +224,52 @@ def run_batch(
         f"(skipped), {counts['failed']} failed; summary in {out_dir / 'summary.csv'}"
     )
     return (2 if failed else 0), batch
+
+
+def _run_tasks(client, batch: Batch, todo: list[int], bar, address: str | None) -> None:
+    """Run the inputs ``todo`` (indices) on the cluster, storing each result as it arrives.
+    At most 4 tasks a worker are in flight, so a batch of thousands of files does not sit in
+    the scheduler's memory; each input's bytes are read (and hashed) when it is sent."""
+    from distributed import as_completed
+
+    from app.batch.cluster import worker_count
+
+    workers = worker_count(client)
+    if workers == 0:
+        print(f"microbrdf batch: waiting for workers at {address}", file=sys.stderr)
+    pending = list(reversed(todo))
+    keys: dict[str, tuple[int, str]] = {}  # task key -> (input index, content key)
+    ac = as_completed()
+
+    def submit_next() -> None:
+        while pending:
+            k = pending.pop()
+            item, row = batch.inputs[k], batch.rows[k]
+            try:
+                data = item.path.read_bytes()
+            except OSError as exc:
+                row.status, row.error = "failed", f"{item.path}: cannot read ({exc.strerror})"
+                bar.advance()
+                continue
+            task = EstimateTask(item.name, str(item.path), item.path.name, data, batch.options)
+            fut = client.submit(run_estimate, task, pure=False, retries=0)
+            keys[fut.key] = (k, content_key(item.path.name, data, batch.options))
+            ac.add(fut)
+            return
+
+    for _ in range(max(4, 4 * workers)):
+        submit_next()
+    for fut in ac:
+        k, key = keys.pop(fut.key)
+        try:
+            batch.store(k, key, fut.result())
+        except Exception as exc:  # noqa: BLE001 - e.g. KilledWorker: this input only
+            row = batch.rows[k]
+            row.status = "failed"
+            row.error = f"{row.input}: the task failed ({type(exc).__name__}: {exc})"
+        fut.release()
+        bar.advance()
+        submit_next()
 
 
 class _progress:

@@ -107,6 +107,7 @@ def test_batch_on_a_cluster_gives_the_bytes_of_single_estimates(
     assert all(r["status"] == "ok" and r["error"] == "" for r in rows.values())
     assert rows["planes"]["output"] == "planes.ply" and rows["planes"]["planes"] == "2"
     assert {r["worker"] for r in rows.values()} <= set(_workers(dask_scheduler))
+    assert set(_warm_runs(dask_scheduler).values()) == {1}, "each worker warmed once"
     for path in [*inputs, session_file]:
         assert_same_as_single(path, out / f"{path.stem}.csv", tmp_path)
         assert int(rows[path.stem]["facets"]) >= 3
@@ -118,6 +119,19 @@ def _workers(address: str) -> list[str]:
 
     with Client(address, timeout=30) as c:
         return list(c.scheduler_info(n_workers=-1)["workers"])
+
+
+def _warm_runs(address: str) -> dict[str, int]:
+    """How many times each worker process ran the kernels' warm-up."""
+    from distributed import Client
+
+    def warmed() -> int:
+        from app.batch import cluster as c
+
+        return c.warm_runs
+
+    with Client(address, timeout=30) as c:
+        return c.run(warmed)
 
 
 def test_a_rerun_skips_what_is_done_for_the_same_content_and_options(
@@ -141,6 +155,7 @@ def test_a_rerun_skips_what_is_done_for_the_same_content_and_options(
     # other options: everything runs again
     assert main([*argv, "--no-refine"]) == 0
     assert {r["status"] for r in summary(out).values()} == {"ok"}
+    assert set(_warm_runs(dask_scheduler).values()) == {1}  # once a worker, not per task/batch
 
 
 def test_bad_inputs_give_one_line_each_and_lose_no_result(dask_scheduler, tmp_path, capsys):
