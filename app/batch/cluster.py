@@ -60,6 +60,11 @@ class WarmNumba(WorkerPlugin):
         warm_kernels()
 
 
+def local_workers(n_workers: int | None = None) -> int:
+    """Worker processes of a local cluster: ``n_workers``, else one per core."""
+    return n_workers or os.cpu_count() or 1
+
+
 @contextlib.contextmanager
 def open_client(
     address: str | None, n_workers: int | None = None, timeout_s: float | None = None
@@ -71,7 +76,7 @@ def open_client(
     from distributed import Client, LocalCluster
 
     if address is None:
-        n = n_workers or os.cpu_count() or 1
+        n = local_workers(n_workers)
         with (
             # the workers' statistical profiler samples each task's stack 100 times a second,
             # CPU the estimates need (docs/benchmarks.md); the nannies pass this on

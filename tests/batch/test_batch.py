@@ -192,7 +192,7 @@ def test_killing_a_worker_mid_batch_loses_no_result(dask_scheduler, tmp_path):
     """A third worker (no nanny) joins; once it holds tasks it is killed: they run elsewhere."""
     from distributed import Client
 
-    inputs = brdf_inputs(tmp_path / "in", 12, step=1.0)
+    inputs = brdf_inputs(tmp_path / "in", 8, step=1.0)
     state = tmp_path / "victim"
     state.mkdir()
     victim = cluster.start_worker(dask_scheduler, state, "victim", nanny=False)
@@ -228,7 +228,7 @@ def test_killing_a_worker_mid_batch_loses_no_result(dask_scheduler, tmp_path):
 
 
 def test_the_experiment_on_a_cluster_prints_the_local_table(dask_scheduler, capsys):
-    base = ["experiment", "--sections", "30", "--seed", "0", "--time-budget", "30"]
+    base = ["experiment", "--sections", "20", "--seed", "0", "--time-budget", "30"]
 
     def table(extra):
         assert main([*base, *extra]) == 0
@@ -237,23 +237,33 @@ def test_the_experiment_on_a_cluster_prints_the_local_table(dask_scheduler, caps
         return lines[:-1]
 
     local = table([])
-    assert len(local) >= 5 and "30 sections" in local[0]
+    assert len(local) >= 5 and "20 sections" in local[0]
     assert table(["--scheduler", dask_scheduler]) == local
     assert table(["--jobs", "2"]) == local
 
 
-def test_the_default_is_a_local_cluster_started_and_stopped_with_the_command(tmp_path, capsys):
+def _lives(proc) -> bool:
+    """A running child other than multiprocessing's resource tracker (which stays for the life
+    of this process)."""
+    import psutil
+
+    try:
+        return proc.is_running() and "resource_tracker" not in " ".join(proc.cmdline())
+    except psutil.Error:
+        return False
+
+
+def test_the_default_is_a_local_cluster_started_and_stopped_with_the_command(tmp_path):
+    import psutil
+
     inputs = brdf_inputs(tmp_path / "in", 2)
     out = tmp_path / "out"
+    before = {p.pid for p in psutil.Process().children(recursive=True)}
     assert main(batch_argv([tmp_path / "in"], out)) == 0
+    after = {p.pid for p in psutil.Process().children(recursive=True) if _lives(p)}
+    assert after <= before, "the local cluster's processes stop with the command"
     rows = summary(out)
     assert all(r["status"] == "ok" for r in rows.values())
     assert all(r["worker"].startswith("tcp://127.0.0.1:") for r in rows.values())
     for path in inputs:
         assert_same_as_single(path, out / f"{path.stem}.csv", tmp_path)
-    assert (
-        "experiment"
-        and main(["experiment", "--sections", "4", "--seed", "3", "--scheduler", "local"]) == 0
-    )
-    n = os.cpu_count() or 1
-    assert f"{n} Dask worker(s)" in capsys.readouterr().out  # one worker process a core

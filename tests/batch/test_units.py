@@ -84,6 +84,12 @@ def test_the_scheduler_address_comes_from_the_option_then_the_environment(monkey
     assert cluster.resolve_address("local") is None
 
 
+def test_a_local_cluster_has_one_worker_a_core_unless_told(monkeypatch):
+    monkeypatch.setattr(cluster.os, "cpu_count", lambda: 6)
+    assert cluster.local_workers() == 6
+    assert cluster.local_workers(3) == 3
+
+
 def test_an_unreachable_scheduler_is_one_line(tmp_path, capsys, monkeypatch):
     monkeypatch.setattr(cluster, "CONNECT_TIMEOUT_S", 1.0)
     src = tmp_path / "x.csv"
