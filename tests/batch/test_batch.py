@@ -37,10 +37,13 @@ def brdf_inputs(folder: Path, n: int, step: float = 2.0, seed: int = 1) -> list[
     return out
 
 
+WALL_CLOCK_KEYS = {"timings_s", "wall_s"}  # a report's wall-clock times
+
+
 def without_timings(obj):
-    """A report without its wall-clock timings (the one part two runs never share)."""
+    """A report without its wall-clock times (the one part two runs never share)."""
     if isinstance(obj, dict):
-        return {k: without_timings(v) for k, v in obj.items() if k != "timings_s"}
+        return {k: without_timings(v) for k, v in obj.items() if k not in WALL_CLOCK_KEYS}
     if isinstance(obj, list):
         return [without_timings(v) for v in obj]
     return obj
