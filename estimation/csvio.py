@@ -1,4 +1,4 @@
-"""Interchange files (CONVENTIONS.md §4): profile CSV / plain text, in-plane BRDF CSV.
+"""Interchange files (docs/conventions.md §4): profile CSV / plain text, in-plane BRDF CSV.
 
 Readers check everything and raise :class:`InputError` with one line naming the file, the line and
 what is wrong. Missing grid points are absent rows; an empty or NaN value is a failed sample and is
@@ -24,7 +24,7 @@ _PERIODIC = re.compile(r"^#\s*periodic\s*(?:[:=]\s*(\w+))?\s*$", re.IGNORECASE)
 _TRUE = {"", "true", "yes", "1", "on"}
 #: Largest |value| accepted in a BRDF file: beyond it the estimator's sums overflow.
 MAX_VALUE = 1e150
-#: Signed-zenith column pairs accepted instead of phi_i_deg,phi_r_deg (CONVENTIONS.md §3).
+#: Signed-zenith column pairs accepted instead of phi_i_deg,phi_r_deg (docs/conventions.md §3).
 _ZENITH_PAIRS = (("theta_i_deg", "theta_o_deg"), ("theta_i_deg", "theta_r_deg"))
 
 
@@ -258,7 +258,7 @@ def read_brdf(path: str | Path, *, allow_negative_fraction: float = 0.01) -> Brd
             for name, z in ((names[0], a), (names[1], b)):
                 if not (-90 < z < 90):
                     raise InputError(f"{path}: line {n}: {name} = {z:g} is outside -90..90 (open)")
-            a, b = 90.0 + a, 90.0 - b  # CONVENTIONS.md §3: signed zenith angles
+            a, b = 90.0 + a, 90.0 - b  # docs/conventions.md §3: signed zenith angles
         t = _number(cells[ct], path, n, "theta_deg") if ct is not None else 90.0
         for name, ang, lo, hi in (("phi_i_deg", a, 0, 180), ("phi_r_deg", b, 0, 180)):
             if not (lo < ang < hi):

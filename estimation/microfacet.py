@@ -9,7 +9,7 @@ flatland forward model did not make, sampled as a lab would.
 - G2 = 1/(1 + Λ(θi) + Λ(θo)) (Smith, height-correlated; Heitz 2014).
 - F: unpolarised Fresnel of index n (complex for a metal; None: 1).
 
-In-plane angles in this project's convention (CONVENTIONS.md §3): light at zenith θi on the −x
+In-plane angles in this project's convention (docs/conventions.md §3): light at zenith θi on the −x
 side, detector at signed zenith θo toward +x: φi = 90 + θi, φr = 90 − θo; θh = h − 90°,
 h = (φi + φr)/2, θd = (φi − φr)/2.
 """

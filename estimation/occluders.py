@@ -1,7 +1,7 @@
 """Step 2 of the estimator (paper §3.4): occluding vertices from grazing lines.
 
 Frame: a main face of normal angle alpha and length L runs from its start vertex v_s to its end
-vertex v_e = v_s + L·e with e = (sin alpha, −cos alpha) (CONVENTIONS.md §2).
+vertex v_e = v_s + L·e with e = (sin alpha, −cos alpha) (docs/conventions.md §2).
 
 Which end a shadow sits at (docs/estimator.md §2): light from phi < 90° comes from the right, so
 the lit part of a face is [0, c] and the shadow, of length σ, touches the END vertex; from

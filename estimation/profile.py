@@ -1,4 +1,4 @@
-"""The cross-section type: a height profile of mirror facets (CONVENTIONS.md §2).
+"""The cross-section type: a height profile of mirror facets (docs/conventions.md §2).
 
 A profile is a polyline of vertices (x_j, z_j) with strictly increasing x; facet k joins vertex k to
 vertex k+1. Finite by default (rays passing its ends escape); periodic as an option (one period of

@@ -20,6 +20,7 @@ import argparse
 import math
 import sys
 from collections.abc import Callable
+from functools import partial
 from pathlib import Path
 from typing import Any
 
@@ -75,7 +76,7 @@ NEEDS_ACCEPTANCE = ("reference", "mirror-zero", "direct-beam", "all")
 
 def _instrument(args: argparse.Namespace) -> Any:
     if args.simulated:
-        from app.instrument import SimulatedInstrument
+        from app.sim_instrument import SimulatedInstrument
 
         if args.noise is not None and not 0 <= args.noise < 1:
             raise InputError(f"--noise: must be in [0, 1), not {args.noise}")
@@ -125,6 +126,27 @@ def make_prompt(args: argparse.Namespace) -> Callable[[str], None]:
     return prompt
 
 
+#: The placement question each step asks the operator, and the flag that answers it.
+_QUESTIONS = {
+    "reference": ("place the diffuse standard", "--standard-in-place"),
+    "mirror-zero": ("place the mirror", "--mirror-in-place"),
+}
+
+
+def _preflight(args: argparse.Namespace, steps: list[str]) -> None:
+    """Before any device moves: a step that will ask the operator needs a terminal, or its flag.
+    (Asked inside the engine's procedure, the refusal would come after a safe stop.)"""
+    stdin = sys.stdin
+    interactive = stdin is not None and not stdin.closed and stdin.isatty()
+    if interactive or args.yes:
+        return
+    for step in steps:
+        if step in _QUESTIONS:
+            message, flag = _QUESTIONS[step]
+            if not getattr(args, flag[2:].replace("-", "_"), False):
+                _no_operator(message, flag)
+
+
 def _no_operator(message: str, flag: str) -> None:
     raise InputError(
         f"calibration: cannot ask the operator to {message}: standard input is closed (no "
@@ -147,7 +169,36 @@ def _check_acceptance(args: argparse.Namespace, inst: Any) -> None:
         ) from None
 
 
+def _through_engine(inst: Any, step: str, fn: Any) -> Any:
+    """One step run by the engine (app/run/procedure.py); Ctrl-C or SIGTERM aborts it at the
+    next device command: lamp off, arms parked."""
+    import signal
+    import threading
+
+    from app.run.procedure import ProcedureAborted, run_procedure
+
+    engines: list[Any] = []
+
+    def on_signal(signum, _frame) -> None:
+        for e in engines:
+            e.abort(f"interrupted ({signal.Signals(signum).name})")
+
+    old = {}
+    if threading.current_thread() is threading.main_thread():
+        for sig in (signal.SIGINT, signal.SIGTERM):
+            old[sig] = signal.signal(sig, on_signal)
+    try:
+        return run_procedure(inst, step.replace("-", "_"), fn, on_engine=engines.append)
+    except ProcedureAborted as exc:
+        print(f"microbrdf: {exc}: lamp off, arms parked", file=sys.stderr)
+        raise KeyboardInterrupt from None
+    finally:
+        for sig, h in old.items():
+            signal.signal(sig, h)
+
+
 def run(args: argparse.Namespace) -> int:
+    from app.run.procedure import SEQUENCE
     from calibration import procedures as P
     from calibration.records import CalibrationStore
 
@@ -168,34 +219,36 @@ def run(args: argparse.Namespace) -> int:
         _check_acceptance(args, inst)
         iid = P.instrument_id(inst)
         steps = (
-            ["dark", "mirror-zero", "reference", "detector-range"]
+            [k.replace("_", "-") for k in SEQUENCE] + ["detector-range"]  # the GUI's order too
             if args.what == "all"
             else [args.what]
         )
+        if prompt is not None:
+            _preflight(args, steps)
         done: dict[str, Any] = {}
         for step in steps:
             dark = done.get("dark") or store.latest("dark", iid)
             zero = done.get("mirror-zero")
             if step == "dark":
-                rec = P.run_dark(inst)
+                fn = P.run_dark
             elif step == "reference":
-                rec = P.run_reference(inst, rho=args.rho, dark=dark, zero=zero, u_rho=args.u_rho,
-                                      **common)  # fmt: skip
+                fn = partial(P.run_reference, rho=args.rho, dark=dark, zero=zero,
+                             u_rho=args.u_rho, **common)  # fmt: skip
             elif step == "mirror-zero":
-                rec = P.run_mirror_zero(inst, light_zero=args.light_zero, **common)
+                fn = partial(P.run_mirror_zero, light_zero=args.light_zero, **common)
             elif step == "direct-beam":
                 zero = store.latest("mirror_zero", iid)
-                rec = P.run_direct_beam(
-                    inst, mirror_reflectance=args.mirror_reflectance, zero=zero, **common
-                )
+                fn = partial(
+                    P.run_direct_beam, mirror_reflectance=args.mirror_reflectance, zero=zero,
+                    **common,
+                )  # fmt: skip
             else:
-                rec = P.run_detector_range(inst, rho=args.rho, dark=dark, prompt=prompt)
+                fn = partial(P.run_detector_range, rho=args.rho, dark=dark, prompt=prompt)
+            rec = _through_engine(inst, step, fn)  # documents, Ctrl-C aborts safely
             done[step] = rec
             path = store.save(rec)
             print(P.describe(rec))
             print(f"  saved {path}")
-        if hasattr(inst, "restore_sample"):
-            inst.restore_sample()
     if "mirror-zero" in done and not args.simulated:
         z = done["mirror-zero"].values
         if "light_zero_offset_deg" in z:

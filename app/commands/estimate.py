@@ -25,9 +25,9 @@ def register(sub: argparse._SubParsersAction) -> None:
             "Estimate a cross-section whose visible measure reproduces the input (the paper's "
             "method: d(h) from maxima, shadowed parts, occluding vertices, join; then a "
             "least-squares refinement). The profile is translated to start at (0, 0); from a "
-            "physical BRDF it has unit width (docs/cli-contract.md). Exit status 0 with a best "
-            "estimate also when it does not reproduce the input within the noise: a 'warning:' "
-            "line and the report's flags say so; 2 on bad input."
+            "physical BRDF it has unit width (docs/conventions.md §5). Exit status 0 with a "
+            "best estimate also when it does not reproduce the input within the noise: a "
+            "'warning:' line and the report's flags say so; 2 on bad input."
         ),
     )
     p.add_argument(
@@ -97,7 +97,7 @@ def run(args: argparse.Namespace) -> int:
     from app.session_estimate import is_session_path, run_session
 
     if is_session_path(args.brdf):
-        return run_session(args)
+        return run_session(args, run_structure)
     if args.plot is not None:
         from app.commands.forward import check_plot_path
 

@@ -29,7 +29,7 @@ from PySide6.QtWidgets import (
 )
 
 from app.plans import GridSweep, HalfVectorSweep, Plan, format_duration, load_plan
-from app.plans.check import DryRun
+from app.plans.dryrun import DryRun
 from app.plans.model import PlanPoint
 from estimation.errors import InputError
 
@@ -247,3 +247,6 @@ class PlanPanel(QWidget):
 
     def show_error(self, text: str) -> None:
         self.summary.setText(f'<span style="color:#c00000">{text}</span>')
+
+    def show_warning(self, text: str) -> None:
+        self.summary.setText(f'<span style="color:#a06000">{text}</span>')

@@ -10,7 +10,6 @@ from __future__ import annotations
 import json
 import math
 import time
-from collections.abc import Iterator
 from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
@@ -256,6 +255,9 @@ def _read_sample(g: h5py.Group, s: Session) -> dict[str, Any]:
                 s.sample_profile = {"x": v["x"][()], "z": v["z"][()], "file_name": name}
                 out["profile"] = name
             continue
+        if k == "profile_file_name":  # the profile's data could not be embedded, only its name
+            out.setdefault("profile", _text(v[()]))
+            continue
         out[k] = _py(v[()])
     return out
 
@@ -408,9 +410,3 @@ class SessionTail:
 
     def __exit__(self, *exc: object) -> None:
         self.close()
-
-
-def iter_points(session: Session) -> Iterator[dict[str, Any]]:
-    """The stored points as dicts (for replay into a document stream)."""
-    for row in session.points:
-        yield {k: row[k].item() for k in POINT_DTYPE.names}

@@ -81,13 +81,15 @@ def test_plan_outside_limits(qtbot, window, messages):
     assert (level, title) == ("error", "Plan outside the limits")
     assert "no point is reachable" in text and "light 1 deg outside soft limits [5, 175]" in text
 
-    # partly outside: a warning naming the points, and the run goes on with the rest
+    # partly outside: one line in the plan tab (no pop-up over the plots) naming the points,
+    # with the engine's count, and the run goes on with the rest
     for wdg, v in zip(pp.grid_pi + pp.grid_pr, (1, 31, 10, 150, 170, 20), strict=True):
         wdg.setValue(v)
+    n_messages = len(messages)
     w.start_run()
-    level, title, text = messages[-1]
-    assert (level, title) == ("warning", "Plan outside the limits")
-    assert "2 of 8 points" in text and "#0 (theta 90, phi_i 1, phi_r 150)" in text
+    assert len(messages) == n_messages  # no message box
+    text = pp.summary.text()
+    assert "2 of 8 points are unreachable" in text and "#0 (theta 90, phi_i 1, phi_r 150)" in text
     qtbot.waitUntil(lambda: w.last_stop is not None, timeout=15_000)
     assert w.last_stop.exit_status == "success" and w.last_stop.points == 6
     qtbot.waitUntil(lambda: not w.run.active, timeout=10_000)
@@ -105,11 +107,7 @@ def test_log_panel_settings_and_calibration_tab(qtbot, tmp_path, messages):
         )
         w.plan_panel.paper_step.setValue(2.5)
         w.plan_panel.paper_thetas.setText("60, 90")
-        from app.gui.calibration_panel import procedures_module
-
-        if procedures_module() is None:
-            assert "calibration package not available" in w.calibration_panel.state.text()
-            assert not any(b.isEnabled() for b in w.calibration_panel.buttons.values())
+        assert not any(b.isEnabled() for b in w.calibration_panel.buttons.values())  # none yet
     finally:
         w.shutdown()
     w2 = MainWindow(settings=QSettings(str(tmp_path / "s.ini"), QSettings.Format.IniFormat),
@@ -124,11 +122,8 @@ def test_log_panel_settings_and_calibration_tab(qtbot, tmp_path, messages):
 
 def test_calibration_sequence(qtbot, window, messages, tmp_path):
     """The guided steps on the simulated instrument: each stores a dated record."""
-    from app.gui.calibration_panel import procedures_module
     from calibration.records import CalibrationStore
 
-    if procedures_module() is None:  # the tab then says so (test above)
-        return
     w = window
     connect_simulated(qtbot, w)
     panel = w.calibration_panel
@@ -136,13 +131,21 @@ def test_calibration_sequence(qtbot, window, messages, tmp_path):
     panel.buttons["dark"].click()
     qtbot.waitUntil(lambda: "done" in panel.results["dark"].text(), timeout=10_000)
     assert "dark_A" in panel.results["dark"].text()
+    # the order of `calibrate all`: dark, mirror zero, then the reference corrected by it
+    assert [panel.buttons[k].text()[:2] for k in ("dark", "mirror_zero", "reference")] == [
+        "1.", "2.", "3.",
+    ]  # fmt: skip
+    panel.buttons["mirror_zero"].click()
+    qtbot.waitUntil(lambda: "done" in panel.results["mirror_zero"].text(), timeout=20_000)
     panel.buttons["reference"].click()
     qtbot.waitUntil(lambda: "done" in panel.results["reference"].text(), timeout=10_000)
     recs = CalibrationStore(tmp_path / "data" / "calibrations").list(instrument="simulated")
-    assert [r.kind for r in recs] == ["dark", "reference"]
-    ref = recs[1]
+    assert sorted(r.kind for r in recs) == ["dark", "mirror_zero", "reference"]
+    zero = next(r for r in recs if r.kind == "mirror_zero")
+    assert abs(zero.value("detector_zero_error_deg")) < 0.02  # the simulator's true zero is 0
+    ref = next(r for r in recs if r.kind == "reference")
     assert ref.value("K_A") > 0 and ref.created in panel.results["reference"].text()
-    qtbot.waitUntil(lambda: panel.table.rowCount() == 2, timeout=5_000)
+    qtbot.waitUntil(lambda: panel.table.rowCount() == 3, timeout=5_000)
     assert panel.table.item(0, 0).text() == "reference"  # newest first, with its date
     assert panel.table.item(0, 1).text() == ref.created
     assert not messages, messages.texts()
