@@ -18,7 +18,7 @@ from collections.abc import Iterator
 
 from distributed.diagnostics.plugin import WorkerPlugin
 
-from estimation.errors import InputError
+from common.errors import InputError
 
 SCHEDULER_ENV = "DASK_SCHEDULER_ADDRESS"
 LOCAL = "local"
@@ -57,6 +57,11 @@ class WarmNumba(WorkerPlugin):
     name = "microbrdf-warm-numba"
 
     def setup(self, worker) -> None:  # noqa: D102 - WorkerPlugin API
+        # a worker process is an entry point too: one BLAS thread, as the CLI has
+        # (common/blas.py), so a task's estimate is the CLI's estimate
+        from common.blas import pin_blas
+
+        pin_blas()
         warm_kernels()
 
 
