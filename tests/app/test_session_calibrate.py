@@ -16,10 +16,10 @@ from app.cli import main
 from app.commands.info import summary
 from app.documents import PointDoc
 from app.engine import RunEngine
-from app.sim_instrument import SimulatedInstrument
 from app.plans import paper_plan
 from app.session import SessionWriter, read_session
 from app.session.calibrate import _doc
+from app.sim_instrument import SimulatedInstrument
 from calibration.records import CalibrationStore
 from estimation.csvio import read_profile
 
