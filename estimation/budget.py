@@ -39,6 +39,10 @@ NODE_UNITS = 6.0
 EVAL_UNITS = 60.0
 ROW_UNITS = 0.0006
 FIT_CELL_UNITS = 0.05
+#: The rough regime's work besides the forward model, per grid cell of one evaluation (the
+#: masked quantity, the scale and floor fit, the misfit: ~0.02 µs a cell measured on a 255²
+#: and 359² grid of ~1900 facets, benchmarks/measured.py)
+MISFIT_CELL_UNITS = 0.02
 
 
 def forward_cost(n_facets: int, n_directions: int, evaluations: int = 1) -> float:

@@ -247,6 +247,7 @@ def _model(prof: Profile, step_deg, K0, quantity, mask, lam, yz, w, fit_diffuse:
     """The profile's exact quantity on the measured cells with the scale and the floor fitted:
     (misfit, scale, albedo, model, K·V). ``K0`` is the quantity factor for unit width (σ = 1)."""
     Vp = visible_measure(prof, step_deg)
+    work.charge(work.MISFIT_CELL_UNITS * Vp.size)
     K = K0 / rms_slope(prof) if quantity == "brdf3d" else K0  # K0 was computed with σ = 1
     A = np.where(mask, K * Vp, 0.0)
     c, rho = fit_scale_diffuse(A[mask], lam[mask], yz[mask], w[mask], fit_diffuse)
@@ -424,6 +425,7 @@ def _swap_search(fit, yz, mask, w, lam, K0, quantity, step_deg, opts, budget) ->
 
     def misfit_of(prof):
         Vm = visible_measure(prof, step_deg)[mask]
+        work.charge(work.MISFIT_CELL_UNITS * mask.size)
         A = (K0m / rms_slope(prof) if quantity == "brdf3d" else K0m) * Vm
         c, rho = fit_scale_diffuse(A, lamm, ym, wm, opts.fit_diffuse)
         return float(np.sum(wm * (c * A + rho * lamm - ym) ** 2))

@@ -94,7 +94,18 @@ def _lab_case(tmp_path, model="beckmann", alpha=0.2, step=0.703125, floor=1e-3, 
 def test_rough_regime_on_a_measured_metal_is_physical_and_reproduces_it(tmp_path, capsys):
     src, top = _lab_case(tmp_path)
     out, rep = tmp_path / "p.csv", tmp_path / "r.json"
-    args = ["estimate", str(src), "--quantity", "brdf3d", "--ior", "1.2+7.3j"]
+    # a budget the estimate ends inside (it stops on its own), so a loaded test machine's
+    # wall-clock guard does not cut it (test_determinism covers a budget's deterministic stop)
+    args = [
+        "estimate",
+        str(src),
+        "--quantity",
+        "brdf3d",
+        "--ior",
+        "1.2+7.3j",
+        "--time-budget",
+        "60",
+    ]
     assert main([*args, "--out", str(out), "--report", str(rep)]) == 0
     printed = capsys.readouterr().out
     assert "rough regime" in printed and "warning" not in printed
@@ -128,7 +139,8 @@ def test_the_same_input_gives_the_same_bytes(tmp_path):
     outs = []
     for k in range(2):
         out = tmp_path / f"p{k}.csv"
-        assert main(["estimate", str(src), "--quantity", "brdf3d", "--out", str(out)]) == 0
+        args = ["estimate", str(src), "--quantity", "brdf3d", "--time-budget", "60"]
+        assert main([*args, "--out", str(out)]) == 0
         outs.append(out.read_bytes())
     assert outs[0] == outs[1]
 
