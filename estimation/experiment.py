@@ -252,3 +252,25 @@ def determined(profile: Profile, V: np.ndarray, step_deg: float, tol: float = 1e
     if not bool(fully_visible(profile, step_deg).all()):
         return False
     return not other_order_matches(profile, V, step_deg, tol)
+
+
+def section_job(job: tuple) -> SectionOutcome:
+    """One section of the experiment from its job ``(seed, step_deg, noise, instrument,
+    generator settings, time budget s)``: the section drawn from its own seed, estimated and
+    compared (:func:`run_section`). The unit of work of ``microbrdf experiment``, local or on a
+    Dask cluster, so both give the same outcome for the same job."""
+    seed, step, noise, instrument, gen, budget = job
+    rng = np.random.default_rng(seed)
+    profile = random_section(rng, step, gen)
+    exact = noise == (0.0, 0.0)
+    return run_section(
+        profile,
+        step,
+        noise,
+        instrument,
+        rng,
+        vertex_tol=1e-6 if exact else 0.02,
+        brdf_tol=1e-6 if exact else 0.05,
+        time_budget_s=budget,
+        normals_on_grid=gen.on_grid,
+    )

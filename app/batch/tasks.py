@@ -138,7 +138,7 @@ def run_estimate(task: EstimateTask) -> EstimateResult:
 
 
 def run_sections(jobs: list) -> list:
-    """A chunk of the experiment's sections (``app.commands.experiment``'s jobs), in order."""
-    from app.commands.experiment import _one
+    """A chunk of the experiment's sections (jobs of ``estimation.experiment.section_job``)."""
+    from estimation.experiment import section_job
 
-    return [_one(j) for j in jobs]
+    return [section_job(j) for j in jobs]

@@ -9,7 +9,7 @@ from concurrent.futures import ProcessPoolExecutor
 import numpy as np
 
 from estimation.errors import InputError
-from estimation.experiment import GeneratorSettings, random_section, run_section
+from estimation.experiment import GeneratorSettings, section_job
 from estimation.grid import check_step
 
 
@@ -64,25 +64,6 @@ def register(sub: argparse._SubParsersAction) -> None:
     p.set_defaults(func=run)
 
 
-def _one(job):
-    seed, step, noise, instrument, gen, budget = job
-    rng = np.random.default_rng(seed)
-    profile = random_section(rng, step, gen)
-    tol_v = 1e-6 if noise == (0.0, 0.0) else 0.02
-    tol_b = 1e-6 if noise == (0.0, 0.0) else 0.05
-    return run_section(
-        profile,
-        step,
-        noise,
-        instrument,
-        rng,
-        vertex_tol=tol_v,
-        brdf_tol=tol_b,
-        time_budget_s=budget,
-        normals_on_grid=gen.on_grid,
-    )
-
-
 def run(args: argparse.Namespace) -> int:
     check_step(args.step_deg)
     if args.sections < 1:
@@ -110,14 +91,14 @@ def run(args: argparse.Namespace) -> int:
         with ProcessPoolExecutor(args.jobs) as pool:
             results = list(
                 track(
-                    pool.map(_one, jobs, chunksize=8),
+                    pool.map(section_job, jobs, chunksize=8),
                     total=len(jobs),
                     description="sections",
                     transient=True,
                 )
             )
     else:
-        results = [_one(j) for j in track(jobs, description="sections", transient=True)]
+        results = [section_job(j) for j in track(jobs, description="sections", transient=True)]
     if args.scheduler is None:
         how = f"{args.jobs} job(s)"
     elapsed = time.perf_counter() - t0
