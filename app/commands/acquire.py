@@ -169,6 +169,26 @@ def _setup_logging() -> None:
 
 def run(args: argparse.Namespace) -> int:
     _setup_logging()
+    lock = _lock_early(args)
+    try:
+        return _run(args, lock)
+    finally:
+        if lock is not None:
+            lock.release()  # the writer released it already when it took it over
+
+
+def _lock_early(args: argparse.Namespace):
+    """The session's one-writer lock, taken before the file is read or touched, so that a
+    session another process writes is refused before anything happens (app/session/lock.py)."""
+    from app.session.lock import SessionLock
+
+    target = args.resume if args.resume is not None else args.out
+    if target is None or args.dry_run or not Path(target).parent.is_dir():
+        return None  # no file yet to guard: the writer locks it when it creates it
+    return SessionLock.acquire(target)
+
+
+def _run(args: argparse.Namespace, lock) -> int:
     from app.run.service import RunRequest, prepare_run
     from app.session import read_session
 
@@ -217,6 +237,7 @@ def run(args: argparse.Namespace) -> int:
             metadata={k: v for k, v in meta.items() if k == "config_file"},
             ior=args.ior or str(meta.get("ior", "") if resumed else ""),
             estimate_every=args.estimate_every,
+            lock=lock,
         )
         run_ = prepare_run(inst, request, say=_say)
         writer = run_.writer

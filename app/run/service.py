@@ -46,7 +46,9 @@ class RunRequest:
     at ``session_path``); ``ior``: the sample's refractive index as text ('' : the config's);
     ``estimate_every``: points between live estimates (None: the config's ``[run]``; 0: none);
     ``live``: a live estimator to reuse (the GUI keeps one with its process for the whole
-    window); ``settings_hook``: applied to the run settings last (benchmarks pace with it)."""
+    window); ``settings_hook``: applied to the run settings last (benchmarks pace with it);
+    ``lock``: the session's lock taken before anything touched the file (else the writer takes
+    it), handed to the writer, which holds it until it closes."""
 
     plan: Plan
     session_path: Path
@@ -58,6 +60,8 @@ class RunRequest:
     estimate_every: int | None = None
     live: LiveEstimator | None = None
     settings_hook: Callable[[RunSettings], RunSettings] | None = None
+    #: the session's one-writer lock, if the caller took it early (app/session/lock.py)
+    lock: Any = None
 
 
 @dataclass
@@ -182,7 +186,7 @@ def prepare_run(
     meta = {**instrument.session_metadata(), "ior": ior_text, **dict(request.metadata)}
     path = Path(request.session_path)
     if request.resume is not None:
-        writer = SessionWriter.resume(path, plan)
+        writer = SessionWriter.resume(path, plan, lock=request.lock)
         skip = writer.completed
     else:
         path.parent.mkdir(parents=True, exist_ok=True)
@@ -196,6 +200,7 @@ def prepare_run(
             calibration=session_calibration(records),
             metadata=meta,
             overwrite=request.overwrite,
+            lock=request.lock,
         )
         skip = frozenset()
     try:

@@ -36,6 +36,7 @@ from app.session.layout import (
     map_grid,
     map_values,
 )
+from app.session.lock import SessionLock
 from app.session.reader import Session, read_session
 from estimation.errors import InputError
 
@@ -100,9 +101,18 @@ class SessionWriter:
     """Appends a run's documents to a session file. Make one with :meth:`create` or
     :meth:`resume`; subscribe it with ``engine.subscribe(writer, critical=True)``."""
 
-    def __init__(self, f: h5py.File, path: Path, completed: set[int], n_points: int) -> None:
+    def __init__(
+        self,
+        f: h5py.File,
+        path: Path,
+        completed: set[int],
+        n_points: int,
+        lock: SessionLock | None = None,
+    ) -> None:
         self.f = f
         self.path = path
+        #: the session's one-writer lock, released when the writer closes
+        self.lock = lock
         self._completed = completed
         self._n = n_points
         e = f["entry"]
@@ -138,13 +148,31 @@ class SessionWriter:
         calibration: Mapping[str, Mapping[str, Any]] | None = None,
         metadata: Mapping[str, Any] | None = None,
         overwrite: bool = False,
+        lock: SessionLock | None = None,
     ) -> SessionWriter:
         """A new session file for ``plan``. An existing file is refused unless ``overwrite``.
         ``limits`` decide the planned table's ``reachable``/``reason`` columns (None: all
         marked reachable); ``calibration``: name → {"attrs": {...}, "arrays": {...}} (with a
         ``reference``, the points' brdf and V are recorded as converted at acquisition);
-        ``sample["profile"]``: the profile file, embedded as data under its file name."""
+        ``sample["profile"]``: the profile file, embedded as data under its file name.
+        ``lock``: the session's lock taken earlier (else it is taken here, before the file is
+        touched; :class:`SessionBusy` when another process writes it)."""
         p = Path(path)
+        lock = lock if lock is not None and lock.held else SessionLock.acquire(p)
+        try:
+            return cls._create(
+                p, plan, limits, config_toml, instrument_attrs, sample, calibration, metadata,
+                overwrite, lock,
+            )  # fmt: skip
+        except BaseException:
+            lock.release()
+            raise
+
+    @classmethod
+    def _create(
+        cls, p, plan, limits, config_toml, instrument_attrs, sample, calibration, metadata,
+        overwrite, lock,
+    ) -> SessionWriter:  # fmt: skip
         sample = dict(sample or {})
         profile = None
         if isinstance(sample.get("profile"), str | Path) and sample["profile"]:
@@ -186,14 +214,26 @@ class SessionWriter:
         except Exception:
             f.close()
             raise
-        return cls(f, p, set(), 0)
+        return cls(f, p, set(), 0, lock)
 
     @classmethod
-    def resume(cls, path: str | Path, plan: Plan) -> SessionWriter:
+    def resume(
+        cls, path: str | Path, plan: Plan, *, lock: SessionLock | None = None
+    ) -> SessionWriter:
         """Reopen ``path`` to add the points of ``plan`` still missing. The file is first
         rewritten into a clean copy (a killed writer leaves flags that forbid appending) and
-        replaced atomically; the same plan is required."""
+        replaced atomically; the same plan is required. The session's lock (``lock``, or taken
+        here) is held until the writer closes."""
         p = Path(path)
+        lock = lock if lock is not None and lock.held else SessionLock.acquire(p)
+        try:
+            return cls._resume(p, plan, lock)
+        except BaseException:
+            lock.release()
+            raise
+
+    @classmethod
+    def _resume(cls, p: Path, plan: Plan, lock: SessionLock) -> SessionWriter:
         s = read_session(p)
         mine = plan.table()
         theirs = s.planned
@@ -213,7 +253,7 @@ class SessionWriter:
         write_session(s, tmp, exit_status="running", exit_reason="")
         os.replace(tmp, p)
         f = h5py.File(p, "r+", libver=LIBVER)
-        w = cls(f, p, set(int(i) for i in s.points["plan_index"]), len(s.points))
+        w = cls(f, p, set(int(i) for i in s.points["plan_index"]), len(s.points), lock)
         w._resumed_from = s
         return w
 
@@ -415,6 +455,9 @@ class SessionWriter:
         except Exception:  # a broken file (disk full) still has its last flushed state
             if self.broken is None:
                 raise
+        finally:
+            if self.lock is not None:
+                self.lock.release()
 
 
 def write_session(

@@ -1,0 +1,121 @@
+"""One writer per session: an exclusive lock on ``SESSION.h5.lock``, held for the whole run.
+
+Two processes writing one HDF5 file corrupt it (issue 15: a second ``acquire --force`` onto a
+running session made the first lose the points it reported kept). Whoever writes a session — a
+new run, ``--force``, ``--resume`` — first takes this lock, *before* touching the file, and keeps
+it until the writer closes. The lock is ``fcntl.flock(LOCK_EX | LOCK_NB)`` on a file beside the
+session holding the holder's PID:
+
+- never waits: a held lock is refused at once with :class:`SessionBusy`, naming the PID;
+- a lock left by a killed process is free (the kernel drops a flock with its process), so it is
+  taken over silently, with an INFO log line naming the dead PID;
+- the lock file is removed on release while still locked; an acquirer checks that the file it
+  locked is still the one at the path (else it retries), so removal cannot let two in.
+"""
+
+from __future__ import annotations
+
+import errno
+import fcntl
+import logging
+import os
+from pathlib import Path
+
+from estimation.errors import InputError
+
+log = logging.getLogger(__name__)
+
+
+class SessionBusy(InputError):
+    """The session is being written by another process (its PID in the message)."""
+
+
+def lock_path(session: str | Path) -> Path:
+    """The lock file of ``session``: ``SESSION.h5.lock`` beside it."""
+    p = Path(session)
+    return p.with_name(p.name + ".lock")
+
+
+def _holder(path: Path) -> str:
+    try:
+        text = path.read_text(encoding="ascii", errors="replace").strip()
+    except OSError:
+        return "unknown"
+    return text if text.isdigit() else "unknown"
+
+
+class SessionLock:
+    """An exclusive, non-blocking lock on one session file (see the module docstring). Use
+    :meth:`acquire`; :meth:`release` is idempotent; usable as a context manager."""
+
+    def __init__(self, session: Path, fd: int) -> None:
+        self.session = session
+        self.path = lock_path(session)
+        self._fd: int | None = fd
+
+    @classmethod
+    def acquire(cls, session: str | Path) -> SessionLock:
+        """Take the lock of ``session`` or raise :class:`SessionBusy` (never waits)."""
+        session = Path(session)
+        path = lock_path(session)
+        for _ in range(20):  # a release removing the file between open and flock: retry
+            try:
+                fd = os.open(path, os.O_RDWR | os.O_CREAT | os.O_CLOEXEC, 0o644)
+            except OSError as exc:
+                raise InputError(
+                    f"{session}: cannot create its lock file {path.name} ({exc.strerror})"
+                ) from None
+            try:
+                fcntl.flock(fd, fcntl.LOCK_EX | fcntl.LOCK_NB)
+            except OSError as exc:
+                os.close(fd)
+                if exc.errno in (errno.EWOULDBLOCK, errno.EAGAIN, errno.EACCES):
+                    raise SessionBusy(
+                        f"{session}: being written by another process (PID {_holder(path)}); "
+                        "wait for it to end or stop it first"
+                    ) from None
+                raise InputError(f"{session}: cannot lock {path.name} ({exc.strerror})") from None
+            try:
+                same = os.fstat(fd).st_ino == os.stat(path).st_ino
+            except FileNotFoundError:
+                same = False
+            if not same:
+                os.close(fd)
+                continue
+            old = os.pread(fd, 32, 0).decode("ascii", "replace").strip()
+            if old:
+                log.info("%s: took over the lock left by PID %s (no longer running)", session, old)
+            os.ftruncate(fd, 0)
+            os.pwrite(fd, f"{os.getpid()}\n".encode(), 0)
+            return cls(session, fd)
+        raise InputError(f"{session}: cannot take its lock file {path.name} (keeps changing)")
+
+    @property
+    def held(self) -> bool:
+        return self._fd is not None
+
+    def release(self) -> None:
+        """Remove the lock file (while still holding it) and unlock."""
+        fd, self._fd = self._fd, None
+        if fd is None:
+            return
+        try:
+            if os.fstat(fd).st_ino == os.stat(self.path).st_ino:
+                os.unlink(self.path)
+        except OSError:
+            pass
+        finally:
+            os.close(fd)
+
+    def __enter__(self) -> SessionLock:
+        return self
+
+    def __exit__(self, *exc: object) -> None:
+        self.release()
+
+    def __del__(self) -> None:  # a forgotten lock must not outlive its owner object silently
+        if getattr(self, "_fd", None) is not None:
+            try:
+                os.close(self._fd)  # type: ignore[arg-type]
+            except OSError:
+                pass
