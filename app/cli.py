@@ -67,6 +67,11 @@ def main(argv: Sequence[str] | None = None) -> int:
     except InputError as exc:
         print(f"microbrdf: {exc}", file=sys.stderr)
         return 2
+    except BrokenPipeError:  # `microbrdf info S.h5 | head`: the reader left; say nothing
+        import os
+
+        os.dup2(os.open(os.devnull, os.O_WRONLY), sys.stdout.fileno())
+        return 1
     except KeyboardInterrupt:
         print("microbrdf: interrupted", file=sys.stderr)
         return 130

@@ -188,16 +188,33 @@ def _lock_early(args: argparse.Namespace):
     return SessionLock.acquire(target)
 
 
+def _read_or_recover(path: Path):
+    """The session to resume; one a crash left open (flags set, no live writer: we hold its
+    lock) is first replaced by its recovered copy, the original kept as SESSION.h5.damaged."""
+    from app.commands.recover import recover_in_place
+    from app.session import read_session
+    from app.session.reader import SessionLeftOpen
+
+    try:
+        return read_session(path)
+    except SessionLeftOpen:
+        report, kept = recover_in_place(path)
+        _say(
+            f"recovered {report.points} points of a session a crash left open "
+            f"(the original kept as {kept})"
+        )
+        return read_session(path)
+
+
 def _run(args: argparse.Namespace, lock) -> int:
     from app.run.service import RunRequest, prepare_run
-    from app.session import read_session
 
     resumed = args.resume is not None
     session = None
     if resumed:
         if args.out is not None and Path(args.out).resolve() != Path(args.resume).resolve():
             raise InputError("--out: a resumed session is written in place (drop --out)")
-        session = read_session(args.resume)
+        session = _read_or_recover(Path(args.resume))
         plan = parse_plan(session.plan_toml, f"{args.resume} /entry/plan")
         step = _step(plan)
         meta = dict(session.metadata)

@@ -44,6 +44,27 @@ def _holder(path: Path) -> str:
     return text if text.isdigit() else "unknown"
 
 
+def lock_holder(session: str | Path) -> str | None:
+    """The PID (as text) of *another* process holding ``session``'s lock, or None when it is
+    free or held by this process. Read-only: an absent lock file is not created; a probe lock
+    is dropped at once."""
+    path = lock_path(session)
+    try:
+        fd = os.open(path, os.O_RDONLY | os.O_CLOEXEC)
+    except OSError:
+        return None
+    try:
+        fcntl.flock(fd, fcntl.LOCK_SH | fcntl.LOCK_NB)
+    except OSError:
+        pid = _holder(path)
+        return None if pid == str(os.getpid()) else pid
+    else:
+        fcntl.flock(fd, fcntl.LOCK_UN)
+        return None
+    finally:
+        os.close(fd)
+
+
 class SessionLock:
     """An exclusive, non-blocking lock on one session file (see the module docstring). Use
     :meth:`acquire`; :meth:`release` is idempotent; usable as a context manager."""

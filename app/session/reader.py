@@ -18,6 +18,7 @@ import h5py
 import numpy as np
 
 from app.session.layout import FORMAT_VERSION, LIBVER, POINT_DTYPE, POINT_FIELDS
+from app.session.lock import lock_holder
 from app.session.superblock import read_superblock
 from estimation.errors import InputError
 
@@ -98,6 +99,11 @@ def _text(v: Any) -> str:
     return str(v)
 
 
+class SessionLeftOpen(InputError):
+    """The file's consistency flags say a writer had it open and never closed it (a crash or a
+    kill outside SWMR mode): only a recovered copy can be read."""
+
+
 def open_session_file(path: str | Path, swmr: bool | None = None) -> h5py.File:
     """Open read-only; a file that HDF5 cannot open → InputError naming it. ``swmr`` None: as a
     SWMR reader only if the file is open for writing (or its writer was killed), since a SWMR
@@ -105,20 +111,35 @@ def open_session_file(path: str | Path, swmr: bool | None = None) -> h5py.File:
     p = Path(path)
     if not p.exists():
         raise InputError(f"{p}: session file not found")
+    if p.is_dir():
+        raise InputError(f"{p}: is a directory, not a session file")
+    sb = None
+    try:
+        sb = read_superblock(p)
+    except OSError as exc:
+        raise InputError(f"{p}: cannot read session file ({exc.strerror or exc})") from None
     if swmr is None:
-        try:
-            sb = read_superblock(p)
-        except OSError as exc:
-            raise InputError(f"{p}: cannot read session file ({exc.strerror or exc})") from None
         swmr = sb is None or sb.flags != 0
     try:
         return h5py.File(p, "r", libver=LIBVER, swmr=swmr)
     except OSError as exc:
+        if sb is not None and sb.flags != 0:
+            holder = lock_holder(p)
+            if holder is not None:
+                raise InputError(
+                    f"{p}: being written by another process (PID {holder}) outside SWMR mode; "
+                    "read it when that run has ended"
+                ) from None
+            raise SessionLeftOpen(
+                f"{p}: left open by a writer that stopped without closing it (crash or kill); "
+                f"`microbrdf recover {p}` copies its points into a new file "
+                f"(`microbrdf acquire --resume {p}` recovers and completes it)"
+            ) from None
         detail = str(exc).split("(", 1)[0].strip() or "unreadable"
         size = p.stat().st_size
         raise InputError(
             f"{p}: not a readable session file ({detail}; {size} bytes): truncated or damaged? "
-            f"recover_session() / `microbrdf info` cannot read it as is"
+            f"`microbrdf recover {p}` copies what it can read into a new file"
         ) from None
 
 
@@ -135,8 +156,8 @@ def _check_not_truncated(p: Path) -> None:
         if attempt == 0:
             time.sleep(0.05)  # a live writer may be extending the file right now
     raise InputError(
-        f"{p}: truncated session file ({size} of {eof} bytes); recover_session() copies every "
-        "readable point into a new file"
+        f"{p}: truncated session file ({size} of {eof} bytes); `microbrdf recover {p}` copies "
+        "every readable point into a new file"
     )
 
 
@@ -159,6 +180,8 @@ def check_version(f: h5py.File, path: str | Path) -> int:
 
 def read_session(path: str | Path) -> Session:
     """Read a whole session; a damaged file → InputError naming it (see recover_session)."""
+    if Path(path).is_dir():
+        raise InputError(f"{path}: is a directory, not a session file")
     _check_not_truncated(Path(path))
     f = open_session_file(path)
     try:
@@ -171,7 +194,7 @@ def read_session(path: str | Path) -> Session:
             raise InputError(
                 f"{path}: damaged session file ({type(exc).__name__}: "
                 f"{str(exc).splitlines()[0] if str(exc) else 'unreadable'}); "
-                "recover_session() copies every readable point into a new file"
+                f"`microbrdf recover {path}` copies every readable point into a new file"
             ) from None
     finally:
         f.close()

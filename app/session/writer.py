@@ -254,6 +254,7 @@ class SessionWriter:
         os.replace(tmp, p)
         f = h5py.File(p, "r+", libver=LIBVER)
         w = cls(f, p, set(int(i) for i in s.points["plan_index"]), len(s.points), lock)
+        w.start_swmr()  # at once: a kill from here on leaves a file every reader opens
         w._resumed_from = s
         return w
 
