@@ -188,6 +188,15 @@ def sample_config_from_dict(d: Mapping[str, Any], where: str = "[sample]") -> Sa
         ior = repr(ior)
     if not isinstance(ior, str):
         raise _bad(where, "ior", f"must be a number or a string like '0.2+3.4j', not {ior!r}")
+    if ior:
+        from estimation.fresnel import parse_index
+
+        try:
+            parse_index(ior)
+        except ValueError:
+            raise _bad(
+                where, "ior", f"{ior!r} is not a refractive index (finite, real part > 0)"
+            ) from None
     return SampleConfig(
         name=_str(d, "name", where),
         profile=_str(d, "profile", where),

@@ -13,6 +13,10 @@ from typing import Any, Literal, Protocol, runtime_checkable
 
 from drivers.errors import DeviceError
 
+#: the fastest serial line rate a config may name (baud): 12 Mbaud covers every USB-serial
+#: adapter; a larger number is a typo that would reach the OS as an invalid rate
+MAX_SERIAL_BAUD = 12_000_000
+
 
 @dataclass(frozen=True)
 class AxisState:

@@ -27,6 +27,7 @@ from __future__ import annotations
 import logging
 import math
 import re
+import string
 import time
 from collections.abc import Callable, Mapping
 from dataclasses import dataclass, field, fields
@@ -35,7 +36,7 @@ from typing import Any, TypeVar
 import serial
 
 from common.errors import InputError
-from drivers.base import Reading
+from drivers.base import MAX_SERIAL_BAUD, Reading
 from drivers.errors import DeviceError, DeviceTimeout
 
 log = logging.getLogger(__name__)
@@ -121,8 +122,10 @@ class DetectorConfig:
 
         if not self.port:
             raise bad("port", "must be set (a serial device path or a pyserial URL)")
-        if self.baudrate <= 0:
-            raise bad("baudrate", f"must be positive, not {self.baudrate}")
+        if not 0 < self.baudrate <= MAX_SERIAL_BAUD:
+            raise bad(
+                "baudrate", f"must be 1…{MAX_SERIAL_BAUD} (a serial line rate), not {self.baudrate}"
+            )
         for key in ("timeout_s", "line_frequency_hz", "nplc"):
             v = getattr(self, key)
             if not (math.isfinite(v) and v > 0):
@@ -155,6 +158,18 @@ class DetectorConfig:
                 continue
             if not isinstance(value, str):
                 raise bad(f"commands.{key}", f"must be a string, not {value!r}")
+            allowed = set(_PLACEHOLDERS.get(key, {}))
+            try:
+                fields_ = [f for _, f, _, _ in string.Formatter().parse(value) if f is not None]
+            except ValueError as exc:
+                raise bad(f"commands.{key}", f"has a bad placeholder: {exc}") from None
+            for name in fields_:
+                if name not in allowed:  # no attribute or index access: {range_a.__class__}
+                    names = ", ".join("{" + a + "}" for a in sorted(allowed)) or "none"
+                    raise bad(
+                        f"commands.{key}",
+                        f"has a bad placeholder {{{name}}} (allowed: {names})",
+                    )
             try:
                 value.format(**_PLACEHOLDERS.get(key, {}))
             except (KeyError, IndexError, ValueError) as exc:

@@ -94,6 +94,15 @@ class MoveAborted(DeviceError):
 
 
 # ---------------------------------------------------------------------- config validation
+#: physical bounds of an axis's angles (degrees): an arm of this goniometer turns less than one
+#: revolution either way, so a zero offset or a soft limit beyond ±360° is a typo
+AXIS_BOUNDS_DEG = {
+    "zero_offset_deg": (-360.0, 360.0),
+    "min_deg": (-360.0, 360.0),
+    "max_deg": (-360.0, 360.0),
+}
+
+
 def _fail(where: str, key: str, problem: str) -> InputError:
     return InputError(f"{where} {key}: {problem}")
 
@@ -237,9 +246,10 @@ def _check_axis(a: AxisConfig, where: str) -> None:
         raise _fail(where, "gear_ratio", f"must be > 0, not {a.gear_ratio!r}")
     if a.direction not in (1, -1) or isinstance(a.direction, bool):
         raise _fail(where, "direction", f"must be 1 or -1, not {a.direction!r}")
-    for key in ("zero_offset_deg", "min_deg", "max_deg"):
-        if not math.isfinite(getattr(a, key)):
-            raise _fail(where, key, "must be finite")
+    for key, (lo, hi) in AXIS_BOUNDS_DEG.items():
+        v = getattr(a, key)
+        if not (math.isfinite(v) and lo <= v <= hi):
+            raise _fail(where, key, f"must be in [{lo:g}, {hi:g}] degrees, not {v!r}")
     if not a.min_deg < a.max_deg:
         raise _fail(where, "max_deg", f"must be greater than min_deg ({a.min_deg} ≥ {a.max_deg})")
     for key in ("velocity_deg_s", "accel_deg_s2"):

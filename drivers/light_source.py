@@ -25,7 +25,7 @@ from pymodbus.client import ModbusSerialClient, ModbusTcpClient
 from pymodbus.exceptions import ModbusException
 
 from common.errors import InputError
-from drivers.base import LampStatus, lamp_problem
+from drivers.base import MAX_SERIAL_BAUD, LampStatus, lamp_problem
 from drivers.errors import DeviceError, DeviceTimeout
 
 log = logging.getLogger(__name__)
@@ -99,8 +99,11 @@ class LampConfig:
         else:
             if not self.serial_port:
                 raise bad("serial_port", "must be set for transport 'rtu'")
-            if self.baudrate <= 0:
-                raise bad("baudrate", f"must be positive, not {self.baudrate}")
+            if not 0 < self.baudrate <= MAX_SERIAL_BAUD:
+                raise bad(
+                    "baudrate",
+                    f"must be 1…{MAX_SERIAL_BAUD} (a serial line rate), not {self.baudrate}",
+                )
         if not 0 <= self.device_id <= 247:
             raise bad("device_id", f"must be 0..247, not {self.device_id}")
         for key in ("timeout_s", "backoff_initial_s", "backoff_max_s", "poll_interval_s"):

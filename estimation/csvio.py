@@ -24,6 +24,8 @@ _PERIODIC = re.compile(r"^#\s*periodic\s*(?:[:=]\s*(\w+))?\s*$", re.IGNORECASE)
 _TRUE = {"", "true", "yes", "1", "on"}
 #: Largest |value| accepted in a BRDF file: beyond it the estimator's sums overflow.
 MAX_VALUE = 1e150
+#: the largest |value| must reach this: below it (denormal range) ratios under- and overflow
+MIN_TOP_VALUE = 1e-150
 #: Signed-zenith column pairs accepted instead of phi_i_deg,phi_r_deg (docs/conventions.md §3).
 _ZENITH_PAIRS = (("theta_i_deg", "theta_o_deg"), ("theta_i_deg", "theta_r_deg"))
 
@@ -57,6 +59,8 @@ def _number(cell: str, path: Path, line: int, name: str) -> float:
     if text == "":
         raise InputError(f"{path}: line {line}: {name} is empty")
     try:
+        if not text.isascii():  # float() takes '１' (full-width) and other Unicode digits
+            raise ValueError(text)
         value = float(text)
     except ValueError:
         raise InputError(f"{path}: line {line}: {name} is not a number ({text!r})") from None
@@ -144,6 +148,8 @@ def read_profile_comments(path: str | Path) -> dict[str, str]:
 
 
 def _is_number(text: str) -> bool:
+    if not text.isascii():
+        return False
     try:
         float(text)
     except ValueError:
@@ -301,6 +307,11 @@ def read_brdf(path: str | Path, *, allow_negative_fraction: float = 0.01) -> Brd
     top = float(np.max(np.abs(finite)))
     if top == 0:
         raise InputError(f"{path}: every value is zero")
+    if top < MIN_TOP_VALUE:  # all denormal-small: ratios and squares underflow to 0 or inf
+        raise InputError(
+            f"{path}: every value is below {MIN_TOP_VALUE:g} in magnitude (largest {top:g}); "
+            "scale the data (e.g. `convert --scale`)"
+        )
     low = np.flatnonzero(value < -allow_negative_fraction * max(float(finite.max()), 0.0))
     if low.size or finite.max() <= 0:
         k = low[0] if low.size else int(np.argmin(value))

@@ -43,6 +43,11 @@ N_BISECT = 30
 _BLOCK = 8192
 
 
+#: the largest height field accepted (nodes): the cost grows with the triangles, and 128×128
+#: already takes ~20 s, so a larger field is refused at once instead of running for hours
+MAX_NODES = 512 * 512
+
+
 @dataclass(frozen=True, eq=False)
 class HeightField:
     """A height field on a regular grid: ``z[j, i]`` is the height at (x_i, y_j) = (i·dx, j·dy).
@@ -58,6 +63,11 @@ class HeightField:
         z = np.asarray(self.z)
         if z.dtype.kind not in "biuf":
             raise InputError(f"the heights must be real numbers, got dtype {z.dtype}")
+        if z.ndim == 2 and z.size > MAX_NODES:  # before the copy
+            raise InputError(
+                f"the height field is too large ({z.shape[0]}×{z.shape[1]} nodes; at most "
+                f"{MAX_NODES:,}, e.g. 512×512: 128×128 already takes ~20 s)"
+            )
         z = np.array(z, dtype=float, copy=True)
         if z.ndim != 2:
             raise InputError(f"the height field must be a 2-D array, got {z.ndim}-D {z.shape}")

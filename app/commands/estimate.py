@@ -94,6 +94,16 @@ def register(sub: argparse._SubParsersAction) -> None:
 
 
 def run(args: argparse.Namespace) -> int:
+    """Estimate, with numpy's floating-point warnings silenced: on extreme input they come
+    before the one-line message that says what is wrong (or are harmless), never instead."""
+    import warnings
+
+    with np.errstate(all="ignore"), warnings.catch_warnings():
+        warnings.simplefilter("ignore", RuntimeWarning)
+        return _run(args)
+
+
+def _run(args: argparse.Namespace) -> int:
     from app.session_estimate import is_session_path, run_session
 
     if is_session_path(args.brdf):

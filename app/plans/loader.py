@@ -69,6 +69,10 @@ def load_plan(path: str | Path) -> Plan:
         text = path.read_text(encoding="utf-8")
     except FileNotFoundError:
         raise InputError(f"{path}: plan file not found") from None
+    except IsADirectoryError:
+        raise InputError(f"{path}: is a directory, not a plan file") from None
+    except UnicodeDecodeError:
+        raise InputError(f"{path}: not a plan file (not UTF-8 text)") from None
     except OSError as exc:
         raise InputError(f"{path}: cannot read plan file ({exc.strerror or exc})") from None
     return parse_plan(text, source=str(path))
@@ -131,13 +135,15 @@ def _sweep(raw: dict[str, Any], source: str, where: str) -> Sweep:
             raise InputError(
                 f"{source}: {where}.h_min_deg ({h_min:g}) is above h_max_deg ({h_max:g})"
             )
+        n_grid = 180.0 / step  # phi = s, 2s, … < 180; a plane has about n_grid² / 2 pairs
+        _check_size(len(thetas) * n_grid * n_grid / (1 if sides == "both" else 2), source, where)
         return HalfVectorSweep(thetas, step, sides, h_min, h_max)
     if kind == "grid":
         _unknown(raw, {"kind", "theta_deg", "phi_i_deg", "phi_r_deg"}, source, where)
         thetas = _thetas(raw, source, where)
-        return GridSweep(
-            thetas, _phis(raw, "phi_i_deg", source, where), _phis(raw, "phi_r_deg", source, where)
-        )
+        pi, pr = _phis(raw, "phi_i_deg", source, where), _phis(raw, "phi_r_deg", source, where)
+        _check_size(len(thetas) * len(pi) * len(pr), source, where)
+        return GridSweep(thetas, pi, pr)
     if kind == "points":
         _unknown(raw, {"kind", "points"}, source, where)
         pts = raw.get("points")
@@ -146,6 +152,7 @@ def _sweep(raw: dict[str, Any], source: str, where: str) -> Sweep:
                 f"{source}: {where}.points must be a non-empty list of "
                 f"[theta_deg, phi_i_deg, phi_r_deg]"
             )
+        _check_size(len(pts), source, where)
         out = []
         for j, p in enumerate(pts):
             key = f"{where}.points[{j}]"
@@ -171,6 +178,20 @@ def _unknown(raw: dict, known: set[str], source: str, where: str) -> None:
         raise InputError(
             f"{source}: unknown key '{prefix}{extra[0]}' (expected one of "
             f"{', '.join(sorted(known))})"
+        )
+
+
+#: the most points a plan may hold (a 0.2° paper plan has ~400 000; more is a typo, and its
+#: point table alone would not fit in memory)
+MAX_PLAN_POINTS = 1_000_000
+
+
+def _check_size(n: float, source: str, where: str) -> None:
+    """Refuse a sweep of more than :data:`MAX_PLAN_POINTS` points before making them."""
+    if not n <= MAX_PLAN_POINTS:
+        raise InputError(
+            f"{source}: {where} would have about {n:.3g} points, more than the "
+            f"{MAX_PLAN_POINTS:,} a plan may hold (a coarser step or fewer planes)"
         )
 
 
@@ -223,16 +244,24 @@ def _phis(raw: dict, key: str, source: str, where: str) -> tuple[float, ...]:
     v = raw[key]
     if isinstance(v, dict):
         _unknown(v, {"start", "stop", "step"}, source, full)
-        try:
-            start, stop, step = (float(v[k]) for k in ("start", "stop", "step"))
-        except KeyError as exc:
+        missing = [k for k in ("start", "stop", "step") if k not in v]
+        if missing:
             raise InputError(
-                f"{source}: {full} range needs start, stop and step (missing {exc.args[0]})"
-            ) from None
-        except (TypeError, ValueError):
-            raise InputError(f"{source}: {full} start, stop and step must be numbers") from None
+                f"{source}: {full} range needs start, stop and step (missing {missing[0]})"
+            )
+        if not all(_is_num(v[k]) for k in ("start", "stop", "step")):
+            raise InputError(
+                f"{source}: {full} start, stop and step must be finite numbers, not {v!r}"
+            )
+        start, stop, step = (float(v[k]) for k in ("start", "stop", "step"))
         if not step > 0 or stop < start:
             raise InputError(f"{source}: {full} needs step > 0 and stop >= start")
+        _check_angle(start, source, full)
+        _check_angle(stop, source, full)
+        if (stop - start) / step > MAX_PLAN_POINTS:
+            raise InputError(
+                f"{source}: {full} step {step:g} gives more than {MAX_PLAN_POINTS:,} values"
+            )
         n = int(math.floor((stop - start) / step + 1e-9)) + 1
         values = [round(start + k * step, 9) for k in range(n)]
     elif isinstance(v, list) and v and all(_is_num(x) for x in v):
