@@ -54,6 +54,9 @@ from drivers.errors import DeviceError
 
 log = logging.getLogger(__name__)
 
+#: what the run, its log and its session say when the lamp could not be confirmed off
+LAMP_UNKNOWN = "lamp state unknown (could not switch it off)"
+
 State = Literal["idle", "running", "paused", "aborting", "done", "failed"]
 Subscriber = Callable[[Document], Any]
 
@@ -168,6 +171,8 @@ class RunEngine:
         self._t_end = math.nan  # the run's end: the elapsed time stops there
         self.stop_doc: StopDoc | None = None
         self.subscriber_errors: list[str] = []
+        #: set when the lamp could not be switched off or read back off at the end
+        self.lamp_unknown = False
         self._stopped = False  # the stop document is out: nothing more is published
         self._before_stop: list[Callable[[], object]] = []
 
@@ -466,6 +471,9 @@ class RunEngine:
             log.exception("run engine error")
             status, reason = "failed", f"internal error: {type(exc).__name__}: {one_line(exc)}"
             self._safe_stop()
+        if self.lamp_unknown:  # never "stopped safely" over a lamp that may be on
+            status = "failed"
+            reason = f"{reason}; {LAMP_UNKNOWN}" if reason else LAMP_UNKNOWN
         if status != "failed" or not reason.startswith("session writer failed"):
             for fn in self._before_stop:
                 try:
@@ -557,12 +565,20 @@ class RunEngine:
         upper = pos.get("light", 0.0) > pos.get("detector", 180.0)
         return {"light": 160.0, "detector": 20.0} if upper else {"light": 20.0, "detector": 160.0}
 
-    def _finish_devices(self, park: bool) -> None:
-        """Normal end or abort: lamp off, then park the arms (errors logged, not raised)."""
+    def _lamp_off_verified(self) -> bool:
+        """Switch the lamp off and read it back: True only when the controller says it is off
+        (a message that says "lamp off" must be true); False when either step fails."""
         try:
             self.lamp.off()
+            return not self.lamp.status().on
         except Exception as exc:
-            self._log(f"lamp off failed: {exc}", "error")
+            log.error("lamp off failed: %s", exc)
+            return False
+
+    def _finish_devices(self, park: bool) -> None:
+        """Normal end or abort: lamp off (read back), then park the arms (errors logged)."""
+        if not self._lamp_off_verified():
+            self._log("lamp off failed: could not switch it off or read it back", "error")
             self._safe_stop()
             return
         if park:
@@ -580,17 +596,22 @@ class RunEngine:
                     pass
 
     def _safe_stop(self) -> None:
-        """After a fault: lamp off and motion halted, each attempted whatever the other does."""
-        try:
-            self.lamp.off()
-        except Exception as exc:
-            log.error("lamp off failed during safe stop: %s", exc)
-            self.subscriber_errors.append(f"lamp off failed during safe stop: {exc}")
+        """After a fault: lamp off and motion halted, each attempted whatever the other does,
+        and each reported only as far as it was confirmed: a lamp that cannot be switched off
+        or read back sets :attr:`lamp_unknown` (the run then fails with :data:`LAMP_UNKNOWN`)."""
+        lamp_ok = self._lamp_off_verified()
+        if not lamp_ok:
+            self.lamp_unknown = True
+            self.subscriber_errors.append(LAMP_UNKNOWN)
+        halted = True
         try:
             self.gonio.stop()
         except Exception as exc:
+            halted = False
             log.error("goniometer stop failed during safe stop: %s", exc)
+        lamp = "lamp off" if lamp_ok else LAMP_UNKNOWN
+        motion = "motion halted" if halted else "motion state unknown (stop failed)"
         try:
-            self._log("safe stop: lamp off, motion halted", "error")
+            self._log(f"safe stop: {lamp}, {motion}", "error")
         except Exception:  # a critical subscriber may still be broken
             pass

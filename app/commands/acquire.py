@@ -11,7 +11,9 @@ reference are measured when none are stored), and the run engine measures every 
 progress bar. Every point is stored with its raw signal, dark, lamp output, BRDF and V.
 
 Exit status: 0 success; 1 a device fault, stopped safely (the session closed with its status and
-reason); 2 bad input; 130 interrupted (Ctrl-C or SIGTERM: lamp off, arms parked, session closed).
+reason); 2 bad input; 3 the run stopped but the lamp could not be switched off or read back off
+("lamp state unknown (could not switch it off)": check it by hand); 130 interrupted (Ctrl-C or
+SIGTERM: lamp off, arms parked, session closed).
 """
 
 from __future__ import annotations
@@ -34,7 +36,7 @@ from app.progress import ProgressConsumer
 from drivers.errors import DeviceError
 from estimation.errors import InputError
 
-EXIT_OK, EXIT_FAULT, EXIT_INPUT, EXIT_INTERRUPTED = 0, 1, 2, 130
+EXIT_OK, EXIT_FAULT, EXIT_INPUT, EXIT_LAMP_UNKNOWN, EXIT_INTERRUPTED = 0, 1, 2, 3, 130
 
 
 def register(sub: argparse._SubParsersAction) -> None:
@@ -44,7 +46,8 @@ def register(sub: argparse._SubParsersAction) -> None:
         description=(
             "Run a measurement plan on the simulated instrument (--simulated) or on hardware "
             "(--config FILE), or resume an interrupted session (--resume). Exit status: 0 done, "
-            "1 device fault stopped safely, 2 bad input, 130 interrupted."
+            "1 device fault stopped safely, 2 bad input, 3 lamp state unknown (could not switch it "
+            "off), 130 interrupted."
         ),
     )
     src = p.add_mutually_exclusive_group()
@@ -306,6 +309,15 @@ def _report(stop: StopDoc | None, state: str, out: Path, writer) -> int:
             f"microbrdf: run ended without a stop document; {out} keeps {n} points", file=sys.stderr
         )
         return EXIT_FAULT
+    from app.engine import LAMP_UNKNOWN
+
+    if LAMP_UNKNOWN in stop.reason:
+        print(
+            f"microbrdf: {stop.reason}: the lamp may still be on, check it by hand; {out} keeps "
+            f"{n} points (continue with `microbrdf acquire --resume {out}`)",
+            file=sys.stderr,
+        )
+        return EXIT_LAMP_UNKNOWN
     if stop.exit_status == "success":
         _say(f"done: {stop.points} points measured; {out} holds {n} points")
         return EXIT_OK
