@@ -11,7 +11,9 @@ reference are measured when none are stored), and the run engine measures every 
 progress bar. Every point is stored with its raw signal, dark, lamp output, BRDF and V.
 
 Exit status: 0 success; 1 a device fault, stopped safely (the session closed with its status and
-reason); 2 bad input; 130 interrupted (Ctrl-C or SIGTERM: lamp off, arms parked, session closed).
+reason); 2 bad input; 3 the run stopped but the lamp could not be switched off or read back off
+("lamp state unknown (could not switch it off)": check it by hand); 130 interrupted (Ctrl-C or
+SIGTERM: lamp off, arms parked, session closed).
 """
 
 from __future__ import annotations
@@ -34,7 +36,7 @@ from app.progress import ProgressConsumer
 from drivers.errors import DeviceError
 from estimation.errors import InputError
 
-EXIT_OK, EXIT_FAULT, EXIT_INPUT, EXIT_INTERRUPTED = 0, 1, 2, 130
+EXIT_OK, EXIT_FAULT, EXIT_INPUT, EXIT_LAMP_UNKNOWN, EXIT_INTERRUPTED = 0, 1, 2, 3, 130
 
 
 def register(sub: argparse._SubParsersAction) -> None:
@@ -44,7 +46,8 @@ def register(sub: argparse._SubParsersAction) -> None:
         description=(
             "Run a measurement plan on the simulated instrument (--simulated) or on hardware "
             "(--config FILE), or resume an interrupted session (--resume). Exit status: 0 done, "
-            "1 device fault stopped safely, 2 bad input, 130 interrupted."
+            "1 device fault stopped safely, 2 bad input, 3 lamp state unknown (could not switch it "
+            "off), 130 interrupted."
         ),
     )
     src = p.add_mutually_exclusive_group()
@@ -169,15 +172,52 @@ def _setup_logging() -> None:
 
 def run(args: argparse.Namespace) -> int:
     _setup_logging()
-    from app.run.service import RunRequest, prepare_run
+    lock = _lock_early(args)
+    try:
+        return _run(args, lock)
+    finally:
+        if lock is not None:
+            lock.release()  # the writer released it already when it took it over
+
+
+def _lock_early(args: argparse.Namespace):
+    """The session's one-writer lock, taken before the file is read or touched, so that a
+    session another process writes is refused before anything happens (app/session/lock.py)."""
+    from app.session.lock import SessionLock
+
+    target = args.resume if args.resume is not None else args.out
+    if target is None or args.dry_run or not Path(target).parent.is_dir():
+        return None  # no file yet to guard: the writer locks it when it creates it
+    return SessionLock.acquire(target)
+
+
+def _read_or_recover(path: Path):
+    """The session to resume; one a crash left open (flags set, no live writer: we hold its
+    lock) is first replaced by its recovered copy, the original kept as SESSION.h5.damaged."""
+    from app.commands.recover import recover_in_place
     from app.session import read_session
+    from app.session.reader import SessionLeftOpen
+
+    try:
+        return read_session(path)
+    except SessionLeftOpen:
+        report, kept = recover_in_place(path)
+        _say(
+            f"recovered {report.points} points of a session a crash left open "
+            f"(the original kept as {kept})"
+        )
+        return read_session(path)
+
+
+def _run(args: argparse.Namespace, lock) -> int:
+    from app.run.service import RunRequest, prepare_run
 
     resumed = args.resume is not None
     session = None
     if resumed:
         if args.out is not None and Path(args.out).resolve() != Path(args.resume).resolve():
             raise InputError("--out: a resumed session is written in place (drop --out)")
-        session = read_session(args.resume)
+        session = _read_or_recover(Path(args.resume))
         plan = parse_plan(session.plan_toml, f"{args.resume} /entry/plan")
         step = _step(plan)
         meta = dict(session.metadata)
@@ -217,6 +257,7 @@ def run(args: argparse.Namespace) -> int:
             metadata={k: v for k, v in meta.items() if k == "config_file"},
             ior=args.ior or str(meta.get("ior", "") if resumed else ""),
             estimate_every=args.estimate_every,
+            lock=lock,
         )
         run_ = prepare_run(inst, request, say=_say)
         writer = run_.writer
@@ -268,6 +309,15 @@ def _report(stop: StopDoc | None, state: str, out: Path, writer) -> int:
             f"microbrdf: run ended without a stop document; {out} keeps {n} points", file=sys.stderr
         )
         return EXIT_FAULT
+    from app.engine import LAMP_UNKNOWN
+
+    if LAMP_UNKNOWN in stop.reason:
+        print(
+            f"microbrdf: {stop.reason}: the lamp may still be on, check it by hand; {out} keeps "
+            f"{n} points (continue with `microbrdf acquire --resume {out}`)",
+            file=sys.stderr,
+        )
+        return EXIT_LAMP_UNKNOWN
     if stop.exit_status == "success":
         _say(f"done: {stop.points} points measured; {out} holds {n} points")
         return EXIT_OK
