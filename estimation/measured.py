@@ -146,11 +146,16 @@ def lobe_misfit(model: np.ndarray, y: np.ndarray, mask: np.ndarray, phi: np.ndar
     return {"scale": s, "per_incidence": per, "worst": worst, "incidences": len(per)}
 
 
+#: Fewer measured samples than this and no floor is guessed (the 2 % quantile of a handful of
+#: samples is the facets' light itself).
+MIN_FLOOR_SAMPLES = 50
+
+
 def _floor_guess(y, mask, lam, sigma, fit: bool) -> float:
     """A Lambertian albedo under the data: the 2 % quantile of data/lambert, kept only when it
     stands above the noise (exact facet data, whose floor is 0, give exactly 0)."""
-    if not fit:
-        return 0.0
+    if not fit or np.count_nonzero(mask) < MIN_FLOOR_SAMPLES:
+        return 0.0  # too few samples to tell a floor from the facets' own light
     ratio = y[mask] / np.maximum(lam[mask], 1e-300)
     rho = float(np.quantile(ratio, 0.02))
     if rho <= 0:
@@ -208,6 +213,11 @@ def _estimate(y, mask, top, step_deg, opts, budget) -> MeasuredEstimate:
     K0 = quantity_factor(q, PI, PR, step_deg, 1.0, n, 1.0)
     rho0 = _floor_guess(y, mask, lam, sigma, opts.fit_diffuse)
     v = np.where(mask, (y - rho0 * lam) / K0, np.nan)
+    if not np.nanmax(v) > 0:
+        raise InputError(
+            f"the diffuse floor (albedo {rho0:.3g}) explains every measured value: nothing is "
+            "left for facets (--diffuse none keeps it all for them)"
+        )
     regime, occupied, d0 = choose_regime(v, mask, sigma / K0, opts)
     flags: list[str] = []
     notes: list[str] = []

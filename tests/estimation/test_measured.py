@@ -15,7 +15,7 @@ from app.cli import main
 from estimation.csvio import read_brdf, read_profile, read_profile_comments
 from estimation.forward import visible_measure
 from estimation.microfacet import inplane_brdf, lab_slice
-from estimation.quantities import profile_quantity, rms_slope
+from estimation.quantities import lambert_shape, profile_quantity, rms_slope
 from estimation.rough import build_structure, structure_profile
 
 METAL = complex(1.2, 7.3)
@@ -254,3 +254,29 @@ def test_a_hidden_crevasse_is_raised_to_the_shallowest_depth_the_data_allow():
     assert raised == 1 and left == []
     assert out.n_facets == truth.n_facets
     assert float(out.z.min()) == pytest.approx(-0.6)
+
+
+def test_a_single_sample_is_estimated_and_a_pure_floor_is_named(tmp_path, capsys):
+    """One sample is all facet light (no floor is guessed from a handful of samples); data a
+    Lambertian floor explains entirely leave nothing for facets, and the message says so."""
+    one = tmp_path / "one.csv"
+    one.write_text("phi_i_deg,phi_r_deg,value\n60,120,1\n")
+    assert main(["estimate", str(one), "--out", str(tmp_path / "p.csv")]) == 0
+    assert read_profile(tmp_path / "p.csv").n_facets >= 1
+    step = 2.0
+    phi = np.arange(step, 180.0, step)
+    pi, pr = np.meshgrid(phi, phi, indexing="ij")
+    lam = lambert_shape("brdf", pi, pr, step)
+    flat = tmp_path / "flat.csv"
+    with open(flat, "w") as fh:
+        fh.write("phi_i_deg,phi_r_deg,value\n")
+        fh.writelines(
+            f"{a:g},{b:g},{0.3 * v:.12g}\n"
+            for a, b, v in zip(pi.ravel(), pr.ravel(), lam.ravel(), strict=True)
+        )
+    capsys.readouterr()
+    assert (
+        main(["estimate", str(flat), "--quantity", "brdf", "--out", str(tmp_path / "q.csv")]) == 2
+    )
+    err = capsys.readouterr().err
+    assert err.count("\n") == 1 and "diffuse floor" in err and "nothing is left for facets" in err
