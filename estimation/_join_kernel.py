@@ -1,12 +1,12 @@
 """The join search of estimation/join.py, compiled (numba).
 
-The same depth-first search, rule for rule and in the same order, as the pure-Python reference
-``join._search_joins_py`` (tests/estimation/test_join_kernel.py compares the two on generated
-sections). The Python version builds an immutable state object per placement; here a state is a
-*slot* of a pool of fixed-size arrays, allocated last-in first-out: a search frame frees every
-slot it took when it returns, so the pool never holds more than the states along the current
-path and their replays (``pool_slots`` bounds it; the caller falls back to Python if it ever
-overflows).
+The same depth-first search, rule for rule and in the same order, as the pure-Python reference in
+tests/reference/join_search.py (``join_search`` below; tests/estimation/test_join_kernel.py
+compares the two on generated sections). The Python version builds an immutable state object per
+placement; here a state is a *slot* of a pool of fixed-size arrays, allocated last-in first-out: a
+search frame frees every slot it took when it returns, so the pool never holds more than the states
+along the current path and their replays (``pool_slots`` bounds it; should it ever overflow, the
+caller searches again with a bigger pool).
 
 A slot holds, for the prefix of placements it stands for: the faces placed (``order``), their
 extensions δ (NaN: end hidden, still open), where the hidden part is (``hidden``: 0 none,
@@ -27,7 +27,7 @@ import time
 import numpy as np
 from numba import njit, objmode
 
-MAX_OPEN = 3  # join._MAX_OPEN
+MAX_OPEN = 3  # join_search._MAX_OPEN
 
 # ctl: the search's counters
 NODES, STOP, EXHAUSTED, NOUT, TOP, OVERFLOW = 0, 1, 2, 3, 4, 5
@@ -150,8 +150,8 @@ def _hp_ok(fz, pl, s, px, pz, g):
 
 @njit(cache=True)
 def _vertex_ok(fz, pl, s, px, pz, g, misses):
-    """join._vertex_ok on slot s in place: (ok, misses); the pending occluders the vertex meets
-    (or passes: a miss) leave the slot's list."""
+    """join_search._vertex_ok on slot s in place: (ok, misses); the pending occluders the vertex
+    meets (or passes: a miss) leave the slot's list."""
     if not _hp_ok(fz, pl, s, px, pz, g):
         return False, misses
     pf = pl[S_PF]
@@ -215,7 +215,7 @@ def _free_top(ctl, s):
 
 @njit(cache=True)
 def _place(fz, pl, ctl, par, src, f, d, side, gx, gy):
-    """join._place: face f after slot src, extension d (NaN: end open), hidden ``side``, a
+    """join_search._place: face f after slot src, extension d (NaN: end open), hidden ``side``, a
     filler (gx, gy) before it (NaN: none). The new slot, or -1 if a constraint breaks."""
     allow = par[P_ALLOW]
     dst = _alloc(ctl, par)
@@ -333,7 +333,7 @@ def _place(fz, pl, ctl, par, src, f, d, side, gx, gy):
             if n_earlier == 0:
                 pi[dst, j, 1] = 0
                 pi[dst, j, 2] = -1
-            else:  # join._double_shadow_targets
+            else:  # join_search._double_shadow_targets
                 a0 = sc[dst, C_NALT]
                 na = 0
                 for k in range(nv - 1):
@@ -385,7 +385,7 @@ def _ancestor(pl, s, t):
 
 @njit(cache=True)
 def _replay(fz, pl, ctl, par, s, delta, hidden, gaps, start):
-    """join._replay: re-place slot s's faces from slot ``start`` on with these extensions,
+    """join_search._replay: re-place slot s's faces from slot ``start`` on with these extensions,
     hidden sides and fillers."""
     cur = start
     for k in range(pl[S_SC][start, C_T], pl[S_SC][s, C_T]):
@@ -445,7 +445,7 @@ def _right_like(fz, f, i):
 
 @njit(cache=True)
 def _try_close(fz, pl, s):
-    """join._try_close: δ of the innermost open face (NaN: none)."""
+    """join_search._try_close: δ of the innermost open face (NaN: none)."""
     sc = pl[S_SC]
     pts = pl[S_PTS]
     grp = pl[S_GRP]
@@ -487,7 +487,7 @@ def _try_close(fz, pl, s):
 
 @njit(cache=True)
 def _try_close_pair(fz, pl, s, f):
-    """join._try_close_pair: (found, δ_a, δ_f)."""
+    """join_search._try_close_pair: (found, δ_a, δ_f)."""
     sc = pl[S_SC]
     t_open = _open_t(pl, s)
     a = pl[S_ORDER][s, t_open]
@@ -518,7 +518,7 @@ def _try_close_pair(fz, pl, s, f):
 
 @njit(cache=True)
 def _gap_closes(fz, pl, s):
-    """join._gap_closes: filler vectors (m, 2)."""
+    """join_search._gap_closes: filler vectors (m, 2)."""
     sc = pl[S_SC]
     t_open = _open_t(pl, s)
     f = pl[S_ORDER][s, t_open]
@@ -549,7 +549,7 @@ def _gap_closes(fz, pl, s):
 
 @njit(cache=True)
 def _left_meetings(fz, pl, s, f, either):
-    """join._left_meetings: (a, offsets (m, 2)); a = -1 when the current group is not a's.
+    """join_search._left_meetings: (a, offsets (m, 2)); a = -1 when the current group is not a's.
     ``either``: the left-like rows (left occluders and "either" left readings)."""
     sc = pl[S_SC]
     grp = pl[S_GRP]
@@ -581,7 +581,7 @@ def _left_meetings(fz, pl, s, f, either):
 
 @njit(cache=True)
 def _close_options(fz, pl, s, f, either):
-    """join._close_options: (δ_a, δ_f) pairs (m, 2)."""
+    """join_search._close_options: (δ_a, δ_f) pairs (m, 2)."""
     a, offsets = _left_meetings(fz, pl, s, f, either)
     if a < 0:
         return np.empty((0, 2))
@@ -616,7 +616,7 @@ def _close_options(fz, pl, s, f, either):
 
 @njit(cache=True)
 def _close_gap_options(fz, pl, s, f):
-    """join._close_gap_options: filler vectors (m, 2)."""
+    """join_search._close_gap_options: filler vectors (m, 2)."""
     t_open = _open_t(pl, s)
     t = pl[S_SC][s, C_T]
     if t_open + 1 < t and not math.isnan(pl[S_GAP][s, t_open + 1, 0]):
@@ -647,8 +647,8 @@ def _target(pl, s, k, i):
 
 @njit(cache=True)
 def _unreachable(fz, pl, s, rmask, n):
-    """join._SubsetReach.unreachable: pending occluders of the current group that no subset of
-    the remaining faces can reach."""
+    """join_search._SubsetReach.unreachable: pending occluders of the current group that no
+    subset of the remaining faces can reach."""
     sc = pl[S_SC]
     nv = sc[s, C_NV]
     g = pl[S_GRP][s, nv - 1]
@@ -779,7 +779,7 @@ def _now():
 
 @njit(cache=True)
 def _options(fz, pl, ctl, par, s, f, used, closed0, opt):
-    """The ways to place face f after slot s, in join._search_joins_py's order, into ``opt``
+    """The ways to place face f after slot s, in join_search.search_joins's order, into ``opt``
     (rows: d, side, kind, t_open, δ_open, gx, gy, source slot). Returns (count, closed0): the
     state with its open face closed at δ = 0 is made once per node, when first needed."""
     sc = pl[S_SC]

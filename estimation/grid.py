@@ -43,13 +43,6 @@ def grid_angles(step_deg: float) -> np.ndarray:
     return step_deg * np.arange(1, g + 1)
 
 
-def bin_index(alpha_deg, phi_i_deg, step_deg: float) -> np.ndarray:
-    """The 1-based phi_r grid index j of the bin that a facet of normal alpha falls in, seen with
-    light from phi_i: j = floor((2·alpha − phi_i)/s + 1/2). Indices outside 1..G mean no bin."""
-    q = (2.0 * np.asarray(alpha_deg) - np.asarray(phi_i_deg)) / step_deg
-    return np.floor(q + 0.5 + _BIN_EPS).astype(np.int64)
-
-
 def half_vector_bin(alpha_deg, step_deg: float) -> np.ndarray:
     """Index m of the half-vector bin h = m·s/2 that contains alpha: alpha in [h − s/4, h + s/4)."""
     return np.floor(2.0 * np.asarray(alpha_deg) / step_deg + 0.5 + _BIN_EPS).astype(np.int64)

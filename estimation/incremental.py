@@ -18,12 +18,12 @@ import numpy as np
 from estimation.estimator import (
     Estimate,
     EstimateOptions,
-    _sigma_v,
     estimate_profile,
     extract_faces,
 )
 from estimation.faces import estimate_noise, half_vector_lines
 from estimation.forward import visible_measure
+from estimation.stages.common import sigma_v
 
 
 class IncrementalEstimator:
@@ -54,7 +54,7 @@ class IncrementalEstimator:
         prev = self.last
         if prev is not None and self._signature is not None and sig == self._signature[0]:
             old = self._signature[1]
-            tol = np.maximum(3.0 * _sigma_v(lengths, noise), 1e-9 * top)
+            tol = np.maximum(3.0 * sigma_v(lengths, noise), 1e-9 * top)
             if np.all(np.abs(lengths - old) <= tol):
                 mask = np.isfinite(V)
                 Vm = visible_measure(prev.profile, self.step_deg)
@@ -62,7 +62,7 @@ class IncrementalEstimator:
                 rmax = float(np.max(np.abs(r))) if r.size else 0.0
                 rrms = float(np.sqrt(np.mean(r**2))) if r.size else 0.0
                 allowed = max(prev.residual_max, 1e-6 * top) + 4.0 * float(
-                    np.max(_sigma_v(top, noise))
+                    np.max(sigma_v(top, noise))
                 )
                 if rmax <= allowed:
                     self.reuses += 1

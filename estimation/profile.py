@@ -88,13 +88,6 @@ class Profile:
         """In-plane angle of each facet normal, alpha = atan2(dx, −dz) in (0°, 180°)."""
         return np.degrees(np.arctan2(self.dx, -self.dz))
 
-    @property
-    def facet_of_vertex(self) -> np.ndarray:
-        """The facet each vertex starts (−1 for the last vertex, which starts none)."""
-        out = np.arange(self.x.size)
-        out[-1] = -1
-        return out
-
     def translated(self, dx: float = 0.0, dz: float = 0.0) -> Profile:
         return Profile(self.x + dx, self.z + dz, self.periodic)
 

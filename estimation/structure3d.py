@@ -19,8 +19,8 @@ Public names:
   one cross-section in every plane).
 * :class:`TriMesh` — vertices (P, 3) and triangles (F, 3) with ``to_ply``/``to_stl``;
   :func:`loft` builds one from sections, :func:`height_field_mesh` from a height field.
-* :func:`write_ply`, :func:`read_ply` (ASCII PLY 1.0), :func:`write_stl`, :func:`read_stl`
-  (ASCII or binary STL).
+* :func:`write_ply`, :func:`read_ply` (ASCII PLY 1.0), :func:`write_stl` (ASCII or binary
+  STL).
 
 The loft: the sections are resampled on one x grid (by default the union of all their vertex x in
 the x range they share, so every resampled section is exactly its polyline), and the sections of
@@ -466,34 +466,3 @@ def write_stl(
         out.append("  endfacet")
     out.append(f"endsolid {name}")
     Path(path).write_text("\n".join(out) + "\n", encoding="ascii")
-
-
-def read_stl(path: str | Path) -> tuple[np.ndarray, np.ndarray]:
-    """Read an STL (ASCII or binary): ``(triangles (F, 3, 3), normals (F, 3))``."""
-    path = Path(path)
-    data = path.read_bytes()
-    if len(data) >= 84:
-        (count,) = struct.unpack("<I", data[80:84])
-        if len(data) == 84 + 50 * count:
-            rec = np.frombuffer(
-                data[84:], dtype=[("n", "<f4", 3), ("v", "<f4", (3, 3)), ("attr", "<u2")]
-            )
-            return rec["v"].astype(float), rec["n"].astype(float)
-    text = data.decode("ascii", errors="strict")
-    if not text.lstrip().startswith("solid"):
-        raise InputError(f"{path}: not an STL file")
-    tris, nrms, cur = [], [], []
-    for line in text.splitlines():
-        w = line.split()
-        if not w:
-            continue
-        if w[0] == "facet":
-            nrms.append([float(c) for c in w[2:5]])
-        elif w[0] == "vertex":
-            cur.append([float(c) for c in w[1:4]])
-        elif w[0] == "endfacet":
-            if len(cur) != 3:
-                raise InputError(f"{path}: a facet with {len(cur)} vertices")
-            tris.append(cur)
-            cur = []
-    return np.array(tris, float).reshape(-1, 3, 3), np.array(nrms, float).reshape(-1, 3)

@@ -1,8 +1,9 @@
 """The compiled join search (estimation._join_kernel) against the Python reference
-(join._search_joins_py): the same orders, extensions, vertices, misses and node counts, on the
-join faces of generated sections — exact, off-grid normals and noisy with the instrument's gaps,
-with and without fillers and misses allowed, and with the second chance's options (at least one
-filler; "either" occluders' left readings placing things)."""
+(tests/reference/join_search.py): the same orders, extensions, vertices, misses and node counts,
+on the join faces of generated sections — exact, off-grid normals and noisy with the instrument's
+gaps, with and without fillers and misses allowed, and with the second chance's options (at least
+one filler; "either" occluders' left readings placing things) — on sections of up to 16 faces,
+the most the estimator searches (EstimateOptions.max_search_faces)."""
 
 from __future__ import annotations
 
@@ -13,11 +14,16 @@ from estimation.estimator import extract_faces, join_faces
 from estimation.experiment import GeneratorSettings, instrument_mask, random_section
 from estimation.forward import visible_measure
 from estimation.join import JoinFace, search_joins
+from tests.reference.join_search import search_joins as reference_search
+
+MAX_FACES = 16  # EstimateOptions.max_search_faces: more and the estimator searches no join
 
 
 def _section_faces(seed: int, kind: str) -> list[JoinFace]:
     rng = np.random.default_rng(seed)
     gen = GeneratorSettings(on_grid=kind != "off-grid")
+    if kind == "many":
+        gen = GeneratorSettings(n_min=12, n_max=MAX_FACES)
     p = random_section(rng, 1.0, gen)
     V = visible_measure(p, 1.0)
     top = float(V.max())
@@ -49,15 +55,20 @@ def _same(a, b) -> bool:
 
 
 @pytest.mark.parametrize(
-    "kind, seeds",
-    [("exact", range(0, 10)), ("off-grid", range(10, 16)), ("noisy", range(20, 26))],
+    "kind, seeds, max_nodes",
+    [
+        ("exact", range(0, 10), 20_000),
+        ("off-grid", range(10, 16), 20_000),
+        ("noisy", range(20, 26), 20_000),
+        # 12 to 16 faces: fewer nodes, or the reference takes minutes
+        ("many", range(30, 33), 2_000),
+    ],
 )
-def test_compiled_search_finds_what_the_reference_finds(kind, seeds):
+def test_compiled_search_finds_what_the_reference_finds(kind, seeds, max_nodes):
     found = 0
     for seed in seeds:
         faces = _section_faces(seed, kind)
-        if len(faces) > 9:
-            continue  # the reference is too slow for a test
+        assert len(faces) <= MAX_FACES
         for allow, gaps, min_gaps, either in (
             (0, 0, 0, 0),
             (1, 0, 0, 0),
@@ -66,14 +77,14 @@ def test_compiled_search_finds_what_the_reference_finds(kind, seeds):
         ):
             kw = dict(
                 max_joins=64,
-                max_nodes=20_000,
+                max_nodes=max_nodes,
                 allow_misses=allow,
                 max_gaps=gaps,
                 min_gaps=min_gaps,
                 either_left=bool(either),
             )
-            ref = search_joins(faces, compiled=False, **kw)
-            got = search_joins(faces, compiled=True, **kw)
+            ref = reference_search(faces, **kw)
+            got = search_joins(faces, **kw)
             assert _same(ref, got), (seed, allow, gaps, ref.orders[:3], got.orders[:3])
             found += len(ref.orders)
     assert found > 0  # the comparison saw joins, not only empty results
@@ -81,8 +92,8 @@ def test_compiled_search_finds_what_the_reference_finds(kind, seeds):
 
 def test_compiled_search_stops_at_its_node_budget_like_the_reference():
     faces = next(f for s in range(40) if len(f := _section_faces(s, "exact")) >= 7)
-    ref = search_joins(faces, max_nodes=50, compiled=False)
-    got = search_joins(faces, max_nodes=50, compiled=True)
+    ref = reference_search(faces, max_nodes=50)
+    got = search_joins(faces, max_nodes=50)
     assert not got.exhausted and got.nodes == ref.nodes == 51
     assert _same(ref, got)
 

@@ -1,0 +1,59 @@
+"""What several of the estimator's stages share: the noise of one sample of V, the face vectors,
+residuals against V, which facet of a profile carries each face of a join, and the
+candidate joins they pass on (:class:`JoinCandidate`)."""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+import numpy as np
+
+from estimation.grid import half_vector_bin
+from estimation.profile import Profile
+
+
+def sigma_v(value, noise):
+    """σ of one sample of V of ``value``: ``noise`` is (absolute floor, relative)."""
+    floor, rel = noise
+    return np.sqrt(floor**2 + (rel * np.asarray(value)) ** 2)
+
+
+def face_vectors(faces) -> np.ndarray:
+    """(n, 2) vectors L·(sin alpha, −cos alpha) of the faces."""
+    a = np.radians([f.alpha_deg for f in faces])
+    L = np.array([f.length for f in faces])
+    return np.stack([L * np.sin(a), -L * np.cos(a)], axis=1)
+
+
+def residual(Vm: np.ndarray, V: np.ndarray, mask: np.ndarray) -> tuple[float, float]:
+    """(max |Vm − V|, rms of Vm − V) over the measured samples."""
+    # the full grid (exact experiment data) needs no gather: the same values in the same order
+    r = (Vm - V).ravel() if mask.all() else (Vm - V)[mask]
+    return float(np.max(np.abs(r))) if r.size else 0.0, float(np.sqrt(np.mean(r**2)))
+
+
+def facet_positions(faces, order, prof: Profile, step_deg: float) -> list[int]:
+    """Index of the profile facet that carries each face of ``order`` (fillers are skipped)."""
+    bins = half_vector_bin(prof.alpha_deg, step_deg)
+    out, k = [], 0
+    for f in order:
+        while k < prof.n_facets and bins[k] != faces[f].m:
+            k += 1
+        out.append(min(k, prof.n_facets - 1))
+        k += 1
+    return out
+
+
+@dataclass(frozen=True)
+class JoinCandidate:
+    """One join as the forward model judged it: its residuals against V, the order of the main
+    faces, the profile (fillers included), its V and each face's extension δ (face index
+    order). Frozen: the stages keep lists of candidates and a best one, and replace, never
+    change, them."""
+
+    rms: float
+    max: float
+    order: tuple[int, ...]
+    profile: Profile
+    V_model: np.ndarray
+    ext: tuple[float, ...]
