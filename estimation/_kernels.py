@@ -181,7 +181,7 @@ def _residual_of(x, z, V, mask, s, co, right, step_deg):
 
 @njit(cache=True, nogil=True)
 def slide_scan(x, z, j, e0, e1, ts, lo, hi, V, mask, s, co, right, step_deg):
-    """estimator._slide_fillers's scan, compiled: for each shift t of ``ts`` (length units),
+    """stages.fillers._slide_fillers's scan, compiled: for each shift t of ``ts`` (length units),
     vertex j of the finite profile (x, z) moved by t·(e0, e1) — skipped unless its x stays
     strictly between ``lo`` and ``hi`` — and the residual of _residual_of. Returns (best
     residual, its t), the first of equal ones; (inf, 0) if no t is admissible. In Python each

@@ -38,7 +38,7 @@ from estimation.stages.fillers import (
     second_chance,
     without_fillers,
 )
-from estimation.stages.joins import find_joins, join_faces, misses_note, rough_pieces, search_joins
+from estimation.stages.joins import find_joins, join_faces, misses_note, rough_pieces
 from estimation.stages.refine import refine_candidates, refine_join
 
 # the stages' names that other code and the tests import from here
@@ -48,10 +48,8 @@ __all__ = [
     "FaceEstimate",
     "estimate_profile",
     "extract_faces",
-    "fillers_in",
     "join_faces",
     "rough_pieces",
-    "search_joins",
 ]
 
 
@@ -66,7 +64,8 @@ class EstimateOptions:
     # occluders, and the right one came after the 64th in 1 section in 20: docs/estimator.md §4)
     max_joins: int | None = None
     max_nodes: int = 100_000
-    max_search_faces: int = 16  # above this many main faces, skip the join search
+    # above this many main faces, skip the join search (at most estimation.join.MAX_FACES)
+    max_search_faces: int = 16
     uncertainty: bool = True
     # for the join search, annealing and refinement together: turned into counted work
     # (estimation.budget.WorkBudget), so the result does not depend on the clock

@@ -293,7 +293,7 @@ def _gap_closes(st: _State, faces, unit, length) -> list[np.ndarray]:
     """Filler vectors that close the open face a through a hidden facet: one of a's right
     occluders meets the newest vertex, which fixes the unknown group origin E; a's measured end
     S_a + L_a e_a and E are then joined by a filler (a facet the light never reaches). V leaves
-    one degree of freedom (how far a extends before the filler); estimator._relax_fillers picks
+    one degree of freedom (how far a extends before the filler); stages.fillers.relax_fillers picks
     it."""
     t_open = st.open_t
     f = st.order[t_open]
@@ -529,7 +529,7 @@ def search_joins(
             if max_gaps and t > 0 and lefts:
                 used = sum(gp is not None for gp in st.gaps)
                 # after an open face the filler starts at its measured end (V does not fix how
-                # deep a hidden groove goes; estimator._relax_fillers slides that vertex)
+                # deep a hidden groove goes; stages.fillers.relax_fillers slides that vertex)
                 # — or, with the open face left open, at a vertex of its own group (its end
                 # included: the far wall's left occluder is the open face's hidden end)
                 if st.open_t is not None and closed0 is _UNSET:
