@@ -1,14 +1,18 @@
 """The paper's estimator for one cross-section (§3.2–3.5), with a refinement stage beyond it.
 
-Pipeline on a (G, G) grid of V indexed [phi_i, phi_r] (NaN = not measured):
+Pipeline on a (G, G) grid of V indexed [phi_i, phi_r] (NaN = not measured), each stage a module
+of estimation/stages that this one runs in order:
 
-1. main faces: d(h) = max V along each half vector (eq. 11)          — estimation.faces
-2. shadow lengths d_m = d(h) − V on usable samples (eq. 12), grazing lines L_n (eqs. 13–14),
-   their concurrency → occluding vertices (eqs. 15–16, §3.4.3)     — estimation.occluders
-3. join the faces so every occluder lies on the profile (§3.5)        — estimation.join
-4. confirm each join with the forward model; count the joins that reproduce V (ambiguity)
-5. refinement (beyond the paper): least squares on facet lengths and normals, started from the
-   paper's estimate, with an uncertainty for every vertex            — estimation.refine
+1. main faces: d(h) = max V along each half vector (eq. 11); shadow lengths d_m = d(h) − V on
+   usable samples (eq. 12), grazing lines L_n (eqs. 13–14), their concurrency → occluding
+   vertices (eqs. 15–16, §3.4.3)                                     — stages.faces
+2. join the faces so every occluder lies on the profile (§3.5)        — stages.joins
+3. confirm each join with the forward model; count the joins that reproduce V (ambiguity)
+                                                                      — stages.confirm
+4. fillers (facets the light never reaches) relaxed on V, second chance — stages.fillers
+5. beyond the paper: the order annealed on V when no join reproduces it — stages.anneal
+6. refinement: least squares on facet lengths and normals, started from the paper's estimate,
+   with an uncertainty for every vertex                              — stages.refine
 
 Lengths are in the unit of V. See docs/estimator.md.
 """
