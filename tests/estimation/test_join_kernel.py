@@ -60,8 +60,9 @@ def _same(a, b) -> bool:
         ("exact", range(0, 10), 20_000),
         ("off-grid", range(10, 16), 20_000),
         ("noisy", range(20, 26), 20_000),
-        # 12 to 16 faces: fewer nodes, or the reference takes minutes
-        ("many", range(30, 33), 2_000),
+        # 12 to 16 faces (the reference is slow there: a few sections and fewer nodes): 16 faces
+        # cut by the node budget, 13 and 12 with joins
+        ("many", (33, 54, 69), 2_000),
     ],
 )
 def test_compiled_search_finds_what_the_reference_finds(kind, seeds, max_nodes):
