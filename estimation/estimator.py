@@ -28,7 +28,7 @@ from estimation import budget as work
 from estimation.budget import WorkBudget
 from estimation.errors import InputError
 from estimation.faces import estimate_noise, half_vector_lines
-from estimation.grid import check_step
+from estimation.grid import checked_grid
 from estimation.profile import Profile
 from estimation.stages.anneal import anneal_join
 from estimation.stages.common import residual
@@ -184,21 +184,6 @@ def estimate_profile(
     return est
 
 
-def _checked(V, step_deg: float) -> tuple[int, np.ndarray, np.ndarray, float]:
-    """(grid size, V as floats, measured mask, max V) of an input the estimator can use."""
-    g = check_step(step_deg)
-    V = np.asarray(V, dtype=float)
-    if V.shape != (g, g):
-        raise InputError(f"V has shape {V.shape}, the {step_deg:g}° grid needs ({g}, {g})")
-    mask = np.isfinite(V)
-    if not mask.any():
-        raise InputError("no measured sample")
-    top = float(np.nanmax(V))
-    if not top > 0:
-        raise InputError("every measured value is zero or negative")
-    return g, V, mask, top
-
-
 def _noise(V: np.ndarray, lines, opts: EstimateOptions, top: float) -> tuple[float, float]:
     """(absolute, relative) noise of one sample: the options', else estimated from V; levels
     below rounding are zero (exact data)."""
@@ -217,7 +202,7 @@ def _noise(V: np.ndarray, lines, opts: EstimateOptions, top: float) -> tuple[flo
 def _estimate(V: np.ndarray, step_deg: float, opts: EstimateOptions, budget: WorkBudget):
     """The stages in order (estimation.stages); each decides from what the last left."""
     t0 = time.perf_counter()
-    g, V, mask, top = _checked(V, step_deg)
+    g, V, mask, top = checked_grid(V, step_deg)
     notes: list[str] = []
     lines = half_vector_lines(V, step_deg)
     noise = _noise(V, lines, opts, top)

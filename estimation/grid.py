@@ -37,6 +37,23 @@ def check_step(step_deg: float) -> int:
     return int(round(n)) - 1
 
 
+def checked_grid(values, step_deg: float) -> tuple[int, np.ndarray, np.ndarray, float]:
+    """(G, the values as floats, the measured mask, the largest value) of a (G, G) grid the
+    estimators can use (NaN = not measured), or an InputError naming what is wrong: the shape,
+    no measured sample, or nothing positive."""
+    g = check_step(step_deg)
+    V = np.asarray(values, dtype=float)
+    if V.shape != (g, g):
+        raise InputError(f"the grid has shape {V.shape}, the {step_deg:g}° grid needs ({g}, {g})")
+    mask = np.isfinite(V)
+    if not mask.any():
+        raise InputError("no measured sample")
+    top = float(np.nanmax(V))
+    if not top > 0:
+        raise InputError("every measured value is zero or negative")
+    return g, V, mask, top
+
+
 def grid_angles(step_deg: float) -> np.ndarray:
     """phi = s, 2s, …, 180 − s (degrees), shape (G,)."""
     g = check_step(step_deg)

@@ -29,7 +29,7 @@ from estimation import budget as work
 from estimation.errors import InputError
 from estimation.estimator import EstimateOptions, estimate_profile, rough_pieces
 from estimation.forward import grid_directions, visible_measure
-from estimation.grid import check_step
+from estimation.grid import checked_grid
 from estimation.profile import Profile
 from estimation.quantities import (
     QUANTITIES,
@@ -185,16 +185,7 @@ def estimate_measured(y: np.ndarray, step_deg: float, opts: MeasuredOptions) -> 
         raise InputError(f"unknown regime {opts.regime!r} (one of {', '.join(REGIMES)})")
     if not (1 <= opts.max_facets <= 100_000):
         raise InputError(f"--max-facets must be between 1 and 100000, got {opts.max_facets}")
-    g = check_step(step_deg)
-    y = np.asarray(y, dtype=float)
-    if y.shape != (g, g):
-        raise InputError(f"the grid has shape {y.shape}, the {step_deg:g}° grid needs ({g}, {g})")
-    mask = np.isfinite(y)
-    if not mask.any():
-        raise InputError("no measured sample")
-    top = float(np.nanmax(y))
-    if not top > 0:
-        raise InputError("every measured value is zero or negative")
+    _, y, mask, top = checked_grid(y, step_deg)
     budget = work.WorkBudget(opts.time_budget_s)
     with work.active(budget):
         return _estimate(y, mask, top, step_deg, opts, budget)
