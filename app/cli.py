@@ -76,8 +76,11 @@ def main(argv: Sequence[str] | None = None) -> int:
         print("microbrdf: interrupted", file=sys.stderr)
         return 130
     except Exception as exc:  # device and run failures carry their own one-line message
-        from drivers.errors import DeviceError
+        from drivers.errors import DeviceBusy, DeviceError
 
+        if isinstance(exc, DeviceBusy):  # another process holds a device: nothing was sent
+            print(f"microbrdf: {exc}", file=sys.stderr)
+            return 2
         if isinstance(exc, DeviceError):
             print(f"microbrdf: {exc}", file=sys.stderr)
             return 1

@@ -27,7 +27,7 @@ from app.config import InstrumentConfig
 from app.engine import RunSettings
 from drivers.base import OperatorSampleChanger, SampleChanger, ServoDiagnostics
 from drivers.detector import ScpiDetector
-from drivers.errors import DeviceError
+from drivers.errors import DeviceBusy, DeviceError
 from drivers.goniometer import DynamixelGoniometer
 from drivers.light_source import ModbusLightSource
 
@@ -100,7 +100,15 @@ class Instrument:
 
     # ------------------------------------------------------------------ lifecycle
     def connect(self) -> Instrument:
-        """Open the lamp (switched off), the detector (configured) and the goniometer."""
+        """Claim all three devices first (exclusive ports, the lamp endpoint's lock), sending
+        nothing, so that devices another process holds are refused (:class:`DeviceBusy`) before
+        a byte reaches any of them; then open the lamp (switched off), the detector (configured)
+        and the goniometer."""
+        try:
+            self.claim()
+        except Exception:
+            self.close()  # releases the claims; nothing was connected, so nothing is sent
+            raise
         try:
             self.lamp.connect()
             self._connected.append("lamp")
@@ -114,6 +122,11 @@ class Instrument:
             self.close()
             raise
         return self
+
+    def claim(self) -> None:
+        """Take every device exclusively, talking to none (see :meth:`connect`)."""
+        for dev in (self.gonio, self.detector, self.lamp):
+            dev.claim()
 
     def close(self) -> None:
         """Lamp OFF, arms halted, ports closed; each step attempted whatever the others do."""
@@ -197,4 +210,4 @@ def open_instrument(config_path: str | Path) -> Instrument:
     return Instrument(load_config(config_path))
 
 
-__all__ = ["DeviceError", "DeviceGuard", "Instrument", "open_instrument"]
+__all__ = ["DeviceBusy", "DeviceError", "DeviceGuard", "Instrument", "open_instrument"]

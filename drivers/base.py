@@ -7,6 +7,7 @@ a real port or socket, never a different code path.
 
 from __future__ import annotations
 
+import math
 from collections.abc import Callable, Mapping
 from dataclasses import dataclass
 from typing import Any, Literal, Protocol, runtime_checkable
@@ -103,17 +104,19 @@ class LightSource(Protocol):
 @dataclass(frozen=True)
 class Reading:
     """A detector reading: mean signal (A), its standard deviation, samples averaged, and whether
-    any sample overflowed its range (an overflowed reading is never silently used)."""
+    any sample overflowed its range (an overflowed reading is never silently used), and the fixed
+    current range it was taken in (A; NaN: auto range), stored per point."""
 
     value: float
     std: float
     n: int
     overflow: bool = False
+    range_a: float = math.nan
 
 
 @runtime_checkable
 class Detector(Protocol):
-    def configure(self, nplc: float | None = None, auto_range: bool = True) -> None: ...
+    def configure(self, nplc: float | None = None, auto_range: bool | None = None) -> None: ...
 
     def read(self, n_average: int = 1) -> Reading: ...
 

@@ -37,7 +37,8 @@ import serial
 
 from common.errors import InputError
 from drivers.base import MAX_SERIAL_BAUD, Reading
-from drivers.errors import DeviceError, DeviceTimeout
+from drivers.device_lock import busy_text, flock_holder
+from drivers.errors import DeviceBusy, DeviceError, DeviceTimeout
 
 log = logging.getLogger(__name__)
 
@@ -223,21 +224,39 @@ class ScpiDetector:
         self._error_rx = re.compile(config.error_regex)
         self._nplc = config.nplc
         self._auto = True
+        #: the fixed current range configured (A); NaN: auto range (or the meter's own)
+        self.range_a = math.nan
         self.idn = ""
 
     # ----------------------------------------------------------------------------- connection
-    def connect(self) -> None:
-        """Open the port and check that the meter identifies itself."""
+    def claim(self) -> None:
+        """Open the port exclusively (pyserial ``exclusive=True``: ``flock``), sending nothing.
+
+        :class:`DeviceBusy` names the port and the holder's PID when another process has it;
+        idempotent. Called by :meth:`connect`, or first by an instrument that claims all its
+        devices before it talks to any."""
+        if self._ser is not None:
+            return
         c = self.config
         try:
             self._ser = serial.serial_for_url(
-                c.port, baudrate=c.baudrate, timeout=self._read_timeout(), write_timeout=2.0
+                c.port,
+                baudrate=c.baudrate,
+                timeout=self._read_timeout(),
+                write_timeout=2.0,
+                exclusive=True,
             )
         except (serial.SerialException, OSError, ValueError) as exc:
+            if "exclusively lock" in str(exc):
+                raise DeviceBusy(DEVICE, busy_text(c.port, flock_holder(c.port))) from None
             raise DeviceError(DEVICE, f"cannot open {c.port}: {exc}") from None
         self._ser.reset_input_buffer()
+
+    def connect(self) -> None:
+        """Claim the port and check that the meter identifies itself."""
+        self.claim()
         self.idn = self.identify()
-        log.info("%s: %s on %s", DEVICE, self.idn, c.port)
+        log.info("%s: %s on %s", DEVICE, self.idn, self.config.port)
 
     def close(self) -> None:
         if self._ser is not None:
@@ -388,11 +407,15 @@ class ScpiDetector:
         """The meter's ``*IDN?`` line."""
         return self._ask(self.config.commands["idn"], self._parse_idn)
 
-    def configure(self, nplc: float | None = None, auto_range: bool = True) -> None:
+    def configure(self, nplc: float | None = None, auto_range: bool | None = None) -> None:
         """Reset and set up the meter: current, zero check off, NPLC (power-line cycles per
-        reading; ``None``: the config's), auto range or the config's ``fixed_range_a``. Then the
-        error queue must be empty, else :class:`DeviceError` with the codes."""
+        reading; ``None``: the config's), auto range or the config's ``fixed_range_a``
+        (``auto_range=None``: fixed when the config sets ``fixed_range_a``, else auto — so the
+        config key is honoured, issue 15). Then the error queue must be empty, else
+        :class:`DeviceError` with the codes."""
         cmd = self.config.commands
+        if auto_range is None:
+            auto_range = self.config.fixed_range_a is None
         nplc = self.config.nplc if nplc is None else float(nplc)
         if not (math.isfinite(nplc) and nplc > 0):
             raise ValueError(f"{DEVICE}: nplc must be a positive number, not {nplc!r}")
@@ -432,6 +455,8 @@ class ScpiDetector:
             )
         self._nplc = nplc
         self._auto = auto_range
+        fixed = self.config.fixed_range_a
+        self.range_a = fixed if (not auto_range and fixed is not None) else math.nan
         if self._ser is not None:
             self._ser.timeout = self._read_timeout()
 
@@ -462,7 +487,13 @@ class ScpiDetector:
         for _ in range(n_average):
             value, overflow = self._read_one()
             if overflow:
-                return Reading(value=math.nan, std=math.nan, n=len(values) + 1, overflow=True)
+                return Reading(
+                    value=math.nan,
+                    std=math.nan,
+                    n=len(values) + 1,
+                    overflow=True,
+                    range_a=self.range_a,
+                )
             values.append(value)
         mean = math.fsum(values) / n_average
         if n_average > 1:
@@ -470,4 +501,4 @@ class ScpiDetector:
             std = math.sqrt(var)
         else:
             std = 0.0
-        return Reading(value=mean, std=std, n=n_average)
+        return Reading(value=mean, std=std, n=n_average, range_a=self.range_a)

@@ -19,6 +19,7 @@ import threading
 import time
 from collections.abc import Callable, Mapping, Sequence
 
+import serial
 from dynamixel_sdk import (
     COMM_PORT_BUSY,
     COMM_RX_CORRUPT,
@@ -32,7 +33,8 @@ from dynamixel_sdk import (
     PortHandler,
 )
 
-from drivers.errors import DeviceError, DeviceTimeout
+from drivers.device_lock import busy_text, flock_holder
+from drivers.errors import DeviceBusy, DeviceError, DeviceTimeout
 
 log = logging.getLogger("drivers.goniometer")
 
@@ -85,6 +87,27 @@ class WaitingPortHandler(PortHandler):
     """
 
     read_wait_s = 0.001
+
+    def setupPort(self, cflag_baud):  # noqa: N802 (SDK name)
+        """Open the port *exclusively* (pyserial ``exclusive=True``: ``flock(LOCK_EX|LOCK_NB)``),
+        so a second process on the same bus is refused before it sends a byte; a baud-rate change
+        on an open port reconfigures it in place instead of closing and reopening (the SDK's
+        way), which would drop the lock for a moment."""
+        ser = getattr(self, "ser", None)
+        if self.is_open and ser is not None and ser.is_open:
+            ser.baudrate = self.baudrate
+        else:
+            self.ser = serial.Serial(
+                port=self.port_name,
+                baudrate=self.baudrate,
+                bytesize=serial.EIGHTBITS,
+                timeout=0,
+                exclusive=True,
+            )
+        self.is_open = True
+        self.ser.reset_input_buffer()
+        self.tx_time_per_byte = (1000.0 / self.baudrate) * 10.0
+        return True
 
     def readPort(self, length):  # noqa: N802 (SDK name)
         data = self.ser.read(length)  # what is there now (the SDK's port has timeout 0)
@@ -152,6 +175,8 @@ class DynamixelBus:
         try:
             ok = self.port.openPort()
         except Exception as exc:  # pyserial raises SerialException/OSError
+            if "exclusively lock" in str(exc):
+                raise DeviceBusy(self.device, busy_text(name, flock_holder(name))) from None
             raise DeviceError(self.device, f"cannot open port {name!r}: {exc}") from exc
         if not ok:
             raise DeviceError(self.device, f"cannot open port {name!r}")

@@ -19,3 +19,7 @@ class LimitError(DeviceError):
 
 class DeviceTimeout(DeviceError):
     """The device did not answer (after the bounded retries)."""
+
+
+class DeviceBusy(DeviceError):
+    """The device is held by another process; nothing was sent to it."""

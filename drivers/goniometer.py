@@ -414,6 +414,7 @@ class DynamixelGoniometer:
         self._move_lock = threading.Lock()
         self._torque = False
         self._connected = False
+        self._claimed = False
 
     # ------------------------------------------------------------------ lifecycle
     def __enter__(self) -> DynamixelGoniometer:
@@ -423,13 +424,22 @@ class DynamixelGoniometer:
     def __exit__(self, *exc: object) -> None:
         self.close()
 
+    def claim(self) -> None:
+        """Open the bus port exclusively at the configured baud rate, sending nothing.
+
+        :class:`drivers.errors.DeviceBusy` when another process holds the port. Idempotent;
+        :meth:`connect` calls it, an instrument calls it first for all its devices."""
+        if not self._claimed:
+            self.bus.open(self.config.baudrate)
+            self._claimed = True
+
     def connect(self) -> None:
-        """Open the port, ping each servo and check its model, reboot a servo that reports a
+        """Claim the port, ping each servo and check its model, reboot a servo that reports a
         hardware error, set drive mode, operating mode, position limits and the profile with
         torque off, then enable torque holding the present position."""
         if self._connected:
             return
-        self.bus.open(self.config.baudrate)
+        self.claim()
         self._connected = True
         try:
             for a in self.config.axes:
@@ -453,12 +463,16 @@ class DynamixelGoniometer:
             self._read_positions()
         except Exception:
             self.bus.close()
-            self._connected = False
+            self._connected = self._claimed = False
             raise
 
     def close(self) -> None:
-        """Halt any motion and close the port. Torque is left as it is (the arms keep holding)."""
+        """Halt any motion and close the port. Torque is left as it is (the arms keep holding).
+        A port only claimed (never connected) is closed without a byte sent."""
         if not self._connected:
+            if self._claimed:
+                self.bus.close()
+                self._claimed = False
             return
         try:
             self.stop()
@@ -466,7 +480,7 @@ class DynamixelGoniometer:
             log.warning("%s: stop at close failed: %s", DEVICE, exc)
         finally:
             self.bus.close()
-            self._connected = False
+            self._connected = self._claimed = False
 
     def _require(self) -> None:
         if not self._connected:

@@ -26,6 +26,7 @@ from pymodbus.exceptions import ModbusException
 
 from common.errors import InputError
 from drivers.base import MAX_SERIAL_BAUD, LampStatus, lamp_problem
+from drivers.device_lock import EndpointLock
 from drivers.errors import DeviceError, DeviceTimeout
 
 log = logging.getLogger(__name__)
@@ -141,6 +142,20 @@ class LampConfig:
             raise bad("stability_min_samples", f"must be >= 2, not {self.stability_min_samples}")
 
     @property
+    def lock_key(self) -> str:
+        """What one client at a time may hold: ``tcp HOST:PORT`` (the host resolved, so
+        ``localhost`` and ``127.0.0.1`` are one endpoint) or ``rtu SERIAL_PORT``."""
+        if self.transport == "tcp":
+            import socket
+
+            try:
+                host = socket.gethostbyname(self.host)
+            except OSError:
+                host = self.host
+            return f"tcp {host}:{self.port}"
+        return f"rtu {self.serial_port}"
+
+    @property
     def endpoint(self) -> str:
         if self.transport == "tcp":
             return f"tcp {self.host}:{self.port} id {self.device_id}"
@@ -180,6 +195,7 @@ class ModbusLightSource:
         self._client: ModbusTcpClient | ModbusSerialClient | None = None
         self._setpoint = 0.0
         self._atexit: Callable[[], None] | None = None
+        self._lock = EndpointLock(DEVICE, config.lock_key)
 
     # ----------------------------------------------------------------------------- connection
     def _make_client(self) -> ModbusTcpClient | ModbusSerialClient:
@@ -190,8 +206,16 @@ class ModbusLightSource:
             c.serial_port, baudrate=c.baudrate, timeout=c.timeout_s, retries=0
         )
 
+    def claim(self) -> None:
+        """Take this endpoint's advisory lock (one client per endpoint, :mod:`drivers.device_lock`),
+        sending nothing; :class:`drivers.errors.DeviceBusy` naming the endpoint and the holder's
+        PID when another process holds it. Idempotent; :meth:`connect` calls it."""
+        self._lock.acquire()
+
     def connect(self) -> None:
-        """Open the connection (bounded retries with back-off) and check the controller answers."""
+        """Claim the endpoint, open the connection (bounded retries with back-off) and check the
+        controller answers."""
+        self.claim()
         if self._client is None:
             self._client = self._make_client()
         self._request("status register", self._read_status_word)
@@ -215,6 +239,7 @@ class ModbusLightSource:
                 log.error("%s: could not switch the lamp off on close: %s", DEVICE, exc)
             self._client.close()
             self._client = None
+        self._lock.release()
         if self._atexit is not None:
             atexit.unregister(self._atexit)
             self._atexit = None

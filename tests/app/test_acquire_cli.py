@@ -243,7 +243,9 @@ def test_missing_port_in_config_stops_with_device_message(tmp_path, capsys):
     rc = main(["acquire", "--config", str(cfg), "--step-deg", "10", "--out", str(out)])
     err = capsys.readouterr().err
     assert rc == 1
-    assert "light source" in err or "detector" in err
+    # ports are claimed before any device is talked to: the first one missing is named
+    assert any(dev in err for dev in ("goniometer", "light source", "detector"))
+    assert len(err.strip().splitlines()) == 1, err
     assert not out.exists()  # nothing measured, no session made
 
 

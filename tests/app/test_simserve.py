@@ -180,4 +180,6 @@ def test_missing_port_is_named(tmp_path):
     cfg.write_text(dump_toml(d))
     r = acquire(tmp_path, "--config", str(cfg), "--step-deg", "10", "--out", str(tmp_path / "s.h5"))
     assert r.returncode == 1
-    assert "light source" in r.stderr.strip().splitlines()[-1]
+    # the ports are claimed before any device is talked to: the missing one is named first
+    last = r.stderr.strip().splitlines()[-1]
+    assert "goniometer" in last and "ttyUSB-missing" in last
