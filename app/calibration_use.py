@@ -61,6 +61,7 @@ def calibrate_simulated(
     say("calibration: no stored dark/reference for the simulated instrument; measuring them")
     dark = procedures.run_dark(inst)
     ref = procedures.run_reference(inst)  # its sample changer puts the sample back
+    inst.detector.configure()  # the procedures range automatically: back to the config's range
     say(
         f"calibration: dark {dark_current(dark):.3g} A, reference K = "
         f"{reference_constants(ref)['K_A']:.4g} A"

@@ -46,7 +46,9 @@ class PointDoc:
     ``commanded``/``measured``: axis → degrees (``tilt``, ``light``, ``detector``);
     ``signal_a``: raw mean detector current (A), ``std_a`` its standard deviation, ``n`` samples;
     ``dark_a``: the dark current subtracted in ``net_a`` = ``signal_a`` − ``dark_a``;
-    ``lamp_output``: lamp output fraction when read; ``status``: STATUS_* code;
+    ``lamp_output``: lamp output fraction when read; ``status``: STATUS_* code (an overflowed
+    reading has ``signal_a`` NaN and STATUS_OVERFLOW); ``range_a``: the detector's fixed current
+    range for the reading (A; NaN: auto range or not recorded);
     ``brdf`` (1/rad) and ``visible`` (V) stay NaN until a calibration converts them.
     """
 
@@ -65,6 +67,7 @@ class PointDoc:
     status: int = STATUS_OK
     brdf: float = math.nan
     visible: float = math.nan
+    range_a: float = math.nan
     kind: Literal["point"] = "point"
 
     @property

@@ -553,6 +553,7 @@ class RunEngine:
             float(s.dark_a),
             float(lamp.output),
             STATUS_OVERFLOW if reading.overflow else STATUS_OK,
+            range_a=float(reading.range_a),
         )  # dispatched to critical subscribers (the writer) first: stored before anyone sees it
 
     def _park_targets(self) -> dict[str, float]:

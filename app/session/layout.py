@@ -51,6 +51,7 @@ POINT_FIELDS: dict[str, tuple[str, Any, str, str]] = {
     "lamp_output": ("<f8", math.nan, "1", "lamp output fraction when read"),
     "time": ("<f8", math.nan, "s", "Unix time of the reading"),
     "status": ("<i1", -1, "1", "0 ok, 1 detector overflow (value unusable)"),
+    "range": ("<f8", math.nan, "A", "detector current range of the reading (NaN: auto range)"),
     "brdf": ("<f8", math.nan, "1/rad", "flatland BRDF"),
     "V": ("<f8", math.nan, "1", "visible facet length per unit profile width"),
 }
@@ -59,6 +60,9 @@ CALIBRATED_NOTE = "from signal, dark and lamp output with /entry/calibration/ref
 UNCALIBRATED_NOTE = (
     "NaN: measured without a reference calibration (microbrdf session calibrate fills it in)"
 )
+#: Per-point fields added after format 1 was first written: a file without them reads them as
+#: their fill value (NaN range: the range was not recorded per point).
+LATER_POINT_FIELDS = frozenset({"range"})
 POINT_DTYPE = np.dtype([(k, v[0]) for k, v in POINT_FIELDS.items()])
 
 ESTIMATE_FIELDS: dict[str, tuple[str, Any, str]] = {

@@ -17,7 +17,14 @@ from typing import Any
 import h5py
 import numpy as np
 
-from app.session.layout import FORMAT_VERSION, LIBVER, POINT_DTYPE, POINT_FIELDS
+from app.documents import STATUS_OVERFLOW
+from app.session.layout import (
+    FORMAT_VERSION,
+    LATER_POINT_FIELDS,
+    LIBVER,
+    POINT_DTYPE,
+    POINT_FIELDS,
+)
 from app.session.lock import lock_holder
 from app.session.superblock import read_superblock
 from estimation.errors import InputError
@@ -318,9 +325,11 @@ def _read_calibration(g: h5py.Group) -> dict[str, dict[str, Any]]:
 def _valid_rows(cols: dict[str, np.ndarray]) -> np.ndarray:
     """Rows that were fully written (fill values mark a row the writer had not finished)."""
     ok = cols["plan_index"] >= 0
-    for k in ("time", "signal", "phi_i", "phi_r"):
+    for k in ("time", "phi_i", "phi_r"):
         ok &= np.isfinite(cols[k])
     ok &= cols["status"] >= 0
+    # an overflowed reading is stored as NaN with status 1: a measured point, kept as such
+    ok &= np.isfinite(cols["signal"]) | (cols["status"] == STATUS_OVERFLOW)
     # zeros (a lost region of a truncated file read back padded) are no measurement either
     ok &= (cols["time"] > 0) & (cols["n_average"] >= 1)
     for k in ("phi_i", "phi_r"):
@@ -338,14 +347,27 @@ def _assemble(cols: dict[str, np.ndarray]) -> np.ndarray:
     return out
 
 
+def _column(g: h5py.Group, k: str, n: int | None = None) -> np.ndarray:
+    """Column ``k`` of /entry/data; a later field an older file lacks is its fill value."""
+    if k in LATER_POINT_FIELDS and k not in g:
+        dtype, fill = POINT_FIELDS[k][:2]
+        size = g["plan_index"].shape[0] if n is None else n
+        return np.full(size, fill, dtype=dtype)
+    return g[k][()]
+
+
 def _read_points(g: h5py.Group) -> np.ndarray:
-    return _assemble({k: g[k][()] for k in POINT_FIELDS})
+    return _assemble({k: _column(g, k) for k in POINT_FIELDS})
 
 
 def _read_points_lenient(g: h5py.Group, s: Session) -> np.ndarray:
     """Read each field chunk by chunk; unreadable chunks become fill values (rows dropped)."""
     cols: dict[str, np.ndarray] = {}
+    later: list[str] = []
     for k, (dtype, fill, _, _) in POINT_FIELDS.items():
+        if k in LATER_POINT_FIELDS and k not in g:
+            later.append(k)
+            continue
         try:
             ds = g[k]
             n = ds.shape[0]
@@ -361,6 +383,9 @@ def _read_points_lenient(g: h5py.Group, s: Session) -> np.ndarray:
             except Exception as exc:
                 s.notes.append(f"data/{k}[{a}:{a + step}]: {type(exc).__name__}")
         cols[k] = arr
+    n_rows = max((len(c) for c in cols.values()), default=0)
+    for k in later:
+        cols[k] = np.full(n_rows, POINT_FIELDS[k][1], dtype=POINT_FIELDS[k][0])
     pts = _assemble(cols)
     if s.planned_count:
         pts = pts[pts["plan_index"] < s.planned_count]
@@ -408,7 +433,8 @@ class SessionTail:
         self._f = open_session_file(path, swmr=True)
         check_version(self._f, path)
         self._g = self._f["entry/data"]
-        self._ds = {k: self._g[k] for k in POINT_FIELDS}
+        self._ds = {k: self._g[k] for k in POINT_FIELDS if k in self._g}
+        self._later = [k for k in POINT_FIELDS if k not in self._ds]  # an older file's
         self._n = 0
 
     def poll(self) -> np.ndarray:
@@ -418,6 +444,8 @@ class SessionTail:
         if n <= self._n:
             return np.empty(0, POINT_DTYPE)
         cols = {k: ds[self._n : n] for k, ds in self._ds.items()}
+        for k in self._later:
+            cols[k] = np.full(n - self._n, POINT_FIELDS[k][1], dtype=POINT_FIELDS[k][0])
         pts = _assemble(cols)
         # a row may be extended but not yet filled: stop before the first incomplete row
         ok = _valid_rows({k: c for k, c in cols.items()})

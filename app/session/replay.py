@@ -123,4 +123,5 @@ def _point_doc(uid: str, seq: int, row) -> PointDoc:
         int(row["status"]),
         f("brdf"),
         f("V"),
+        range_a=f("range"),
     )

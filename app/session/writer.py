@@ -358,6 +358,7 @@ class SessionWriter:
             "lamp_output": doc.lamp_output,
             "time": doc.time,
             "status": doc.status,
+            "range": doc.range_a,
             "brdf": doc.brdf,
             "V": doc.visible,
         }
