@@ -195,7 +195,7 @@ class ModbusLightSource:
         self._client: ModbusTcpClient | ModbusSerialClient | None = None
         self._setpoint = 0.0
         self._atexit: Callable[[], None] | None = None
-        self._lock = EndpointLock(DEVICE, config.lock_key)
+        self._lock: EndpointLock | None = None  # made at claim(): lock_key may resolve a name
 
     # ----------------------------------------------------------------------------- connection
     def _make_client(self) -> ModbusTcpClient | ModbusSerialClient:
@@ -210,6 +210,8 @@ class ModbusLightSource:
         """Take this endpoint's advisory lock (one client per endpoint, :mod:`drivers.device_lock`),
         sending nothing; :class:`drivers.errors.DeviceBusy` naming the endpoint and the holder's
         PID when another process holds it. Idempotent; :meth:`connect` calls it."""
+        if self._lock is None:
+            self._lock = EndpointLock(DEVICE, self.config.lock_key)
         self._lock.acquire()
 
     def connect(self) -> None:
@@ -239,7 +241,8 @@ class ModbusLightSource:
                 log.error("%s: could not switch the lamp off on close: %s", DEVICE, exc)
             self._client.close()
             self._client = None
-        self._lock.release()
+        if self._lock is not None:
+            self._lock.release()
         if self._atexit is not None:
             atexit.unregister(self._atexit)
             self._atexit = None
