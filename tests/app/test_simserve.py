@@ -161,10 +161,12 @@ def test_simulator_killed_mid_acquisition(tmp_path):
         if proc.poll() is None:
             proc.kill()
         srv.stop()
-    assert proc.returncode == 1, err
+    # the simulator (and with it the lamp controller) is gone: the lamp cannot be read back, so
+    # the run says so and exits 3, never "lamp off" (issue 15)
+    assert proc.returncode == 3, err
     last = err.strip().splitlines()[-1]
     assert any(dev in last for dev in ("goniometer", "light source", "detector")), last
-    assert "stopped safely" in last
+    assert "lamp state unknown" in last and "lamp off" not in last
     s = read_session(out)
     assert s.exit_status == "failed" and s.closed
     assert len(s.points) >= 3 and s.duplicates == 0
