@@ -271,47 +271,50 @@ def _estimate(y, mask, top, step_deg, opts, budget) -> MeasuredEstimate:
                 for j in bottoms:
                     std[j] = None
     else:
-        ropts = RoughOptions(max_facets=opts.max_facets, fit_diffuse=opts.fit_diffuse)
+        # a dense grid (a simulated or fully scanned sample): the paper's faces split into
+        # pieces and ordered on V (estimation.estimator's many-face path) may fit better; it
+        # is tried after the statistical profile, with half the work kept for it
+        dense = mask.mean() > 0.3
+        faces_n = occupied
+        alternative = (
+            dense and faces_n <= 400 and int(np.sum(rough_pieces(d0[d0 > 0]))) <= opts.max_facets
+        )
+        ropts = RoughOptions(
+            max_facets=opts.max_facets,
+            fit_diffuse=opts.fit_diffuse,
+            work_share=0.5 if alternative else 1.0,
+        )
         fit = fit_rough(y, step_deg, q, n, sigma, ropts, budget)
         prof, scale, rho, model = fit.profile, fit.scale, fit.diffuse, fit.model
         misfit = fit.misfit
         chosen = "statistical"
-        dense = mask.mean() > 0.3
-        faces_n = occupied
-        if dense and faces_n <= 400 and not budget.exhausted(0.5):
-            # a dense grid (a simulated or fully scanned sample): the paper's faces split into
-            # pieces and ordered on V (estimation.estimator's many-face path) may fit better
-            pieces = int(np.sum(rough_pieces(d0[d0 > 0])))
-            if pieces <= opts.max_facets:
-                try:
-                    alt = estimate_profile(
-                        v,
-                        step_deg,
-                        EstimateOptions(
-                            refine=opts.refine,
-                            time_budget_s=min(
-                                0.5 * opts.time_budget_s,
-                                budget.left() / (work.UNITS_PER_SECOND * work.WORK_SHARE),
-                            ),
-                            guard_s=max(0.0, budget.guard_at - time.perf_counter()),
-                        ),
-                    )
-                    budget.charge(alt.work["work_units"])
-                    budget.guard_fired |= bool(alt.work["wall_clock_guard_fired"])
-                    aprof = alt.profile.normalised()
-                    if alt.profile.n_facets <= opts.max_facets:
-                        if q != "visible":
-                            aprof = aprof.scaled(1.0 / aprof.width)
-                        fitted = model_of(aprof, fit_scale=True)
-                        if fitted is not None:
-                            ac, arho, amodel = fitted
-                            amisfit = float(np.sum(w * (amodel - yz) ** 2))
-                            if amisfit < misfit:
-                                prof, scale, rho, model, misfit = aprof, ac, arho, amodel, amisfit
-                                chosen = "faces ordered on V"
-                                notes += list(alt.notes)
-                except InputError:
-                    pass
+        if alternative and not budget.exhausted():
+            try:
+                alt = estimate_profile(
+                    v,
+                    step_deg,
+                    EstimateOptions(
+                        refine=opts.refine,
+                        time_budget_s=budget.left() / (work.UNITS_PER_SECOND * work.WORK_SHARE),
+                        guard_s=max(0.0, budget.guard_at - time.perf_counter()),
+                    ),
+                )
+                budget.charge(alt.work["work_units"])
+                budget.guard_fired |= bool(alt.work["wall_clock_guard_fired"])
+                aprof = alt.profile.normalised()
+                if alt.profile.n_facets <= opts.max_facets:
+                    if q != "visible":
+                        aprof = aprof.scaled(1.0 / aprof.width)
+                    fitted = model_of(aprof, fit_scale=True)
+                    if fitted is not None:
+                        ac, arho, amodel = fitted
+                        amisfit = float(np.sum(w * (amodel - yz) ** 2))
+                        if amisfit < misfit:
+                            prof, scale, rho, model, misfit = aprof, ac, arho, amodel, amisfit
+                            chosen = "faces ordered on V"
+                            notes += list(alt.notes)
+            except InputError:
+                pass
         if q == "visible":
             prof = prof.scaled(scale)  # V's unit: the unit-width profile times the scale
             scale = 1.0

@@ -71,6 +71,9 @@ class RoughOptions:
     polish_iterations: int = 8
     swap_proposals: int = 2500
     swap_reach: int = 40
+    #: the share of the estimate's work budget this regime may use (the rest is kept for an
+    #: alternative the caller tries after it)
+    work_share: float = 1.0
 
 
 @dataclass
@@ -369,7 +372,7 @@ def fit_rough(
                 )
                 if cand is None or misfit < cand[0]:
                     cand = (misfit, prof, c, rho, model, its, st, L[st.bins] * st.share)
-                if budget is not None and budget.exhausted():
+                if budget is not None and budget.exhausted(opts.work_share):
                     break
                 # the fixed point: each bin's length times data/model in that bin
                 target = (yz - rho * lam)[mask]
@@ -395,7 +398,7 @@ def fit_rough(
             misfit, prof, c, rho, model, its, st_c, L_c = cand
             best = RoughFit(prof, c, rho, model, misfit, process, seed, its, occupied, observed)
             best.structure, best.lengths = st_c, L_c
-        if budget is not None and budget.exhausted():
+        if budget is not None and budget.exhausted(opts.work_share):
             break
     best.candidates = summaries
     if sigma_y is not None:
@@ -433,7 +436,7 @@ def _swap_search(fit, yz, mask, w, lam, K0, quantity, step_deg, opts, budget) ->
     best_m, best_prof = fit.misfit, fit.profile
     accepted = 0
     for _ in range(opts.swap_proposals):
-        if budget is not None and budget.exhausted():
+        if budget is not None and budget.exhausted(opts.work_share):
             break
         i = int(rng.integers(0, L.size))
         j = int(np.clip(i + rng.integers(-opts.swap_reach, opts.swap_reach + 1), 0, L.size - 1))
@@ -559,7 +562,7 @@ def _polish(fit, yz, mask, w, lam, K0, quantity, step_deg, opts, budget) -> None
 
     cur = evaluate(L)
     for _ in range(opts.polish_iterations):
-        if budget is not None and budget.exhausted():
+        if budget is not None and budget.exhausted(opts.work_share):
             break
         target = yv - cur["rho"] * lamv
         newL = cur["L"].copy()
