@@ -24,6 +24,14 @@ SCHEDULER_ENV = "DASK_SCHEDULER_ADDRESS"
 LOCAL = "local"
 CONNECT_TIMEOUT_S = 10.0  # how long to try an existing scheduler before saying it is not there
 
+#: dask's nannies start workers with MALLOC_TRIM_THRESHOLD_=65536, which makes glibc give memory
+#: back to the system after nearly every large free: the estimator's array work then ran 2.2×
+#: slower in a worker than in a plain process (3.3 s against 7.4 s of CPU for the same 60
+#: sections, docs/benchmarks.md): setting the variable at all switches off glibc's dynamic mmap
+#: threshold. Workers of our local clusters keep glibc's default; workers started by hand get
+#: the same from config/dask/ (``DASK_CONFIG``, docs/batch.md).
+NO_MALLOC_TRIM = {"distributed.nanny.pre-spawn-environ.MALLOC_TRIM_THRESHOLD_": None}
+
 _warmed = False  # per worker process: the kernels are warm
 warm_runs = 0  # how many times this process ran the warm-up (1 on a worker, whatever its tasks)
 
@@ -85,7 +93,7 @@ def open_client(
         with (
             # the workers' statistical profiler samples each task's stack 100 times a second,
             # CPU the estimates need (docs/benchmarks.md); the nannies pass this on
-            dask.config.set({"distributed.worker.profile.enabled": False}),
+            dask.config.set({"distributed.worker.profile.enabled": False, **NO_MALLOC_TRIM}),
             LocalCluster(
                 n_workers=n,
                 threads_per_worker=1,

@@ -30,6 +30,7 @@ def _env() -> dict[str, str]:
     # the worker's statistical profiler samples every task's stack 100 times a second: ~10 %
     # of a core that the estimates need (docs/benchmarks.md)
     env.setdefault("DASK_DISTRIBUTED__WORKER__PROFILE__ENABLED", "False")
+    env.setdefault("DASK_CONFIG", str(ROOT / "config" / "dask"))  # glibc's malloc defaults
     return env
 
 
