@@ -17,16 +17,14 @@ or endpoint and the holder's PID when it can be known (``/proc/locks`` for a ser
 
 from __future__ import annotations
 
-import errno
-import fcntl
 import os
 import re
 from pathlib import Path
 
+from common import pidlock
 from drivers.errors import DeviceBusy
 
 ENV_LOCK_DIR = "MICROBRDF_LOCK_DIR"
-_BUSY = (errno.EWOULDBLOCK, errno.EAGAIN, errno.EACCES)
 
 
 def lock_dir() -> Path:
@@ -82,41 +80,19 @@ class EndpointLock:
         if self._fd is not None:
             return
         self.path.parent.mkdir(parents=True, exist_ok=True)
-        for _ in range(20):  # a release removing the file between open and flock: retry
-            fd = os.open(self.path, os.O_RDWR | os.O_CREAT | os.O_CLOEXEC, 0o644)
-            try:
-                fcntl.flock(fd, fcntl.LOCK_EX | fcntl.LOCK_NB)
-            except OSError as exc:
-                holder = os.pread(fd, 32, 0).decode("ascii", "replace").strip()
-                os.close(fd)
-                if exc.errno in _BUSY:
-                    raise DeviceBusy(self.device, busy_text(self.endpoint, holder)) from None
-                raise
-            try:
-                same = os.fstat(fd).st_ino == os.stat(self.path).st_ino
-            except FileNotFoundError:
-                same = False
-            if not same:
-                os.close(fd)
-                continue
-            os.ftruncate(fd, 0)
-            os.pwrite(fd, f"{os.getpid()}\n".encode(), 0)
-            self._fd = fd
-            return
-        raise DeviceBusy(self.device, f"{self.endpoint}: its lock file keeps changing")
+        try:
+            self._fd, _ = pidlock.take(self.path)
+        except pidlock.LockHeld as held:
+            raise DeviceBusy(self.device, busy_text(self.endpoint, held.pid)) from None
+        except pidlock.LockUnstable:
+            raise DeviceBusy(
+                self.device, f"{self.endpoint}: its lock file keeps changing"
+            ) from None
 
     def release(self) -> None:
         """Remove the lock file (while still holding it) and unlock; idempotent."""
         fd, self._fd = self._fd, None
-        if fd is None:
-            return
-        try:
-            if os.fstat(fd).st_ino == os.stat(self.path).st_ino:
-                os.unlink(self.path)
-        except OSError:
-            pass
-        finally:
-            os.close(fd)
+        pidlock.release(fd, self.path)
 
     def __del__(self) -> None:
         if getattr(self, "_fd", None) is not None:

@@ -15,12 +15,12 @@ session holding the holder's PID:
 
 from __future__ import annotations
 
-import errno
 import fcntl
 import logging
 import os
 from pathlib import Path
 
+from common import pidlock
 from estimation.errors import InputError
 
 log = logging.getLogger(__name__)
@@ -37,11 +37,7 @@ def lock_path(session: str | Path) -> Path:
 
 
 def _holder(path: Path) -> str:
-    try:
-        text = path.read_text(encoding="ascii", errors="replace").strip()
-    except OSError:
-        return "unknown"
-    return text if text.isdigit() else "unknown"
+    return pidlock.read_pid(path) or "unknown"
 
 
 def lock_holder(session: str | Path) -> str | None:
@@ -79,37 +75,21 @@ class SessionLock:
         """Take the lock of ``session`` or raise :class:`SessionBusy` (never waits)."""
         session = Path(session)
         path = lock_path(session)
-        for _ in range(20):  # a release removing the file between open and flock: retry
-            try:
-                fd = os.open(path, os.O_RDWR | os.O_CREAT | os.O_CLOEXEC, 0o644)
-            except OSError as exc:
-                raise InputError(
-                    f"{session}: cannot create its lock file {path.name} ({exc.strerror})"
-                ) from None
-            try:
-                fcntl.flock(fd, fcntl.LOCK_EX | fcntl.LOCK_NB)
-            except OSError as exc:
-                os.close(fd)
-                if exc.errno in (errno.EWOULDBLOCK, errno.EAGAIN, errno.EACCES):
-                    raise SessionBusy(
-                        f"{session}: being written by another process (PID {_holder(path)}); "
-                        "wait for it to end or stop it first"
-                    ) from None
-                raise InputError(f"{session}: cannot lock {path.name} ({exc.strerror})") from None
-            try:
-                same = os.fstat(fd).st_ino == os.stat(path).st_ino
-            except FileNotFoundError:
-                same = False
-            if not same:
-                os.close(fd)
-                continue
-            old = os.pread(fd, 32, 0).decode("ascii", "replace").strip()
-            if old:
-                log.info("%s: took over the lock left by PID %s (no longer running)", session, old)
-            os.ftruncate(fd, 0)
-            os.pwrite(fd, f"{os.getpid()}\n".encode(), 0)
-            return cls(session, fd)
-        raise InputError(f"{session}: cannot take its lock file {path.name} (keeps changing)")
+        try:
+            fd, dead = pidlock.take(path)
+        except pidlock.LockHeld as held:
+            raise SessionBusy(
+                f"{session}: being written by another process (PID {held.pid or 'unknown'}); "
+                "wait for it to end or stop it first"
+            ) from None
+        except pidlock.LockUnstable:
+            msg = f"{session}: cannot take its lock file {path.name} (keeps changing)"
+            raise InputError(msg) from None
+        except OSError as exc:
+            raise InputError(f"{session}: cannot lock {path.name} ({exc.strerror})") from None
+        if dead:
+            log.info("%s: took over the lock left by PID %s (no longer running)", session, dead)
+        return cls(session, fd)
 
     @property
     def held(self) -> bool:
@@ -118,15 +98,7 @@ class SessionLock:
     def release(self) -> None:
         """Remove the lock file (while still holding it) and unlock."""
         fd, self._fd = self._fd, None
-        if fd is None:
-            return
-        try:
-            if os.fstat(fd).st_ino == os.stat(self.path).st_ino:
-                os.unlink(self.path)
-        except OSError:
-            pass
-        finally:
-            os.close(fd)
+        pidlock.release(fd, self.path)
 
     def __enter__(self) -> SessionLock:
         return self
