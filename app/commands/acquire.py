@@ -3,7 +3,7 @@
     microbrdf acquire --simulated [--sample PROFILE.csv] [--plan paper|PLAN.toml] [--step-deg S]
                       [--speed fast|real] --out SESSION.h5
     microbrdf acquire --config FILE [--plan ...] [--step-deg S] --out SESSION.h5
-    microbrdf acquire --resume SESSION.h5 [--config FILE]
+    microbrdf acquire --resume SESSION.h5 [--config FILE | --yes]
 
 A dry run comes first (points, unreachable ones listed, motion, ETA), then the devices are
 connected, calibration records are picked (stored ones; on the simulated instrument a dark and a
@@ -54,6 +54,12 @@ def register(sub: argparse._SubParsersAction) -> None:
     src.add_argument("--simulated", action="store_true", help="the simulated instrument")
     src.add_argument("--resume", type=Path, metavar="SESSION.h5", help="resume this session")
     p.add_argument("--config", type=Path, help="instrument config (TOML) for real hardware")
+    p.add_argument(
+        "--yes",
+        action="store_true",
+        help="--resume of a hardware session without --config: open the devices that the "
+        "config stored in the session names (they are printed first)",
+    )
     p.add_argument("--out", type=Path, help="session file to write (.h5)")
     p.add_argument(
         "--plan", default="paper", help="'paper' (all half vectors, theta 90) or a plan TOML file"
@@ -144,6 +150,23 @@ def _hardware(config_path: Path | None, config_text: str = ""):
     return Instrument(cfg), {"simulated": False, "config_file": str(config_path or "")}
 
 
+def _confirm_stored_config(config_text: str, session: Path, yes: bool) -> None:
+    """A hardware resume never opens endpoints taken silently from a file (issue 15): the
+    stored config's devices are printed, and used only with ``--yes``; else one line asks for
+    ``--config`` (the operator's) or ``--yes``."""
+    from app.instrument import Instrument
+
+    if not config_text:
+        raise InputError(f"{session}: no config stored; resume it with --config FILE")
+    where = Instrument(parse_config(config_text, f"{session}: stored config")).describe()
+    if not yes:
+        raise InputError(
+            f"{session}: a hardware session resumes with --config FILE (the devices to open), "
+            f"or with --yes to open those its stored config names: {where}"
+        )
+    _say(f"resuming with the config stored in {session}: {where}")
+
+
 # ------------------------------------------------------------------------------- the run
 def _say(msg: str) -> None:
     print(msg, flush=True)
@@ -225,6 +248,8 @@ def _run(args: argparse.Namespace, lock) -> int:
         if meta.get("simulated") and args.config is None:
             inst, _, meta = _simulated(args, step, meta)
         else:
+            if args.config is None:
+                _confirm_stored_config(session.config_toml, args.resume, args.yes)
             inst, meta = _hardware(args.config, session.config_toml)
     else:
         if args.out is None and not args.dry_run:

@@ -170,6 +170,19 @@ def test_simulator_killed_mid_acquisition(tmp_path):
     s = read_session(out)
     assert s.exit_status == "failed" and s.closed
     assert len(s.points) >= 3 and s.duplicates == 0
+    # a hardware resume never opens the endpoints its file names unasked (issue 15): without
+    # --config or --yes it is refused in one line that names them, and nothing is touched
+    before = out.read_bytes()
+    r = subprocess.run(
+        [sys.executable, "-m", "app", "acquire", "--no-progress", "--resume", str(out)],
+        cwd=ROOT, env=_env(tmp_path), capture_output=True, text=True, timeout=60,
+    )  # fmt: skip
+    assert r.returncode == 2, r.stderr
+    line = r.stderr.strip()
+    assert line.count("\n") == 0 and "--config FILE" in line and "--yes" in line
+    assert read_session(out).config_toml and "goniometer" in line
+    assert "connecting" not in r.stdout
+    assert out.read_bytes() == before
 
 
 def test_missing_port_is_named(tmp_path):
