@@ -92,6 +92,7 @@ def run_session(
         noise_rel=noise_rel,
         refine=False if getattr(args, "no_refine", False) else None,
         time_budget_s=getattr(args, "time_budget", 20.0),
+        guard_s=getattr(args, "wall_guard", None),
     )
     try:
         est = estimate_plane(grid, step, opts)

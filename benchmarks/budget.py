@@ -25,6 +25,10 @@ import numpy as np
 ROOT = Path(__file__).resolve().parents[1]
 sys.path.insert(0, str(ROOT))
 
+from common.blas import pin_blas  # noqa: E402
+
+pin_blas()  # as the command line does
+
 from estimation import budget as work  # noqa: E402
 from estimation.csvio import read_profile  # noqa: E402
 from estimation.estimator import EstimateOptions, estimate_profile  # noqa: E402

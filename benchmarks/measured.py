@@ -49,6 +49,8 @@ FIELD_CASES = [
 CHILD = r"""
 import json, resource, sys, time
 import numpy as np
+from common.blas import pin_blas
+pin_blas()  # as the command line does
 from estimation.measured import MeasuredOptions, estimate_measured
 from estimation.quantities import rms_slope
 from estimation.fresnel import parse_index

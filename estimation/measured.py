@@ -46,6 +46,7 @@ from estimation.rough import (
     initial_lengths,
     row_weights,
 )
+from estimation.slope_law import profile_slope_law
 
 #: Regimes of the estimator.
 REGIMES = ("auto", "paper", "rough")
@@ -60,6 +61,8 @@ class MeasuredOptions:
     max_facets: int = 2000
     max_search_faces: int = 16
     time_budget_s: float = 20.0
+    #: seconds after which the wall-clock guard stops the work (None: the time budget)
+    guard_s: float | None = None
     refine: bool | None = None
     fit_diffuse: bool = True
 
@@ -186,7 +189,7 @@ def estimate_measured(y: np.ndarray, step_deg: float, opts: MeasuredOptions) -> 
     if not (1 <= opts.max_facets <= 100_000):
         raise InputError(f"--max-facets must be between 1 and 100000, got {opts.max_facets}")
     _, y, mask, top = checked_grid(y, step_deg)
-    budget = work.WorkBudget(opts.time_budget_s)
+    budget = work.WorkBudget(opts.time_budget_s, opts.guard_s)
     with work.active(budget):
         return _estimate(y, mask, top, step_deg, opts, budget)
 
@@ -219,10 +222,10 @@ def _estimate(y, mask, top, step_deg, opts, budget) -> MeasuredEstimate:
 
     def model_of(prof: Profile, fit_scale: bool):
         Vp = visible_measure(prof, step_deg)
-        sig = rms_slope(prof) if q == "brdf3d" else None
-        if q == "brdf3d" and not sig > 0:
+        law = profile_slope_law(prof) if q == "brdf3d" else None
+        if law is not None and not law.s[0] > 0:
             return None
-        K = quantity_factor(q, PI, PR, step_deg, prof.width, n, sig)
+        K = quantity_factor(q, PI, PR, step_deg, prof.width, n, law=law)
         A = np.where(mask, K * Vp, 0.0)
         if fit_scale:
             c, rho = fit_scale_diffuse(A[mask], lam[mask], yz[mask], w[mask], opts.fit_diffuse)
@@ -366,8 +369,9 @@ def _estimate(y, mask, top, step_deg, opts, budget) -> MeasuredEstimate:
         )
     if budget.guard_fired:
         flags.append(
-            f"the wall-clock guard ({opts.time_budget_s:g} s) stopped the estimate before its "
-            "work budget: this output may differ from run to run"
+            f"the wall-clock guard ({budget.guard_at - budget._t0:g} s) stopped the estimate "
+            "before its work budget: this output may differ from run to run (a slow or loaded "
+            "machine: --wall-guard raises it)"
         )
     extra.update(
         {

@@ -7,13 +7,13 @@ A measured in-plane slice is one of (docs/conventions.md §3; derived in docs/br
       f2 = F(θd) · V · cos θd / (W · sin φi · sin φr · Δ);
 - ``brdf3d``: the in-plane slice of the 3-D BRDF (1/sr) of an *isotropic* surface whose sections
   are the profile,
-      f3 = f2 / (2 · cos θd · c(θh)),   c(θh) = √(2π) · σ · cos θh,
-  with σ the profile's rms slope and θh = h − 90° the half vector's zenith angle. The factor
-  D3/D2 = 1/(√(2π) σ cos θh) is exact for Gaussian slope statistics (the out-of-plane slope is
-  independent of the in-plane one, so P22(p, 0) = P2(p)/(√(2π) σ)); the Jacobians are 1/(4 cos θd)
-  in 3-D and 1/2 in flatland, and Smith's 3-D shadowing of in-plane directions equals the
-  flatland shadowing of the section (it depends only on the slope marginal in the view's
-  azimuth).
+      f3 = f2 · R(tan θh) / (2 · cos θd · cos θh),
+  with θh = h − 90° the half vector's zenith angle and R(p) = P22(p, 0)/P2(p) the isotropic
+  surface's out-of-plane factor (estimation.slope_law): a Gaussian scale mixture fitted to the
+  profile's slopes, or 1/(√(2π) σ) of its rms slope σ (Gaussian slopes, exact; and every profile
+  of fewer than 64 facets). The Jacobians are 1/(4 cos θd) in 3-D and 1/2 in flatland, and
+  Smith's 3-D shadowing of in-plane directions equals the flatland shadowing of the section (it
+  depends only on the slope marginal in the view's azimuth).
 
 θd = (φi − φr)/2 (light to facet normal), Δ = the step in radians (the detector's acceptance),
 W the profile's width, F the unpolarised Fresnel reflectance (``n`` None: F = 1, real: a
@@ -30,6 +30,7 @@ import numpy as np
 from estimation.errors import InputError
 from estimation.fresnel import fresnel_reflectance
 from estimation.profile import Profile
+from estimation.slope_law import SlopeLaw, profile_slope_law
 
 QUANTITIES = ("visible", "brdf", "brdf3d")
 UNITS = {"visible": "length unit of the profile", "brdf": "1/rad", "brdf3d": "1/sr"}
@@ -50,9 +51,11 @@ def quantity_factor(
     width: float = 1.0,
     n=None,
     sigma: float | None = None,
+    law: SlopeLaw | None = None,
 ):
     """K with ``quantity = K · V`` at (φi, φr) (degrees), for a profile of width ``width``,
-    refractive index ``n`` and (for ``brdf3d``) rms slope ``sigma``."""
+    refractive index ``n`` and (for ``brdf3d``) the slope law ``law`` of the isotropic surface
+    (estimation.slope_law), or the Gaussian law of rms slope ``sigma``."""
     if quantity not in QUANTITIES:
         raise InputError(f"unknown quantity {quantity!r} (one of {', '.join(QUANTITIES)})")
     pi = np.radians(np.asarray(phi_i_deg, dtype=float))
@@ -65,9 +68,14 @@ def quantity_factor(
     f2 = F * np.cos(theta_d) / (width * np.sin(pi) * np.sin(pr) * delta)
     if quantity == "brdf":
         return f2
+    cos_h = np.sin(0.5 * (pi + pr))  # cos θh, θh = h − 90°
+    if law is not None and not law.gaussian:
+        p = -np.cos(0.5 * (pi + pr)) / cos_h  # tan θh: the half vector's in-plane slope
+        return f2 * law.ratio(p) / (2.0 * np.cos(theta_d) * cos_h)
+    if law is not None:
+        sigma = float(law.s[0])
     if sigma is None or not sigma > 0:
         raise InputError("brdf3d needs the profile's rms slope (a flat profile has none)")
-    cos_h = np.sin(0.5 * (pi + pr))  # cos θh, θh = h − 90°
     return f2 / (2.0 * np.cos(theta_d) * _ROOT_2PI * sigma * cos_h)
 
 
@@ -94,8 +102,10 @@ def profile_quantity(
 ):
     """The quantity of ``profile`` from its V at (φi, φr), plus a Lambertian part of albedo
     ``diffuse_albedo`` (0 for a pure facet surface)."""
-    sigma = rms_slope(profile) if quantity == "brdf3d" else None
-    K = quantity_factor(quantity, phi_i_deg, phi_r_deg, step_deg, profile.width, n, sigma)
+    law = profile_slope_law(profile) if quantity == "brdf3d" else None
+    if law is not None and not law.s[0] > 0:
+        raise InputError("brdf3d needs the profile's rms slope (a flat profile has none)")
+    K = quantity_factor(quantity, phi_i_deg, phi_r_deg, step_deg, profile.width, n, law=law)
     out = K * np.asarray(V, dtype=float)
     if diffuse_albedo:
         out = out + diffuse_albedo * lambert_shape(quantity, phi_i_deg, phi_r_deg, step_deg)

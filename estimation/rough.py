@@ -40,7 +40,8 @@ from estimation._kernels import lit_boundaries
 from estimation.errors import InputError
 from estimation.forward import grid_directions, visible_measure
 from estimation.profile import Profile
-from estimation.quantities import lambert_shape, quantity_factor, rms_slope
+from estimation.quantities import lambert_shape, quantity_factor
+from estimation.slope_law import profile_slope_law
 
 #: Damping of the fixed point: each bin's length is multiplied by (data/model)^RATE_EXP.
 RATE_EXP = 0.8
@@ -246,12 +247,27 @@ def facets_profile(st: _Structure, L: np.ndarray) -> Profile:
     return Profile(x, z)
 
 
+def out_of_plane_gain(prof: Profile, quantity: str, g: int, step_deg: float):
+    """(G, G) factor of the brdf3d map from unit rms slope to the profile's slope law
+    (√(2π)·R(tan θh) per cell, estimation.slope_law; 1/σ for the Gaussian law); 1 for the other
+    quantities. K0 is computed with σ = 1, so K = K0 · gain."""
+    if quantity != "brdf3d":
+        return 1.0
+    law = profile_slope_law(prof)
+    work.charge(work.MISFIT_CELL_UNITS * g * g)  # the law's fit and the per-cell gather
+    m = np.arange(2 * g + 2)
+    h = np.radians(m * step_deg / 2.0)
+    with np.errstate(divide="ignore"):
+        p = np.where((h > 0) & (h < np.pi), -np.cos(h) / np.sin(h), 0.0)  # tan θh per bin
+    return law.gain(p)[half_vector_index(g)]
+
+
 def _model(prof: Profile, step_deg, K0, quantity, mask, lam, yz, w, fit_diffuse: bool):
     """The profile's exact quantity on the measured cells with the scale and the floor fitted:
     (misfit, scale, albedo, model, K·V). ``K0`` is the quantity factor for unit width (σ = 1)."""
     Vp = visible_measure(prof, step_deg)
     work.charge(work.MISFIT_CELL_UNITS * Vp.size)
-    K = K0 / rms_slope(prof) if quantity == "brdf3d" else K0  # K0 was computed with σ = 1
+    K = K0 * out_of_plane_gain(prof, quantity, K0.shape[0], step_deg)
     A = np.where(mask, K * Vp, 0.0)
     c, rho = fit_scale_diffuse(A[mask], lam[mask], yz[mask], w[mask], fit_diffuse)
     model = c * A + rho * lam
@@ -420,7 +436,9 @@ def _swap_search(fit, yz, mask, w, lam, K0, quantity, step_deg, opts, budget) ->
     st, L = fit.structure, fit.lengths
     rng = np.random.default_rng(12345)
     order = np.arange(L.size)
-    K0m, lamm, ym, wm = K0[mask], lam[mask], yz[mask], w[mask]
+    # a swap moves no slope, so the slope law (and the quantity factor) stays
+    K0m = (K0 * out_of_plane_gain(fit.profile, quantity, K0.shape[0], step_deg))[mask]
+    lamm, ym, wm = lam[mask], yz[mask], w[mask]
 
     def profile_of(o):
         s2 = _Structure(st.bins[o], st.sin_a[o], st.cos_a[o], st.share[o])
@@ -429,7 +447,7 @@ def _swap_search(fit, yz, mask, w, lam, K0, quantity, step_deg, opts, budget) ->
     def misfit_of(prof):
         Vm = visible_measure(prof, step_deg)[mask]
         work.charge(work.MISFIT_CELL_UNITS * mask.size)
-        A = (K0m / rms_slope(prof) if quantity == "brdf3d" else K0m) * Vm
+        A = K0m * Vm
         c, rho = fit_scale_diffuse(A, lamm, ym, wm, opts.fit_diffuse)
         return float(np.sum(wm * (c * A + rho * lamm - ym) ** 2))
 
@@ -470,7 +488,7 @@ def _prune_below_noise(fit, yz, mask, w, lam, K0, sig, observed, quantity, step_
     g = yz.shape[0]
     prof = facets_profile(st, L)
     Vp = visible_measure(prof, step_deg)
-    K = K0 / rms_slope(prof) if quantity == "brdf3d" else K0
+    K = K0 * out_of_plane_gain(prof, quantity, g, step_deg)
     A = np.where(mask, fit.scale * K * Vp, 0.0)
     mb = half_vector_index(g)
     snr = np.zeros(2 * g + 2)
@@ -544,13 +562,12 @@ def _polish(fit, yz, mask, w, lam, K0, quantity, step_deg, opts, budget) -> None
         spans[b] = (at, at + fs.size * ss.size)
         at += fs.size * ss.size
     pf, ps = np.concatenate(pairs_f), np.concatenate(pairs_s)
-    W = fit.profile.width
     L = fit.lengths.copy()
     yv, wv, lamv = yz[ii, jj], w[ii, jj], lam[ii, jj]
 
     def evaluate(L):
         prof = facets_profile(st, L)
-        K = K0 / rms_slope(prof) if quantity == "brdf3d" else K0
+        K = K0 * out_of_plane_gain(prof, quantity, g, step_deg)
         vis = _facet_visibility(prof, step_deg, pf, ii[ps], jj[ps])
         scale_L = 1.0 / float(np.sum(L * st.sin_a))  # lengths in the unit-width frame
         Kv = K[ii, jj]
@@ -597,4 +614,3 @@ def _polish(fit, yz, mask, w, lam, K0, quantity, step_deg, opts, budget) -> None
         if misfit < fit.misfit:
             fit.profile, fit.scale, fit.diffuse, fit.model, fit.misfit = prof, c, rho, model, misfit
             fit.lengths, fit.polished = L, True
-    del W, g

@@ -90,6 +90,14 @@ def register(sub: argparse._SubParsersAction) -> None:
         help="seconds of work (counted, so the result is the same on any machine; the wall "
         "clock is only an outer guard that the report names when it fires) (20)",
     )
+    p.add_argument(
+        "--wall-guard",
+        type=float,
+        default=None,
+        metavar="SECONDS",
+        help="the wall-clock outer guard (default: the time budget); raise it on a loaded "
+        "machine so that the counted work, not the clock, ends the estimate",
+    )
     p.set_defaults(func=run)
 
 
@@ -135,6 +143,8 @@ def _run(args: argparse.Namespace) -> int:
         noise = (noise_rel, noise_abs)
     if not (0 < args.time_budget <= 3600):
         raise InputError(f"--time-budget: {args.time_budget:g} s is outside (0, 3600]")
+    if args.wall_guard is not None and not (0 < args.wall_guard <= 86400):
+        raise InputError(f"--wall-guard: {args.wall_guard:g} s is outside (0, 86400]")
     opts = MeasuredOptions(
         quantity=args.quantity,
         ior=n,
@@ -142,6 +152,7 @@ def _run(args: argparse.Namespace) -> int:
         regime=args.regime,
         max_facets=args.max_facets,
         time_budget_s=args.time_budget,
+        guard_s=args.wall_guard,
         refine=False if args.no_refine else None,
         fit_diffuse=args.diffuse == "auto",
     )
@@ -258,7 +269,9 @@ def run_structure(args: argparse.Namespace, table) -> int:
     table = _as_visible(table, args.quantity, args.ior)
     opts = PlaneOptions(
         estimate=EstimateOptions(
-            refine=False if args.no_refine else None, time_budget_s=args.time_budget
+            refine=False if args.no_refine else None,
+            time_budget_s=args.time_budget,
+            guard_s=args.wall_guard,
         )
     )
     try:

@@ -135,14 +135,25 @@ def test_rough_regime_on_a_measured_metal_is_physical_and_reproduces_it(tmp_path
 
 
 def test_the_same_input_gives_the_same_bytes(tmp_path):
+    """Counted work, not the clock, ends the estimate: the same bytes twice (the wall-clock
+    guard raised so that a loaded machine cannot fire it)."""
     src, _ = _lab_case(tmp_path, "ggx", 0.1, 0.5, 1e-2, seed=3)
     outs = []
     for k in range(2):
         out = tmp_path / f"p{k}.csv"
-        args = ["estimate", str(src), "--quantity", "brdf3d", "--time-budget", "60"]
-        assert main([*args, "--out", str(out)]) == 0
+        args = ["estimate", str(src), "--quantity", "brdf3d", "--time-budget", "8"]
+        rep = tmp_path / f"r{k}.json"
+        assert main([*args, "--wall-guard", "600", "--out", str(out), "--report", str(rep)]) == 0
         outs.append(out.read_bytes())
+        assert not json.loads(rep.read_text())["budget"]["wall_clock_guard_fired"]
     assert outs[0] == outs[1]
+
+
+def test_a_bad_wall_guard_is_one_line(tmp_path, capsys):
+    src, _ = _lab_case(tmp_path, "beckmann", 0.2)
+    assert main(["estimate", str(src), "--wall-guard", "-1", "--out", str(tmp_path / "p.csv")]) == 2
+    err = capsys.readouterr().err.strip().splitlines()
+    assert len(err) == 1 and "--wall-guard" in err[0]
 
 
 def test_max_facets_is_never_exceeded(tmp_path):
