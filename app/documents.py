@@ -1,7 +1,8 @@
 """The document stream of a run (in the spirit of Bluesky's event model).
 
 One run emits, in order: one :class:`StartDoc`; per measured point one :class:`PointDoc`;
-:class:`LogDoc` lines and :class:`EstimateDoc` (live estimates) in between; one :class:`StopDoc`.
+:class:`LogDoc` lines, :class:`EstimateDoc` (live estimates) and, for an adaptive plan,
+:class:`DecisionDoc` (each batch chosen, before it is measured) in between; one :class:`StopDoc`.
 Every document carries the run's ``uid`` and a sequence number ``seq`` (0, 1, … within the run).
 Live runs and replays of a session produce the same documents, so consumers do not know which
 one they see. Times are Unix epoch seconds; angles degrees; currents amperes.
@@ -100,6 +101,25 @@ class EstimateDoc:
 
 
 @dataclass(frozen=True)
+class DecisionDoc:
+    """An adaptive plan's batch (app/plans/adaptive.py): its rows (``Decision``: batch, plan
+    index — −1 for a plane-done or stop row —, angles, reason, worst vertex uncertainty), sent
+    before the batch is measured; ``uncertainty``: the worst vertex uncertainty now (fraction of
+    the width, NaN before the first estimate); ``projected_s``: the projected time to the stop
+    (s); ``stop_reason``: set on the last batch."""
+
+    uid: str
+    seq: int
+    time: float
+    batch: int
+    rows: tuple[Any, ...]
+    uncertainty: float = math.nan
+    projected_s: float = math.nan
+    stop_reason: str = ""
+    kind: Literal["decision"] = "decision"
+
+
+@dataclass(frozen=True)
 class LogDoc:
     """One log line: ``level`` is ``info``, ``warning`` or ``error``."""
 
@@ -124,4 +144,4 @@ class StopDoc:
     kind: Literal["stop"] = "stop"
 
 
-Document = StartDoc | PointDoc | EstimateDoc | LogDoc | StopDoc
+Document = StartDoc | PointDoc | EstimateDoc | DecisionDoc | LogDoc | StopDoc

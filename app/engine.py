@@ -32,6 +32,7 @@ import numpy as np
 from app.documents import (
     STATUS_OK,
     STATUS_OVERFLOW,
+    DecisionDoc,
     Document,
     EstimateDoc,
     LogDoc,
@@ -141,9 +142,14 @@ class RunEngine:
         plan: Plan,
         settings: RunSettings | None = None,
         point_transform: Callable[[PointDoc], PointDoc] | None = None,
+        planner: Any = None,
     ) -> None:
         """``point_transform`` maps each point document before anyone sees it (calibration adds
-        the BRDF and V there), so the session and every consumer get the same values."""
+        the BRDF and V there), so the session and every consumer get the same values.
+        ``planner``: an :class:`app.plans.adaptive.AdaptivePlanner` for an adaptive plan — the
+        engine then measures the batches it chooses (each in motion order, announced by a
+        decision document before it is measured) until it stops."""
+        self.planner = planner
         self.gonio = goniometer
         self.point_transform = point_transform
         self._no_park = False
@@ -175,6 +181,9 @@ class RunEngine:
         self.lamp_unknown = False
         self._stopped = False  # the stop document is out: nothing more is published
         self._before_stop: list[Callable[[], object]] = []
+        self._model_done_s = 0.0  # model seconds of the points measured (adaptive time budget)
+        if planner is not None:
+            self.subscribe(self._planner_sink)
 
     # ---------------------------------------------------------------- subscribers
     def subscribe(self, callback: Subscriber, *, critical: bool = False) -> int:
@@ -342,6 +351,11 @@ class RunEngine:
             pace = 1.0
             if done >= 5 and planned_so_far > 0:
                 pace = min(max(elapsed / planned_so_far, 0.2), 5.0)
+            if self.planner is not None:  # the batches to come: projected by the planner
+                more = self.planner.projected_points() - (total - done)
+                per = planned_so_far / done if done else self.settings.motion.per_point_s
+                remaining += max(more, 0) * per
+                total = done + max(self.planner.projected_points(), total - done)
             return Progress(self._state, done, total, elapsed, remaining * pace)
 
     @property
@@ -436,24 +450,10 @@ class RunEngine:
         status = "success"
         self._t_start = time.monotonic()
         try:
-            route, skipped = self._plan_route()
-            with self._lock:
-                self._route = route
-                self._remaining_model = self._model_remaining(route)
-            with self._dispatch_lock:  # the number and the delivery in one step
-                self._dispatch(self._start_doc(route))
-            if route:
-                self._checkpoint()
-                self.lamp.on(s.lamp_intensity)
-                lamp = self.lamp.wait_ready(s.lamp_timeout_s)
-                self._check_lamp(lamp, "after warm-up")
-                self._log(
-                    f"lamp ready, output {lamp.output:.3f}; {len(route)} points to measure"
-                    + (f", {skipped} already done" if skipped else "")
-                )
-            for p in route:
-                self._checkpoint()
-                self._measure(p)
+            if self.planner is not None:
+                self._run_adaptive()
+            else:
+                self._run_route()
             with self._lock:
                 if self._fatal is not None:
                     raise self._fatal
@@ -497,6 +497,129 @@ class RunEngine:
             self._state = "done" if stop.exit_status in ("success", "aborted") else "failed"
             self._wake.notify_all()
 
+    def _run_route(self) -> None:
+        """A plan's points: the route planned once, measured in order."""
+        s = self.settings
+        route, skipped = self._plan_route()
+        with self._lock:
+            self._route = route
+            self._remaining_model = self._model_remaining(route)
+        with self._dispatch_lock:  # the number and the delivery in one step
+            self._dispatch(self._start_doc(route))
+        if route:
+            self._checkpoint()
+            self.lamp.on(s.lamp_intensity)
+            lamp = self.lamp.wait_ready(s.lamp_timeout_s)
+            self._check_lamp(lamp, "after warm-up")
+            self._log(
+                f"lamp ready, output {lamp.output:.3f}; {len(route)} points to measure"
+                + (f", {skipped} already done" if skipped else "")
+            )
+        for p in route:
+            self._checkpoint()
+            self._measure(p)
+
+    # ---------------------------------------------------------------- adaptive plans
+    def _planner_sink(self, doc: Document) -> None:
+        """The planner sees every measured point's V (after the session stored it)."""
+        if isinstance(doc, PointDoc):
+            self.planner.observe(
+                doc.plan_index, doc.visible if doc.status == STATUS_OK else math.nan
+            )
+
+    def _elapsed_instrument_s(self) -> float:
+        """Instrument time of this run so far (s): the motion model of the points measured,
+        or the wall clock when the instrument runs on it and that is longer."""
+        wall = time.monotonic() - self._t_start if self.settings.sleep is None else 0.0
+        return max(self._model_done_s, wall)
+
+    def _run_adaptive(self) -> None:
+        """Batches from the planner until it stops: each announced (a decision document the
+        session stores first), ordered for motion, measured; the planner's estimates published."""
+        s = self.settings
+        pl = self.planner
+        limits = s.limits
+        if "tilt" not in self.gonio.axes:
+            limits = replace(limits, axes={**dict(limits.axes), "tilt": (90.0, 90.0)})
+        with self._dispatch_lock:
+            self._dispatch(self._start_doc([]))
+        self._checkpoint()
+        self.lamp.on(s.lamp_intensity)
+        lamp = self.lamp.wait_ready(s.lamp_timeout_s)
+        self._check_lamp(lamp, "after warm-up")
+        done_before = len(pl.values)
+        self._log(
+            f"lamp ready, output {lamp.output:.3f}; adaptive plan '{self.plan.name}': "
+            f"{pl.reachable_count} reachable candidates"
+            + (f", {done_before} already measured" if done_before else "")
+        )
+        while True:
+            self._checkpoint()
+            todo = pl.pending()
+            if not todo:
+                rows = pl.next_batch(self._elapsed_instrument_s())
+                for theta, est in pl.take_estimates():
+                    self._publish_planner_estimate(theta, est)
+                if rows:
+                    self._publish_decisions(rows)
+                todo = pl.pending()
+                if not todo:
+                    if pl.stopped:
+                        self._log(f"adaptive plan: {pl.stop_reason}")
+                        return
+                    raise RuntimeError("the adaptive planner chose no point and did not stop")
+            try:
+                start = self.gonio.positions()
+            except Exception:
+                start = None
+            route = list(order_points(todo, s.motion, limits, start=start).points)
+            with self._lock:
+                self._route = self._route[: self._done] + route
+                self._remaining_model = np.concatenate(
+                    [np.full(self._done, 0.0), self._model_remaining(route)]
+                )
+                self._remaining_model[: self._done] = self._remaining_model[self._done]
+            per = self._model_remaining(route)
+            for k, p in enumerate(route):
+                self._checkpoint()
+                self._measure(p)
+                self._model_done_s += float(per[k] - per[k + 1])
+
+    def _publish_decisions(self, rows: list) -> None:
+        pl = self.planner
+        worst = [st.uncertainty for st in pl.status.values() if math.isfinite(st.uncertainty)]
+        per = self.settings.motion.per_point_s + 0.3
+        with self._dispatch_lock:
+            doc = DecisionDoc(
+                self.uid,
+                self._next_seq(),
+                self.settings.clock(),
+                int(rows[0].batch),
+                tuple(rows),
+                max(worst) if worst else math.nan,
+                pl.projected_points() * per,
+                pl.stop_reason,
+            )
+            self._dispatch(doc)
+        n = sum(1 for r in rows if r.is_point)
+        kinds: dict[str, int] = {}
+        for r in rows:
+            if r.is_point:
+                key = r.reason.split(":")[0].split(" h=")[0].split(" (")[0]
+                kinds[key] = kinds.get(key, 0) + 1
+        what = ", ".join(f"{v} {k}" for k, v in kinds.items())
+        if n:
+            self._log(f"adaptive batch {rows[0].batch}: {n} points ({what})")
+        for r in rows:
+            if not r.is_point and r.reason.startswith("plane"):
+                self._log(f"adaptive: {r.reason}")
+
+    def _publish_planner_estimate(self, theta: float, est: Any) -> None:
+        if est is None or getattr(est, "profile", None) is None:
+            return
+        prof = est.profile.normalised()
+        self.publish_estimate(len(self.planner.values), theta, prof.x, prof.z, est.residual_rms)
+
     def _start_doc(self, route: list[PlanPoint]) -> StartDoc:
         s = self.settings
         return StartDoc(
@@ -508,8 +631,8 @@ class RunEngine:
             s.config_toml,
             dict(s.metadata),
             planned=len(self.plan),
-            to_do=len(route),
-            resumed=bool(s.skip),
+            to_do=len(route) if self.planner is None else self.planner.projected_points(),
+            resumed=bool(s.skip) or (self.planner is not None and bool(self.planner.values)),
         )
 
     def _check_lamp(self, st, when: str) -> None:

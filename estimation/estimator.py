@@ -57,6 +57,10 @@ __all__ = [
 ]
 
 
+#: At most this many reproducing joins are kept in :attr:`Estimate.alternatives`.
+MAX_ALTERNATIVES = 8
+
+
 @dataclass
 class EstimateOptions:
     """Knobs of the estimator. Noise levels default to an estimate from the data itself."""
@@ -103,6 +107,10 @@ class Estimate:
     # the work budget's report (estimation.budget.WorkBudget.report): units used, the limit,
     # whether the wall-clock guard fired
     work: dict = field(default_factory=dict)
+    # the profiles of the joins that reproduce V as the search confirmed them (at most
+    # MAX_ALTERNATIVES, best first): more than one means the BRDF does not decide between them
+    # (app/plans/adaptive.py measures where they differ)
+    alternatives: list[Profile] = field(default_factory=list)
 
     @property
     def guard_fired(self) -> bool:
@@ -231,6 +239,9 @@ def _estimate(V: np.ndarray, step_deg: float, opts: EstimateOptions, budget: Wor
     if not exact and not reproducing and not many and not budget.past(search.stop):
         candidates += filler_joins_for_noise(search, V, mask, step_deg, *limits, budget)
     candidates.sort(key=lambda c: c.rms)
+    alternatives = [
+        c.profile for c in candidates if (c.max <= tol_max if exact else c.rms <= conf.tol_rms)
+    ][:MAX_ALTERNATIVES]
     budget.split("confirm")
     timings["confirm"] = time.perf_counter() - t2
     best = candidates[0]
@@ -380,4 +391,5 @@ def _estimate(V: np.ndarray, step_deg: float, opts: EstimateOptions, budget: Wor
         timings=timings,
         notes=notes,
         faces_measured=measured,
+        alternatives=alternatives,
     )

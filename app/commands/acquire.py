@@ -62,7 +62,21 @@ def register(sub: argparse._SubParsersAction) -> None:
     )
     p.add_argument("--out", type=Path, help="session file to write (.h5)")
     p.add_argument(
-        "--plan", default="paper", help="'paper' (all half vectors, theta 90) or a plan TOML file"
+        "--plan",
+        default="paper",
+        help="'paper' (all half vectors, theta 90), 'adaptive' (only what the estimate needs, "
+        "on the paper plan's grid; adaptive@S for step S) or a plan TOML file",
+    )
+    p.add_argument(
+        "--target",
+        type=float,
+        default=None,
+        help="adaptive: stop when every vertex's uncertainty is below this fraction of the "
+        "width (0.005)",
+    )
+    p.add_argument("--max-points", type=int, default=None, help="adaptive: point budget")
+    p.add_argument(
+        "--max-minutes", type=float, default=None, help="adaptive: instrument-time budget (min)"
     )
     p.add_argument("--step-deg", type=float, default=None, help="grid step of 'paper' (deg; 1)")
     p.add_argument("--sample", type=Path, default=None, help="profile CSV of the simulated sample")
@@ -93,15 +107,48 @@ def register(sub: argparse._SubParsersAction) -> None:
 # ------------------------------------------------------------------------------- inputs
 def _plan(args: argparse.Namespace) -> Plan:
     spec = args.plan
-    if spec == "paper" or spec.startswith("paper@"):
-        if args.step_deg is not None:
-            if spec != "paper":
-                raise InputError("--step-deg: give either paper@S or --step-deg, not both")
-            spec = f"paper@{args.step_deg:g}"
-        return resolve_plan(spec)
+    for name in ("paper", "adaptive"):
+        if spec == name or spec.startswith(f"{name}@"):
+            if args.step_deg is not None:
+                if spec != name:
+                    raise InputError(f"--step-deg: give either {name}@S or --step-deg, not both")
+                spec = f"{name}@{args.step_deg:g}"
+            return _adaptive_options(args, resolve_plan(spec))
     if args.step_deg is not None:
-        raise InputError("--step-deg: only for the built-in 'paper' plan (a plan file has its own)")
-    return resolve_plan(spec)
+        raise InputError(
+            "--step-deg: only for the built-in 'paper' and 'adaptive' plans (a plan file has "
+            "its own)"
+        )
+    return _adaptive_options(args, resolve_plan(spec))
+
+
+def _adaptive_options(args: argparse.Namespace, plan: Plan) -> Plan:
+    """--target, --max-points and --max-minutes applied to an adaptive plan's settings."""
+    from dataclasses import replace
+
+    given = {
+        k: v
+        for k, v in (
+            ("target", args.target),
+            ("max_points", args.max_points),
+            ("max_minutes", args.max_minutes),
+        )
+        if v is not None
+    }
+    if not given:
+        return plan
+    flag = "--" + next(iter(given)).replace("_", "-")
+    if plan.adaptive is None:
+        raise InputError(f"{flag}: only for an adaptive plan (--plan adaptive)")
+    if "target" in given and not 0 < given["target"] < 1:
+        raise InputError(f"--target: a fraction of the width in (0, 1), not {given['target']:g}")
+    if "max_points" in given and given["max_points"] < 1:
+        raise InputError(f"--max-points: must be at least 1, not {given['max_points']}")
+    if "max_minutes" in given and not (
+        math.isfinite(given["max_minutes"]) and given["max_minutes"] > 0
+    ):
+        raise InputError(f"--max-minutes: must be a positive number, not {given['max_minutes']:g}")
+    return replace(plan, adaptive=replace(plan.adaptive, **given))
 
 
 def _step(plan: Plan) -> float:
@@ -173,6 +220,24 @@ def _say(msg: str) -> None:
 
 
 def _print_dry_run(plan: Plan, inst, skip: frozenset[int]) -> None:
+    if plan.adaptive is not None:
+        from app.plans.check import check_plan
+
+        a = plan.adaptive
+        n = len(check_plan(plan, inst.config.limits()).reachable)
+        budget = []
+        if a.max_points is not None:
+            budget.append(f"at most {a.max_points} points")
+        if a.max_minutes is not None:
+            budget.append(f"at most {a.max_minutes:g} min")
+        _say(
+            f"plan '{plan.name}' (adaptive): candidates {len(plan)} points, {n} reachable, "
+            f"{len(skip)} already done; stops at a vertex uncertainty of {100 * a.target:g} % "
+            f"of the width"
+            + (" or " + ", ".join(budget) if budget else "")
+            + "; the points and the time depend on the sample (docs/benchmarks.md)"
+        )
+        return
     d = dry_run(plan, inst.config.limits(), inst.config.motion(), skip=skip)
     _say(f"plan '{plan.name}': {d.summary()}")
     if inst.simulated and inst.options.speed == "fast":
@@ -242,6 +307,11 @@ def _run(args: argparse.Namespace, lock) -> int:
             raise InputError("--out: a resumed session is written in place (drop --out)")
         session = _read_or_recover(Path(args.resume))
         plan = parse_plan(session.plan_toml, f"{args.resume} /entry/plan")
+        for flag in ("target", "max_points", "max_minutes"):
+            if getattr(args, flag) is not None:
+                raise InputError(
+                    f"--{flag.replace('_', '-')}: a resumed session keeps its plan's settings"
+                )
         step = _step(plan)
         meta = dict(session.metadata)
         out = Path(args.resume)
@@ -266,6 +336,7 @@ def _run(args: argparse.Namespace, lock) -> int:
         else:
             inst, meta = _hardware(args.config)
     writer = None
+    planner = None
     try:
         skip = frozenset(int(i) for i in session.completed) if session is not None else frozenset()
         _print_dry_run(plan, inst, skip)
@@ -295,9 +366,28 @@ def _run(args: argparse.Namespace, lock) -> int:
         finally:
             run_.close()
         stop = run_.engine.stop_doc
+        planner = run_.engine.planner
     finally:
         inst.close()
+    if planner is not None:
+        _report_adaptive(planner)
     return _report(stop, status, out, writer)
+
+
+def _report_adaptive(planner) -> None:
+    """Why an adaptive run stopped, its points, and per plane the uncertainty or what it lacks."""
+    s = planner.summary()
+    n, r = s["points_measured"], s["candidates_reachable"]
+    frac = f" ({100 * n / r:.1f} % of the {r} reachable)" if r else ""
+    _say(f"adaptive: {s['stop_reason'] or 'not stopped'}; {n} points measured{frac}")
+    for t, st in s["planes"].items():
+        if st["done"]:
+            _say(f"  {st['done']}")
+        elif math.isfinite(st["uncertainty"]):
+            _say(
+                f"  plane {t}: not done, worst vertex uncertainty "
+                f"{100 * st['uncertainty']:.2f} % of the width"
+            )
 
 
 def _run_engine(engine, progress: ProgressConsumer) -> str:

@@ -37,18 +37,22 @@ import numpy as np
 
 from app.plans.model import (
     SIDES,
+    AdaptiveSettings,
     GridSweep,
     HalfVectorSweep,
     Plan,
     PointsSweep,
     Sweep,
+    adaptive_plan,
     paper_plan,
 )
 from estimation.errors import InputError
 
 _PAPER = re.compile(r"^paper(?:@(?P<step>[0-9.]+))?$")
-#: Built-in plan names: ``paper`` (1° step) and ``paper@S`` (step S degrees).
-BUILTIN_PLANS = ("paper",)
+_ADAPTIVE = re.compile(r"^adaptive(?:@(?P<step>[0-9.]+))?$")
+#: Built-in plan names: ``paper`` (1° step), ``paper@S`` (step S degrees), ``adaptive`` and
+#: ``adaptive@S`` (the adaptive plan on the step-S candidate grid).
+BUILTIN_PLANS = ("paper", "adaptive")
 
 
 def resolve_plan(spec: str) -> Plan:
@@ -59,6 +63,12 @@ def resolve_plan(spec: str) -> Plan:
         if not 0 < step < 90:
             raise InputError(f"plan {spec!r}: step must be between 0 and 90 degrees")
         return paper_plan(step)
+    m = _ADAPTIVE.match(spec)
+    if m:
+        step = float(m.group("step")) if m.group("step") else 1.0
+        if not 0 < step < 90:
+            raise InputError(f"plan {spec!r}: step must be between 0 and 90 degrees")
+        return adaptive_plan(step)
     return load_plan(spec)
 
 
@@ -89,7 +99,7 @@ def parse_plan(text: str, source: str = "<plan>") -> Plan:
 
 def plan_from_dict(data: dict[str, Any], source: str = "<plan>") -> Plan:
     """Validate the parsed TOML table of a plan."""
-    known = {"name", "description", "sweep"}
+    known = {"name", "description", "sweep", "adaptive"}
     _unknown(data, known, source, "")
     name = data.get("name")
     if not isinstance(name, str) or not name.strip():
@@ -106,7 +116,17 @@ def plan_from_dict(data: dict[str, Any], source: str = "<plan>") -> Plan:
         if not isinstance(raw, dict):
             raise InputError(f"{source}: {where} must be a table")
         sweeps.append(_sweep(raw, source, where))
-    plan = Plan(name=name.strip(), sweeps=tuple(sweeps), description=description, source=source)
+    adaptive = None
+    if "adaptive" in data:
+        adaptive = _adaptive(data["adaptive"], source)
+        if not all(isinstance(s, HalfVectorSweep) for s in sweeps):
+            raise InputError(
+                f"{source}: [adaptive]: the candidate grid must be half-vector sweeps only"
+            )
+    plan = Plan(
+        name=name.strip(), sweeps=tuple(sweeps), description=description, source=source,
+        adaptive=adaptive,
+    )  # fmt: skip
     if len(plan) == 0:
         raise InputError(f"{source}: the plan has no points")
     return plan
@@ -169,6 +189,31 @@ def _sweep(raw: dict[str, Any], source: str, where: str) -> Sweep:
     raise InputError(
         f"{source}: {where}.kind must be 'half-vector', 'grid' or 'points', not {kind!r}"
     )
+
+
+def _adaptive(raw: Any, source: str) -> AdaptiveSettings:
+    """The ``[adaptive]`` table: target, max_points, max_minutes, sweep_every, batch_points."""
+    where = "adaptive"
+    if not isinstance(raw, dict):
+        raise InputError(f"{source}: [adaptive] must be a table")
+    _unknown(raw, {"target", "max_points", "max_minutes", "sweep_every", "batch_points"}, source,
+             where)  # fmt: skip
+    target = _number(raw, "target", source, where, default=0.005)
+    if not 0 < target < 1:
+        raise InputError(f"{source}: adaptive.target must be a fraction in (0, 1), not {target:g}")
+    out: dict[str, Any] = {"target": target}
+    for key, lo in (("max_points", 1), ("sweep_every", 1), ("batch_points", 1)):
+        if key in raw:
+            v = raw[key]
+            if isinstance(v, bool) or not isinstance(v, int) or v < lo:
+                raise InputError(f"{source}: adaptive.{key} must be an integer >= {lo}, not {v!r}")
+            out[key] = int(v)
+    if "max_minutes" in raw:
+        mm = _number(raw, "max_minutes", source, where)
+        if not mm > 0:
+            raise InputError(f"{source}: adaptive.max_minutes must be positive, not {mm:g}")
+        out["max_minutes"] = mm
+    return AdaptiveSettings(**out)
 
 
 def _unknown(raw: dict, known: set[str], source: str, where: str) -> None:

@@ -140,6 +140,35 @@ Sweep = HalfVectorSweep | GridSweep | PointsSweep
 
 
 @dataclass(frozen=True)
+class AdaptiveSettings:
+    """An adaptive plan's rules (app/plans/adaptive.py): the plan's sweeps are the candidate grid,
+    of which the adaptive planner measures only what the estimate needs.
+
+    ``target``: every vertex's standard uncertainty below this fraction of the profile width
+    (0.005 = 0.5 %); ``max_points``: point budget (None: none); ``max_minutes``: instrument-time
+    budget (minutes from the start of the run; None: none); ``sweep_every``: the spacing of a
+    half-vector sweep's first pass, in grid steps; ``batch_points``: points chosen per batch by
+    the estimate-driven rules.
+    """
+
+    target: float = 0.005
+    max_points: int | None = None
+    max_minutes: float | None = None
+    sweep_every: int = 3
+    batch_points: int = 12
+
+    def to_toml_lines(self) -> list[str]:
+        lines = ["", "[adaptive]", f"target = {_num(self.target)}"]
+        if self.max_points is not None:
+            lines.append(f"max_points = {int(self.max_points)}")
+        if self.max_minutes is not None:
+            lines.append(f"max_minutes = {_num(self.max_minutes)}")
+        lines.append(f"sweep_every = {int(self.sweep_every)}")
+        lines.append(f"batch_points = {int(self.batch_points)}")
+        return lines
+
+
+@dataclass(frozen=True)
 class Plan:
     """A named list of sweeps. ``source`` says where it came from (a file path or ``built-in``)."""
 
@@ -147,6 +176,8 @@ class Plan:
     sweeps: tuple[Sweep, ...]
     description: str = ""
     source: str = "built-in"
+    #: set for an adaptive plan: the sweeps are its candidate grid (app/plans/adaptive.py)
+    adaptive: AdaptiveSettings | None = None
 
     def __iter__(self) -> Iterator[PlanPoint]:
         """The plan as a generator of points in canonical order (the Bluesky model)."""
@@ -213,6 +244,8 @@ class Plan:
             else:
                 rows = ", ".join(_list(p) for p in s.points)
                 lines.append(f"points = [{rows}]")
+        if self.adaptive is not None:
+            lines += self.adaptive.to_toml_lines()
         return "\n".join(lines) + "\n"
 
 
@@ -224,6 +257,25 @@ def paper_plan(step_deg: float = 1.0, theta_deg: float = 90.0, sides: Side = "lo
         sweeps=(HalfVectorSweep((float(theta_deg),), float(step_deg), sides),),
         description=f"One plane (theta = {theta_deg:g} deg), all half vectors, step "
         f"{step_deg:g} deg, {sides} side",
+    )
+
+
+def adaptive_plan(
+    step_deg: float = 1.0,
+    thetas_deg: Sequence[float] = (90.0,),
+    settings: AdaptiveSettings | None = None,
+) -> Plan:
+    """The built-in ``adaptive`` plan: the candidate grid of the ``paper`` plan (every half
+    vector, phi_i < phi_r, step ``step_deg``) on each plane of ``thetas_deg``, of which the
+    adaptive planner measures only what the estimate needs (app/plans/adaptive.py)."""
+    thetas = tuple(float(t) for t in thetas_deg)
+    return Plan(
+        name="adaptive",
+        sweeps=(HalfVectorSweep(thetas, float(step_deg), "lower"),),
+        description=f"Adaptive: survey, half-vector sweeps above the noise, shadow edges and "
+        f"estimate-driven points on the {step_deg:g} deg grid, planes "
+        + ", ".join(f"{t:g}" for t in thetas),
+        adaptive=settings or AdaptiveSettings(),
     )
 
 

@@ -147,6 +147,42 @@ def pick_records(
     return records
 
 
+def noise_floor_v(records: Mapping[str, Any], converter: Any) -> float:
+    """The absolute noise of one V sample from the calibration: the dark record's reading
+    noise (``noise_A``) through the reference, at a near-retro pair (0 without either)."""
+    from app.documents import PointDoc
+
+    dark = records.get("dark")
+    if dark is None or records.get("reference") is None:
+        return 0.0
+    noise = float(dark.values.get("noise_A", 0.0) or 0.0)
+    if not noise > 0:
+        return 0.0
+    doc = PointDoc(
+        "", 0, 0.0, -1, 90.0, {"tilt": 90.0, "light": 87.0, "detector": 93.0}, {},
+        noise, 0.0, 1, 0.0, 1.0,
+    )  # fmt: skip
+    _, v = converter.values(doc)
+    return abs(v) if math.isfinite(v) else 0.0
+
+
+def make_planner(
+    plan: Plan, settings: RunSettings, records: Mapping[str, Any], converter: Any, resume: Any
+) -> Any:
+    """The adaptive planner of ``plan`` (app/plans/adaptive.py) with the run's limits, motion
+    model and the calibration's noise floor; a resumed session's decisions and points
+    preloaded, so it continues the recorded decision sequence."""
+    from app.plans.adaptive import AdaptivePlanner, decisions_from_table
+
+    planner = AdaptivePlanner(
+        plan, settings.limits, settings.motion, noise_floor=noise_floor_v(records, converter)
+    )
+    if resume is not None:
+        table = resume.decisions if resume.decisions is not None else []
+        planner.preload(decisions_from_table(table), resume.points)
+    return planner
+
+
 def prepare_run(
     instrument: Any,
     request: RunRequest,
@@ -210,9 +246,12 @@ def prepare_run(
         if request.settings_hook is not None:
             settings = request.settings_hook(settings)
         converter = PointConverter(records["reference"], step, ior)
+        planner = None
+        if plan.adaptive is not None:
+            planner = make_planner(plan, settings, records, converter, request.resume)
         engine = CalibratedRunEngine(
             instrument.gonio, instrument.lamp, instrument.detector, plan, settings,
-            converter=converter,
+            converter=converter, planner=planner,
         )  # fmt: skip
         engine.subscribe(writer, critical=True)
         every = request.estimate_every

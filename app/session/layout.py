@@ -81,6 +81,19 @@ LOG_FIELDS: dict[str, tuple[str, Any]] = {
 
 PLANNED_FIELDS = ("index", "theta", "phi_i", "phi_r", "reachable", "reason")
 
+#: /entry/adaptive (adaptive plans only): one row a decision of app/plans/adaptive.py —
+#: name → (dtype, fill, units). Plane-done and stop rows have index −1 and NaN angles.
+DECISION_FIELDS: dict[str, tuple[str, Any, str]] = {
+    "batch": ("<i8", -1, ""),
+    "index": ("<i8", -1, ""),
+    "theta": ("<f8", math.nan, "deg"),
+    "phi_i": ("<f8", math.nan, "deg"),
+    "phi_r": ("<f8", math.nan, "deg"),
+    "uncertainty": ("<f8", math.nan, "1"),
+    "time": ("<f8", math.nan, "s"),
+    "reason": ("S160", b"", ""),
+}
+
 
 def _appendable(
     group: h5py.Group, name: str, dtype: str, fill: Any, units: str = "", chunk: int = CHUNK
@@ -340,8 +353,10 @@ def create_layout(
     calibration: Mapping[str, Mapping[str, Any]] | None = None,
     calibration_applied: list[Mapping[str, Any]] | None = None,
     metadata: Mapping[str, Any] | None = None,
+    adaptive: bool = False,
 ) -> None:
     """Create every group and dataset of a session (empty appendable tables, NaN maps).
+    ``adaptive``: the plan is adaptive: /entry/adaptive holds its decisions.
 
     ``sample_profile``: {"x", "z", "file_name"} embedded under /entry/sample/profile;
     ``calibration_applied``: the conversions applied so far (:func:`_process_group`)."""
@@ -429,6 +444,16 @@ def create_layout(
         "estimate k has vertices x[offset[k]:offset[k]+length[k]], z[…]; made after "
         "point_count[k] points; x and z per unit profile width"
     )
+
+    if adaptive:
+        ad = _group(e, "adaptive", "NXcollection")
+        for name, (dtype, fill, units) in DECISION_FIELDS.items():
+            _appendable(ad, name, dtype, fill, units, chunk=LOG_CHUNK)
+        ad.attrs["description"] = (
+            "the adaptive plan's decisions in order: batch, plan index (-1: a plane-done or "
+            "stop row), angles, the reason, the worst vertex uncertainty (fraction of the "
+            "width) when it was made; recorded before the batch is measured"
+        )
 
     lg = _group(e, "log", "NXcollection")
     for name, (dtype, fill) in LOG_FIELDS.items():

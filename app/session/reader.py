@@ -75,6 +75,9 @@ class Session:
     points: np.ndarray = field(default_factory=lambda: np.empty(0, POINT_DTYPE))
     log: list[tuple[float, str, str]] = field(default_factory=list)
     estimates: list[EstimateRecord] = field(default_factory=list)
+    #: an adaptive plan's decisions (rows of app.session.layout.DECISION_FIELDS), None when
+    #: the session has no /entry/adaptive
+    decisions: np.ndarray | None = None
     #: problems met while reading leniently (recovery); empty for a sound file
     notes: list[str] = field(default_factory=list)
 
@@ -261,7 +264,21 @@ def _read(f: h5py.File, path: str, version: int, lenient: bool) -> Session:
         s.points = _read_points(e["data"])
     s.log = get(lambda: _read_log(e["log"]), "log", [])
     s.estimates = get(lambda: _read_estimates(e["estimates"]), "estimates", [])
+    if "adaptive" in e:
+        s.decisions = get(lambda: read_decisions(e["adaptive"]), "adaptive decisions", None)
     return s
+
+
+def read_decisions(g: h5py.Group) -> np.ndarray:
+    """/entry/adaptive as a structured array (rows of DECISION_FIELDS, in order)."""
+    from app.session.layout import DECISION_FIELDS
+
+    n = min(g[k].shape[0] for k in DECISION_FIELDS)
+    dt = np.dtype([(k, v[0]) for k, v in DECISION_FIELDS.items()])
+    out = np.zeros(n, dt)
+    for k in DECISION_FIELDS:
+        out[k] = g[k][:n]
+    return out
 
 
 def _py(v: Any) -> Any:

@@ -22,10 +22,19 @@ import h5py
 import numpy as np
 
 from app import __version__
-from app.documents import Document, EstimateDoc, LogDoc, PointDoc, StartDoc, StopDoc
+from app.documents import (
+    DecisionDoc,
+    Document,
+    EstimateDoc,
+    LogDoc,
+    PointDoc,
+    StartDoc,
+    StopDoc,
+)
 from app.plans.check import Limits, point_reasons
 from app.plans.model import Plan
 from app.session.layout import (
+    DECISION_FIELDS,
     LIBVER,
     LOG_LEN,
     POINT_FIELDS,
@@ -129,6 +138,8 @@ class SessionWriter:
         self._n_log = self._log["time"].shape[0]
         self._n_est = self._est["point_count"].shape[0]
         self._n_xz = self._est["x"].shape[0]
+        self._dec = {k: e["adaptive"][k] for k in DECISION_FIELDS} if "adaptive" in e else None
+        self._n_dec = 0 if self._dec is None else min(d.shape[0] for d in self._dec.values())
         self._closed = False
         self.broken: BaseException | None = None
         #: free bytes the disk must keep; below that, points are refused (OSError ENOSPC)
@@ -209,6 +220,7 @@ class SessionWriter:
                 calibration=calibration,
                 calibration_applied=applied,
                 metadata=metadata,
+                adaptive=plan.adaptive is not None,
             )
             f.flush()
         except Exception:
@@ -286,6 +298,8 @@ class SessionWriter:
             self.write_log(doc.time, doc.message, doc.level)
         elif isinstance(doc, EstimateDoc):
             self.write_estimate(doc)
+        elif isinstance(doc, DecisionDoc):
+            self.write_decisions(doc)
         elif isinstance(doc, StartDoc):
             self._on_start(doc)
         elif isinstance(doc, StopDoc):
@@ -433,6 +447,35 @@ class SessionWriter:
             raise
         self._n_xz, self._n_est = m + len(x), k + 1
 
+    def write_decisions(self, doc: DecisionDoc) -> None:
+        """Append an adaptive batch's decision rows and flush (before its points are measured:
+        a resume continues the recorded decisions)."""
+        self._check()
+        if self._dec is None:
+            raise RuntimeError(f"{self.path}: the session's plan is not adaptive")
+        self.start_swmr()
+        n, k = self._n_dec, len(doc.rows)
+        cols = {
+            "batch": [r.batch for r in doc.rows],
+            "index": [r.index for r in doc.rows],
+            "theta": [r.theta for r in doc.rows],
+            "phi_i": [r.phi_i for r in doc.rows],
+            "phi_r": [r.phi_r for r in doc.rows],
+            "uncertainty": [r.uncertainty for r in doc.rows],
+            "time": [doc.time] * k,
+            "reason": [encode_fixed(r.reason, 160) for r in doc.rows],
+        }
+        try:
+            for name, v in cols.items():
+                ds = self._dec[name]
+                ds.resize((n + k,))
+                ds[n : n + k] = v
+            self.f.flush()
+        except Exception as exc:
+            self.broken = exc
+            raise
+        self._n_dec = n + k
+
     def finish(self, exit_status: str, reason: str = "", t: float | None = None) -> None:
         """Record the exit status and reason and close (best effort after a write error)."""
         if self._closed:
@@ -489,6 +532,7 @@ def write_session(
             calibration=s.calibration,
             calibration_applied=s.calibration_applied,
             metadata=s.metadata,
+            adaptive=s.decisions is not None,
         )
         e = f["entry"]
         if s.program_version:
@@ -530,6 +574,10 @@ def write_session(
             for k, v in cols.items():
                 e["estimates"][k].resize((len(v),))
                 e["estimates"][k][:] = v
+        if s.decisions is not None and len(s.decisions):
+            for k in DECISION_FIELDS:
+                e["adaptive"][k].resize((len(s.decisions),))
+                e["adaptive"][k][:] = s.decisions[k]
         status = s.exit_status if exit_status is None else exit_status
         reason = s.exit_reason if exit_reason is None else exit_reason
         e["end_time"][()] = np.bytes_(encode_fixed(s.end_time, 40))

@@ -1,0 +1,762 @@
+"""The adaptive plan: measure only what the estimate needs (issue 16).
+
+An adaptive plan (:class:`app.plans.model.AdaptiveSettings` on a :class:`Plan`) keeps the plan's
+half-vector grid as its *candidate grid*: every point keeps its canonical index, and the
+:class:`AdaptivePlanner` chooses which of them to measure, one **batch** at a time, from what has
+been measured so far (the Bluesky model of a plan that reads back). The run engine measures each
+batch in motion order (:func:`app.plans.ordering.order_points`), then asks for the next.
+
+Rules, per plane theta (planes in the plan's order), each applied when the one before has nothing
+left to do:
+
+1. **survey** — one point per half-vector bin, the reachable pair nearest retro-reflection
+   (phi_r = phi_i + the minimum arm separation, or one step more for the other parity). From the
+   second plane on the survey is **seeded** with the sweeps of the bins that held facets in the
+   plane before ("seed from plane …").
+2. **sweep h=…** — every bin whose survey (or any) value is above the noise gets a coarse sweep
+   (every ``sweep_every`` grid steps along phi_i, and both ends).
+3. **edge bisect h=… between phi_i a and b** — along each swept bin, an interval between two
+   measured neighbours whose V differ by more than the noise is bisected, down to one grid step:
+   the shadow edges (where the grazing lines of eqs. 13–14 begin, change occluder and end) are
+   located, the flat parts are not sampled densely.
+4. **estimate-driven** — the estimator (:func:`estimation.estimator.estimate_profile`) runs on the
+   plane's V. When several joins reproduce V, the points where they **disagree most** (in units
+   of the noise) are chosen ("disagreement of joins"); otherwise the points that shrink the worst
+   vertex's uncertainty most **per second of motion** ("vertex uncertainty", a linearised
+   least-squares covariance of the facet lengths and normals, updated point by point).
+5. **plane done** when the estimate is determined (one join) and every vertex's standard
+   uncertainty is below ``target`` × the width; or *undecided* (the joins differ only at pairs
+   the arms cannot reach — the report names them — or nowhere on the grid); or *rough* (more
+   faces than the join search takes: d(h) and V are measured to the noise along every face).
+
+The run **stops** when every plane is done, or at the point budget (``max_points``) or the time
+budget (``max_minutes`` of instrument time). Every decision — the point (index, angles) and the
+reason — is a :class:`Decision`; plane-done and stop rows have index −1. The session stores them
+(``/entry/adaptive``, docs/session-format.md) before the batch is measured.
+
+**Deterministic.** The next batch is a function of the measured values of the points decided so
+far and of the decisions (no clock, no random numbers; the estimator counts work), so
+``acquire --resume`` after kill -9 first measures what the last recorded batch still lacks, then
+continues with the same decisions an uninterrupted run would make on the same values. (The time
+budget is the one rule that reads a clock.)
+
+Angles in degrees; V per unit of the sample's length as the session stores it; uncertainties as a
+fraction of the profile width.
+"""
+
+from __future__ import annotations
+
+import math
+from collections.abc import Callable, Iterable, Sequence
+from dataclasses import dataclass, field
+
+import numpy as np
+
+from app.plans.check import Limits, MotionParams, check_plan, coords, move_costs
+from app.plans.model import AdaptiveSettings, Plan, PlanPoint
+
+#: The decision table's row layout (also /entry/adaptive in a session file).
+DECISION_DTYPE = np.dtype(
+    [
+        ("batch", "<i8"),
+        ("index", "<i8"),
+        ("theta", "<f8"),
+        ("phi_i", "<f8"),
+        ("phi_r", "<f8"),
+        ("uncertainty", "<f8"),
+        ("reason", "S160"),
+    ]
+)
+
+#: Relative noise of one V sample assumed before the estimator has measured it (1 %).
+REL_GUESS = 0.01
+#: Bisect an interval whose two ends differ by more than this many sigma of their noise ...
+EDGE_SIGMA = 3.0
+#: ... and by more than this fraction of the bin's d(h).
+EDGE_FRACTION = 0.01
+#: A bin holds a facet when its largest V is above this many sigma of the noise floor and this
+#: fraction of the plane's largest V.
+HOT_SIGMA = 5.0
+HOT_FRACTION = 0.01
+#: Joins "disagree" at a point where their V differ by more than this many sigma.
+DISAGREE_SIGMA = 3.0
+#: Faces above which the estimate is in the rough regime (the join search takes at most 16).
+ROUGH_FACES = 16
+
+
+@dataclass(frozen=True)
+class Decision:
+    """One row of the decision table: batch number (1, 2, …), the plan index (−1 for a
+    plane-done or stop row), the angles (deg), the reason, and the worst vertex uncertainty
+    (fraction of the width; NaN before the first estimate) when it was made."""
+
+    batch: int
+    index: int
+    theta: float
+    phi_i: float
+    phi_r: float
+    reason: str
+    uncertainty: float = math.nan
+
+    @property
+    def is_point(self) -> bool:
+        return self.index >= 0
+
+
+def decisions_table(rows: Sequence[Decision]) -> np.ndarray:
+    """The decisions as a structured array of :data:`DECISION_DTYPE`."""
+    out = np.zeros(len(rows), DECISION_DTYPE)
+    for k, d in enumerate(rows):
+        out[k] = (
+            d.batch, d.index, d.theta, d.phi_i, d.phi_r, d.uncertainty,
+            d.reason.encode("utf-8")[:160],
+        )  # fmt: skip
+    return out
+
+
+def decisions_from_table(table: np.ndarray) -> list[Decision]:
+    """:func:`decisions_table` read back."""
+    out = []
+    for r in table:
+        reason = r["reason"]
+        reason = reason.decode("utf-8", "replace") if isinstance(reason, bytes) else str(reason)
+        out.append(
+            Decision(
+                int(r["batch"]), int(r["index"]), float(r["theta"]), float(r["phi_i"]),
+                float(r["phi_r"]), reason, float(r["uncertainty"]),
+            )
+        )  # fmt: skip
+    return out
+
+
+@dataclass
+class PlaneStatus:
+    """What the planner knows of one plane: its state (``survey``, ``sweeps``, ``estimate``,
+    ``done``), the last estimate (:class:`estimation.estimator.Estimate` or None), the worst
+    vertex uncertainty (fraction of the width), the joins that reproduce V, and why it is
+    done."""
+
+    theta: float
+    state: str = "survey"
+    estimate: object = None
+    uncertainty: float = math.nan
+    vertex_std: np.ndarray | None = None
+    reproducing: int = 0
+    done_reason: str = ""
+    undecided: bool = False
+
+
+@dataclass
+class _Plane:
+    theta: float
+    cells: dict[tuple[int, int], int] = field(default_factory=dict)  # (i, j) -> plan index
+    bins: dict[int, list[int]] = field(default_factory=dict)  # m -> indices, phi_i ascending
+
+
+class AdaptivePlanner:
+    """Chooses the next batch of an adaptive plan (see the module docstring).
+
+    ``limits``: what the goniometer reaches (only reachable points are chosen); ``motion``: the
+    motion model (the per-second rule and the projected time); ``noise_floor``: the absolute
+    noise of one V sample from the calibration (dark noise through the reference; 0: from the
+    data); ``estimate_budget_s``: the estimator's (counted-work) budget per estimate.
+    """
+
+    def __init__(
+        self,
+        plan: Plan,
+        limits: Limits | None = None,
+        motion: MotionParams | None = None,
+        *,
+        noise_floor: float = 0.0,
+        estimate_budget_s: float = 5.0,
+    ) -> None:
+        if plan.adaptive is None:
+            raise ValueError(f"plan '{plan.name}' is not adaptive")
+        self.plan = plan
+        self.settings: AdaptiveSettings = plan.adaptive
+        self.limits = limits or Limits()
+        self.motion = motion or MotionParams()
+        self.step = float(plan.step_deg)
+        self.noise_floor = max(float(noise_floor), 0.0)
+        self.estimate_budget_s = float(estimate_budget_s)
+        self.points: dict[int, PlanPoint] = {p.index: p for p in plan.points}
+        check = check_plan(plan, self.limits)
+        self.reachable_count = len(check.reachable)
+        self._planes: dict[float, _Plane] = {}
+        for p in check.reachable:
+            pl = self._planes.setdefault(p.theta_deg, _Plane(p.theta_deg))
+            i, j = self._ij(p.phi_i_deg), self._ij(p.phi_r_deg)
+            pl.cells[(i, j)] = p.index
+            pl.bins.setdefault(i + j + 2, []).append(p.index)
+        for pl in self._planes.values():
+            for m in pl.bins:
+                pl.bins[m].sort(key=lambda k: self.points[k].phi_i_deg)
+        self.thetas = [t for t in plan.thetas_deg if t in self._planes]
+        self.values: dict[int, float] = {}
+        self.decisions: list[Decision] = []
+        self._decided: set[int] = set()
+        self._swept: set[tuple[float, int]] = set()
+        self._surveyed: set[float] = set()
+        self._done: dict[float, str] = {}
+        self.status: dict[float, PlaneStatus] = {t: PlaneStatus(t) for t in self.thetas}
+        self.stop_reason: str = ""
+        self.last_position: PlanPoint | None = None
+        #: estimates made by :meth:`next_batch` not yet taken by :meth:`take_estimates`
+        self._new_estimates: list[tuple[float, object]] = []
+
+    # ------------------------------------------------------------------ state
+    def _ij(self, phi: float) -> int:
+        return int(round(phi / self.step)) - 1
+
+    @property
+    def stopped(self) -> bool:
+        return bool(self.stop_reason)
+
+    @property
+    def points_decided(self) -> int:
+        return len(self._decided)
+
+    def observe(self, index: int, value: float) -> None:
+        """A measured point: its plan index and V (NaN when it did not count)."""
+        self.values[int(index)] = float(value)
+        p = self.points.get(int(index))
+        if p is not None:
+            self.last_position = p
+
+    def preload(self, decisions: Iterable[Decision], points: np.ndarray | None = None) -> None:
+        """A resumed session: its recorded decisions and point rows (``plan_index``, ``V``,
+        ``status``), so the planner continues where the run stopped."""
+        for d in decisions:
+            self._record(d)
+        if points is not None:
+            for r in points:
+                v = float(r["V"]) if int(r["status"]) == 0 else math.nan
+                self.observe(int(r["plan_index"]), v)
+
+    def pending(self) -> list[PlanPoint]:
+        """Decided points not yet measured (after a resume: the rest of the last batch)."""
+        return [
+            self.points[d.index]
+            for d in self.decisions
+            if d.is_point and d.index not in self.values
+        ]
+
+    def _record(self, d: Decision) -> None:
+        self.decisions.append(d)
+        if d.is_point:
+            self._decided.add(d.index)
+            if d.reason.startswith("survey"):
+                self._surveyed.add(d.theta)
+            elif d.reason.startswith(("sweep", "seed")):
+                p = self.points[d.index]
+                self._swept.add((d.theta, self._ij(p.phi_i_deg) + self._ij(p.phi_r_deg) + 2))
+        elif d.reason.startswith("plane"):
+            self._done[d.theta] = d.reason
+            st = self.status.get(d.theta)
+            if st is not None:
+                st.state, st.done_reason = "done", d.reason
+                st.undecided = "undecided" in d.reason
+        elif d.reason.startswith("stop"):
+            self.stop_reason = d.reason
+
+    def take_estimates(self) -> list[tuple[float, object]]:
+        """The estimates (theta, Estimate) made since the last call (the engine publishes them)."""
+        out, self._new_estimates = self._new_estimates, []
+        return out
+
+    # ------------------------------------------------------------------ the next batch
+    def next_batch(self, elapsed_s: float = 0.0) -> list[Decision]:
+        """The next batch's rows (recorded here too); a batch without points (only plane-done
+        and stop rows) means the run is over (:attr:`stop_reason`)."""
+        if self.stopped:
+            return []
+        batch = 1 + max((d.batch for d in self.decisions), default=0)
+        out: list[Decision] = []
+        s = self.settings
+        left = None if s.max_points is None else s.max_points - len(self._decided)
+        if left is not None and left <= 0:
+            return self._stop(out, batch, f"stop: point budget reached ({s.max_points} points)")
+        if s.max_minutes is not None and elapsed_s >= 60.0 * s.max_minutes:
+            return self._stop(
+                out, batch, f"stop: time budget reached ({s.max_minutes:g} min of instrument time)"
+            )
+        for theta in self.thetas:
+            if theta in self._done:
+                continue
+            rows, done = self._plane_batch(theta, batch)
+            if rows:
+                if left is not None:
+                    rows = rows[:left]
+                for d in rows:
+                    self._record(d)
+                return out + rows
+            done_row = Decision(batch, -1, theta, math.nan, math.nan, done,
+                                self.status[theta].uncertainty)  # fmt: skip
+            self._record(done_row)
+            out.append(done_row)
+        undecided = [t for t in self.thetas if self.status[t].undecided]
+        why = "every plane done"
+        if undecided:
+            why += " (undecided: plane " + ", ".join(f"{t:g}" for t in undecided) + ")"
+        return self._stop(out, batch, f"stop: {why}")
+
+    def _stop(self, out: list[Decision], batch: int, reason: str) -> list[Decision]:
+        worst = [st.uncertainty for st in self.status.values() if math.isfinite(st.uncertainty)]
+        row = Decision(batch, -1, math.nan, math.nan, math.nan, reason,
+                       max(worst) if worst else math.nan)  # fmt: skip
+        self._record(row)
+        return out + [row]
+
+    def _row(self, batch: int, index: int, reason: str, theta: float) -> Decision:
+        p = self.points[index]
+        u = self.status[theta].uncertainty
+        return Decision(batch, index, p.theta_deg, p.phi_i_deg, p.phi_r_deg, reason, u)
+
+    def _plane_batch(self, theta: float, batch: int) -> tuple[list[Decision], str]:
+        """This plane's next rows, or ([], why the plane is done)."""
+        pl = self._planes[theta]
+        st = self.status[theta]
+        if theta not in self._surveyed:
+            st.state = "survey"
+            return self._survey(pl, batch), ""
+        waiting = [k for k in self._decided if k not in self.values]
+        if waiting:  # the caller measures a batch before asking again
+            return [], "plane waits for its points"
+        rows = self._sweeps(pl, batch)
+        if rows:
+            st.state = "sweeps"
+            return rows, ""
+        rows = self._edges(pl, batch)
+        if rows:
+            st.state = "sweeps"
+            return rows, ""
+        st.state = "estimate"
+        return self._estimate_step(pl, batch)
+
+    # ---- 1. survey
+    def _survey(self, pl: _Plane, batch: int) -> list[Decision]:
+        rows = []
+        for m in sorted(pl.bins):
+            k = pl.bins[m][-1]  # the largest phi_i: nearest retro-reflection
+            rows.append(self._row(batch, k, f"survey h={m * self.step / 2:g}", pl.theta))
+        k = self.thetas.index(pl.theta)
+        if k > 0:  # seeded from the plane before: its facets' bins swept at once
+            prev = self.thetas[k - 1]
+            for m in sorted(mm for t, mm in self._swept if t == prev):
+                if m not in pl.bins:
+                    continue
+                reason = f"seed from plane {prev:g}: sweep h={m * self.step / 2:g}"
+                for idx in self._coarse(pl.bins[m]):
+                    if idx != pl.bins[m][-1]:
+                        rows.append(self._row(batch, idx, reason, pl.theta))
+        return rows
+
+    # ---- noise
+    def _floor(self, pl: _Plane) -> float:
+        """The absolute noise of one sample: the calibration's, or from the survey's zeros."""
+        vals = np.array([self.values.get(pl.bins[m][-1], math.nan) for m in pl.bins])
+        vals = vals[np.isfinite(vals)]
+        if vals.size == 0:
+            return self.noise_floor
+        top = float(np.max(np.abs(vals)))
+        low = np.abs(vals[np.abs(vals) < 0.02 * top])
+        data = 1.4826 * float(np.median(low)) if low.size >= 8 else 0.0
+        return max(self.noise_floor, data)
+
+    def _bin_values(self, pl: _Plane, m: int) -> tuple[list[int], np.ndarray]:
+        idx = [k for k in pl.bins[m] if k in self.values and math.isfinite(self.values[k])]
+        return idx, np.array([self.values[k] for k in idx])
+
+    def _hot_bins(self, pl: _Plane) -> list[int]:
+        floor = self._floor(pl)
+        tops = {}
+        for m in pl.bins:
+            _, v = self._bin_values(pl, m)
+            if v.size:
+                tops[m] = float(v.max())
+        if not tops:
+            return []
+        top = max(tops.values())
+        thr = max(HOT_SIGMA * floor, HOT_FRACTION * top)
+        return sorted(m for m, v in tops.items() if v > thr)
+
+    # ---- 2. sweeps
+    def _coarse(self, idx: list[int]) -> list[int]:
+        every = max(int(self.settings.sweep_every), 1)
+        pick = idx[::every]
+        if idx[-1] not in pick:
+            pick.append(idx[-1])
+        return pick
+
+    def _sweeps(self, pl: _Plane, batch: int) -> list[Decision]:
+        rows = []
+        for m in self._hot_bins(pl):
+            if (pl.theta, m) in self._swept:
+                continue
+            reason = f"sweep h={m * self.step / 2:g}"
+            rows += [
+                self._row(batch, k, reason, pl.theta)
+                for k in self._coarse(pl.bins[m])
+                if k not in self._decided
+            ]
+            self._swept.add((pl.theta, m))
+        return rows
+
+    # ---- 3. shadow edges
+    def _edges(self, pl: _Plane, batch: int) -> list[Decision]:
+        floor = self._floor(pl)
+        rows = []
+        for m in sorted(mm for t, mm in self._swept if t == pl.theta):
+            order = pl.bins[m]
+            pos = {k: n for n, k in enumerate(order)}
+            idx, v = self._bin_values(pl, m)
+            if v.size < 2:
+                continue
+            d = float(v.max())
+            for a, b, va, vb in zip(idx[:-1], idx[1:], v[:-1], v[1:], strict=True):
+                na, nb = pos[a], pos[b]
+                if nb - na <= 1:
+                    continue
+                sig = floor + REL_GUESS * max(abs(va), abs(vb))
+                if abs(va - vb) > max(EDGE_SIGMA * sig, EDGE_FRACTION * d):
+                    k = order[(na + nb) // 2]
+                    if k in self._decided:
+                        continue
+                    pa, pb = self.points[a].phi_i_deg, self.points[b].phi_i_deg
+                    reason = f"edge bisect h={m * self.step / 2:g} between phi_i {pa:g} and {pb:g}"
+                    rows.append(self._row(batch, k, reason, pl.theta))
+        return rows
+
+    # ---- 4. the estimate
+    def grid(self, theta: float) -> np.ndarray:
+        """The plane's V on the (G, G) grid [phi_i, phi_r], NaN where not measured."""
+        from estimation.grid import check_step
+
+        g = check_step(self.step)
+        V = np.full((g, g), np.nan)
+        for (i, j), k in self._planes[theta].cells.items():
+            v = self.values.get(k)
+            if v is not None and math.isfinite(v):
+                V[i, j] = v
+        return V
+
+    def estimate(self, theta: float):
+        """The estimator on the plane's V (deterministic: counted work, a loose clock guard)."""
+        from estimation.estimator import EstimateOptions, estimate_profile
+
+        opts = EstimateOptions(
+            time_budget_s=self.estimate_budget_s,
+            guard_s=max(60.0, 8 * self.estimate_budget_s),
+            uncertainty=False,
+        )
+        return estimate_profile(self.grid(theta), self.step, opts)
+
+    def _estimate_step(self, pl: _Plane, batch: int) -> tuple[list[Decision], str]:
+        from estimation.errors import InputError
+        from estimation.forward import visible_measure
+
+        st = self.status[pl.theta]
+        try:
+            est = self.estimate(pl.theta)
+        except InputError as exc:
+            return [], f"plane {pl.theta:g} done: {exc}"
+        st.estimate = est
+        self._new_estimates.append((pl.theta, est))
+        if est.profile is None:
+            return [], f"plane {pl.theta:g} done: no profile found"
+        if len(est.faces) > ROUGH_FACES:
+            return [], (
+                f"plane {pl.theta:g} done: rough ({len(est.faces)} faces): d(h) and V measured "
+                "to the noise along every face's sweep"
+            )
+        prof = est.profile
+        V = self.grid(pl.theta)
+        floor, rel = est.noise
+        top = float(np.nanmax(V))
+        floor = max(floor, self.noise_floor, 1e-6 * top)
+        rel = rel if rel > 0 else 0.0
+        Vb = visible_measure(prof, self.step)
+        sigma = floor + rel * np.abs(Vb)
+        cand = self._candidates(pl)
+        alts = [a for a in est.alternatives if not _same(a, prof)]
+        st.reproducing = max(int(est.joins_reproducing), 1 + len(alts)) if alts else 1
+        cov, A = _vertex_covariance(prof, V, sigma, self.step)
+        stds = _vertex_stds(cov, A) / prof.width
+        st.vertex_std = stds
+        st.uncertainty = float(stds.max()) if stds.size else math.nan
+        target = self.settings.target
+        if alts:
+            rows = self._disagreement(pl, batch, prof, alts, sigma, cand)
+            if rows:
+                return rows, ""
+            where = self._unreachable_disagreement(pl, prof, alts, sigma)
+            st.undecided = True
+            if where:
+                return [], (
+                    f"plane {pl.theta:g} done: undecided: {st.reproducing} joins reproduce V; "
+                    f"they differ only at pairs the arms cannot reach: {where}"
+                )
+            return [], (
+                f"plane {pl.theta:g} done: undecided: {st.reproducing} joins reproduce V and "
+                "no pair of the grid tells them apart"
+            )
+        if st.uncertainty <= target:
+            return [], (
+                f"plane {pl.theta:g} done: target reached: one join, worst vertex uncertainty "
+                f"{100 * st.uncertainty:.2f} % of the width <= {100 * target:g} %"
+            )
+        rows = self._uncertainty_points(pl, batch, prof, cov, A, Vb, sigma, cand, stds)
+        if rows:
+            return rows, ""
+        return [], (
+            f"plane {pl.theta:g} done: no reachable point reduces the uncertainty further "
+            f"(worst vertex {100 * st.uncertainty:.2f} % of the width)"
+        )
+
+    def _candidates(self, pl: _Plane) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+        """Reachable points of the plane not decided yet: (plan indices, i, j)."""
+        items = [(k, i, j) for (i, j), k in pl.cells.items() if k not in self._decided]
+        if not items:
+            return np.zeros(0, int), np.zeros(0, int), np.zeros(0, int)
+        arr = np.array(items, dtype=int)
+        return arr[:, 0], arr[:, 1], arr[:, 2]
+
+    def _disagreement(self, pl, batch, prof, alts, sigma, cand) -> list[Decision]:
+        from estimation.forward import visible_measure
+
+        idx, ii, jj = cand
+        if idx.size == 0:
+            return []
+        Vb = visible_measure(prof, self.step)
+        D = np.zeros(idx.size)
+        for a in alts:
+            Va = visible_measure(a, self.step)
+            D = np.maximum(D, np.abs(Va[ii, jj] - Vb[ii, jj]) / sigma[ii, jj])
+        order = np.argsort(-D, kind="stable")
+        n = len(alts) + 1
+        rows = []
+        for t in order[: self.settings.batch_points]:
+            if D[t] <= DISAGREE_SIGMA:
+                break
+            rows.append(
+                self._row(batch, int(idx[t]), f"disagreement of joins ({n} reproduce V; "
+                          f"{D[t]:.1f} sigma)", pl.theta)
+            )  # fmt: skip
+        return rows
+
+    def _unreachable_disagreement(self, pl, prof, alts, sigma) -> str:
+        """Where on the grid outside the reachable pairs the joins differ (the pairs that would
+        decide), as text; '' when nowhere."""
+        from estimation.forward import visible_measure
+
+        Vb = visible_measure(prof, self.step)
+        D = np.zeros_like(Vb)
+        for a in alts:
+            D = np.maximum(D, np.abs(visible_measure(a, self.step) - Vb) / sigma)
+        reach = np.zeros(Vb.shape, bool)
+        for i, j in pl.cells:
+            reach[i, j] = reach[j, i] = True
+        D[reach] = 0.0
+        bad = np.argwhere(D > DISAGREE_SIGMA)
+        if bad.size == 0:
+            return ""
+        bad = bad[bad[:, 0] <= bad[:, 1]] if (bad[:, 0] <= bad[:, 1]).any() else bad
+        top = bad[np.argsort(-D[bad[:, 0], bad[:, 1]], kind="stable")[:4]]
+        s = self.step
+        pairs = ", ".join(f"({(i + 1) * s:g}, {(j + 1) * s:g})" for i, j in top)
+        sep = np.abs(bad[:, 0] - bad[:, 1]) * s
+        why = []
+        if (sep < self.limits.min_separation_deg).any():
+            why.append(f"arm separation < {self.limits.min_separation_deg:g} deg")
+        if (sep >= self.limits.min_separation_deg).any():
+            why.append("outside the arm limits")
+        return f"(phi_i, phi_r) = {pairs} ({len(bad)} pairs; {', '.join(why)})"
+
+    def _uncertainty_points(self, pl, batch, prof, cov, A, Vb, sigma, cand, stds) -> list[Decision]:
+        """Greedy: the point that shrinks the worst vertex's variance most per second of
+        motion from where the arms are (then from that point), the covariance updated after
+        each pick (rank one)."""
+        idx, ii, jj = cand
+        if idx.size == 0 or cov is None:
+            return []
+        J = _jacobian(prof, self.step)[:, ii, jj].T  # (n, P)
+        sig2 = sigma[ii, jj] ** 2
+        C = cov.copy()
+        here = self.last_position
+        xyz = coords([self.points[int(k)] for k in idx])
+        per = self.motion.per_point_s
+        taken = np.zeros(idx.size, bool)
+        rows = []
+        w = prof.width
+        for _ in range(self.settings.batch_points):
+            vs = _vertex_stds(C, A)
+            k = int(np.argmax(vs))
+            if vs[k] / w <= self.settings.target:
+                break
+            U = A[k] @ C  # (2, P)
+            num = np.sum((J @ U.T) ** 2, axis=1)  # ||A_k C J_c||^2
+            den = sig2 + np.einsum("np,pq,nq->n", J, C, J)
+            gain = num / den
+            if here is not None:
+                a = np.array([[here.theta_deg, here.phi_i_deg, here.phi_r_deg]])
+                t = per + move_costs(np.repeat(a, len(xyz), 0), xyz, self.motion)
+            else:
+                t = np.full(idx.size, per)
+            score = np.where(taken, -1.0, gain / np.maximum(t, 1e-3))
+            c = int(np.argmax(score))
+            if score[c] <= 1e-12 * vs[k] ** 2 or gain[c] <= 1e-6 * vs[k] ** 2:
+                break
+            taken[c] = True
+            Jc = J[c]
+            CJ = C @ Jc
+            C = C - np.outer(CJ, CJ) / (sig2[c] + Jc @ CJ)
+            reason = f"vertex uncertainty: vertex {k} at {100 * vs[k] / w:.2f} % of the width"
+            rows.append(self._row(batch, int(idx[c]), reason, pl.theta))
+            here = self.points[int(idx[c])]
+        return rows
+
+    # ------------------------------------------------------------------ the report
+    def projected_points(self) -> int:
+        """Points still to measure until the stop, projected (for the ETA): the pending ones,
+        a batch per halving of the worst uncertainty above the target, and for each plane not
+        started as many as the planes before took."""
+        if self.stopped:
+            return len(self.pending())
+        n = len(self.pending())
+        target = self.settings.target
+        per_plane = []
+        for t in self.thetas:
+            st = self.status[t]
+            used = sum(1 for d in self.decisions if d.is_point and d.theta == t)
+            if t in self._done:
+                per_plane.append(used)
+            elif math.isfinite(st.uncertainty) and st.uncertainty > target:
+                n += self.settings.batch_points * math.ceil(math.log2(st.uncertainty / target))
+        avg = int(np.mean(per_plane)) if per_plane else 0
+        for t in self.thetas:
+            if t not in self._done and t not in self._surveyed:
+                n += avg or len(self._planes[t].bins) * 2
+        if self.settings.max_points is not None:
+            n = min(n, max(self.settings.max_points - len(self._decided), 0) + len(self.pending()))
+        return n
+
+    def summary(self) -> dict:
+        """A JSON-ready summary: points decided and measured, why it stopped, per plane."""
+        return {
+            "points_decided": len(self._decided),
+            "points_measured": len(self.values),
+            "candidates_reachable": self.reachable_count,
+            "stop_reason": self.stop_reason,
+            "planes": {
+                f"{t:g}": {
+                    "state": st.state,
+                    "uncertainty": st.uncertainty,
+                    "joins_reproducing": st.reproducing,
+                    "undecided": st.undecided,
+                    "done": st.done_reason,
+                }
+                for t, st in self.status.items()
+            },
+        }
+
+
+# ---------------------------------------------------------------------- linearised uncertainty
+def _same(a, b, tol: float = 1e-9) -> bool:
+    return a.x.shape == b.x.shape and bool(
+        np.allclose(a.x - a.x[0], b.x - b.x[0], atol=tol * b.width)
+        and np.allclose(a.z - a.z[0], b.z - b.z[0], atol=tol * b.width)
+    )
+
+
+def _params(prof) -> tuple[np.ndarray, np.ndarray]:
+    dx, dz = np.diff(prof.x), np.diff(prof.z)
+    return np.hypot(dx, dz), np.arctan2(dx, -dz)  # lengths, normal angles (rad)
+
+
+def _from_params(L: np.ndarray, a: np.ndarray):
+    from estimation.profile import Profile
+
+    w = np.stack([L * np.sin(a), -L * np.cos(a)], 1)
+    v = np.vstack([[0.0, 0.0], np.cumsum(w, 0)])
+    return Profile(v[:, 0], v[:, 1])
+
+
+def _jacobian(prof, step: float) -> np.ndarray:
+    """dV/dparam on the whole grid, (P, G, G): the facets' lengths then their normals
+    (one-sided differences small enough to keep every normal inside its bin)."""
+    from estimation.forward import visible_measure
+
+    L, a = _params(prof)
+    base = visible_measure(_from_params(L, a), step)
+    n = L.size
+    out = np.empty((2 * n,) + base.shape)
+    dl = 1e-4 * float(L.sum())
+    da = math.radians(0.01 * step)
+    for k in range(n):
+        L2 = L.copy()
+        L2[k] += dl
+        out[k] = (visible_measure(_from_params(L2, a), step) - base) / dl
+        a2 = a.copy()
+        a2[k] += da
+        out[n + k] = (visible_measure(_from_params(L, a2), step) - base) / da
+    return out
+
+
+def _vertex_covariance(prof, V: np.ndarray, sigma: np.ndarray, step: float):
+    """(covariance of the parameters, per-vertex 2×P Jacobians) from the measured cells of V;
+    the normals also known to their half-vector bin (a uniform prior of width s/2)."""
+    L, a = _params(prof)
+    n = L.size
+    J = _jacobian(prof, step)
+    mask = np.isfinite(V)
+    Jm = J[:, mask] / sigma[mask]  # (P, m)
+    F = Jm @ Jm.T
+    prior = math.radians(step / 2.0) / math.sqrt(12.0)
+    F[n:, n:] += np.eye(n) / prior**2
+    F += np.eye(2 * n) / float(L.sum()) ** 2  # every length known within the width
+    try:
+        C = np.linalg.inv(F)
+    except np.linalg.LinAlgError:
+        C = np.linalg.pinv(F)
+    C = 0.5 * (C + C.T)
+    # vertex k = sum_{l<k} L_l e(a_l): d/dL_l = e(a_l), d/da_l = L_l (cos a_l, sin a_l)
+    e = np.stack([np.sin(a), -np.cos(a)], 1)
+    de = np.stack([L * np.cos(a), L * np.sin(a)], 1)
+    A = np.zeros((n + 1, 2, 2 * n))
+    for k in range(1, n + 1):
+        A[k, :, :k] = e[:k].T
+        A[k, :, n : n + k] = de[:k].T
+    return C, A
+
+
+def _vertex_stds(C: np.ndarray | None, A: np.ndarray) -> np.ndarray:
+    """Per vertex: the standard uncertainty along its worst direction (length unit)."""
+    if C is None:
+        return np.zeros(0)
+    cov = np.einsum("kip,pq,kjq->kij", A, C, A)
+    return np.sqrt(np.maximum(np.linalg.eigvalsh(cov)[:, -1], 0.0))
+
+
+def run_virtual(
+    planner: AdaptivePlanner,
+    measure: Callable[[PlanPoint], float],
+    order: Callable[[list[PlanPoint]], list[PlanPoint]] | None = None,
+    clock: Callable[[], float] | None = None,
+) -> list[PlanPoint]:
+    """Drive ``planner`` with ``measure(point) -> V`` until it stops (benchmarks, the dry run of
+    an adaptive plan on a virtual sample); returns the points in measuring order. ``order``
+    orders each batch (default: as chosen); ``clock`` gives the elapsed instrument time (s)."""
+    route: list[PlanPoint] = []
+    while True:
+        todo = planner.pending()
+        if not todo:
+            planner.next_batch(clock() if clock is not None else 0.0)
+            if planner.stopped and not planner.pending():
+                return route
+            todo = planner.pending()
+        if order is not None:
+            todo = order(todo)
+        for p in todo:
+            planner.observe(p.index, measure(p))
+            route.append(p)
