@@ -565,7 +565,6 @@ class RunEngine:
                 todo = pl.pending()
                 if not todo:
                     if pl.stopped:
-                        self._log(f"adaptive plan: {pl.stop_reason}")
                         return
                     raise RuntimeError("the adaptive planner chose no point and did not stop")
             try:
@@ -610,9 +609,6 @@ class RunEngine:
         what = ", ".join(f"{v} {k}" for k, v in kinds.items())
         if n:
             self._log(f"adaptive batch {rows[0].batch}: {n} points ({what})")
-        for r in rows:
-            if not r.is_point and r.reason.startswith("plane"):
-                self._log(f"adaptive: {r.reason}")
 
     def _publish_planner_estimate(self, theta: float, est: Any) -> None:
         if est is None or getattr(est, "profile", None) is None:

@@ -13,7 +13,7 @@ from collections.abc import Callable
 from rich.console import Console
 from rich.progress import BarColumn, MofNCompleteColumn, Progress, TextColumn, TimeElapsedColumn
 
-from app.documents import Document, EstimateDoc, LogDoc, PointDoc, StartDoc, StopDoc
+from app.documents import DecisionDoc, Document, EstimateDoc, LogDoc, PointDoc, StartDoc, StopDoc
 from app.plans.check import format_duration
 
 
@@ -31,6 +31,7 @@ class ProgressConsumer:
         self.total = 0
         self.done = 0
         self.estimates = 0
+        self.decisions = 0
         self._t0 = time.monotonic()
         self._last_eta = 0.0
 
@@ -105,5 +106,27 @@ class ProgressConsumer:
                     f"live estimate after {doc.point_count} points (theta {doc.theta_deg:g}): "
                     f"{max(len(doc.x) - 1, 0)} facets{rms}"
                 )
+            elif isinstance(doc, DecisionDoc):
+                self.decisions += 1
+                n = sum(1 for r in doc.rows if r.index >= 0)
+                kinds: dict[str, int] = {}
+                for r in doc.rows:
+                    if r.index >= 0:
+                        key = r.reason.split(":")[0].split(" h=")[0].split(" (")[0]
+                        kinds[key] = kinds.get(key, 0) + 1
+                what = ", ".join(f"{v} {k}" for k, v in kinds.items())
+                unc = doc.uncertainty
+                line = f"adaptive batch {doc.batch}: {n} points" + (f" ({what})" if what else "")
+                if unc == unc:
+                    line += f"; worst vertex uncertainty {100 * unc:.2f} % of the width"
+                if doc.projected_s == doc.projected_s and not doc.stop_reason:
+                    line += f"; projected to stop in {format_duration(doc.projected_s)}"
+                self.note(line)
+                for r in doc.rows:
+                    if r.index < 0:
+                        self.note(f"adaptive: {r.reason}")
+                if self._progress is not None and n:
+                    self.total = max(self.total, self.done + n)
+                    self._progress.update(self._task, total=self.total)
             elif isinstance(doc, StopDoc) and self._progress is not None:
                 self._progress.update(self._task, completed=self.done, eta="0 s")

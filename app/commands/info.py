@@ -70,6 +70,30 @@ def summary(path: Path) -> dict[str, Any]:
         "calibration_missing": [k for k in NEEDED if k not in s.calibration],
         "calibration_applied": s.calibration_applied,
         "calibrated_points": int(np.isfinite(s.points["V"]).sum()) if len(s.points) else 0,
+        "adaptive": _adaptive(s),
+    }
+
+
+def _adaptive(s) -> dict[str, Any] | None:
+    """An adaptive session's decisions: batches, points decided, why it stopped, per plane."""
+    if s.decisions is None:
+        return None
+
+    def txt(v) -> str:
+        return v.decode("utf-8", "replace") if isinstance(v, bytes) else str(v)
+
+    reasons = [txt(r) for r in s.decisions["reason"]]
+    points = [r for r, i in zip(reasons, s.decisions["index"], strict=True) if int(i) >= 0]
+    kinds: dict[str, int] = {}
+    for r in points:
+        key = r.split(":")[0].split(" h=")[0].split(" (")[0]
+        kinds[key] = kinds.get(key, 0) + 1
+    return {
+        "batches": int(s.decisions["batch"].max()) if len(s.decisions) else 0,
+        "points_decided": len(points),
+        "by_reason": kinds,
+        "stop_reason": next((r for r in reasons if r.startswith("stop")), ""),
+        "planes": [r for r in reasons if r.startswith("plane")],
     }
 
 
@@ -141,6 +165,17 @@ def run(args: argparse.Namespace) -> int:
     ]
     if info["estimates"]:
         rows.append(("estimates", str(info["estimates"])))
+    a = info.get("adaptive")
+    if a is not None:
+        kinds = ", ".join(f"{v} {k}" for k, v in a["by_reason"].items())
+        rows.append(
+            (
+                "adaptive",
+                f"{a['batches']} batches, {a['points_decided']} points decided ({kinds}); "
+                + (a["stop_reason"] or "not stopped (resume it)"),
+            )
+        )
+        rows += [("", p) for p in a["planes"]]
     rows.extend(_calibration_rows(info))
     for k, v in rows:
         print(f"{k:<11} {v}")

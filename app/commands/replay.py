@@ -77,6 +77,16 @@ def run(args: argparse.Namespace) -> int:
             "x": list(e.x),
             "z": list(e.z),
         }
+    if s.decisions is not None:
+        rows = [r for r in s.decisions]
+        summary["adaptive"] = {
+            "batches": int(max((int(r["batch"]) for r in rows), default=0)),
+            "points_decided": sum(1 for r in rows if int(r["index"]) >= 0),
+            "stopped": next(
+                (_txt(r["reason"]) for r in rows if _txt(r["reason"]).startswith("stop")), ""
+            ),
+            "planes": [_txt(r["reason"]) for r in rows if _txt(r["reason"]).startswith("plane")],
+        }
     if args.json:
         print(json.dumps(summary, indent=2))
     else:
@@ -87,4 +97,16 @@ def run(args: argparse.Namespace) -> int:
             le = summary["last_estimate"]
             line += f"; last: {le['facets']} facets, residual rms {le['residual_rms']:.3g}"
         print(line)
+        if "adaptive" in summary:
+            a = summary["adaptive"]
+            print(
+                f"adaptive: {a['batches']} batches, {a['points_decided']} points decided; "
+                f"{a['stopped'] or 'not stopped'}"
+            )
+            for p in a["planes"]:
+                print(f"  {p}")
     return 0
+
+
+def _txt(v) -> str:
+    return v.decode("utf-8", "replace") if isinstance(v, bytes) else str(v)

@@ -18,7 +18,15 @@ import uuid
 from collections.abc import Callable
 from pathlib import Path
 
-from app.documents import Document, EstimateDoc, LogDoc, PointDoc, StartDoc, StopDoc
+from app.documents import (
+    DecisionDoc,
+    Document,
+    EstimateDoc,
+    LogDoc,
+    PointDoc,
+    StartDoc,
+    StopDoc,
+)
 from app.session import read_session
 from app.session.reader import Session
 
@@ -74,10 +82,16 @@ class SessionReplay:
             )
         )  # fmt: skip
         logs = sorted(s.log)
-        k = 0
+        batches = _decision_batches(s)
+        k = b = 0
         wall0 = time.monotonic()
         for row in pts:
             t = float(row["time"])
+            while b < len(batches) and (
+                batches[b][0] <= t or int(row["plan_index"]) in batches[b][2]
+            ):
+                self._emit(self._decision_doc(batches[b]))
+                b += 1
             while k < len(logs) and logs[k][0] <= t:
                 self._emit(LogDoc(self.uid, self._next(), logs[k][0], logs[k][2], logs[k][1]))
                 k += 1
@@ -87,6 +101,8 @@ class SessionReplay:
                 if delay > 0:
                     time.sleep(delay)
             self._emit(_point_doc(self.uid, self._next(), row))
+        for batch in batches[b:]:
+            self._emit(self._decision_doc(batch))
         for t, level, msg in logs[k:]:
             self._emit(LogDoc(self.uid, self._next(), t, msg, level))
         if before_stop is not None:
@@ -97,6 +113,32 @@ class SessionReplay:
         self.stopped = True
         self._emit(stop)
         return stop
+
+    def _decision_doc(self, batch: tuple) -> DecisionDoc:
+        t, rows, _ = batch
+        stop = next((r.reason for r in rows if r.reason.startswith("stop")), "")
+        worst = [r.uncertainty for r in rows if math.isfinite(r.uncertainty)]
+        return DecisionDoc(
+            self.uid, self._next(), t, rows[0].batch, tuple(rows),
+            max(worst) if worst else math.nan, math.nan, stop,
+        )  # fmt: skip
+
+
+def _decision_batches(s: Session) -> list[tuple[float, list, set[int]]]:
+    """The session's adaptive decisions grouped by batch: (time, rows, plan indices)."""
+    if s.decisions is None or not len(s.decisions):
+        return []
+    from app.plans.adaptive import decisions_from_table
+
+    rows = decisions_from_table(s.decisions)
+    out: list[tuple[float, list, set[int]]] = []
+    for r, t in zip(rows, s.decisions["time"], strict=True):
+        if not out or out[-1][1][0].batch != r.batch:
+            out.append((float(t), [], set()))
+        out[-1][1].append(r)
+        if r.index >= 0:
+            out[-1][2].add(r.index)
+    return out
 
 
 def _point_doc(uid: str, seq: int, row) -> PointDoc:
