@@ -78,8 +78,10 @@ EDGE_FRACTION = 0.01
 #: fraction of the plane's largest V.
 HOT_SIGMA = 5.0
 HOT_FRACTION = 0.01
-#: Joins "disagree" at a point where their V differ by more than this many sigma.
-DISAGREE_SIGMA = 3.0
+#: Joins "disagree" at a point where their V differ by more than this many sigma of one sample
+#: (below 3: the raster tells such joins apart by many small differences, so they are measured
+#: until the estimator keeps one join or none are left).
+DISAGREE_SIGMA = 1.0
 #: Faces above which the estimate is in the rough regime (the join search takes at most 16).
 ROUGH_FACES = 16
 
@@ -536,7 +538,7 @@ class AdaptivePlanner:
         order = np.argsort(-D, kind="stable")
         n = len(alts) + 1
         rows = []
-        for t in order[: self.settings.batch_points]:
+        for t in order[: 2 * self.settings.batch_points]:
             if D[t] <= DISAGREE_SIGMA:
                 break
             rows.append(

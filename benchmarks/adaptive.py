@@ -1,0 +1,197 @@
+"""The adaptive plan against the 1° raster (issue 16 goals).
+
+Virtual samples from the experiment's generator (estimation/experiment.py ``random_section``,
+3–8 facets, seeds from ``SeedSequence(--seed)`` as ``microbrdf experiment`` draws them). A sample
+counts when a two-arm goniometer's data decide it: the 1° raster (the ``paper`` plan's reachable
+pairs, |phi_i − phi_r| ≥ 6°, both in 5°–175°) with 1 % noise estimates it within 2 % of the width.
+For each of the first ``--samples`` such samples the adaptive plan runs on the **simulated
+instrument** (emulated devices, the run service of ``acquire``, 1 % detector noise, fast clock),
+and the final estimate (the one ``estimate SESSION.h5`` makes) is compared with the truth.
+
+Printed per sample and as median / worst: the vertex error (fraction of the width), the points
+measured and their fraction of the raster's reachable points, why it stopped, and the time a
+complete run would take in ``real`` mode with ``config/hardware-example.toml``'s motion model
+(the measured route's moves + per point settle, integration and overhead, + the planner's
+estimates as timed here).
+
+    .venv/bin/python benchmarks/adaptive.py [--samples 20] [--seed 0] [--virtual]
+
+``--virtual`` measures with the forward model and the same noise instead of the instrument
+(faster; the same planner).
+"""
+
+from __future__ import annotations
+
+import argparse
+import os
+import sys
+import tempfile
+import time
+from pathlib import Path
+
+import numpy as np
+
+ROOT = Path(__file__).resolve().parents[1]
+sys.path.insert(0, str(ROOT))
+from common.blas import pin_blas  # noqa: E402
+
+pin_blas()
+
+from app.config import load_config  # noqa: E402
+from app.plans.adaptive import AdaptivePlanner, run_virtual  # noqa: E402
+from app.plans.check import Limits, route_time  # noqa: E402
+from app.plans.model import adaptive_plan  # noqa: E402
+from estimation.estimator import EstimateOptions, estimate_profile  # noqa: E402
+from estimation.experiment import instrument_mask, random_section  # noqa: E402
+from estimation.forward import visible_measure  # noqa: E402
+
+STEP = 1.0
+
+
+def vertex_error(est, truth) -> float:
+    """Max vertex distance / width after both start at (0, 0); inf for another vertex count."""
+    if est is None:
+        return float("inf")
+    e, t = est.normalised(), truth.normalised()
+    b = np.stack([e.x - e.x[0], e.z - e.z[0]], 1)
+    a = np.stack([t.x - t.x[0], t.z - t.z[0]], 1)
+    return float(np.abs(a - b).max()) if a.shape == b.shape else float("inf")
+
+
+def raster_error(prof, rng) -> tuple[float, int]:
+    V = visible_measure(prof, STEP)
+    data = V * (1 + 0.01 * rng.standard_normal(V.shape))
+    phi = np.arange(1, V.shape[0] + 1) * STEP
+    reach = instrument_mask(STEP) & (phi[:, None] < phi[None, :])
+    data[~reach] = np.nan
+    try:
+        est = estimate_profile(data, STEP, EstimateOptions(time_budget_s=5.0, guard_s=60.0))
+    except Exception:
+        return float("inf"), int(reach.sum())
+    return vertex_error(est.profile, prof), int(reach.sum())
+
+
+def run_instrument(prof, seed: int, tmp: Path, k: int):
+    """One adaptive run on the simulated instrument; (final profile, planner, route, seconds)."""
+    from app.run.estimate_job import estimate_plane
+    from app.run.service import RunRequest, prepare_run
+    from app.session import read_session
+    from app.session_estimate import session_grids
+    from app.sim_instrument import SimulatedInstrument
+    from calibration.records import CalibrationStore
+
+    store = CalibrationStore(tmp / "cal")
+    path = tmp / f"s{k}.h5"
+    t0 = time.perf_counter()
+    with SimulatedInstrument(prof, noise_rel=0.01, seed=seed, acceptance_deg=STEP) as inst:
+        run = prepare_run(
+            inst,
+            RunRequest(adaptive_plan(STEP), path, estimate_every=0),
+            store=store,
+            say=lambda _m: None,
+        )
+        run.start()
+        run.wait()
+        run.close()
+        planner = run.engine.planner
+    dt = time.perf_counter() - t0
+    s = read_session(path)
+    step, grids = session_grids(s)
+    est = estimate_plane(grids[90.0], step)
+    route = [planner.points[int(i)] for i in s.points["plan_index"]]
+    return est.profile, planner, route, dt
+
+
+def run_virtual_sample(prof, rng):
+    V = visible_measure(prof, STEP)
+    noise = rng.standard_normal(V.shape)
+    planner = AdaptivePlanner(adaptive_plan(STEP), Limits())
+
+    def measure(p):
+        i, j = int(round(p.phi_i_deg / STEP)) - 1, int(round(p.phi_r_deg / STEP)) - 1
+        return float(V[i, j] * (1 + 0.01 * noise[i, j]))
+
+    t0 = time.perf_counter()
+    route = run_virtual(planner, measure)
+    from app.run.estimate_job import estimate_plane
+
+    est = estimate_plane(planner.grid(90.0), STEP)
+    return est.profile, planner, route, time.perf_counter() - t0
+
+
+def main() -> None:
+    ap = argparse.ArgumentParser()
+    ap.add_argument("--samples", type=int, default=20)
+    ap.add_argument("--seed", type=int, default=0)
+    ap.add_argument("--virtual", action="store_true")
+    ap.add_argument("--max-tries", type=int, default=80)
+    args = ap.parse_args()
+    hw = load_config(ROOT / "config" / "hardware-example.toml")
+    motion = hw.motion()
+    seeds = np.random.SeedSequence(args.seed).generate_state(args.max_tries)
+    rows = []
+    skipped = 0
+    with tempfile.TemporaryDirectory() as tmpd:
+        tmp = Path(tmpd)
+        os.environ["MICROBRDF_DATA_DIR"] = str(tmp)
+        for k, seed in enumerate(seeds):
+            if len(rows) >= args.samples:
+                break
+            rng = np.random.default_rng(int(seed))
+            prof = random_section(rng, STEP)
+            r_err, reachable = raster_error(prof, np.random.default_rng(int(seed) + 1))
+            if not r_err <= 0.02:
+                skipped += 1
+                continue
+            t_est0 = time.process_time()
+            if args.virtual:
+                est, planner, route, wall = run_virtual_sample(
+                    prof, np.random.default_rng(int(seed) + 2)
+                )
+            else:
+                est, planner, route, wall = run_instrument(prof, int(seed) + 2, tmp, k)
+            cpu = time.process_time() - t_est0
+            err = vertex_error(est, prof)
+            move_s, _ = route_time(route, motion)
+            real_s = move_s + len(route) * motion.per_point_s + cpu
+            stop = planner.stop_reason
+            plane = planner.status[90.0]
+            rows.append((prof.n_facets, err, r_err, len(route), reachable, real_s, wall, stop,
+                         plane.done_reason))  # fmt: skip
+            print(
+                f"sample {len(rows):2d} (seed {int(seed)}): {prof.n_facets} facets, error "
+                f"{100 * err:.3f} % (raster {100 * r_err:.3f} %), {len(route)} points "
+                f"({100 * len(route) / reachable:.1f} % of {reachable}), real-mode "
+                f"{real_s / 60:.1f} min, here {wall:.0f} s; {plane.done_reason}",
+                flush=True,
+            )
+    if not rows:
+        print("no sample")
+        return
+    err = np.array([r[1] for r in rows])
+    frac = np.array([r[3] / r[4] for r in rows])
+    real = np.array([r[5] for r in rows])
+    within = int((err <= 0.02).sum())
+    print()
+    print(
+        f"{len(rows)} samples decided by the raster ({skipped} drawn samples were not: raster "
+        f"error > 2 %); instrument: {'forward model + 1 % noise' if args.virtual else 'simulated'}"
+    )
+    print(
+        f"vertex error, % of the width: median {100 * np.median(err):.3f}, worst "
+        f"{100 * err.max():.3f}; within 2 %: {within}/{len(rows)}"
+    )
+    print(
+        f"points, % of the raster's: median {100 * np.median(frac):.2f}, worst "
+        f"{100 * frac.max():.2f}"
+    )
+    print(
+        f"real mode (hardware-example.toml motion): median {np.median(real) / 60:.1f} min, worst "
+        f"{real.max() / 60:.1f} min"
+    )
+    undecided = sum("undecided" in r[8] for r in rows)
+    print(f"planes reported undecided: {undecided}/{len(rows)}")
+
+
+if __name__ == "__main__":
+    main()
