@@ -13,6 +13,7 @@ import numpy as np
 import pyqtgraph as pg
 from PySide6.QtCore import Signal
 from PySide6.QtWidgets import (
+    QCheckBox,
     QComboBox,
     QDoubleSpinBox,
     QFileDialog,
@@ -23,6 +24,7 @@ from PySide6.QtWidgets import (
     QLineEdit,
     QPlainTextEdit,
     QPushButton,
+    QSpinBox,
     QStackedWidget,
     QVBoxLayout,
     QWidget,
@@ -30,7 +32,7 @@ from PySide6.QtWidgets import (
 
 from app.plans import GridSweep, HalfVectorSweep, Plan, format_duration, load_plan
 from app.plans.dryrun import DryRun
-from app.plans.model import PlanPoint
+from app.plans.model import AdaptiveSettings, PlanPoint, adaptive_plan
 from estimation.errors import InputError
 
 from .views import colour
@@ -86,6 +88,14 @@ class PlanPanel(QWidget):
         f.addRow("side:", self.paper_sides)
         f.addRow("half vector from (deg):", self.h_min)
         f.addRow("half vector to (deg):", self.h_max)
+        self.adaptive = QCheckBox("adaptive: measure only what the estimate needs")
+        self.adaptive_target = QDoubleSpinBox(decimals=2, minimum=0.01, maximum=50.0, value=0.5)
+        self.adaptive_target.setSuffix(" % of the width")
+        self.adaptive_points = QSpinBox(minimum=0, maximum=1_000_000, value=0)
+        self.adaptive_points.setSpecialValueText("no point budget")
+        f.addRow(self.adaptive)
+        f.addRow("adaptive target:", self.adaptive_target)
+        f.addRow("adaptive point budget:", self.adaptive_points)
         # grid
         grid = QWidget()
         f = QFormLayout(grid)
@@ -165,6 +175,10 @@ class PlanPanel(QWidget):
                 raise InputError("half vector range: 'from' is above 'to'")
             desc = f"paper sweeps, step {s:g} deg, theta {', '.join(f'{t:g}' for t in thetas)}"
             plan = Plan(f"paper@{s:g}", (sweep,), desc, source="gui")
+            if self.adaptive.isChecked():  # the candidate grid: every half vector, lower side
+                budget = self.adaptive_points.value() or None
+                settings = AdaptiveSettings(self.adaptive_target.value() / 100.0, budget)
+                plan = adaptive_plan(s, thetas, settings)
         elif k == 1:
             thetas = parse_list(self.grid_thetas.text(), "planes theta")
             pi = _range(*(w.value() for w in self.grid_pi), "phi_i range")
@@ -184,8 +198,9 @@ class PlanPanel(QWidget):
 
     def select_builtin(self, spec: str) -> None:
         """Set the widgets from ``paper`` / ``paper@S`` or a TOML path."""
-        if spec.startswith("paper"):
+        if spec.startswith(("paper", "adaptive")):
             self.kind.setCurrentIndex(0)
+            self.adaptive.setChecked(spec.startswith("adaptive"))
             step = float(spec.split("@", 1)[1]) if "@" in spec else 1.0
             self.paper_step.setValue(step)
         else:

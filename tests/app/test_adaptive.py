@@ -262,3 +262,18 @@ def test_bad_adaptive_options_exit_2_in_one_line(data_dir, tmp_path, args, msg):
     lines = [ln for ln in r.stderr.splitlines() if ln.strip()]
     assert len(lines) == 1 and msg in lines[0]
     assert not (tmp_path / "x.h5").exists()
+
+
+def test_gui_plan_tab_makes_the_adaptive_plan(qtbot):
+    """The GUI's plan tab: the paper page with 'adaptive' checked gives the adaptive plan the
+    run service runs (the same as `--plan adaptive`)."""
+    from app.gui.plan_panel import PlanPanel
+
+    panel = PlanPanel()
+    qtbot.addWidget(panel)
+    panel.select_builtin("adaptive@1")
+    panel.adaptive_target.setValue(1.0)
+    panel.adaptive_points.setValue(600)
+    plan = panel.plan()
+    assert plan.adaptive == AdaptiveSettings(target=0.01, max_points=600)
+    assert plan.table().tobytes() == adaptive_plan(1.0).table().tobytes()
