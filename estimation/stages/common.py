@@ -12,6 +12,34 @@ from estimation.grid import half_vector_bin
 from estimation.profile import Profile
 
 
+class SeenProfiles:
+    """The vertex arrays of the profiles judged so far, to skip one reached again through another
+    search option: ``has(v, atol)`` is ``any(u.shape == v.shape and np.allclose(u, v, rtol=0,
+    atol=atol) for u in seen)``, one vectorised test per vertex count instead of one call per
+    profile."""
+
+    def __init__(self) -> None:
+        self._by_shape: dict[tuple[int, ...], list[np.ndarray]] = {}
+        self._stacked: dict[tuple[int, ...], np.ndarray] = {}
+
+    def __len__(self) -> int:
+        return sum(len(v) for v in self._by_shape.values())
+
+    def append(self, verts: np.ndarray) -> None:
+        self._by_shape.setdefault(verts.shape, []).append(verts)
+        self._stacked.pop(verts.shape, None)
+
+    def has(self, verts: np.ndarray, atol: float) -> bool:
+        group = self._by_shape.get(verts.shape)
+        if not group:
+            return False
+        stack = self._stacked.get(verts.shape)
+        if stack is None:
+            stack = self._stacked[verts.shape] = np.stack(group)
+        close = np.abs(stack - verts[None]) <= atol
+        return bool(np.any(np.all(close.reshape(close.shape[0], -1), axis=1)))
+
+
 def sigma_v(value, noise):
     """σ of one sample of V of ``value``: ``noise`` is (absolute floor, relative)."""
     floor, rel = noise

@@ -11,7 +11,7 @@ import numpy as np
 from estimation.forward import visible_measure
 from estimation.join import JoinResult
 from estimation.profile import Profile
-from estimation.stages.common import JoinCandidate, residual, sigma_v
+from estimation.stages.common import JoinCandidate, SeenProfiles, residual, sigma_v
 
 
 @dataclass
@@ -21,7 +21,7 @@ class Confirmation:
 
     candidates: list[JoinCandidate]
     reproducing: int
-    seen: list[np.ndarray]
+    seen: SeenProfiles
     tol_max: float  # exact data: the max residual of a join that reproduces V
     tol_rms: float  # noisy data: the rms residual of one
 
@@ -55,12 +55,9 @@ def confirm_joins(
     tol_max, tol_rms = reproduce_tolerances(V, mask, noise, top)
     candidates = []
     reproducing = 0
-    seen: list[np.ndarray] = []
+    seen = SeenProfiles()
     for order, ext, verts in zip(result.orders, result.extensions, result.vertices, strict=True):
-        if any(
-            v.shape == verts.shape and np.allclose(v, verts, rtol=0, atol=1e-12 * scale)
-            for v in seen
-        ):
+        if seen.has(verts, 1e-12 * scale):
             continue  # the same profile reached through another search option
         seen.append(verts)
         prof = Profile(verts[:, 0], verts[:, 1])

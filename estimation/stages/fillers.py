@@ -16,7 +16,13 @@ from estimation.budget import WorkBudget
 from estimation.forward import grid_directions, visible_measure
 from estimation.join import vertices_of
 from estimation.profile import Profile
-from estimation.stages.common import JoinCandidate, face_vectors, facet_positions, residual
+from estimation.stages.common import (
+    JoinCandidate,
+    SeenProfiles,
+    face_vectors,
+    facet_positions,
+    residual,
+)
 from estimation.stages.joins import JoinSearch, search_joins
 
 
@@ -189,7 +195,7 @@ def _collapse_fillers(prof: Profile, faces, order, step_deg) -> Profile:
 
 def second_chance(
     candidates: list[JoinCandidate],
-    seen: list[np.ndarray],
+    seen: SeenProfiles,
     search: JoinSearch,
     measured,
     V: np.ndarray,
@@ -251,11 +257,7 @@ def second_chance(
             for order, ext, verts, j_miss in zip(
                 more.orders, more.extensions, more.vertices, more.misses, strict=True
             ):
-                if any(
-                    v.shape == verts.shape
-                    and np.allclose(v, verts, rtol=0, atol=1e-12 * search.scale)
-                    for v in seen
-                ):
+                if seen.has(verts, 1e-12 * search.scale):
                     continue
                 seen.append(verts)
                 found = True
