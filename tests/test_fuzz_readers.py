@@ -159,8 +159,25 @@ def csv_mutation(draw, text: str) -> bytes:
             j = draw(st.integers(0, len(row) - 1))
             row[j] = draw(
                 st.sampled_from(
-                    ["", "nan", "inf", "-inf", "1e400", "-1e-400", "１２", "x", " 3 ", "0x10",
-                     "1,5", "-0", "180", "-90", "90.0000000001", "1e5", "2e-9"]
+                    [
+                        "",
+                        "nan",
+                        "inf",
+                        "-inf",
+                        "1e400",
+                        "-1e-400",
+                        "１２",
+                        "x",
+                        " 3 ",
+                        "0x10",
+                        "1,5",
+                        "-0",
+                        "180",
+                        "-90",
+                        "90.0000000001",
+                        "1e5",
+                        "2e-9",
+                    ]
                 )  # fmt: skip
             )
         elif op == "cut":
@@ -188,7 +205,9 @@ def _write(data: bytes) -> Path:
 
 
 @FUZZ
-@given(st.one_of(csv_mutation(BRDF), csv_mutation(ZENITH), csv_mutation(BRDF), st.binary(max_size=120)))
+@given(
+    st.one_of(csv_mutation(BRDF), csv_mutation(ZENITH), csv_mutation(BRDF), st.binary(max_size=120))
+)
 def test_brdf_csv_reader_keeps_the_message_contract(data):
     path = _write(data)
     try:
