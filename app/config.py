@@ -318,3 +318,37 @@ def _is_section(v: Any, top: bool) -> bool:
     if not isinstance(v, Mapping):
         return False
     return top or any(isinstance(x, Mapping) for x in v.values()) or len(v) > 3
+
+
+# ------------------------------------------------------------------------------- comparing
+def _flat(d: Mapping[str, Any], prefix: str = "") -> dict[str, Any]:
+    out: dict[str, Any] = {}
+    for k, v in d.items():
+        key = f"{prefix}{k}"
+        if isinstance(v, Mapping):
+            out.update(_flat(v, key + "."))
+        else:
+            out[key] = v
+    return out
+
+
+def config_differences(stored_text: str, local_text: str, limit: int = 8) -> list[str]:
+    """The keys in which two config TOML texts differ, one ``key: stored → local`` each (a
+    missing key shows as "unset"), in key order; at most ``limit``, then "and N more".
+    Text that is not TOML compares as a whole."""
+    try:
+        a, b = _flat(tomllib.loads(stored_text)), _flat(tomllib.loads(local_text))
+    except tomllib.TOMLDecodeError:
+        return [] if stored_text == local_text else ["the whole file (not TOML)"]
+    keys = sorted(k for k in a.keys() | b.keys() if a.get(k, _UNSET) != b.get(k, _UNSET))
+    lines = [f"{k}: {_shown(a.get(k, _UNSET))} → {_shown(b.get(k, _UNSET))}" for k in keys[:limit]]
+    if len(keys) > limit:
+        lines.append(f"and {len(keys) - limit} more")
+    return lines
+
+
+_UNSET = object()
+
+
+def _shown(v: Any) -> str:
+    return "unset" if v is _UNSET else _toml_value(v)

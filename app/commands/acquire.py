@@ -214,6 +214,27 @@ def _confirm_stored_config(config_text: str, session: Path, yes: bool) -> None:
     _say(f"resuming with the config stored in {session}: {where}")
 
 
+def _show_config_changes(stored_text: str, config: Path, session: Path) -> None:
+    """Resuming with the operator's ``--config``: say in which keys it differs from the config
+    the session was measured with (the operator's is used)."""
+    from app.config import config_differences
+
+    try:
+        local = Path(config).read_text(encoding="utf-8")
+    except (OSError, UnicodeDecodeError):
+        return  # load_config names the problem next
+    if not stored_text:
+        _say(f"{session} stores no config: resuming with {config}")
+        return
+    diff = config_differences(stored_text, local)
+    if diff:
+        _say(f"resuming with {config}; it differs from the config stored in {session} in:")
+        for line in diff:
+            _say(f"  {line}")
+    else:
+        _say(f"resuming with {config} (the same as the config stored in {session})")
+
+
 # ------------------------------------------------------------------------------- the run
 def _say(msg: str) -> None:
     print(msg, flush=True)
@@ -320,6 +341,8 @@ def _run(args: argparse.Namespace, lock) -> int:
         else:
             if args.config is None:
                 _confirm_stored_config(session.config_toml, args.resume, args.yes)
+            else:
+                _show_config_changes(session.config_toml, args.config, args.resume)
             inst, meta = _hardware(args.config, session.config_toml)
     else:
         if args.out is None and not args.dry_run:

@@ -91,3 +91,19 @@ def read_toml_text(text: str) -> dict:
     import tomllib
 
     return tomllib.loads(text)
+
+
+def test_config_differences_name_each_changed_key():
+    from app.config import config_differences
+
+    stored = '[goniometer]\nport = "/dev/pts/3"\nbaudrate = 1000000\n[detector]\nnplc = 1.0\n'
+    local = '[goniometer]\nport = "/dev/ttyUSB0"\nbaudrate = 1000000\n[light_source]\nport = 502\n'
+    assert config_differences(stored, local) == [
+        "detector.nplc: 1.0 → unset",
+        'goniometer.port: "/dev/pts/3" → "/dev/ttyUSB0"',
+        "light_source.port: unset → 502",
+    ]
+    assert config_differences(stored, stored) == []
+    many = "\n".join(f"k{i} = {i}" for i in range(12))
+    out = config_differences(many, "")
+    assert len(out) == 9 and out[-1] == "and 4 more"

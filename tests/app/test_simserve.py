@@ -9,6 +9,7 @@ import signal
 import subprocess
 import sys
 import time
+import tomllib
 from pathlib import Path
 
 import pytest
@@ -183,6 +184,23 @@ def test_simulator_killed_mid_acquisition(tmp_path):
     assert read_session(out).config_toml and "goniometer" in line
     assert "connecting" not in r.stdout
     assert out.read_bytes() == before
+    # with the operator's --config, the keys in which it differs from the stored one are shown
+    from app.config import dump_toml
+
+    stored = tomllib.loads(read_session(out).config_toml)
+    old_port, new_port = stored["goniometer"]["port"], str(tmp_path / "ttyUSB-new")
+    stored["goniometer"]["port"] = new_port
+    cfg = tmp_path / "operator.toml"
+    cfg.write_text(dump_toml(stored))
+    r = subprocess.run(
+        [sys.executable, "-m", "app", "acquire", "--no-progress", "--resume", str(out),
+         "--config", str(cfg)],
+        cwd=ROOT, env=_env(tmp_path), capture_output=True, text=True, timeout=60,
+    )  # fmt: skip
+    assert "differs from the config stored" in r.stdout, r.stdout + r.stderr
+    changes = [x.strip() for x in r.stdout.splitlines() if x.startswith("  ")]
+    assert changes == [f'goniometer.port: "{old_port}" → "{new_port}"']
+    assert r.returncode == 1 and "ttyUSB-new" in r.stderr  # the new port is the one opened
 
 
 def test_missing_port_is_named(tmp_path):
