@@ -62,6 +62,14 @@ def register(sub: argparse._SubParsersAction) -> None:
     )
     p.add_argument("--out", type=Path, help="session file to write (.h5)")
     p.add_argument(
+        "-v",
+        "--verbose",
+        action="count",
+        default=0,
+        help="driver messages on stderr: -v every retried bus transaction's outcome, -vv each "
+        "retry as it happens",
+    )
+    p.add_argument(
         "--plan",
         default="paper",
         help="'paper' (all half vectors, theta 90), 'adaptive' (only what the estimate needs, "
@@ -269,18 +277,21 @@ def _print_dry_run(plan: Plan, inst, skip: frozenset[int]) -> None:
         _say(f"  ... and {len(d.unreachable) - 5} more unreachable (stored in /entry/plan)")
 
 
-def _setup_logging() -> None:
-    """Driver warnings on stderr; the engine's own lines arrive as log documents (printed by
-    the progress consumer), so its logger stays quiet here."""
+def _setup_logging(verbose: int = 0) -> None:
+    """Driver warnings on stderr (``verbose``: 1 info, 2 debug, which names every retried bus
+    transaction); the engine's own lines arrive as log documents (printed by the progress
+    consumer), so its logger stays quiet here."""
     if not logging.getLogger().handlers:
         logging.basicConfig(level=logging.WARNING, format="%(message)s")
+    if verbose:
+        logging.getLogger("drivers").setLevel(logging.DEBUG if verbose > 1 else logging.INFO)
     logging.getLogger("app.engine").setLevel(logging.CRITICAL)
     logging.getLogger("calibration.convert").setLevel(logging.ERROR)
     logging.getLogger("pymodbus").setLevel(logging.CRITICAL)
 
 
 def run(args: argparse.Namespace) -> int:
-    _setup_logging()
+    _setup_logging(getattr(args, "verbose", 0))
     lock = _lock_early(args)
     try:
         return _run(args, lock)
