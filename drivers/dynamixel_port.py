@@ -32,6 +32,7 @@ from dynamixel_sdk import (
     PacketHandler,
     PortHandler,
 )
+from dynamixel_sdk.port_handler import LATENCY_TIMER
 
 from drivers.device_lock import busy_text, flock_holder
 from drivers.errors import DeviceBusy, DeviceError, DeviceTimeout
@@ -87,6 +88,16 @@ class WaitingPortHandler(PortHandler):
     """
 
     read_wait_s = 0.001
+    #: time allowed for a reply beyond its bytes' time on the wire (ms): the SDK's own 2 × its
+    #: 16 ms latency timer + 2; raised from the measured round trip by
+    #: :meth:`DynamixelBus.measure_round_trip`
+    reply_allowance_ms = 2.0 * LATENCY_TIMER + 2.0
+
+    def setPacketTimeout(self, packet_length):  # noqa: N802 (SDK name)
+        """The SDK's timeout (bytes on the wire at the baud rate + an allowance), with the
+        allowance this bus measured instead of a constant."""
+        self.packet_start_time = self.getCurrentTime()
+        self.packet_timeout = self.tx_time_per_byte * packet_length + self.reply_allowance_ms
 
     def setupPort(self, cflag_baud):  # noqa: N802 (SDK name)
         """Open the port *exclusively* (pyserial ``exclusive=True``: ``flock(LOCK_EX|LOCK_NB)``),
@@ -252,6 +263,36 @@ class DynamixelBus:
                 request=request, reply=f"error 0x{error:02X}",
             )  # fmt: skip
         return error
+
+    # ------------------------------------------------------------------ timing
+    def measure_round_trip(
+        self, ids: Sequence[int], pings: int = 8, factor: float = 4.0, cap_ms: float = 500.0
+    ) -> tuple[float, float]:
+        """Ping each of ``ids`` ``pings`` times and set the reply allowance of the port's
+        timeout to ``factor`` × the slowest round trip seen (less the ping's bytes on the wire),
+        never below the SDK's own allowance nor above ``cap_ms``: a busy machine, a slow USB
+        adapter or a long cable gets the time its replies take, and retries stay for faults.
+        Measured with the allowance at ``cap_ms``, so a slow bus is measured, not timed out.
+        Returns (slowest round trip, allowance) in ms. A no-op for a port handler without the
+        allowance (a vendor ``PortHandler``)."""
+        if not isinstance(self.port, WaitingPortHandler):
+            return 0.0, 0.0
+        base = type(self.port).reply_allowance_ms
+        wire_ms = self.port.tx_time_per_byte * (10 + 14)  # ping instruction + status packet
+        worst = 0.0
+        self.port.reply_allowance_ms = cap_ms  # while measuring: a slow reply is a sample
+        for dxl_id in ids:
+            for _ in range(pings):
+                t0 = time.perf_counter()
+                self.ping(dxl_id)
+                worst = max(worst, 1000.0 * (time.perf_counter() - t0))
+        allowance = min(max(base, factor * max(worst - wire_ms, 0.0)), cap_ms)
+        self.port.reply_allowance_ms = allowance
+        log.info(
+            "%s: bus round trip up to %.2f ms over %d pings: reply allowance %.1f ms",
+            self.device, worst, pings * len(ids), allowance,
+        )  # fmt: skip
+        return worst, allowance
 
     # ------------------------------------------------------------------ single servo
     def ping(self, dxl_id: int) -> int:

@@ -442,6 +442,8 @@ class DynamixelGoniometer:
         self.claim()
         self._connected = True
         try:
+            # the reply timeout from the baud rate and the measured round trip
+            self.bus.measure_round_trip([a.servo_id for a in self.config.axes])
             for a in self.config.axes:
                 model = self.bus.ping(a.servo_id)
                 if model not in self.config.model_numbers:

@@ -394,3 +394,32 @@ def test_missing_servo_at_connect_names_it():
         g = DynamixelGoniometer(dxl_config(emu.port, retries=1, retry_wait_s=0.01))
         with pytest.raises(DeviceTimeout, match=r"axis 'tilt' \(ID 3\): ping"):
             g.connect()
+
+
+# ------------------------------------------------------------------ reply timeout
+def test_reply_timeout_is_the_sdks_on_a_quick_bus(dxl_emulator_fast, gonio_fast):
+    """Round trips of ~1 ms keep the SDK's own allowance (2 × 16 ms latency timer + 2 ms)."""
+    assert gonio_fast.bus.port.reply_allowance_ms == pytest.approx(34.0)
+
+
+def test_reply_timeout_follows_the_measured_round_trip(dxl_emulator_fast, caplog):
+    """A bus whose replies take 40 ms at connect (a loaded machine, a slow adapter) gets an
+    allowance from that round trip, so a reply 100 ms late later needs no retry — where the
+    SDK's fixed 34 ms would time out and retry."""
+    import logging
+
+    emu = dxl_emulator_fast
+    g = DynamixelGoniometer(dxl_config(emu.port))
+    n_ids = len(DXL_IDS)
+    emu.faults.delay_replies(n_ids + 8 * n_ids, ms=40.0)  # the model pings and the timing pings
+    try:
+        g.connect()
+        allowance = g.bus.port.reply_allowance_ms
+        assert 4 * (40.0 - 1.0) <= allowance <= 500.0
+        caplog.set_level(logging.DEBUG, logger="drivers")
+        caplog.clear()
+        emu.faults.delay_replies(1, ms=100.0)
+        assert g.bus.ping(1) > 0
+        assert not [r for r in caplog.records if "attempt" in r.getMessage()]
+    finally:
+        g.close()
