@@ -40,6 +40,8 @@ from drivers.errors import DeviceBusy, DeviceError, DeviceTimeout
 log = logging.getLogger("drivers.goniometer")
 
 ERR_ALERT = 0x80
+#: the longest reply allowance (ms): measured round trips and retries after timeouts stop here
+REPLY_ALLOWANCE_CAP_MS = 500.0
 ERR_CRC = 3
 _RETRYABLE = {COMM_RX_TIMEOUT, COMM_RX_CORRUPT, COMM_TX_FAIL, COMM_RX_FAIL, COMM_PORT_BUSY}
 _ERROR_NAMES = {
@@ -207,18 +209,27 @@ class DynamixelBus:
         attempt: Callable[[], tuple[int, int, object]],
         failed_id: Callable[[], int | None] | None = None,
     ) -> tuple[int, object]:
-        """Run ``attempt() -> (result, error, value)`` with retries; return (error, value)."""
+        """Run ``attempt() -> (result, error, value)`` with retries; return (error, value).
+        Each retry after a timeout doubles the reply allowance (up to REPLY_ALLOWANCE_CAP_MS):
+        a reply late because the machine is busy gets the time it needs on the next attempt."""
         last_result = COMM_SUCCESS
         last_id = dxl_id
+        waiting = isinstance(self.port, WaitingPortHandler)
         for k in range(self.retries + 1):
             with self.lock:
+                base = self.port.reply_allowance_ms if waiting else 0.0
                 try:
+                    if waiting and k and last_result == COMM_RX_TIMEOUT:
+                        self.port.reply_allowance_ms = min(base * 2**k, REPLY_ALLOWANCE_CAP_MS)
                     result, error, value = attempt()
                 except (OSError, ValueError) as exc:  # port vanished / closed
                     raise DeviceError(
                         self.device, f"{self._who(dxl_id)}: {request}: port failure: {exc}",
                         request=request,
                     ) from exc  # fmt: skip
+                finally:
+                    if waiting:
+                        self.port.reply_allowance_ms = base
                 if result == COMM_SUCCESS and (error & 0x7F) == ERR_CRC:
                     result = COMM_RX_CORRUPT  # our instruction arrived damaged: send again
                 if result == COMM_SUCCESS:
@@ -266,7 +277,11 @@ class DynamixelBus:
 
     # ------------------------------------------------------------------ timing
     def measure_round_trip(
-        self, ids: Sequence[int], pings: int = 8, factor: float = 4.0, cap_ms: float = 500.0
+        self,
+        ids: Sequence[int],
+        pings: int = 8,
+        factor: float = 4.0,
+        cap_ms: float | None = None,
     ) -> tuple[float, float]:
         """Ping each of ``ids`` ``pings`` times and set the reply allowance of the port's
         timeout to ``factor`` × the slowest round trip seen (less the ping's bytes on the wire),
@@ -277,6 +292,7 @@ class DynamixelBus:
         allowance (a vendor ``PortHandler``)."""
         if not isinstance(self.port, WaitingPortHandler):
             return 0.0, 0.0
+        cap_ms = REPLY_ALLOWANCE_CAP_MS if cap_ms is None else cap_ms
         base = type(self.port).reply_allowance_ms
         wire_ms = self.port.tx_time_per_byte * (10 + 14)  # ping instruction + status packet
         worst = 0.0

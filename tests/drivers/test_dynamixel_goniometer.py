@@ -232,7 +232,9 @@ def test_persistent_silence_gives_device_timeout_naming_the_axis(dxl_emulator_fa
     t0 = time.monotonic()
     with pytest.raises(DeviceTimeout, match=r"axis 'detector' \(ID 2\).*4 attempts") as exc:
         g.positions()
-    assert time.monotonic() - t0 < 1.0  # bounded retries
+    # bounded retries: 4 attempts whose reply allowance doubles after each timeout
+    # (34 + 68 + 136 + 272 ms) and 3 waits of 50 ms
+    assert time.monotonic() - t0 < 2.0
     assert exc.value.device == "goniometer"
     emu.faults.silence(2, False)
     assert g.positions()["detector"] == pytest.approx(120.0, abs=DEG)
@@ -397,9 +399,15 @@ def test_missing_servo_at_connect_names_it():
 
 
 # ------------------------------------------------------------------ reply timeout
-def test_reply_timeout_is_the_sdks_on_a_quick_bus(dxl_emulator_fast, gonio_fast):
-    """Round trips of ~1 ms keep the SDK's own allowance (2 × 16 ms latency timer + 2 ms)."""
-    assert gonio_fast.bus.port.reply_allowance_ms == pytest.approx(34.0)
+def test_reply_allowance_is_four_round_trips_never_below_the_sdks(dxl_emulator_fast, gonio_fast):
+    """The allowance is 4 × the slowest round trip less its wire time, clamped to [34, 500] ms
+    (34 ms = the SDK's 2 × 16 ms latency timer + 2 ms: what a quick bus keeps)."""
+    g = gonio_fast
+    worst, allowance = g.bus.measure_round_trip([1, 2, 3], pings=4)
+    wire = g.bus.port.tx_time_per_byte * 24
+    assert allowance == pytest.approx(min(max(34.0, 4 * (worst - wire)), 500.0))
+    assert g.bus.port.reply_allowance_ms == allowance
+    assert 0 < worst < 1000
 
 
 def test_reply_timeout_follows_the_measured_round_trip(dxl_emulator_fast, caplog):
@@ -423,3 +431,18 @@ def test_reply_timeout_follows_the_measured_round_trip(dxl_emulator_fast, caplog
         assert not [r for r in caplog.records if "attempt" in r.getMessage()]
     finally:
         g.close()
+
+
+def test_a_retry_after_a_timeout_waits_twice_as_long(dxl_emulator_fast, gonio_fast, caplog):
+    """A reply later than the allowance (a burst of load) is timed out once, and the retry,
+    with twice the allowance, gets its answer: one retry, no failure."""
+    import logging
+
+    emu, g = dxl_emulator_fast, gonio_fast
+    g.bus.port.reply_allowance_ms = 34.0
+    caplog.set_level(logging.DEBUG, logger="drivers")
+    emu.faults.delay_replies(2, ms=55.0)  # the first try and its retry are both 55 ms late
+    assert g.bus.ping(1) > 0
+    retries = [r for r in caplog.records if "attempt" in r.getMessage()]
+    assert len(retries) == 1 and "attempt 1 of 4" in retries[0].getMessage()
+    assert g.bus.port.reply_allowance_ms == 34.0  # the measured allowance is kept
