@@ -85,9 +85,12 @@ else:
     step, n, rho_true = 1.0, None, None
     y = brdf3d(HeightField(z), 90.0, step)
 t0 = time.perf_counter(); c0 = time.process_time()
-est = estimate_measured(y, step, MeasuredOptions(quantity="brdf3d", ior=n))
+# the default 20 s of counted work; the wall-clock guard raised (as `estimate --wall-guard`) so
+# that a loaded machine cannot cut the work short: the figures are the counted work's
+opts = MeasuredOptions(quantity="brdf3d", ior=n, guard_s=600.0)
+est = estimate_measured(y, step, opts)
 wall, cpu = time.perf_counter() - t0, time.process_time() - c0
-est2 = estimate_measured(y, step, MeasuredOptions(quantity="brdf3d", ior=n))
+est2 = estimate_measured(y, step, opts)
 same = bool(np.array_equal(est.profile.x, est2.profile.x) and np.array_equal(est.profile.z, est2.profile.z))
 r = est.report()
 print(json.dumps({
