@@ -20,6 +20,7 @@ import tempfile
 from pathlib import Path
 
 import numpy as np
+import pytest
 from hypothesis import HealthCheck, given, settings
 from hypothesis import strategies as st
 
@@ -116,15 +117,7 @@ def toml_mutation(draw, text: str) -> str:
     return "\n".join(lines) + "\n"
 
 
-@FUZZ
-@given(toml_mutation(PLAN) | st.text(max_size=200))
-def test_plan_reader_keeps_the_message_contract(text):
-    source = "fuzz-plan.toml"
-    try:
-        plan = parse_plan(text, source)
-    except InputError as exc:
-        _check_error(exc, source)
-        return
+def _check_plan(plan) -> None:
     assert isinstance(plan, Plan)
     pts = plan.points
     assert 0 < len(pts) <= 2_000_000
@@ -132,16 +125,32 @@ def test_plan_reader_keeps_the_message_contract(text):
         assert all(math.isfinite(a) for a in (p.theta_deg, p.phi_i_deg, p.phi_r_deg))
 
 
-@FUZZ
-@given(toml_mutation(HARDWARE) | st.text(max_size=200))
-def test_config_reader_keeps_the_message_contract(text):
-    source = "fuzz-config.toml"
-    try:
-        cfg = parse_config(text, source)
-    except InputError as exc:
-        _check_error(exc, source)
-        return
+def _check_config(cfg) -> None:
     assert isinstance(cfg, InstrumentConfig)
+
+
+TOML_READERS = {
+    "plan": (PLAN, parse_plan, _check_plan),
+    "config": (HARDWARE, parse_config, _check_config),
+}
+
+
+@pytest.mark.parametrize("reader", sorted(TOML_READERS))
+def test_toml_readers_keep_the_message_contract(reader):
+    base, parse, check = TOML_READERS[reader]
+    source = f"fuzz-{reader}.toml"
+
+    @FUZZ
+    @given(toml_mutation(base) | st.text(max_size=200))
+    def fuzz(text):
+        try:
+            out = parse(text, source)
+        except InputError as exc:
+            _check_error(exc, source)
+            return
+        check(out)
+
+    fuzz()
 
 
 @st.composite
@@ -204,39 +213,43 @@ def _write(data: bytes) -> Path:
     return Path(name)
 
 
-@FUZZ
-@given(
-    st.one_of(csv_mutation(BRDF), csv_mutation(ZENITH), csv_mutation(BRDF), st.binary(max_size=120))
-)
-def test_brdf_csv_reader_keeps_the_message_contract(data):
-    path = _write(data)
-    try:
-        table = read_brdf(path)
-    except InputError as exc:
-        _check_error(exc, path.name)
-        return
-    finally:
-        path.unlink()
+def _check_table(table) -> None:
     assert isinstance(table, BrdfTable)
     assert table.step_deg > 0 and 180.0 / table.step_deg <= 100_000
     assert np.all(np.isfinite(table.phi_i)) and np.all(np.isfinite(table.phi_r))
     assert np.all((table.phi_i > 0) & (table.phi_i < 180) & (table.phi_r > 0) & (table.phi_r < 180))
 
 
-@FUZZ
-@given(st.one_of(csv_mutation(PROFILE), csv_mutation(PROFILE), st.binary(max_size=120)))
-def test_profile_csv_reader_keeps_the_message_contract(data):
-    path = _write(data)
-    try:
-        prof = read_profile(path)
-    except InputError as exc:
-        _check_error(exc, path.name)
-        return
-    finally:
-        path.unlink()
+def _check_profile(prof) -> None:
     assert isinstance(prof, Profile)
     assert np.all(np.isfinite(prof.x)) and np.all(np.isfinite(prof.z))
     assert np.all(np.diff(prof.x) > 0)
+
+
+CSV_READERS = {
+    "brdf": ((BRDF, ZENITH, BRDF), read_brdf, _check_table),
+    "profile": ((PROFILE, PROFILE), read_profile, _check_profile),
+}
+
+
+@pytest.mark.parametrize("reader", sorted(CSV_READERS))
+def test_csv_readers_keep_the_message_contract(reader):
+    bases, read, check = CSV_READERS[reader]
+
+    @FUZZ
+    @given(st.one_of(*[csv_mutation(b) for b in bases], st.binary(max_size=120)))
+    def fuzz(data):
+        path = _write(data)
+        try:
+            out = read(path)
+        except InputError as exc:
+            _check_error(exc, path.name)
+            return
+        finally:
+            path.unlink()
+        check(out)
+
+    fuzz()
 
 
 @settings(FUZZ, max_examples=40)

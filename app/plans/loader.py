@@ -57,18 +57,13 @@ BUILTIN_PLANS = ("paper", "adaptive")
 
 def resolve_plan(spec: str) -> Plan:
     """A built-in plan name (``paper``, ``paper@5``) or the path of a plan TOML file."""
-    m = _PAPER.match(spec)
-    if m:
-        step = float(m.group("step")) if m.group("step") else 1.0
-        if not 0 < step < 90:
-            raise InputError(f"plan {spec!r}: step must be between 0 and 90 degrees")
-        return paper_plan(step)
-    m = _ADAPTIVE.match(spec)
-    if m:
-        step = float(m.group("step")) if m.group("step") else 1.0
-        if not 0 < step < 90:
-            raise InputError(f"plan {spec!r}: step must be between 0 and 90 degrees")
-        return adaptive_plan(step)
+    for pattern, build in ((_PAPER, paper_plan), (_ADAPTIVE, adaptive_plan)):
+        m = pattern.match(spec)
+        if m:
+            step = float(m.group("step")) if m.group("step") else 1.0
+            if not 0 < step < 90:
+                raise InputError(f"plan {spec!r}: step must be between 0 and 90 degrees")
+            return build(step)
     return load_plan(spec)
 
 

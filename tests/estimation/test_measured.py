@@ -14,9 +14,9 @@ import pytest
 from app.cli import main
 from estimation.csvio import read_brdf, read_profile, read_profile_comments
 from estimation.forward import visible_measure
-from estimation.microfacet import inplane_brdf, lab_slice
-from estimation.quantities import lambert_shape, profile_quantity, rms_slope
-from estimation.rough import build_structure, structure_profile
+from estimation.microfacet import lab_slice
+from estimation.quantities import lambert_shape, rms_slope
+from tests.estimation.test_slope_law import profile_of_density
 
 METAL = complex(1.2, 7.3)
 
@@ -28,32 +28,7 @@ def _write_zenith(path, ti, to, f):
 
 def _gaussian_profile(sigma: float, step: float, n: int = 1900):
     """A stationary profile whose slopes follow a Gaussian of rms ``sigma``."""
-    g = int(round(180 / step)) - 1
-    m = np.arange(2 * g + 2)
-    th = np.radians(m * step / 2 - 90)
-    ok = np.abs(np.degrees(th)) < 80
-    d = np.where(ok, np.exp(-(np.tan(th) ** 2) / (2 * sigma**2)) / np.cos(th) ** 3, 0.0)
-    d[d < 1e-6 * d.max()] = 0
-    st = build_structure(d, step, n, n + 400, ("stationary", 4.0), 0)
-    return structure_profile(st, d)
-
-
-def test_brdf3d_map_matches_beckmann_where_nothing_is_shadowed():
-    """f3 of a Gaussian-slope profile (docs/brdf3d.md) against Beckmann's closed form, near
-    normal incidence (G = 1 for both): the map's Jacobians and D3/D2 = 1/(√(2π) σ cos θh)."""
-    step, sigma = 0.5, 0.1
-    prof = _gaussian_profile(sigma, step)
-    assert rms_slope(prof) == pytest.approx(sigma, rel=0.02)
-    phi = step * np.arange(1, int(180 / step))
-    V = visible_measure(prof, step)
-    PI, PR = np.meshgrid(phi, phi, indexing="ij")
-    f3 = profile_quantity(prof, V, PI, PR, step, "brdf3d")
-    i = int(round(100 / step)) - 1  # light 10° from the zenith
-    j = np.flatnonzero((phi > 70) & (phi < 88))  # the lobe, detector 2°–20° on the far side
-    want = inplane_brdf("beckmann", sigma * np.sqrt(2), phi[i], phi[j])
-    # the profile's bins hold a finite number of facets: compare the lobe, not one sample
-    rel = np.linalg.norm(f3[i, j] - want) / np.linalg.norm(want)
-    assert rel < 0.05
+    return profile_of_density(lambda p: np.exp(-(p**2) / (2 * sigma**2)), step, n)
 
 
 def test_signed_zenith_columns_put_the_specular_pair_on_h_90(tmp_path):

@@ -17,7 +17,7 @@ from estimation.slope_law import MIN_FACETS_FOR_DENSITY, profile_slope_law
 ROOT_2PI = np.sqrt(2 * np.pi)
 
 
-def _profile_of_density(density, step: float, n: int = 1900) -> Profile:
+def profile_of_density(density, step: float, n: int = 1900) -> Profile:
     """A stationary profile whose per-bin lengths follow the slope density ``density(p)``
     (length per half-vector bin ∝ P2(tan θh)/cos³θh, normals within 80° of the zenith)."""
     g = int(round(180 / step)) - 1
@@ -35,7 +35,7 @@ def _ggx_marginal(alpha: float):
 
 def test_gaussian_slopes_give_the_constant_ratio_of_their_rms_slope():
     sigma = 0.2
-    prof = _profile_of_density(lambda p: np.exp(-(p**2) / (2 * sigma**2)), 0.5)
+    prof = profile_of_density(lambda p: np.exp(-(p**2) / (2 * sigma**2)), 0.5)
     law = profile_slope_law(prof)
     p = np.linspace(0, 2 * sigma, 9)
     want = 1 / (ROOT_2PI * rms_slope(prof))
@@ -44,7 +44,7 @@ def test_gaussian_slopes_give_the_constant_ratio_of_their_rms_slope():
 
 @pytest.mark.parametrize("alpha", [0.1, 0.3])
 def test_ggx_slopes_give_ggx_ratio_not_the_gaussian_one(alpha):
-    prof = _profile_of_density(_ggx_marginal(alpha), 0.5)
+    prof = profile_of_density(_ggx_marginal(alpha), 0.5)
     law = profile_slope_law(prof)
     p = np.linspace(0, 3 * alpha, 13)
     want = (2 / (np.pi * alpha)) / np.sqrt(1 + (p / alpha) ** 2)
@@ -66,17 +66,29 @@ def test_few_facets_get_the_gaussian_law_of_their_rms_slope():
     assert law.ratio(0.7) == pytest.approx(1 / (ROOT_2PI * rms_slope(prof)), rel=1e-12)
 
 
-def test_brdf3d_map_matches_ggx_where_nothing_is_shadowed():
-    """f3 of a GGX-slope profile against GGX's closed form near normal incidence (G ≈ 1): with
-    the Gaussian law this misses by tens of per cent on the lobe's flanks."""
-    step, alpha = 0.5, 0.15
-    prof = _profile_of_density(_ggx_marginal(alpha), step)
+@pytest.mark.parametrize(
+    "model, alpha, density",
+    [
+        # Beckmann α: Gaussian slopes of rms α/√2 per direction
+        ("beckmann", 0.1 * np.sqrt(2), lambda p: np.exp(-(p**2) / (2 * 0.1**2))),
+        ("ggx", 0.15, _ggx_marginal(0.15)),
+    ],
+)
+def test_brdf3d_map_matches_the_closed_form_where_nothing_is_shadowed(model, alpha, density):
+    """f3 of a profile with Beckmann or GGX slopes (docs/brdf3d.md) against the model's closed
+    form near normal incidence (G ≈ 1): the map's Jacobians and D3/D2 = R(tan θh)/cos θh. With
+    the Gaussian law the GGX case misses by tens of per cent on the lobe's flanks."""
+    step = 0.5
+    prof = profile_of_density(density, step)
+    if model == "beckmann":
+        assert rms_slope(prof) == pytest.approx(0.1, rel=0.02)
     phi = step * np.arange(1, int(180 / step))
     V = visible_measure(prof, step)
     PI, PR = np.meshgrid(phi, phi, indexing="ij")
     f3 = profile_quantity(prof, V, PI, PR, step, "brdf3d")
     i = int(round(100 / step)) - 1  # light 10° from the zenith
     j = np.flatnonzero((phi > 66) & (phi < 88))  # the lobe, detector 2°–24° on the far side
-    want = inplane_brdf("ggx", alpha, phi[i], phi[j])
+    want = inplane_brdf(model, alpha, phi[i], phi[j])
+    # the profile's bins hold a finite number of facets: compare the lobe, not one sample
     rel = np.linalg.norm(f3[i, j] - want) / np.linalg.norm(want)
-    assert rel < 0.08
+    assert rel < (0.05 if model == "beckmann" else 0.08)
