@@ -174,6 +174,7 @@ class RunEngine:
         #: set when the lamp could not be switched off or read back off at the end
         self.lamp_unknown = False
         self._stopped = False  # the stop document is out: nothing more is published
+        self._writer_failed = False  # a critical subscriber failed: no before-stop hooks
         self._before_stop: list[Callable[[], object]] = []
 
     # ---------------------------------------------------------------- subscribers
@@ -431,67 +432,98 @@ class RunEngine:
         return np.concatenate([np.cumsum(per[::-1])[::-1], [0.0]])
 
     def _worker(self) -> None:
-        s = self.settings
-        reason = ""
-        status = "success"
+        """The engine's thread: :meth:`_body`, then :meth:`_end` (the one end-of-run handler of
+        plans, calibration procedures and device commands)."""
         self._t_start = time.monotonic()
+        self._end(*self._guarded(self._body))
+
+    def _body(self) -> None:
+        """A plan: plan the route, start document, lamp on and ready, every point, lamp off and
+        park (subclasses run a procedure or a device command instead)."""
+        s = self.settings
+        route, skipped = self._plan_route()
+        with self._lock:
+            self._route = route
+            self._remaining_model = self._model_remaining(route)
+        with self._dispatch_lock:  # the number and the delivery in one step
+            self._dispatch(self._start_doc(route))
+        if route:
+            self._checkpoint()
+            self.lamp.on(s.lamp_intensity)
+            lamp = self.lamp.wait_ready(s.lamp_timeout_s)
+            self._check_lamp(lamp, "after warm-up")
+            self._log(
+                f"lamp ready, output {lamp.output:.3f}; {len(route)} points to measure"
+                + (f", {skipped} already done" if skipped else "")
+            )
+        for p in route:
+            self._checkpoint()
+            self._measure(p)
+        with self._lock:
+            if self._fatal is not None:
+                raise self._fatal
+        self._finish_devices(park=s.park_on_success)
+
+    def _guarded(self, body: Callable[[], object]) -> tuple[str, str]:
+        """Run ``body`` and leave the instrument safe whatever happens: an abort finishes the
+        devices (lamp off, park unless an emergency stop), a critical subscriber failing, a
+        device error or any other exception is a safe stop. Returns (exit status, reason)."""
         try:
-            route, skipped = self._plan_route()
-            with self._lock:
-                self._route = route
-                self._remaining_model = self._model_remaining(route)
-            with self._dispatch_lock:  # the number and the delivery in one step
-                self._dispatch(self._start_doc(route))
-            if route:
-                self._checkpoint()
-                self.lamp.on(s.lamp_intensity)
-                lamp = self.lamp.wait_ready(s.lamp_timeout_s)
-                self._check_lamp(lamp, "after warm-up")
-                self._log(
-                    f"lamp ready, output {lamp.output:.3f}; {len(route)} points to measure"
-                    + (f", {skipped} already done" if skipped else "")
-                )
-            for p in route:
-                self._checkpoint()
-                self._measure(p)
-            with self._lock:
-                if self._fatal is not None:
-                    raise self._fatal
-            self._finish_devices(park=s.park_on_success)
+            body()
         except _Abort as exc:
-            status, reason = "aborted", str(exc)
+            self._on_abort()
             self._finish_devices(park=not self._no_park)
+            return "aborted", str(exc)
         except _CriticalSubscriberError as exc:
-            status, reason = "failed", f"session writer failed ({exc.name}: {one_line(exc.exc)})"
+            self._writer_failed = True
             self._safe_stop()
+            return "failed", self._critical_reason(exc)
         except DeviceError as exc:
-            status, reason = "failed", one_line(exc)
             self._safe_stop()
-        except Exception as exc:  # a bug must still leave the instrument safe
-            log.exception("run engine error")
-            status, reason = "failed", f"internal error: {type(exc).__name__}: {one_line(exc)}"
+            return "failed", one_line(exc)
+        except Exception as exc:  # bad input or a bug must still leave the instrument safe
+            reason = self._unexpected(exc)
             self._safe_stop()
+            return "failed", reason
+        return "success", ""
+
+    def _on_abort(self) -> None:
+        """Called when an abort ends :meth:`_body` (a procedure drops its partial result)."""
+
+    def _critical_reason(self, exc: _CriticalSubscriberError) -> str:
+        return f"session writer failed ({exc.name}: {one_line(exc.exc)})"
+
+    def _unexpected(self, exc: Exception) -> str:
+        """The stop reason of an exception that is neither a device error nor an abort."""
+        log.exception("run engine error")
+        return f"internal error: {type(exc).__name__}: {one_line(exc)}"
+
+    def _end(self, status: str, reason: str) -> None:
+        """The end of every run: a lamp that may be on fails it, the before-stop hooks (not
+        after the session writer failed), the stop document, the final state."""
         if self.lamp_unknown:  # never "stopped safely" over a lamp that may be on
             status = "failed"
             reason = f"{reason}; {LAMP_UNKNOWN}" if reason else LAMP_UNKNOWN
-        if status != "failed" or not reason.startswith("session writer failed"):
+        if not self._writer_failed:
             for fn in self._before_stop:
                 try:
                     fn()
                 except Exception as exc:  # a consumer's last word must not touch the stop
                     log.exception("before-stop hook failed")
                     self.subscriber_errors.append(f"before-stop hook failed: {exc}")
-        try:
-            with self._dispatch_lock:
-                stop = StopDoc(self.uid, self._next_seq(), s.clock(), status, reason, self._done)
-                self.stop_doc = stop
-                self._stopped = True
+        with self._dispatch_lock:
+            stop = StopDoc(
+                self.uid, self._next_seq(), self.settings.clock(), status, reason, self._done
+            )
+            self.stop_doc = stop
+            self._stopped = True
+            try:
                 self._dispatch(stop)
-        except _CriticalSubscriberError as exc:
-            log.error("critical subscriber failed on the stop document: %s", exc)
-            if status == "success":
-                stop = replace(stop, exit_status="failed", reason=str(exc))
-                self.stop_doc = stop
+            except _CriticalSubscriberError as exc:
+                log.error("critical subscriber failed on the stop document: %s", exc)
+                if status == "success":
+                    stop = replace(stop, exit_status="failed", reason=str(exc))
+                    self.stop_doc = stop
         with self._lock:
             self._t_end = time.monotonic()
             self._state = "done" if stop.exit_status in ("success", "aborted") else "failed"

@@ -18,12 +18,10 @@ dark → mirror zero → reference (corrected by that zero).
 from __future__ import annotations
 
 import logging
-import time
 from collections.abc import Callable
 from typing import Any
 
-from app.documents import StopDoc
-from app.engine import RunEngine, RunSettings, _Abort, _CriticalSubscriberError, one_line
+from app.engine import RunEngine, RunSettings, _CriticalSubscriberError, one_line
 from app.plans.model import points_plan
 from drivers.errors import DeviceError
 
@@ -93,43 +91,26 @@ class ProcedureEngine(RunEngine):
         self._checkpoint()
         self._settle(seconds)
 
-    def _worker(self) -> None:
-        status, reason = "success", ""
-        self._t_start = time.monotonic()
-        try:
-            with self._dispatch_lock:
-                self._dispatch(self._start_doc([]))
-            self._log(f"calibration {self.kind}: started")
-            self.record = self.fn(self.view)
-            self._log(f"calibration {self.kind}: done")
-            self._finish_devices(park=self.settings.park_on_success)
-        except _Abort as exc:
-            status, reason = "aborted", str(exc)
-            self.record = None
-            self._finish_devices(park=not self._no_park)
-        except _CriticalSubscriberError as exc:
-            status, reason = "failed", f"{exc.name}: {one_line(exc.exc)}"
-            self._safe_stop()
-        except DeviceError as exc:
-            status, reason = "failed", one_line(exc)
-            self._safe_stop()
-        except Exception as exc:  # bad input or a bug: the instrument is still left safe
-            log.info("calibration %s failed: %s", self.kind, exc)
-            self.error = exc
-            status, reason = "failed", one_line(exc)
-            self._safe_stop()
+    def _body(self) -> None:
+        """The procedure (the engine's :meth:`~app.engine.RunEngine._worker` ends it)."""
         with self._dispatch_lock:
-            stop = StopDoc(self.uid, self._next_seq(), self.settings.clock(), status, reason, 0)
-            self.stop_doc = stop
-            self._stopped = True
-            try:
-                self._dispatch(stop)
-            except _CriticalSubscriberError as exc:
-                log.error("critical subscriber failed on the stop document: %s", exc)
-        with self._lock:
-            self._t_end = time.monotonic()
-            self._state = "done" if status in ("success", "aborted") else "failed"
-            self._wake.notify_all()
+            self._dispatch(self._start_doc([]))
+        self._log(f"calibration {self.kind}: started")
+        self.record = self.fn(self.view)
+        self._log(f"calibration {self.kind}: done")
+        self._finish_devices(park=self.settings.park_on_success)
+
+    def _on_abort(self) -> None:
+        self.record = None
+
+    def _critical_reason(self, exc: _CriticalSubscriberError) -> str:
+        return f"{exc.name}: {one_line(exc.exc)}"
+
+    def _unexpected(self, exc: Exception) -> str:
+        """Bad input or a bug: kept in :attr:`error` (``run_procedure`` raises it)."""
+        log.info("calibration %s failed: %s", self.kind, exc)
+        self.error = exc
+        return one_line(exc)
 
     error: BaseException | None = None
 

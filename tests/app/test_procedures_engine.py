@@ -4,6 +4,7 @@ stop and lamp off apply to them; the GUI and `calibrate all` share one order."""
 from __future__ import annotations
 
 import threading
+import time
 
 import pytest
 
@@ -69,3 +70,29 @@ def test_one_order_for_the_gui_and_calibrate_all():
     from app.gui.calibration_panel import STEPS
 
     assert tuple(k for k, *_ in STEPS) == SEQUENCE == ("dark", "mirror_zero", "reference")
+
+
+def test_a_procedure_that_cannot_switch_the_lamp_off_is_not_a_success(inst):
+    """The one end-of-run handler (issue 14, D4): a procedure that ends with the lamp
+    unreachable fails with the lamp-unknown reason, as a run does (it used to say success)."""
+    from app.engine import LAMP_UNKNOWN
+
+    def dark_then_outage(i):
+        rec = P.run_dark(i)
+        inst.devices.lamp.disconnect_for(OUTAGE_S)  # the controller unreachable at the end
+        return rec
+
+    engines: list[ProcedureEngine] = []
+    with pytest.raises(DeviceError, match="lamp state unknown"):
+        run_procedure(inst, "dark", dark_then_outage, on_engine=engines.append)
+    stop = engines[0].stop_doc
+    assert stop.exit_status == "failed" and LAMP_UNKNOWN in stop.reason
+    assert engines[0].record is not None  # measured, but never reported as a clean end
+    deadline = time.monotonic() + OUTAGE_S + 5.0
+    while not inst.devices.lamp.serving and time.monotonic() < deadline:
+        time.sleep(0.05)  # the controller comes back
+    assert inst.lamp.status().on is False
+
+
+#: long enough for the engine's lamp-off attempts (end of run, then the safe stop) to fail
+OUTAGE_S = 4.0
