@@ -55,13 +55,20 @@ def calibrate_simulated(
     inst: Any, say: Callable[[str], None] = print
 ) -> dict[str, CalibrationRecord]:
     """Take a dark and a reference on the (connected) simulated instrument now, with the
-    calibration procedures; the sample under test is put back in the beam afterwards."""
+    calibration procedures run by the engine (:func:`app.run.procedure.run_procedure`); the
+    sample under test is put back in the beam afterwards."""
+    from app.run.procedure import run_procedure
     from calibration import procedures
 
     say("calibration: no stored dark/reference for the simulated instrument; measuring them")
-    dark = procedures.run_dark(inst)
-    ref = procedures.run_reference(inst)  # its sample changer puts the sample back
-    inst.detector.configure()  # the procedures range automatically: back to the config's range
+
+    def reference(i: Any) -> CalibrationRecord:
+        rec = procedures.run_reference(i)  # its sample changer puts the sample back
+        i.detector.configure()  # the procedures range automatically: back to the config's range
+        return rec
+
+    dark = run_procedure(inst, "dark", procedures.run_dark)
+    ref = run_procedure(inst, "reference", reference)
     say(
         f"calibration: dark {dark_current(dark):.3g} A, reference K = "
         f"{reference_constants(ref)['K_A']:.4g} A"

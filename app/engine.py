@@ -123,6 +123,56 @@ class _Abort(Exception):
     pass
 
 
+class DevicesBusy(RuntimeError):
+    """A run, a calibration step or a device command refused because another engine owns the
+    instrument's devices; ``str()`` is one line naming both."""
+
+
+class DeviceOwner:
+    """Who holds one instrument's devices: at most one engine at a time (a run, a calibration
+    procedure or a device command), from its :meth:`RunEngine.start` until its stop document
+    is out. An engine that finds a *brief* one (a device command) waits for it (``wait_s``);
+    one that finds a run or a calibration holding the devices is refused at once
+    (:class:`DevicesBusy`), so manual commands are serialised with a running plan instead of
+    interleaving with it on the ports."""
+
+    def __init__(self) -> None:
+        self._cond = threading.Condition()
+        self._engine: RunEngine | None = None
+
+    @property
+    def engine(self) -> RunEngine | None:
+        """The engine that holds the devices now (None: nobody)."""
+        return self._engine
+
+    def take(self, engine: RunEngine, wait_s: float = 5.0) -> None:
+        """Hold the devices for ``engine`` (see the class docstring)."""
+        deadline = time.monotonic() + wait_s
+        with self._cond:
+            while self._engine is not None and self._engine is not engine:
+                holder = self._engine
+                left = deadline - time.monotonic()
+                if not holder.brief or left <= 0:
+                    raise DevicesBusy(
+                        f"{engine.describe()} refused: {holder.describe()} owns the devices"
+                        + ("" if holder.brief else " (wait for its end, or abort it)")
+                    )
+                self._cond.wait(left)
+            self._engine = engine
+
+    def release(self, engine: RunEngine) -> None:
+        """Let the devices go (only the holder can)."""
+        with self._cond:
+            if self._engine is engine:
+                self._engine = None
+                self._cond.notify_all()
+
+    def wait_free(self, timeout_s: float) -> bool:
+        """Wait until nobody holds the devices; False after ``timeout_s``."""
+        with self._cond:
+            return self._cond.wait_for(lambda: self._engine is None, timeout_s)
+
+
 class _CriticalSubscriberError(Exception):
     def __init__(self, name: str, exc: BaseException) -> None:
         self.name = name
@@ -141,10 +191,14 @@ class RunEngine:
         plan: Plan,
         settings: RunSettings | None = None,
         point_transform: Callable[[PointDoc], PointDoc] | None = None,
+        owner: DeviceOwner | None = None,
     ) -> None:
         """``point_transform`` maps each point document before anyone sees it (calibration adds
-        the BRDF and V there), so the session and every consumer get the same values."""
+        the BRDF and V there), so the session and every consumer get the same values;
+        ``owner``: the instrument's :class:`DeviceOwner`, held from :meth:`start` to the end
+        (None: devices nobody else drives, as in tests of the engine alone)."""
         self.gonio = goniometer
+        self.owner = owner
         self.point_transform = point_transform
         self._no_park = False
         self.lamp = lamp
@@ -260,7 +314,7 @@ class RunEngine:
     def _log(self, message: str, level: str = "info") -> None:
         """Log to Python logging and the stream; a critical subscriber failing here stops the
         run at the next point boundary."""
-        getattr(log, {"info": "info", "warning": "warning"}.get(level, "error"))(message)
+        getattr(log, level if level in ("debug", "info", "warning") else "error")(message)
         with self._dispatch_lock:
             try:
                 self._dispatch(
@@ -276,11 +330,23 @@ class RunEngine:
     def state(self) -> State:
         return self._state
 
+    #: a device command: a short hold of the devices that others wait for
+    brief = False
+    #: how long :meth:`start` waits for a device command that holds the devices (s)
+    take_wait_s = 5.0
+
+    def describe(self) -> str:
+        """What this engine runs, for messages ("the run of plan paper@2")."""
+        return f"the run of plan {self.plan.name}"
+
     def start(self) -> None:
-        """Start the run in a worker thread."""
+        """Start the run in a worker thread (after taking the devices: :class:`DevicesBusy`
+        when another engine holds them)."""
         with self._lock:
             if self._state != "idle":
                 raise RuntimeError(f"the run engine is {self._state}, not idle")
+            if self.owner is not None:
+                self.owner.take(self, self.take_wait_s)
             self._state = "running"
             self._thread = threading.Thread(target=self._worker, name="run-engine", daemon=True)
             self._thread.start()
@@ -435,7 +501,11 @@ class RunEngine:
         """The engine's thread: :meth:`_body`, then :meth:`_end` (the one end-of-run handler of
         plans, calibration procedures and device commands)."""
         self._t_start = time.monotonic()
-        self._end(*self._guarded(self._body))
+        try:
+            self._end(*self._guarded(self._body))
+        finally:
+            if self.owner is not None:
+                self.owner.release(self)
 
     def _body(self) -> None:
         """A plan: plan the route, start document, lamp on and ready, every point, lamp off and
@@ -479,6 +549,12 @@ class RunEngine:
             self._safe_stop()
             return "failed", self._critical_reason(exc)
         except DeviceError as exc:
+            with self._lock:
+                emergency = self._no_park and self._abort_reason is not None
+            if emergency:  # the move the emergency stop cut short (MoveAborted): not a fault
+                log.info("emergency stop ended %s", one_line(exc))
+                self._finish_devices(park=False)
+                return "aborted", str(self._abort_reason)
             self._safe_stop()
             return "failed", one_line(exc)
         except Exception as exc:  # bad input or a bug must still leave the instrument safe

@@ -24,7 +24,7 @@ from pathlib import Path
 from typing import Any
 
 from app.config import InstrumentConfig
-from app.engine import RunSettings
+from app.engine import DeviceOwner, RunSettings
 from drivers.base import OperatorSampleChanger, SampleChanger, ServoDiagnostics
 from drivers.detector import ScpiDetector
 from drivers.errors import DeviceBusy, DeviceError
@@ -94,6 +94,9 @@ class Instrument:
         self.servo_diagnostics: ServoDiagnostics | None = (
             self.gonio if isinstance(self.gonio.driver, ServoDiagnostics) else None
         )
+        #: the engine that holds the devices now: runs, calibration steps and device commands
+        #: (app/run/commands.py) take it in turn
+        self.owner = DeviceOwner()
         self._connected: list[str] = []
         self._closed = False
         atexit.register(self.close)

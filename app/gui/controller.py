@@ -1,9 +1,10 @@
 """The GUI's link to the instrument and the run service (no widgets here).
 
 - :class:`InstrumentLink` wraps an :class:`app.instrument.Instrument` with what the GUI needs:
-  limits and motion model from the config, a status poll, torque/lamp commands and the
-  emergency stop. Devices are reached only through it and the engine, so the limits, collision
-  rule and lamp interlock stay enforced there.
+  limits and motion model from the config, and the engine's device commands (a status poll,
+  torque/lamp commands and the emergency stop, :mod:`app.run.commands`). Devices are reached
+  only through the engine, so the limits, collision rule and lamp interlock stay enforced
+  there, and a manual command never interleaves with a run.
 - :class:`DocumentBridge` is the engine subscriber: it is called on the engine's thread and
   re-emits each document as a Qt signal, which Qt queues into the GUI thread.
 - :class:`LiveBridge` does the same for the live estimator's results.
@@ -15,7 +16,6 @@
 from __future__ import annotations
 
 import logging
-import threading
 import time
 from collections.abc import Callable
 from pathlib import Path
@@ -26,26 +26,29 @@ from PySide6.QtCore import QObject, Signal
 from app.documents import Document
 from app.engine import RunEngine, RunSettings
 from app.plans import Limits, MotionParams, Plan
+from app.run.commands import DeviceCommands, SafeResult
+from drivers.base import LampStatus
 
 log = logging.getLogger(__name__)
 
 
 class InstrumentLink:
-    """An instrument as the GUI sees it; ``simulated`` tells the two kinds apart in the UI."""
+    """An instrument as the GUI sees it; ``simulated`` tells the two kinds apart in the UI.
+
+    It holds no device: the status poll, the lamp and torque commands and the emergency stop
+    are the engine's device commands (:class:`app.run.commands.DeviceCommands`), serialised
+    with runs and calibration steps by the instrument's device owner, refused in one line while
+    a run holds the devices (lamp off and halt end that run instead), logged as documents, and
+    with the lamp off read back. Every call blocks: the window calls them from its worker
+    threads (:class:`app.gui.tasks.BackgroundTasks`) and gets the result by a queued signal."""
 
     def __init__(self, instrument: Any, simulated: bool = False, name: str = "") -> None:
         self.instrument = instrument
         self.simulated = simulated
-        self.goniometer = instrument.gonio
-        self.lamp = instrument.lamp
-        self.detector = instrument.detector
         self.config = instrument.config
         self.name = name or instrument.name
         self.closed = False
-        #: held by every GUI-side device access (poll, commands, run preparation, calibration
-        #: steps) so two worker threads never talk to one port at once; not by the emergency
-        #: stop, which must act at once (the drivers' stop is safe from any thread)
-        self.lock = threading.RLock()
+        self.commands = DeviceCommands(instrument)
 
     # ------------------------------------------------------------ config
     def limits(self) -> Limits:
@@ -54,56 +57,24 @@ class InstrumentLink:
     def motion(self) -> MotionParams:
         return self.config.motion()
 
-    # ------------------------------------------------------------ device access
+    # ------------------------------------------------------------ device commands (the engine's)
     def poll(self) -> dict[str, Any]:
-        """Present angles, servo errors, lamp status and one detector reading (blocking:
-        call it from a worker thread, and not while a run owns the devices)."""
-        with self.lock:
-            return self._poll()
+        """Present angles, servo errors, lamp status and one detector reading."""
+        return self.commands.status()
 
-    def _poll(self) -> dict[str, Any]:
-        out: dict[str, Any] = {"time": time.time()}
-        g = self.goniometer
-        out["positions"] = g.positions()
-        diag = self.instrument.servo_diagnostics
-        out["servo_errors"] = diag.hardware_errors() if diag is not None else {}
-        out["torque"] = diag.torque_enabled if diag is not None else None
-        st = self.lamp.status()
-        out["lamp"] = st
-        try:
-            out["reading"] = self.detector.read(1)
-        except Exception as exc:  # the detector's message is shown next to its value
-            out["reading_error"] = str(exc)
-        return out
+    def torque(self, on: bool) -> bool:
+        return self.commands.torque(on)
 
-    def torque(self, on: bool) -> None:
-        diag = self.instrument.servo_diagnostics
-        if diag is None:
-            raise RuntimeError("this goniometer has no torque control")
-        with self.lock:
-            diag.torque(on)
+    def lamp_on(self, intensity: float = 1.0) -> LampStatus:
+        return self.commands.lamp_on(intensity)
 
-    def lamp_on(self, intensity: float = 1.0) -> None:
-        with self.lock:
-            self.lamp.on(intensity)
+    def lamp_off(self) -> SafeResult:
+        return self.commands.lamp_off()
 
-    def lamp_off(self) -> None:
-        with self.lock:
-            self.lamp.off()
-
-    def emergency_stop(self) -> list[str]:
-        """Halt motion and switch the lamp off, each tried whatever the other does; returns
-        the errors met (empty when both worked)."""
-        errors = []
-        try:
-            self.goniometer.stop()
-        except Exception as exc:
-            errors.append(f"goniometer stop failed: {exc}")
-        try:
-            self.lamp.off()
-        except Exception as exc:
-            errors.append(f"lamp off failed: {exc}")
-        return errors
+    def emergency_stop(self) -> SafeResult:
+        """Stop the run or calibration step holding the devices, halt motion and switch the
+        lamp off (read back), each tried whatever the other does."""
+        return self.commands.halt()
 
     def close(self) -> None:
         if self.closed:
@@ -194,8 +165,7 @@ class RunController(QObject):
             live=self.live,
             settings_hook=settings_hook,
         )
-        with self.link.lock:
-            self.run = prepare_run(self.link.instrument, request, say=log.info)
+        self.run = prepare_run(self.link.instrument, request, say=log.info)
         self.engine = self.run.engine
         self.writer = self.run.writer
         self.records = self.run.records
@@ -241,10 +211,8 @@ class RunController(QObject):
         if self.engine is not None:
             self.engine.abort(reason)
 
-    def emergency_stop(self) -> list[str]:
-        """Abort the run and halt the devices now (called from a worker thread)."""
-        if self.engine is not None:
-            self.engine.emergency_stop()
+    def emergency_stop(self) -> SafeResult:
+        """Stop the run and halt the devices now, through the engine (from a worker thread)."""
         return self.link.emergency_stop()
 
     def wait(self, timeout_s: float = 10.0) -> str:

@@ -44,6 +44,7 @@ from PySide6.QtWidgets import (
 )
 
 from app.documents import EstimateDoc, LogDoc, PointDoc, StartDoc, StopDoc
+from app.engine import DevicesBusy
 from app.gui.calibration_panel import CalibrationPanel
 from app.gui.controller import (
     InstrumentLink,
@@ -58,6 +59,7 @@ from app.gui.rundata import RunData, from_session
 from app.gui.tasks import BackgroundTasks
 from app.gui.views import LiveViews
 from app.plans import Limits, MotionParams, Plan, check_plan, dry_run, format_duration
+from app.run.commands import SafeResult
 from app.run.live_estimate import LiveEstimator, LiveResult
 from estimation.errors import InputError
 from estimation.estimator import EstimateOptions
@@ -166,6 +168,8 @@ class MainWindow(QMainWindow):
         self._prompter = OperatorPrompt(self)
         self._procedure = None  # the engine of a calibration step in progress
         self.last_stop: StopDoc | None = None
+        #: the last device command's (title, result or exception)
+        self.last_command: tuple[str, object] | None = None
         self.last_session_path: Path | None = None
         #: the session file of the next run (None: a new name in the session folder)
         self.next_session_path: Path | None = None
@@ -462,20 +466,35 @@ class MainWindow(QMainWindow):
 
         def failed(exc: BaseException) -> None:
             self._poll_pending = False
-            if self.link is link:
+            if self.link is link and not isinstance(exc, DevicesBusy):  # busy: next time
                 self.instrument_panel.show_device_error(str(exc))
 
         self.tasks.submit(link.poll, done, failed)
 
-    def _device_command(self, what: str, fn: Callable[[], None]) -> None:
-        if self.link is None or self._starting or (self.run is not None and self.run.active):
+    def _device_command(self, what: str, fn: Callable[[], object]) -> None:
+        """Run one of the engine's device commands in a worker; the engine serialises it with
+        a run or refuses it (one line, shown as a warning), a fault is shown where it
+        happened. ``last_command`` keeps the outcome (tests read it)."""
+        if self.link is None:
             return
 
+        def done(result: object) -> None:
+            self.last_command = (what, result)
+            if isinstance(result, SafeResult) and result.errors:
+                for e in result.errors:
+                    self.instrument_panel.show_device_error(e)
+                self.message("error", what, "; ".join(result.errors))
+            self._poll()
+
         def failed(exc: BaseException) -> None:
+            self.last_command = (what, exc)
+            if isinstance(exc, DevicesBusy):
+                self.message("warning", what, str(exc))
+                return
             self.instrument_panel.show_device_error(str(exc))
             self.message("error", what, str(exc))
 
-        self.tasks.submit(fn, lambda _: self._poll(), failed)
+        self.tasks.submit(fn, done, failed)
 
     def _torque(self, on: bool) -> None:
         link = self.link
@@ -647,21 +666,23 @@ class MainWindow(QMainWindow):
             self._update_controls()
 
     def emergency_stop(self) -> None:
-        """Halt motion and switch the lamp off now (in a worker: never blocks the GUI)."""
-        run, link = self.run, self.link
+        """Halt motion and switch the lamp off now, through the engine (it stops the run or
+        calibration step holding the devices first), in a worker: never blocks the GUI."""
+        link = self.link
         if link is None:
             return
         log.warning("EMERGENCY STOP")
-        fn = run.emergency_stop if run is not None else link.emergency_stop
-        if self._procedure is not None:
-            self._procedure.emergency_stop()
 
-        def done(errors: list[str]) -> None:
-            for e in errors:
+        def done(result: SafeResult) -> None:
+            self.last_command = ("Emergency stop", result)
+            log.warning("emergency stop: %s", result.summary())
+            for e in result.errors:
                 self.instrument_panel.show_device_error(e)
                 self.message("error", "Emergency stop", e)
 
-        self.tasks.submit(fn, done, lambda exc: self.message("error", "Emergency stop", str(exc)))
+        self.tasks.submit(
+            link.emergency_stop, done, lambda exc: self.message("error", "Emergency stop", str(exc))
+        )
 
     # ================================================================ documents
     def _on_document(self, doc) -> None:
@@ -968,8 +989,8 @@ class MainWindow(QMainWindow):
 
             from app.run.procedure import run_procedure
 
-            with link.lock:  # run by the engine: the run bar's pause / abort / stop apply
-                rec = run_procedure(inst, kind, partial(fn, **kw), on_engine=self._set_procedure)
+            # run by the engine: the run bar's pause / abort / stop apply
+            rec = run_procedure(inst, kind, partial(fn, **kw), on_engine=self._set_procedure)
             self._procedure = None
             return rec, store.save(rec)
 

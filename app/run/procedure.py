@@ -80,12 +80,15 @@ class ProcedureEngine(RunEngine):
         s = settings or instrument.run_settings()
         super().__init__(
             instrument.gonio, instrument.lamp, instrument.detector,
-            points_plan(f"calibration {kind}", []), s,
+            points_plan(f"calibration {kind}", []), s, owner=instrument.owner,
         )  # fmt: skip
         self.kind = kind
         self.fn = fn
         self.view = _EngineInstrument(instrument, self)
         self.record: Any = None
+
+    def describe(self) -> str:
+        return f"calibration {self.kind}"
 
     def _settle_for_procedure(self, seconds: float) -> None:
         self._checkpoint()

@@ -212,7 +212,7 @@ def prepare_run(
         converter = PointConverter(records["reference"], step, ior)
         engine = CalibratedRunEngine(
             instrument.gonio, instrument.lamp, instrument.detector, plan, settings,
-            converter=converter,
+            converter=converter, owner=instrument.owner,
         )  # fmt: skip
         engine.subscribe(writer, critical=True)
         every = request.estimate_every

@@ -41,7 +41,7 @@ def test_start_pause_resume_abort(qtbot, window, messages):
     assert stop.exit_status == "aborted"
     assert 30 <= stop.points < 3403
     assert w.points_seen == stop.points == len(w.data)
-    assert w.link.lamp.status().on is False  # the lamp is off after an abort
+    assert w.link.instrument.lamp.status().on is False  # the lamp is off after an abort
     # Start comes back when the window hears that the engine thread has ended (a queued
     # callback after run.wait), which can be a moment after run.active turns false
     qtbot.waitUntil(w.act_start.isEnabled, timeout=5_000)
