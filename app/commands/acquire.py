@@ -110,8 +110,8 @@ def _step(plan: Plan) -> float:
 
 
 def _simulated(args: argparse.Namespace, step: float, meta: dict[str, Any] | None = None):
-    from app.sim_instrument import SimulatedInstrument
-    from app.simserve import DEFAULT_SAMPLE, load_sample
+    from drivers.sim.instrument import SimulatedInstrument
+    from drivers.sim.serve import DEFAULT_SAMPLE, load_sample
 
     m = meta or {}
     sample_path = args.sample or (Path(m["sample_profile"]) if m.get("sample_profile") else None)

@@ -76,7 +76,7 @@ NEEDS_ACCEPTANCE = ("reference", "mirror-zero", "direct-beam", "all")
 
 def _instrument(args: argparse.Namespace) -> Any:
     if args.simulated:
-        from app.sim_instrument import SimulatedInstrument
+        from drivers.sim.instrument import SimulatedInstrument
 
         if args.noise is not None and not 0 <= args.noise < 1:
             raise InputError(f"--noise: must be in [0, 1), not {args.noise}")

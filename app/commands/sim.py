@@ -36,6 +36,6 @@ def register(sub: argparse._SubParsersAction) -> None:
 
 
 def run(args: argparse.Namespace) -> int:
-    from app.simserve import serve
+    from drivers.sim.serve import serve
 
     return serve(args)

@@ -75,14 +75,14 @@ ORGANISATION = "microbrdf"
 def default_instrument_factory(
     simulated: bool, config_path: str, sample: str | Path | None = None
 ) -> Any:
-    """A connected instrument: :class:`app.sim_instrument.SimulatedInstrument` (with the config's
-    tables when a path is given; ``sample``: the profile CSV in its beam, None: the bundled one)
-    or :class:`app.instrument.Instrument` from the config file."""
+    """A connected instrument: :class:`drivers.sim.instrument.SimulatedInstrument` (with the
+    config's tables when a path is given; ``sample``: the profile CSV in its beam, None: the
+    bundled one) or :class:`app.instrument.Instrument` from the config file."""
     from app.instrument import Instrument
-    from app.sim_instrument import SimulatedInstrument
 
-    if simulated:
-        from app.simserve import DEFAULT_SAMPLE, load_sample
+    if simulated:  # the simulator is imported only when it is chosen
+        from drivers.sim.instrument import SimulatedInstrument
+        from drivers.sim.serve import DEFAULT_SAMPLE, load_sample
 
         profile, name = load_sample(sample)
         base = None

@@ -16,7 +16,7 @@ from app.engine import LAMP_UNKNOWN, DevicesBusy
 from app.plans import resolve_plan
 from app.run.commands import DeviceCommands, SafeResult
 from app.run.procedure import run_procedure
-from app.sim_instrument import SimulatedInstrument
+from drivers.sim.instrument import SimulatedInstrument
 from calibration import procedures as P
 from drivers.errors import DeviceError
 

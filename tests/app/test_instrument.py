@@ -7,7 +7,7 @@ import threading
 
 import pytest
 
-from app.sim_instrument import SimulatedInstrument
+from drivers.sim.instrument import SimulatedInstrument
 from drivers.sim.virtual_sample import LambertianStandard, MirrorSample
 
 

@@ -12,7 +12,7 @@ from app.engine import LAMP_UNKNOWN
 from app.plans import resolve_plan
 from app.run.service import RunRequest, prepare_run
 from app.session import read_session
-from app.sim_instrument import SimulatedInstrument
+from drivers.sim.instrument import SimulatedInstrument
 from calibration.records import CalibrationStore
 
 

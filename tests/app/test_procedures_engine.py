@@ -10,7 +10,7 @@ import pytest
 
 from app.documents import LogDoc, StartDoc, StopDoc
 from app.run.procedure import SEQUENCE, ProcedureAborted, ProcedureEngine, run_procedure
-from app.sim_instrument import SimulatedInstrument
+from drivers.sim.instrument import SimulatedInstrument
 from calibration import procedures as P
 from drivers.errors import DeviceError
 

@@ -19,7 +19,7 @@ from app.engine import RunEngine
 from app.plans import paper_plan
 from app.session import SessionWriter, read_session
 from app.session.calibrate import _doc
-from app.sim_instrument import SimulatedInstrument
+from drivers.sim.instrument import SimulatedInstrument
 from calibration.records import CalibrationStore
 from estimation.csvio import read_profile
 

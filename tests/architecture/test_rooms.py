@@ -59,9 +59,37 @@ def test_input_error_is_one_class():
 
 def test_production_code_imports_the_simulator_only_where_the_instrument_is_built():
     out = _python(
-        "import sys, json\n"
-        "import app.instrument, app.engine, app.run.service, app.calibration_use\n"
-        "import calibration.procedures, app.gui.controller\n"
+        "import sys, json, pkgutil, importlib\n"
+        "import app.instrument, app.engine, app.run.service, app.run.commands\n"
+        "import app.calibration_use, calibration.procedures, app.gui.controller\n"
+        "import app.cli, app.gui.main_window, app.gui.app, app.commands\n"
+        "for m in pkgutil.iter_modules(app.commands.__path__):\n"
+        "    importlib.import_module('app.commands.' + m.name)\n"
         "print(json.dumps(sorted(m for m in sys.modules if m.startswith('drivers.sim'))))"
     )
     assert json.loads(out) == []
+
+
+def test_the_simulator_lives_in_drivers_sim():
+    """Issue 14: no simulator module in app/ (the simulated instrument and ``sim serve``'s
+    devices are drivers/sim/instrument.py and drivers/sim/serve.py)."""
+    assert not (ROOT / "app" / "sim_instrument.py").exists()
+    assert not (ROOT / "app" / "simserve.py").exists()
+    assert (ROOT / "drivers" / "sim" / "instrument.py").exists()
+    assert (ROOT / "drivers" / "sim" / "serve.py").exists()
+
+
+def test_a_hardware_instrument_from_the_gui_does_not_import_the_simulator():
+    """The GUI's instrument factory on the hardware example config (its ports absent here: the
+    connection fails) never imports drivers/sim."""
+    path = ROOT / "config" / "hardware-example.toml"
+    out = _python(
+        "import sys, json\n"
+        "from app.gui.main_window import default_instrument_factory\n"
+        "try:\n"
+        f"    default_instrument_factory(False, {str(path)!r})\n"
+        "except Exception as exc:\n"
+        "    print(type(exc).__name__, exc)\n"
+        "print(json.dumps(sorted(m for m in sys.modules if m.startswith('drivers.sim'))))"
+    )
+    assert json.loads(out.splitlines()[-1]) == []

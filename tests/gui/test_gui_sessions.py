@@ -116,7 +116,7 @@ def test_follow_session_being_written(qtbot, window, messages, tmp_path):
     from app.engine import RunEngine
     from app.plans import resolve_plan
     from app.session import SessionWriter
-    from app.sim_instrument import SimulatedInstrument
+    from drivers.sim.instrument import SimulatedInstrument
 
     w = window
     path = tmp_path / "live.h5"

@@ -1,13 +1,19 @@
 """The simulated instrument: the emulators started in this process, reached through the SAME
 real drivers as hardware (:class:`app.instrument.Instrument`).
 
-:class:`SimulatedInstrument` starts the emulators (:class:`app.simserve.SimDevices`: Dynamixel
+:class:`SimulatedInstrument` starts the emulators (:class:`drivers.sim.serve.SimDevices`: Dynamixel
 bus on a pty, Modbus lamp on 127.0.0.1, SCPI meter on a pty), writes their ports into a config
 and builds the real drivers from it. Only what is in the beam (the simulator's sample changer,
 :class:`drivers.sim.sample_changer.SimSampleChanger`), the settle clock and the detector's
 acceptance differ; the drivers cannot tell. ``zero_error_deg`` puts a deliberate true zero error
 on the arms (the true angle is the configured one plus the error) for a mirror-zero calibration
-to find. Only the places that build an instrument (``acquire``, ``calibrate``, the GUI) import it.
+to find. Only the places that build an instrument (``acquire``, ``calibrate``, the GUI) import
+it, and only when the simulated instrument is chosen.
+
+It lives with the emulators (``drivers/sim/``, the simulator's room) although it builds on the
+application's :class:`app.instrument.Instrument` and config: the simulator depends on the
+application here, never the other way round (nothing in ``app/`` imports ``drivers/sim/`` at
+import time; tests/architecture/test_rooms.py).
 """
 
 from __future__ import annotations
@@ -52,7 +58,7 @@ class SimulatedInstrument(Instrument):
         sample_name: str = "",
         sample_path: str | Path | None = None,
     ) -> None:
-        from app.simserve import SimDevices, SimOptions, load_sample, simulator_base
+        from drivers.sim.serve import SimDevices, SimOptions, load_sample, simulator_base
 
         over: dict[str, Any] = {}
         for k, v in (
@@ -71,7 +77,7 @@ class SimulatedInstrument(Instrument):
             if speed is not None:
                 d["simulator"]["speed"] = speed
         if sample is None:
-            from app.simserve import DEFAULT_SAMPLE
+            from drivers.sim.serve import DEFAULT_SAMPLE
 
             sample_path = sample_path or DEFAULT_SAMPLE
             prof, name = load_sample(sample_path)

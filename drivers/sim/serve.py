@@ -48,7 +48,7 @@ from estimation.csvio import read_profile
 from estimation.errors import InputError
 from estimation.profile import Profile
 
-CONFIG_DIR = Path(__file__).resolve().parent.parent / "config"
+CONFIG_DIR = Path(__file__).resolve().parents[2] / "config"
 SIMULATED_CONFIG = CONFIG_DIR / "simulated.toml"
 DEFAULT_SAMPLE = CONFIG_DIR / "examples" / "facets-half-degree.csv"
 
