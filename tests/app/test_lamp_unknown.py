@@ -12,8 +12,8 @@ from app.engine import LAMP_UNKNOWN
 from app.plans import resolve_plan
 from app.run.service import RunRequest, prepare_run
 from app.session import read_session
-from drivers.sim.instrument import SimulatedInstrument
 from calibration.records import CalibrationStore
+from drivers.sim.instrument import SimulatedInstrument
 
 
 def _run(tmp_path, outage_after: int | None):

@@ -19,8 +19,8 @@ from app.engine import RunEngine
 from app.plans import paper_plan
 from app.session import SessionWriter, read_session
 from app.session.calibrate import _doc
-from drivers.sim.instrument import SimulatedInstrument
 from calibration.records import CalibrationStore
+from drivers.sim.instrument import SimulatedInstrument
 from estimation.csvio import read_profile
 
 STEP = 10.0
