@@ -629,8 +629,11 @@ class MainWindow(QMainWindow):
         self.tabs.setCurrentIndex(2)
         try:
             run.launch()
-        except RuntimeError as exc:
+        except RuntimeError as exc:  # DevicesBusy: a device command did not let go in time
+            run.discard()
+            self.run = None
             self.message("error", "Cannot start the run", str(exc))
+            self._update_controls()
             return
         log.info("run started: plan %s, session %s", plan.name, path)
         self._update_controls()

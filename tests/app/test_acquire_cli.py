@@ -19,6 +19,11 @@ from app.session import read_session
 from estimation.csvio import read_profile
 
 ROOT = Path(__file__).resolve().parents[2]
+#: the sample of runs whose point is not the sample: its estimates are quick join searches at
+#: 10 deg (the bundled sample's take ~15 s of annealing each, live and offline)
+QUICK_SAMPLE = ROOT / "tests" / "app" / "data" / "two-facets.csv"
+#: the same with three facets (for a test that wants at least three), measured at fast speed
+QUICK_SAMPLE_3 = ROOT / "tests" / "app" / "data" / "three-facets.csv"
 
 
 _DATA: dict[str, Path] = {}
@@ -29,8 +34,8 @@ def calibrated_store(tmp_path_factory):
     """A calibration store holding a dark and a reference of the simulated instrument at 10 deg
     acceptance (what a first run measures and saves), so real-speed runs start at once."""
     from app.calibration_use import calibrate_simulated
-    from drivers.sim.instrument import SimulatedInstrument
     from calibration.records import CalibrationStore
+    from drivers.sim.instrument import SimulatedInstrument
 
     root = tmp_path_factory.mktemp("data")
     store = CalibrationStore(root / "calibrations")
@@ -80,10 +85,20 @@ def _points_in(path: Path) -> int:
         return 0
 
 
-def test_simulated_paper_10deg_stores_calibrated_points(tmp_path):
-    out = tmp_path / "s.h5"
-    r = cli(tmp_path, "acquire", "--simulated", "--step-deg", "10", "--out", str(out))
+@pytest.fixture(scope="module")
+def paper10(calibrated_store, tmp_path_factory) -> tuple[Path, subprocess.CompletedProcess]:
+    """One `acquire --simulated --step-deg 10` session (the real command line), read by the
+    tests below (none writes to it)."""
+    tmp = tmp_path_factory.mktemp("paper10")
+    out = tmp / "s.h5"
+    r = cli(tmp, "acquire", "--simulated", "--step-deg", "10", "--sample", str(QUICK_SAMPLE),
+            "--out", str(out))  # fmt: skip
     assert r.returncode == 0, r.stderr
+    return out, r
+
+
+def test_simulated_paper_10deg_stores_calibrated_points(paper10):
+    out, r = paper10
     assert "136 points, 136 reachable" in r.stdout  # the dry run
     assert "calibration: stored dark" in r.stdout  # the store's records are used
     i = info(out)
@@ -135,7 +150,7 @@ def test_kill9_then_resume_completes_without_duplicates(tmp_path):
     out = tmp_path / "k.h5"
     proc = subprocess.Popen(
         [sys.executable, "-m", "app", "acquire", "--simulated", "--speed", "real",
-         "--step-deg", "10", "--out", str(out), "--no-progress"],
+         "--step-deg", "10", "--sample", str(QUICK_SAMPLE), "--out", str(out), "--no-progress"],
         cwd=ROOT, env=_env(tmp_path), stdout=subprocess.PIPE, stderr=subprocess.PIPE,
     )  # fmt: skip
     try:
@@ -174,7 +189,7 @@ def test_ctrl_c_aborts_safely(tmp_path):
     out = tmp_path / "c.h5"
     proc = subprocess.Popen(
         [sys.executable, "-m", "app", "acquire", "--simulated", "--speed", "real",
-         "--step-deg", "10", "--out", str(out), "--no-progress"],
+         "--step-deg", "10", "--sample", str(QUICK_SAMPLE), "--out", str(out), "--no-progress"],
         cwd=ROOT, env=_env(tmp_path), stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True,
     )  # fmt: skip
     try:
@@ -264,10 +279,8 @@ def test_simulated_without_records_calibrates_and_says_so(tmp_path):
     assert sorted(s.calibration) == ["dark", "reference"]
 
 
-def test_replay_streams_points_through_the_live_estimator(tmp_path, capsys):
-    out = tmp_path / "r.h5"
-    r = cli(tmp_path, "acquire", "--simulated", "--step-deg", "10", "--out", str(out))
-    assert r.returncode == 0, r.stderr
+def test_replay_streams_points_through_the_live_estimator(paper10, capsys):
+    out, _ = paper10
     capsys.readouterr()
     assert main(["replay", str(out), "--json", "--no-progress", "--estimate-every", "50"]) == 0
     summary = json.loads(capsys.readouterr().out)

@@ -12,9 +12,11 @@ import sys
 import time
 from pathlib import Path
 
+import pytest
+
 from app.session import read_session, write_session
 from app.session.superblock import read_superblock
-from tests.app.test_acquire_cli import ROOT, calibrated_store, cli
+from tests.app.test_acquire_cli import QUICK_SAMPLE, ROOT, calibrated_store, cli
 
 __all__ = ["calibrated_store"]
 
@@ -44,13 +46,22 @@ def _digest(path: Path) -> str:
     return hashlib.sha256(path.read_bytes()).hexdigest()
 
 
-def _session(tmp_path: Path, keep: int) -> Path:
-    """A simulated session at 10 deg holding its first ``keep`` points, then crashed open."""
-    out = tmp_path / "s.h5"
-    r = cli(tmp_path, "acquire", "--simulated", "--step-deg", "10", "--out", str(out),
-            "--no-progress")  # fmt: skip
+@pytest.fixture(scope="module")
+def whole(calibrated_store, tmp_path_factory) -> Path:
+    """One whole simulated session at 10 deg (the real command line); each test cuts a copy."""
+    tmp = tmp_path_factory.mktemp("whole")
+    out = tmp / "whole.h5"
+    r = cli(tmp, "acquire", "--simulated", "--step-deg", "10", "--sample", str(QUICK_SAMPLE),
+            "--out", str(out), "--no-progress")  # fmt: skip
     assert r.returncode == 0, r.stderr
-    s = read_session(out)
+    return out
+
+
+def _session(tmp_path: Path, whole: Path, keep: int) -> Path:
+    """A copy of the simulated session at 10 deg holding its first ``keep`` points, then
+    crashed open."""
+    out = tmp_path / "s.h5"
+    s = read_session(whole)
     cut = dataclasses.replace(s, points=s.points[:keep])
     write_session(cut, out, exit_status="running", exit_reason="")
     _crash_open(out)
@@ -64,8 +75,8 @@ def _one_line(stderr: str) -> str:
     return lines[0]
 
 
-def test_info_names_recover_and_recover_writes_a_copy_beside_it(tmp_path):
-    out = _session(tmp_path, 40)
+def test_info_names_recover_and_recover_writes_a_copy_beside_it(tmp_path, whole):
+    out = _session(tmp_path, whole, 40)
     before = _digest(out)
     r = cli(tmp_path, "info", str(out))
     assert r.returncode == 2
@@ -86,8 +97,8 @@ def test_info_names_recover_and_recover_writes_a_copy_beside_it(tmp_path):
     assert _digest(out) == before
 
 
-def test_resume_recovers_a_crashed_session_and_completes_it(tmp_path):
-    out = _session(tmp_path, 40)
+def test_resume_recovers_a_crashed_session_and_completes_it(tmp_path, whole):
+    out = _session(tmp_path, whole, 40)
     t0 = time.monotonic()
     r = cli(tmp_path, "acquire", "--resume", str(out), "--speed", "fast", "--no-progress")
     assert r.returncode == 0, r.stderr

@@ -168,7 +168,10 @@ def test_format1_session_still_reads_and_upgrades(tmp_path, capsys):
     old = read_session(work)
     assert old.format_version == 1 and np.isfinite(old.points["V"]).all()
     assert summary(work)["calibration_applied"][0]["source"] == "acquisition"
-    assert main(["estimate", str(work), "--out", str(tmp_path / "e.csv")]) == 0
+    # reading is the point: a short (counted-work) budget, not the default 30 s
+    assert (
+        main(["estimate", str(work), "--out", str(tmp_path / "e.csv"), "--time-budget", "3"]) == 0
+    )
     assert main(["replay", str(work), "--rate", "0"]) == 0
     from calibration.records import CalibrationRecord
 

@@ -13,7 +13,15 @@ from pathlib import Path
 
 from app.session import read_session
 from app.session.lock import SessionBusy, SessionLock, lock_path
-from tests.app.test_acquire_cli import ROOT, _env, _points_in, calibrated_store, cli, info
+from tests.app.test_acquire_cli import (
+    QUICK_SAMPLE,
+    ROOT,
+    _env,
+    _points_in,
+    calibrated_store,
+    cli,
+    info,
+)
 
 __all__ = ["calibrated_store"]  # the module's autouse fixture (a calibration store)
 
@@ -21,7 +29,7 @@ __all__ = ["calibrated_store"]  # the module's autouse fixture (a calibration st
 def _start(tmp_path: Path, out: Path) -> subprocess.Popen:
     return subprocess.Popen(
         [sys.executable, "-m", "app", "acquire", "--simulated", "--speed", "real",
-         "--step-deg", "10", "--out", str(out), "--no-progress"],
+         "--step-deg", "10", "--sample", str(QUICK_SAMPLE), "--out", str(out), "--no-progress"],
         cwd=ROOT, env=_env(tmp_path), stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True,
     )  # fmt: skip
 

@@ -86,7 +86,10 @@ def session_file(tmp_path_factory):
     os.environ["MICROBRDF_DATA_DIR"] = str(tmp / "data")
     try:
         path = tmp / "sample.h5"
-        args = ["acquire", "--simulated", "--step-deg", "10", "--out", str(path), "--no-progress"]
+        from tests.app.test_acquire_cli import QUICK_SAMPLE_3  # a quick estimate at 10 deg
+
+        args = ["acquire", "--simulated", "--step-deg", "10", "--sample", str(QUICK_SAMPLE_3),
+                "--out", str(path), "--no-progress"]  # fmt: skip
         assert main(args) == 0
     finally:
         if old is None:
