@@ -119,9 +119,9 @@ def test_simulated_paper_10deg_stores_calibrated_points(paper10):
 
 
 def test_estimate_from_session_recovers_profile(tmp_path):
-    # normals on the 1.5 deg half-vector grid of a 3 deg plan: recoverable from it
+    # normals on the 2.5 deg half-vector grid of a 5 deg plan: recoverable from it
     prof = tmp_path / "p.csv"
-    alphas, lengths = [75.0, 109.5, 84.0, 120.0, 67.5], [1.0, 0.8, 0.6, 0.5, 0.7]
+    alphas, lengths = [75.0, 110.0, 85.0, 120.0, 67.5], [1.0, 0.8, 0.6, 0.5, 0.7]
     x, z = [0.0], [0.0]
     for a, L in zip(alphas, lengths, strict=True):
         x.append(x[-1] + L * np.sin(np.radians(a)))
@@ -131,7 +131,7 @@ def test_estimate_from_session_recovers_profile(tmp_path):
         "x,z\n" + "\n".join(f"{a:.15g},{b:.15g}" for a, b in zip(x, z, strict=True)) + "\n"
     )
     out = tmp_path / "s.h5"
-    r = cli(tmp_path, "acquire", "--simulated", "--sample", str(prof), "--step-deg", "3",
+    r = cli(tmp_path, "acquire", "--simulated", "--sample", str(prof), "--step-deg", "5",
             "--out", str(out), "--noise", "0.01")  # fmt: skip
     assert r.returncode == 0, r.stderr
     est = tmp_path / "e.csv"
@@ -143,7 +143,7 @@ def test_estimate_from_session_recovers_profile(tmp_path):
     err = np.max(np.hypot(got.x - x, got.z - z))
     assert err < 0.02  # within 2 % of the width
     rep = json.loads((tmp_path / "r.json").read_text())
-    assert rep["width"] == 1.0 and rep["input"]["step_deg"] == 3.0
+    assert rep["width"] == 1.0 and rep["input"]["step_deg"] == 5.0
 
 
 def test_kill9_then_resume_completes_without_duplicates(tmp_path):

@@ -49,8 +49,9 @@ def _datasets(path: Path) -> dict[str, tuple]:
 @pytest.fixture(scope="module")
 def sessions(tmp_path_factory):
     tmp = tmp_path_factory.mktemp("pipeline")
-    # normals on the 1.5 deg half-vector grid of a 3 deg plan: recoverable from it
-    alphas, lengths = [75.0, 109.5, 84.0, 120.0, 67.5], [1.0, 0.8, 0.6, 0.5, 0.7]
+    # normals on the 2.5 deg half-vector grid of a 5 deg plan: recoverable from it (561
+    # points: the pipeline's agreement needs no finer plan)
+    alphas, lengths = [75.0, 110.0, 85.0, 120.0, 67.5], [1.0, 0.8, 0.6, 0.5, 0.7]
     x, z = [0.0], [0.0]
     for a, L in zip(alphas, lengths, strict=True):
         x.append(x[-1] + L * np.sin(np.radians(a)))
@@ -59,10 +60,10 @@ def sessions(tmp_path_factory):
     prof = tmp / "p.csv"
     prof.write_text("x,z\n" + "".join(f"{a:.15g},{b:.15g}\n" for a, b in zip(x, z, strict=True)))
     cli, gui = tmp / "cli.h5", tmp / "gui.h5"
-    r = _run(tmp, "data-cli", "acquire", "--simulated", "--plan", "paper@3", "--sample",
+    r = _run(tmp, "data-cli", "acquire", "--simulated", "--plan", "paper@5", "--sample",
              str(prof), "--out", str(cli), "--no-progress")  # fmt: skip
     assert r.returncode == 0, r.stderr
-    r = _run(tmp, "data-gui", "gui", "--simulated", "--plan", "paper@3", "--sample", str(prof),
+    r = _run(tmp, "data-gui", "gui", "--simulated", "--plan", "paper@5", "--sample", str(prof),
              "--out", str(gui), "--screenshot", str(tmp / "gui.png"),
              "--after-points", "end")  # fmt: skip
     assert r.returncode == 0, r.stderr
