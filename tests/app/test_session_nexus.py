@@ -18,6 +18,7 @@ from app.session.nxcheck import NXDL, check_file
 from estimation.csvio import read_profile
 
 ROOT = Path(__file__).resolve().parents[2]
+SAMPLE = ROOT / "tests" / "app" / "data" / "two-facets.csv"  # the profile in the beam
 FORMAT1 = Path(__file__).parent / "data" / "session-format1.h5"
 H5DUMP = shutil.which("h5dump")
 H5STAT = shutil.which("h5stat")
@@ -38,7 +39,10 @@ def fresh(tmp_path_factory) -> dict:
     tmp = tmp_path_factory.mktemp("nexus")
     env = {**os.environ, "MICROBRDF_DATA_DIR": str(tmp / "data")}
     out = tmp / "s.h5"
-    r = _cli(env, "acquire", "--simulated", "--step-deg", "20", "--out", str(out), "--no-progress")
+    # a two-facet sample: its live estimate at 20 deg is a quick join search (the bundled
+    # sample's takes ~20 s of annealing); the file's layout is what these tests read
+    r = _cli(env, "acquire", "--simulated", "--step-deg", "20", "--sample", str(SAMPLE),
+             "--out", str(out), "--no-progress")  # fmt: skip
     assert r.returncode == 0, r.stderr
     again = tmp / "again.h5"
     shutil.copy(out, again)
@@ -150,8 +154,8 @@ def test_instrument_and_sample_by_the_book(fresh):
         assert inst["light_arm/soft_limit_max"][()] == 175.0
         assert "[goniometer.axes.light]" in inst["config"][()].decode()  # the TOML beside
         prof = f["entry/sample/profile"]
-        assert prof.attrs["file_name"] == "facets-half-degree.csv"
-        ref = read_profile(ROOT / "config" / "examples" / "facets-half-degree.csv")
+        assert prof.attrs["file_name"] == SAMPLE.name
+        ref = read_profile(SAMPLE)
         np.testing.assert_array_equal(prof["x"][()], ref.x)
         np.testing.assert_array_equal(prof["z"][()], ref.z)
         assert "/" not in str(f["entry/sample/profile"].attrs["file_name"])  # no machine path
