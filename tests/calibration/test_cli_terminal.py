@@ -101,5 +101,7 @@ def test_hardware_session_without_reference_then_calibrated(tmp_path, server):
     info = json.loads(cli("info", str(out), "--json").stdout)
     assert info["calibration_missing"] == ["dark"]  # still none: the stored dark column is kept
     assert info["calibration_applied"][-1]["source"] == f"--reference {ref.name}"
-    r = cli("estimate", str(out), "--out", str(tmp_path / "e.csv"), "--no-refine")
+    # estimable is the point: a short (counted-work) budget
+    r = cli("estimate", str(out), "--out", str(tmp_path / "e.csv"), "--no-refine",
+            "--time-budget", "3")  # fmt: skip
     assert r.returncode == 0, r.stderr
