@@ -75,8 +75,10 @@ def test_multi_plane_session_gives_a_structure(tmp_path, monkeypatch):
     monkeypatch.setenv("MICROBRDF_DATA_DIR", str(tmp_path / "data"))
     root = Path(__file__).resolve().parents[1]
     session = tmp_path / "s.h5"
+    # a two-facet sample: each plane's estimate (live and offline) a quick join search
+    sample = root / "tests" / "app" / "data" / "two-facets.csv"
     args = ["acquire", "--simulated", "--plan", str(root / "config/plans/three-planes.toml"),
-            "--out", str(session), "--no-progress"]  # fmt: skip
+            "--sample", str(sample), "--out", str(session), "--no-progress"]  # fmt: skip
     assert main(args) == 0
     out, rep = tmp_path / "s.ply", tmp_path / "r.json"
     args = ["estimate", str(session), "--out", str(out), "--report", str(rep)]
