@@ -8,6 +8,16 @@ and abort act at point boundaries (abort also cuts a settle wait or a pause shor
 the lamp off and parks the arms; any device error is a *safe stop*: lamp off, motion halted
 (``Goniometer.stop``), no parking, and the stop document carries the one-line reason.
 
+An emergency stop halts motion at once; the move it cuts short ends the run as ``aborted``
+(lamp off, no parking), not as a fault. One end-of-run handler (:meth:`RunEngine._guarded`,
+:meth:`RunEngine._end`) serves plans, calibration procedures (:mod:`app.run.procedure`) and
+manual device commands (:mod:`app.run.commands`), which override only :meth:`RunEngine._body`.
+
+Devices: an engine given the instrument's :class:`DeviceOwner` holds the devices from its start
+to its stop document, so runs, calibration steps and device commands take them in turn (a
+command waits for a command; anything is refused, :class:`DevicesBusy`, while a run or a
+calibration holds them).
+
 Subscribers: ``critical`` ones (the session writer) get each document first; if one raises, the
 run stops safely (a point must never be lost), so every other subscriber that sees a point knows
 it is already stored. Other subscribers that raise are logged (Python logging and a ``log``
