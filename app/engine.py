@@ -8,6 +8,16 @@ and abort act at point boundaries (abort also cuts a settle wait or a pause shor
 the lamp off and parks the arms; any device error is a *safe stop*: lamp off, motion halted
 (``Goniometer.stop``), no parking, and the stop document carries the one-line reason.
 
+An emergency stop halts motion at once; the move it cuts short ends the run as ``aborted``
+(lamp off, no parking), not as a fault. One end-of-run handler (:meth:`RunEngine._guarded`,
+:meth:`RunEngine._end`) serves plans, calibration procedures (:mod:`app.run.procedure`) and
+manual device commands (:mod:`app.run.commands`), which override only :meth:`RunEngine._body`.
+
+Devices: an engine given the instrument's :class:`DeviceOwner` holds the devices from its start
+to its stop document, so runs, calibration steps and device commands take them in turn (a
+command waits for a command; anything is refused, :class:`DevicesBusy`, while a run or a
+calibration holds them).
+
 Subscribers: ``critical`` ones (the session writer) get each document first; if one raises, the
 run stops safely (a point must never be lost), so every other subscriber that sees a point knows
 it is already stored. Other subscribers that raise are logged (Python logging and a ``log``
@@ -124,6 +134,56 @@ class _Abort(Exception):
     pass
 
 
+class DevicesBusy(RuntimeError):
+    """A run, a calibration step or a device command refused because another engine owns the
+    instrument's devices; ``str()`` is one line naming both."""
+
+
+class DeviceOwner:
+    """Who holds one instrument's devices: at most one engine at a time (a run, a calibration
+    procedure or a device command), from its :meth:`RunEngine.start` until its stop document
+    is out. An engine that finds a *brief* one (a device command) waits for it (``wait_s``);
+    one that finds a run or a calibration holding the devices is refused at once
+    (:class:`DevicesBusy`), so manual commands are serialised with a running plan instead of
+    interleaving with it on the ports."""
+
+    def __init__(self) -> None:
+        self._cond = threading.Condition()
+        self._engine: RunEngine | None = None
+
+    @property
+    def engine(self) -> RunEngine | None:
+        """The engine that holds the devices now (None: nobody)."""
+        return self._engine
+
+    def take(self, engine: RunEngine, wait_s: float = 5.0) -> None:
+        """Hold the devices for ``engine`` (see the class docstring)."""
+        deadline = time.monotonic() + wait_s
+        with self._cond:
+            while self._engine is not None and self._engine is not engine:
+                holder = self._engine
+                left = deadline - time.monotonic()
+                if not holder.brief or left <= 0:
+                    raise DevicesBusy(
+                        f"{engine.describe()} refused: {holder.describe()} owns the devices"
+                        + ("" if holder.brief else " (wait for its end, or abort it)")
+                    )
+                self._cond.wait(left)
+            self._engine = engine
+
+    def release(self, engine: RunEngine) -> None:
+        """Let the devices go (only the holder can)."""
+        with self._cond:
+            if self._engine is engine:
+                self._engine = None
+                self._cond.notify_all()
+
+    def wait_free(self, timeout_s: float) -> bool:
+        """Wait until nobody holds the devices; False after ``timeout_s``."""
+        with self._cond:
+            return self._cond.wait_for(lambda: self._engine is None, timeout_s)
+
+
 class _CriticalSubscriberError(Exception):
     def __init__(self, name: str, exc: BaseException) -> None:
         self.name = name
@@ -143,14 +203,18 @@ class RunEngine:
         settings: RunSettings | None = None,
         point_transform: Callable[[PointDoc], PointDoc] | None = None,
         planner: Any = None,
+        owner: DeviceOwner | None = None,
     ) -> None:
         """``point_transform`` maps each point document before anyone sees it (calibration adds
         the BRDF and V there), so the session and every consumer get the same values.
         ``planner``: an :class:`app.plans.adaptive.AdaptivePlanner` for an adaptive plan — the
         engine then measures the batches it chooses (each in motion order, announced by a
-        decision document before it is measured) until it stops."""
+        decision document before it is measured) until it stops. ``owner``: the instrument's
+        :class:`DeviceOwner`, held from :meth:`start` to the end (None: devices nobody else
+        drives, as in tests of the engine alone)."""
         self.planner = planner
         self.gonio = goniometer
+        self.owner = owner
         self.point_transform = point_transform
         self._no_park = False
         self.lamp = lamp
@@ -180,6 +244,7 @@ class RunEngine:
         #: set when the lamp could not be switched off or read back off at the end
         self.lamp_unknown = False
         self._stopped = False  # the stop document is out: nothing more is published
+        self._writer_failed = False  # a critical subscriber failed: no before-stop hooks
         self._before_stop: list[Callable[[], object]] = []
         self._model_done_s = 0.0  # model seconds of the points measured (adaptive time budget)
         if planner is not None:
@@ -268,7 +333,7 @@ class RunEngine:
     def _log(self, message: str, level: str = "info") -> None:
         """Log to Python logging and the stream; a critical subscriber failing here stops the
         run at the next point boundary."""
-        getattr(log, {"info": "info", "warning": "warning"}.get(level, "error"))(message)
+        getattr(log, level if level in ("debug", "info", "warning") else "error")(message)
         with self._dispatch_lock:
             try:
                 self._dispatch(
@@ -284,11 +349,23 @@ class RunEngine:
     def state(self) -> State:
         return self._state
 
+    #: a device command: a short hold of the devices that others wait for
+    brief = False
+    #: how long :meth:`start` waits for a device command that holds the devices (s)
+    take_wait_s = 5.0
+
+    def describe(self) -> str:
+        """What this engine runs, for messages ("the run of plan paper@2")."""
+        return f"the run of plan {self.plan.name}"
+
     def start(self) -> None:
-        """Start the run in a worker thread."""
+        """Start the run in a worker thread (after taking the devices: :class:`DevicesBusy`
+        when another engine holds them)."""
         with self._lock:
             if self._state != "idle":
                 raise RuntimeError(f"the run engine is {self._state}, not idle")
+            if self.owner is not None:
+                self.owner.take(self, self.take_wait_s)
             self._state = "running"
             self._thread = threading.Thread(target=self._worker, name="run-engine", daemon=True)
             self._thread.start()
@@ -445,53 +522,94 @@ class RunEngine:
         return np.concatenate([np.cumsum(per[::-1])[::-1], [0.0]])
 
     def _worker(self) -> None:
-        s = self.settings
-        reason = ""
-        status = "success"
+        """The engine's thread: :meth:`_body`, then :meth:`_end` (the one end-of-run handler of
+        plans, calibration procedures and device commands)."""
         self._t_start = time.monotonic()
         try:
-            if self.planner is not None:
-                self._run_adaptive()
-            else:
-                self._run_route()
-            with self._lock:
-                if self._fatal is not None:
-                    raise self._fatal
-            self._finish_devices(park=s.park_on_success)
+            self._end(*self._guarded(self._body))
+        finally:
+            if self.owner is not None:
+                self.owner.release(self)
+
+    def _body(self) -> None:
+        """A plan: its route (:meth:`_run_route`: start document, lamp on and ready, every
+        point) or an adaptive plan's batches (:meth:`_run_adaptive`), then lamp off and park
+        (subclasses run a procedure or a device command instead)."""
+        if self.planner is not None:
+            self._run_adaptive()
+        else:
+            self._run_route()
+        with self._lock:
+            if self._fatal is not None:
+                raise self._fatal
+        self._finish_devices(park=self.settings.park_on_success)
+
+    def _guarded(self, body: Callable[[], object]) -> tuple[str, str]:
+        """Run ``body`` and leave the instrument safe whatever happens: an abort finishes the
+        devices (lamp off, park unless an emergency stop), a critical subscriber failing, a
+        device error or any other exception is a safe stop. Returns (exit status, reason)."""
+        try:
+            body()
         except _Abort as exc:
-            status, reason = "aborted", str(exc)
+            self._on_abort()
             self._finish_devices(park=not self._no_park)
+            return "aborted", str(exc)
         except _CriticalSubscriberError as exc:
-            status, reason = "failed", f"session writer failed ({exc.name}: {one_line(exc.exc)})"
+            self._writer_failed = True
             self._safe_stop()
+            return "failed", self._critical_reason(exc)
         except DeviceError as exc:
-            status, reason = "failed", one_line(exc)
+            with self._lock:
+                emergency = self._no_park and self._abort_reason is not None
+            if emergency:  # the move the emergency stop cut short (MoveAborted): not a fault
+                log.info("emergency stop ended %s", one_line(exc))
+                self._finish_devices(park=False)
+                return "aborted", str(self._abort_reason)
             self._safe_stop()
-        except Exception as exc:  # a bug must still leave the instrument safe
-            log.exception("run engine error")
-            status, reason = "failed", f"internal error: {type(exc).__name__}: {one_line(exc)}"
+            return "failed", one_line(exc)
+        except Exception as exc:  # bad input or a bug must still leave the instrument safe
+            reason = self._unexpected(exc)
             self._safe_stop()
+            return "failed", reason
+        return "success", ""
+
+    def _on_abort(self) -> None:
+        """Called when an abort ends :meth:`_body` (a procedure drops its partial result)."""
+
+    def _critical_reason(self, exc: _CriticalSubscriberError) -> str:
+        return f"session writer failed ({exc.name}: {one_line(exc.exc)})"
+
+    def _unexpected(self, exc: Exception) -> str:
+        """The stop reason of an exception that is neither a device error nor an abort."""
+        log.exception("run engine error")
+        return f"internal error: {type(exc).__name__}: {one_line(exc)}"
+
+    def _end(self, status: str, reason: str) -> None:
+        """The end of every run: a lamp that may be on fails it, the before-stop hooks (not
+        after the session writer failed), the stop document, the final state."""
         if self.lamp_unknown:  # never "stopped safely" over a lamp that may be on
             status = "failed"
             reason = f"{reason}; {LAMP_UNKNOWN}" if reason else LAMP_UNKNOWN
-        if status != "failed" or not reason.startswith("session writer failed"):
+        if not self._writer_failed:
             for fn in self._before_stop:
                 try:
                     fn()
                 except Exception as exc:  # a consumer's last word must not touch the stop
                     log.exception("before-stop hook failed")
                     self.subscriber_errors.append(f"before-stop hook failed: {exc}")
-        try:
-            with self._dispatch_lock:
-                stop = StopDoc(self.uid, self._next_seq(), s.clock(), status, reason, self._done)
-                self.stop_doc = stop
-                self._stopped = True
+        with self._dispatch_lock:
+            stop = StopDoc(
+                self.uid, self._next_seq(), self.settings.clock(), status, reason, self._done
+            )
+            self.stop_doc = stop
+            self._stopped = True
+            try:
                 self._dispatch(stop)
-        except _CriticalSubscriberError as exc:
-            log.error("critical subscriber failed on the stop document: %s", exc)
-            if status == "success":
-                stop = replace(stop, exit_status="failed", reason=str(exc))
-                self.stop_doc = stop
+            except _CriticalSubscriberError as exc:
+                log.error("critical subscriber failed on the stop document: %s", exc)
+                if status == "success":
+                    stop = replace(stop, exit_status="failed", reason=str(exc))
+                    self.stop_doc = stop
         with self._lock:
             self._t_end = time.monotonic()
             self._state = "done" if stop.exit_status in ("success", "aborted") else "failed"

@@ -77,7 +77,7 @@ def run_instrument(prof, seed: int, tmp: Path, k: int):
     from app.run.service import RunRequest, prepare_run
     from app.session import read_session
     from app.session_estimate import session_grids
-    from app.sim_instrument import SimulatedInstrument
+    from drivers.sim.instrument import SimulatedInstrument
     from calibration.records import CalibrationStore
 
     store = CalibrationStore(tmp / "cal")

@@ -251,7 +251,7 @@ def prepare_run(
             planner = make_planner(plan, settings, records, converter, request.resume)
         engine = CalibratedRunEngine(
             instrument.gonio, instrument.lamp, instrument.detector, plan, settings,
-            converter=converter, planner=planner,
+            converter=converter, planner=planner, owner=instrument.owner,
         )  # fmt: skip
         engine.subscribe(writer, critical=True)
         every = request.estimate_every

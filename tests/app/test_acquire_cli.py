@@ -19,6 +19,11 @@ from app.session import read_session
 from estimation.csvio import read_profile
 
 ROOT = Path(__file__).resolve().parents[2]
+#: the sample of runs whose point is not the sample: its estimates are quick join searches at
+#: 10 deg (the bundled sample's take ~15 s of annealing each, live and offline)
+QUICK_SAMPLE = ROOT / "tests" / "app" / "data" / "two-facets.csv"
+#: the same with three facets (for a test that wants at least three), measured at fast speed
+QUICK_SAMPLE_3 = ROOT / "tests" / "app" / "data" / "three-facets.csv"
 
 
 _DATA: dict[str, Path] = {}
@@ -29,8 +34,8 @@ def calibrated_store(tmp_path_factory):
     """A calibration store holding a dark and a reference of the simulated instrument at 10 deg
     acceptance (what a first run measures and saves), so real-speed runs start at once."""
     from app.calibration_use import calibrate_simulated
-    from app.sim_instrument import SimulatedInstrument
     from calibration.records import CalibrationStore
+    from drivers.sim.instrument import SimulatedInstrument
 
     root = tmp_path_factory.mktemp("data")
     store = CalibrationStore(root / "calibrations")
@@ -80,10 +85,20 @@ def _points_in(path: Path) -> int:
         return 0
 
 
-def test_simulated_paper_10deg_stores_calibrated_points(tmp_path):
-    out = tmp_path / "s.h5"
-    r = cli(tmp_path, "acquire", "--simulated", "--step-deg", "10", "--out", str(out))
+@pytest.fixture(scope="module")
+def paper10(calibrated_store, tmp_path_factory) -> tuple[Path, subprocess.CompletedProcess]:
+    """One `acquire --simulated --step-deg 10` session (the real command line), read by the
+    tests below (none writes to it)."""
+    tmp = tmp_path_factory.mktemp("paper10")
+    out = tmp / "s.h5"
+    r = cli(tmp, "acquire", "--simulated", "--step-deg", "10", "--sample", str(QUICK_SAMPLE),
+            "--out", str(out))  # fmt: skip
     assert r.returncode == 0, r.stderr
+    return out, r
+
+
+def test_simulated_paper_10deg_stores_calibrated_points(paper10):
+    out, r = paper10
     assert "136 points, 136 reachable" in r.stdout  # the dry run
     assert "calibration: stored dark" in r.stdout  # the store's records are used
     i = info(out)
@@ -104,9 +119,9 @@ def test_simulated_paper_10deg_stores_calibrated_points(tmp_path):
 
 
 def test_estimate_from_session_recovers_profile(tmp_path):
-    # normals on the 1.5 deg half-vector grid of a 3 deg plan: recoverable from it
+    # normals on the 2.5 deg half-vector grid of a 5 deg plan: recoverable from it
     prof = tmp_path / "p.csv"
-    alphas, lengths = [75.0, 109.5, 84.0, 120.0, 67.5], [1.0, 0.8, 0.6, 0.5, 0.7]
+    alphas, lengths = [75.0, 110.0, 85.0, 120.0, 67.5], [1.0, 0.8, 0.6, 0.5, 0.7]
     x, z = [0.0], [0.0]
     for a, L in zip(alphas, lengths, strict=True):
         x.append(x[-1] + L * np.sin(np.radians(a)))
@@ -116,7 +131,7 @@ def test_estimate_from_session_recovers_profile(tmp_path):
         "x,z\n" + "\n".join(f"{a:.15g},{b:.15g}" for a, b in zip(x, z, strict=True)) + "\n"
     )
     out = tmp_path / "s.h5"
-    r = cli(tmp_path, "acquire", "--simulated", "--sample", str(prof), "--step-deg", "3",
+    r = cli(tmp_path, "acquire", "--simulated", "--sample", str(prof), "--step-deg", "5",
             "--out", str(out), "--noise", "0.01")  # fmt: skip
     assert r.returncode == 0, r.stderr
     est = tmp_path / "e.csv"
@@ -128,14 +143,14 @@ def test_estimate_from_session_recovers_profile(tmp_path):
     err = np.max(np.hypot(got.x - x, got.z - z))
     assert err < 0.02  # within 2 % of the width
     rep = json.loads((tmp_path / "r.json").read_text())
-    assert rep["width"] == 1.0 and rep["input"]["step_deg"] == 3.0
+    assert rep["width"] == 1.0 and rep["input"]["step_deg"] == 5.0
 
 
 def test_kill9_then_resume_completes_without_duplicates(tmp_path):
     out = tmp_path / "k.h5"
     proc = subprocess.Popen(
         [sys.executable, "-m", "app", "acquire", "--simulated", "--speed", "real",
-         "--step-deg", "10", "--out", str(out), "--no-progress"],
+         "--step-deg", "10", "--sample", str(QUICK_SAMPLE), "--out", str(out), "--no-progress"],
         cwd=ROOT, env=_env(tmp_path), stdout=subprocess.PIPE, stderr=subprocess.PIPE,
     )  # fmt: skip
     try:
@@ -174,7 +189,7 @@ def test_ctrl_c_aborts_safely(tmp_path):
     out = tmp_path / "c.h5"
     proc = subprocess.Popen(
         [sys.executable, "-m", "app", "acquire", "--simulated", "--speed", "real",
-         "--step-deg", "10", "--out", str(out), "--no-progress"],
+         "--step-deg", "10", "--sample", str(QUICK_SAMPLE), "--out", str(out), "--no-progress"],
         cwd=ROOT, env=_env(tmp_path), stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True,
     )  # fmt: skip
     try:
@@ -264,10 +279,8 @@ def test_simulated_without_records_calibrates_and_says_so(tmp_path):
     assert sorted(s.calibration) == ["dark", "reference"]
 
 
-def test_replay_streams_points_through_the_live_estimator(tmp_path, capsys):
-    out = tmp_path / "r.h5"
-    r = cli(tmp_path, "acquire", "--simulated", "--step-deg", "10", "--out", str(out))
-    assert r.returncode == 0, r.stderr
+def test_replay_streams_points_through_the_live_estimator(paper10, capsys):
+    out, _ = paper10
     capsys.readouterr()
     assert main(["replay", str(out), "--json", "--no-progress", "--estimate-every", "50"]) == 0
     summary = json.loads(capsys.readouterr().out)
