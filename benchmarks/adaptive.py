@@ -77,8 +77,8 @@ def run_instrument(prof, seed: int, tmp: Path, k: int):
     from app.run.service import RunRequest, prepare_run
     from app.session import read_session
     from app.session_estimate import session_grids
-    from drivers.sim.instrument import SimulatedInstrument
     from calibration.records import CalibrationStore
+    from drivers.sim.instrument import SimulatedInstrument
 
     store = CalibrationStore(tmp / "cal")
     path = tmp / f"s{k}.h5"

@@ -12,6 +12,7 @@ from __future__ import annotations
 
 import argparse
 import os
+import shutil
 from pathlib import Path
 
 from app.session.lock import SessionLock
@@ -51,12 +52,20 @@ def recover_in_place(session: Path) -> tuple[RecoveryReport, Path]:
     the original went."""
     tmp = session.with_name(session.name + ".recover-tmp")
     kept = session.with_name(session.name + ".damaged")
+    tmp.unlink(missing_ok=True)  # a copy a killed recovery left (we hold the lock)
     try:
         report = recover_session(session, tmp)
     except BaseException:
         tmp.unlink(missing_ok=True)
         raise
-    os.replace(session, kept)
+    # the original is kept under a second name first, then the copy takes the session's name
+    # in one rename: at every moment SESSION.h5 exists (a kill between the steps leaves the
+    # original in place, and the next resume recovers it again)
+    kept.unlink(missing_ok=True)
+    try:
+        os.link(session, kept)
+    except OSError:  # a file system without hard links
+        shutil.copyfile(session, kept)
     os.replace(tmp, session)
     return report, kept
 

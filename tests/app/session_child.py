@@ -10,6 +10,7 @@ from __future__ import annotations
 import resource
 import signal
 import sys
+from pathlib import Path
 
 from app.documents import PointDoc
 from app.engine import RunEngine, RunSettings
@@ -27,6 +28,15 @@ def main() -> int:
         )
         skip = frozenset()
     else:
+        # as `acquire --resume` does: a session a kill left open is recovered in place first
+        from app.commands.recover import recover_in_place
+        from app.session import read_session
+        from app.session.reader import SessionLeftOpen
+
+        try:
+            read_session(path)
+        except SessionLeftOpen:
+            recover_in_place(Path(path))
         writer = SessionWriter.resume(path, plan)
         skip = writer.completed
     if len(sys.argv) > 5:  # a small file-size limit: writes fail with EFBIG like a full disk

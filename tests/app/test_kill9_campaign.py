@@ -27,7 +27,7 @@ from app.session.reader import SessionLeftOpen
 ROOT = Path(__file__).resolve().parents[2]
 SEED = 2026_12_19
 KILLS = 30
-STEP = 3.0  # 1540 reachable points: 30 kills do not finish the plan
+STEP = 1.5  # 5995 reachable points: 30 kills do not finish the plan (about 2500 stored)
 
 
 def _start(path: Path, mode: str) -> subprocess.Popen:
