@@ -67,8 +67,9 @@ def instrument_mask(
     return (np.abs(pi - pr) >= min_separation) & (pi >= lo) & (pi <= hi) & (pr >= lo) & (pr <= hi)
 
 
-def fully_visible(profile: Profile, step_deg: float) -> np.ndarray:
-    """Per facet: is it entirely lit and seen for some grid pair of its bin?"""
+def fully_visible(profile: Profile, step_deg: float, mask: np.ndarray | None = None) -> np.ndarray:
+    """Per facet: is it entirely lit and seen for some grid pair of its bin (of ``mask``'s
+    pairs, a (G, G) bool grid [phi_i, phi_r], when given: the pairs an instrument measures)?"""
     phi = grid_angles(step_deg)
     c, right = lit_boundary(profile, phi)
     m = np.floor(2 * profile.alpha_deg / step_deg + 0.5 + 1e-9).astype(int)
@@ -79,6 +80,9 @@ def fully_visible(profile: Profile, step_deg: float) -> np.ndarray:
         j = m[k] - i - 2
         ok = (j >= 0) & (j < g)
         i, j = i[ok], j[ok]
+        if mask is not None:
+            keep = mask[i, j]
+            i, j = i[keep], j[keep]
         frac = both_lit(c[i, k], right[i], c[j, k], right[j])
         out[k] = bool(np.any(frac >= 1 - 1e-9))
     return out
@@ -206,16 +210,28 @@ def normals_pinned(
 
 
 def other_order_matches(
-    profile: Profile, V: np.ndarray, step_deg: float, tol: float = 1e-6, max_nodes: int = 50_000_000
+    profile: Profile,
+    V: np.ndarray,
+    step_deg: float,
+    tol: float = 1e-6,
+    max_nodes: int = 50_000_000,
+    mask: np.ndarray | None = None,
 ) -> bool:
     """Does an order of ``profile``'s facets other than its own (a different profile: identical
     facets swapped give the same one) give a V within ``tol`` of max V of ``V`` at every grid
-    sample? Every permutation is searched (estimation._oracle: a depth-first search from the
-    left, cut where a prefix already fixes V wrongly on the samples with both angles past 90°),
-    each complete order checked with the forward model. Raises RuntimeError if the search
+    sample (every sample of ``mask``, a (G, G) bool grid, when given; max V over those too)?
+    Samples outside ``mask`` (and NaN samples of ``V``) constrain nothing: the search's every
+    comparison with a NaN is false, so neither prunes a branch nor rejects an order. Every
+    permutation is searched (estimation._oracle: a depth-first search from the left, cut where
+    a prefix already fixes V wrongly on the samples with both angles past 90°), each complete
+    order checked with the forward model. Raises RuntimeError if the search
     exceeds ``max_nodes`` (never seen for 8 facets)."""
     from estimation._oracle import prefix_samples, search_other_order
 
+    V = np.array(V, dtype=float)
+    if mask is not None:
+        V[~np.asarray(mask, bool)] = np.nan
+    top = float(np.nanmax(V)) if np.isfinite(V).any() else 0.0
     _, sin_phi, cos_phi, past = grid_directions(float(step_deg))
     r0 = int(np.argmax(past)) if past.any() else sin_phi.size
     m = half_vector_bin(profile.alpha_deg, step_deg)
@@ -231,7 +247,7 @@ def other_order_matches(
         st,
         need,
         np.ascontiguousarray(V, dtype=float),
-        float(tol * V.max()),
+        float(tol * top),
         sin_phi,
         cos_phi,
         past,
@@ -244,14 +260,28 @@ def other_order_matches(
     return bool(found)
 
 
-def determined(profile: Profile, V: np.ndarray, step_deg: float, tol: float = 1e-6) -> bool:
+def determined(
+    profile: Profile,
+    V: np.ndarray,
+    step_deg: float,
+    tol: float = 1e-6,
+    mask: np.ndarray | None = None,
+) -> bool:
     """Is the section determined by its V (the exact one, ``visible_measure(profile)``)? Every
     facet fully lit and seen for some grid pair (:func:`fully_visible`), and no other order of
     its facets gives the same V within ``tol`` of max V (:func:`other_order_matches`). The
-    oracle knows the true facets and uses only the forward model, none of the estimator."""
-    if not bool(fully_visible(profile, step_deg).all()):
+    oracle knows the true facets and uses only the forward model, none of the estimator.
+
+    ``mask`` (a (G, G) bool grid [phi_i, phi_r], e.g. :func:`instrument_mask`): determined by
+    the V of those pairs only — a facet must be fully visible at one of them, and another order
+    need only match there. Without it, NaN samples of ``V`` are treated as unmeasured too (the
+    grid's max over the finite samples); ``mask=None`` and a finite V is the whole grid."""
+    V = np.asarray(V, dtype=float)
+    if mask is None and not np.isfinite(V).all():
+        mask = np.isfinite(V)
+    if not bool(fully_visible(profile, step_deg, mask).all()):
         return False
-    return not other_order_matches(profile, V, step_deg, tol)
+    return not other_order_matches(profile, V, step_deg, tol, mask=mask)
 
 
 def section_job(job: tuple) -> SectionOutcome:

@@ -9,6 +9,7 @@ from estimation.experiment import (
     GeneratorSettings,
     determined,
     fully_visible,
+    instrument_mask,
     other_order_matches,
     random_section,
 )
@@ -16,9 +17,13 @@ from estimation.forward import visible_measure
 from estimation.profile import Profile
 
 
-def _brute(profile: Profile, V: np.ndarray, tol: float = 1e-6) -> bool:
+def _brute(profile: Profile, V: np.ndarray, tol: float = 1e-6, mask=None) -> bool:
     """Some other order of the facets (a different profile) gives V within tol of max V,
-    every permutation through the ordinary forward model."""
+    every permutation through the ordinary forward model (compared on ``mask``'s pairs only,
+    max V over them, when given)."""
+    if mask is None:
+        mask = np.ones(V.shape, bool)
+    top = V[mask].max()
     w = np.stack([profile.dx, profile.dz], 1)
     n = len(w)
     for perm in itertools.permutations(range(n)):
@@ -26,7 +31,7 @@ def _brute(profile: Profile, V: np.ndarray, tol: float = 1e-6) -> bool:
             continue  # the same profile (identical facets swapped, or no change)
         v = np.vstack([[0.0, 0.0], np.cumsum(w[list(perm)], 0)])
         Vp = visible_measure(Profile(v[:, 0], v[:, 1]), 1.0)
-        if np.max(np.abs(Vp - V)) <= tol * V.max():
+        if np.max(np.abs(Vp - V)[mask]) <= tol * top:
             return True
     return False
 
@@ -70,3 +75,32 @@ def test_determined_needs_every_facet_fully_visible():
             assert not other_order_matches(p, V, 1.0)
         seen[d] += 1
     assert seen[True] >= 5 and seen[False] >= 5
+
+
+def test_masked_oracle_agrees_with_brute_force_on_the_instruments_pairs():
+    """determined(..., mask=instrument_mask): another order need only match V at the pairs a
+    two-arm goniometer reaches, and a facet must be fully visible at one of them; the compiled
+    search against every permutation compared on those pairs only. Passing V with NaN outside
+    the mask is the same question."""
+    mask = instrument_mask(1.0)
+    rng = np.random.default_rng(21)
+    gen = GeneratorSettings(n_min=3, n_max=7)
+    masked, full, nan_same = [], [], []
+    for _ in range(30):
+        p = random_section(rng, 1.0, gen)
+        V = visible_measure(p, 1.0)
+        got = other_order_matches(p, V, 1.0, mask=mask)
+        assert got == _brute(p, V, mask=mask), (p.alpha_deg, p.lengths)
+        masked.append(got)
+        full.append(other_order_matches(p, V, 1.0))
+        Vn = np.where(mask, V, np.nan)
+        d = determined(p, V, 1.0, mask=mask)
+        nan_same.append(d == determined(p, Vn, 1.0))
+        vis = fully_visible(p, 1.0, mask)
+        assert (vis <= fully_visible(p, 1.0)).all()  # fewer pairs: never more visible
+        if d:
+            assert vis.all() and not got
+    assert all(nan_same)
+    # fewer pairs can only admit more orders, and here they do for some sections
+    assert all(m or not f for m, f in zip(masked, full, strict=True))
+    assert sum(masked) > sum(full) and sum(masked) <= 27
