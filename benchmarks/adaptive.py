@@ -1,12 +1,19 @@
 """The adaptive plan against the 1° raster (issue 16 goals).
 
 Virtual samples from the experiment's generator (estimation/experiment.py ``random_section``,
-3–8 facets, seeds from ``SeedSequence(--seed)`` as ``microbrdf experiment`` draws them). A sample
-counts when a two-arm goniometer's data decide it: the 1° raster (the ``paper`` plan's reachable
-pairs, |phi_i − phi_r| ≥ 6°, both in 5°–175°) with 1 % noise estimates it within 2 % of the width.
+3–8 facets, seeds from ``SeedSequence(--seed)`` as ``microbrdf experiment`` draws them).
+
+**The denominator is an oracle, not the code under test.** A sample counts as one a two-arm
+goniometer's data decide when :func:`estimation.experiment.determined` says so on the
+instrument's pairs (``mask=instrument_mask``: |phi_i − phi_r| ≥ 6°, both in 5°–175°): every
+facet fully visible at one of them, and no other order of the true facets gives the same exact V
+there (every order through the forward model; estimation/_oracle.py). The estimator has no say.
 For each of the first ``--samples`` such samples the adaptive plan runs on the **simulated
 instrument** (emulated devices, the run service of ``acquire``, 1 % detector noise, fast clock),
-and the final estimate (the one ``estimate SESSION.h5`` makes) is compared with the truth.
+and the final estimate (the one ``estimate SESSION.h5`` makes) is compared with the truth; the
+1° raster (every reachable pair, 1 % noise, the same final estimator) beside it. The first
+``--undecidable`` samples the oracle calls undetermined on those pairs (the "cannot decide"
+class) run too: the plan should report them undecided, and how often it does is counted.
 
 Printed per sample and as median / worst: the vertex error (fraction of the width), the points
 measured and their fraction of the raster's reachable points, why it stopped, and the time a
@@ -14,7 +21,8 @@ complete run would take in ``real`` mode with ``config/hardware-example.toml``'s
 (the measured route's moves + per point settle, integration and overhead, + the planner's
 estimates as timed here).
 
-    .venv/bin/python benchmarks/adaptive.py [--samples 20] [--seed 0] [--virtual]
+    .venv/bin/python benchmarks/adaptive.py [--samples 20] [--undecidable 10] [--seed 0]
+        [--virtual]
 
 ``--virtual`` measures with the forward model and the same noise instead of the instrument
 (faster; the same planner).
@@ -42,7 +50,7 @@ from app.plans.adaptive import AdaptivePlanner, run_virtual  # noqa: E402
 from app.plans.check import Limits, route_time  # noqa: E402
 from app.plans.model import adaptive_plan  # noqa: E402
 from estimation.estimator import EstimateOptions, estimate_profile  # noqa: E402
-from estimation.experiment import instrument_mask, random_section  # noqa: E402
+from estimation.experiment import determined, instrument_mask, random_section  # noqa: E402
 from estimation.forward import visible_measure  # noqa: E402
 
 STEP = 1.0
@@ -59,13 +67,15 @@ def vertex_error(est, truth) -> float:
 
 
 def raster_error(prof, rng) -> tuple[float, int]:
+    """The 1° raster's vertex error (the final estimator, 20 s of counted work) and its
+    reachable points."""
     V = visible_measure(prof, STEP)
     data = V * (1 + 0.01 * rng.standard_normal(V.shape))
     phi = np.arange(1, V.shape[0] + 1) * STEP
     reach = instrument_mask(STEP) & (phi[:, None] < phi[None, :])
     data[~reach] = np.nan
     try:
-        est = estimate_profile(data, STEP, EstimateOptions(time_budget_s=5.0, guard_s=60.0))
+        est = estimate_profile(data, STEP, EstimateOptions(time_budget_s=20.0, guard_s=120.0))
     except Exception:
         return float("inf"), int(reach.sum())
     return vertex_error(est.profile, prof), int(reach.sum())
@@ -119,67 +129,87 @@ def run_virtual_sample(prof, rng):
     return est.profile, planner, route, time.perf_counter() - t0
 
 
+def _run(args, prof, seed: int, tmp: Path, k: int, motion):
+    """One adaptive run: (error, points, real-mode s, wall s, planner)."""
+    t_est0 = time.process_time()
+    if args.virtual:
+        est, planner, route, wall = run_virtual_sample(prof, np.random.default_rng(seed + 2))
+    else:
+        est, planner, route, wall = run_instrument(prof, seed + 2, tmp, k)
+    cpu = time.process_time() - t_est0
+    move_s, _ = route_time(route, motion)
+    real_s = move_s + len(route) * motion.per_point_s + cpu
+    return vertex_error(est, prof), len(route), real_s, wall, planner
+
+
 def main() -> None:
     ap = argparse.ArgumentParser()
     ap.add_argument("--samples", type=int, default=20)
+    ap.add_argument("--undecidable", type=int, default=10)
     ap.add_argument("--seed", type=int, default=0)
     ap.add_argument("--virtual", action="store_true")
-    ap.add_argument("--max-tries", type=int, default=80)
+    ap.add_argument("--max-tries", type=int, default=200)
     args = ap.parse_args()
     hw = load_config(ROOT / "config" / "hardware-example.toml")
     motion = hw.motion()
+    mask = instrument_mask(STEP)
     seeds = np.random.SeedSequence(args.seed).generate_state(args.max_tries)
     rows = []
-    skipped = 0
+    und = []
+    drawn = {True: 0, False: 0}
     with tempfile.TemporaryDirectory() as tmpd:
         tmp = Path(tmpd)
         os.environ["MICROBRDF_DATA_DIR"] = str(tmp)
         for k, seed in enumerate(seeds):
-            if len(rows) >= args.samples:
+            if len(rows) >= args.samples and len(und) >= args.undecidable:
                 break
             rng = np.random.default_rng(int(seed))
             prof = random_section(rng, STEP)
-            r_err, reachable = raster_error(prof, np.random.default_rng(int(seed) + 1))
-            if not r_err <= 0.02:
-                skipped += 1
-                continue
-            t_est0 = time.process_time()
-            if args.virtual:
-                est, planner, route, wall = run_virtual_sample(
-                    prof, np.random.default_rng(int(seed) + 2)
+            decided = determined(prof, visible_measure(prof, STEP), STEP, mask=mask)
+            drawn[decided] += 1
+            if decided and len(rows) < args.samples:
+                r_err, reachable = raster_error(prof, np.random.default_rng(int(seed) + 1))
+                err, n, real_s, wall, planner = _run(args, prof, int(seed), tmp, k, motion)
+                plane = planner.status[90.0]
+                rows.append((prof.n_facets, err, r_err, n, reachable, real_s, wall,
+                             planner.stop_reason, plane.done_reason, plane.undecided))  # fmt: skip
+                print(
+                    f"sample {len(rows):2d} (seed {int(seed)}): {prof.n_facets} facets, error "
+                    f"{100 * err:.3f} % (raster {100 * r_err:.3f} %), {n} points "
+                    f"({100 * n / reachable:.1f} % of {reachable}), real-mode "
+                    f"{real_s / 60:.1f} min, here {wall:.0f} s; {plane.done_reason}",
+                    flush=True,
                 )
-            else:
-                est, planner, route, wall = run_instrument(prof, int(seed) + 2, tmp, k)
-            cpu = time.process_time() - t_est0
-            err = vertex_error(est, prof)
-            move_s, _ = route_time(route, motion)
-            real_s = move_s + len(route) * motion.per_point_s + cpu
-            stop = planner.stop_reason
-            plane = planner.status[90.0]
-            rows.append((prof.n_facets, err, r_err, len(route), reachable, real_s, wall, stop,
-                         plane.done_reason))  # fmt: skip
-            print(
-                f"sample {len(rows):2d} (seed {int(seed)}): {prof.n_facets} facets, error "
-                f"{100 * err:.3f} % (raster {100 * r_err:.3f} %), {len(route)} points "
-                f"({100 * len(route) / reachable:.1f} % of {reachable}), real-mode "
-                f"{real_s / 60:.1f} min, here {wall:.0f} s; {plane.done_reason}",
-                flush=True,
-            )
+            elif not decided and len(und) < args.undecidable:
+                err, n, real_s, wall, planner = _run(args, prof, int(seed), tmp, k, motion)
+                plane = planner.status[90.0]
+                und.append((prof.n_facets, err, n, plane.undecided, plane.done_reason))
+                print(
+                    f"undetermined {len(und):2d} (seed {int(seed)}): {prof.n_facets} facets, "
+                    f"error {100 * err:.3f} %, {n} points; reported "
+                    f"{'UNDECIDED' if plane.undecided else 'decided'}: {plane.done_reason}",
+                    flush=True,
+                )
     if not rows:
         print("no sample")
         return
     err = np.array([r[1] for r in rows])
+    r_err = np.array([r[2] for r in rows])
     frac = np.array([r[3] / r[4] for r in rows])
     real = np.array([r[5] for r in rows])
+    wall = np.array([r[6] for r in rows])
     within = int((err <= 0.02).sum())
     print()
     print(
-        f"{len(rows)} samples decided by the raster ({skipped} drawn samples were not: raster "
-        f"error > 2 %); instrument: {'forward model + 1 % noise' if args.virtual else 'simulated'}"
+        f"oracle (determined on the instrument's pairs): {drawn[True]} of "
+        f"{drawn[True] + drawn[False]} drawn samples determined; instrument: "
+        f"{'forward model + 1 % noise' if args.virtual else 'simulated'}"
     )
     print(
-        f"vertex error, % of the width: median {100 * np.median(err):.3f}, worst "
-        f"{100 * err.max():.3f}; within 2 %: {within}/{len(rows)}"
+        f"{len(rows)} determined samples: vertex error, % of the width: median "
+        f"{100 * np.median(err):.3f}, worst {100 * err.max():.3f}; within 2 %: "
+        f"{within}/{len(rows)} (raster: median {100 * np.median(r_err):.3f}, worst "
+        f"{100 * r_err.max():.3f}, within 2 %: {int((r_err <= 0.02).sum())}/{len(rows)})"
     )
     print(
         f"points, % of the raster's: median {100 * np.median(frac):.2f}, worst "
@@ -187,10 +217,21 @@ def main() -> None:
     )
     print(
         f"real mode (hardware-example.toml motion): median {np.median(real) / 60:.1f} min, worst "
-        f"{real.max() / 60:.1f} min"
+        f"{real.max() / 60:.1f} min; here (wall): median {np.median(wall):.0f} s, worst "
+        f"{wall.max():.0f} s"
     )
-    undecided = sum("undecided" in r[8] for r in rows)
-    print(f"planes reported undecided: {undecided}/{len(rows)}")
+    flagged = [r for r in rows if r[9]]
+    print(
+        f"determined samples reported undecided: {len(flagged)}/{len(rows)} (of which within "
+        f"2 % anyway: {sum(r[1] <= 0.02 for r in flagged)})"
+    )
+    if und:
+        hit = sum(u[3] for u in und)
+        wrong = sum((not u[3]) and u[1] > 0.02 for u in und)
+        print(
+            f"undetermined samples reported undecided: {hit}/{len(und)}; reported decided and "
+            f"> 2 % off (a confident wrong answer): {wrong}/{len(und)}"
+        )
 
 
 if __name__ == "__main__":

@@ -687,6 +687,7 @@ def _from_params(L: np.ndarray, a: np.ndarray):
 def _jacobian(prof, step: float) -> np.ndarray:
     """dV/dparam on the whole grid, (P, G, G): the facets' lengths then their normals
     (one-sided differences small enough to keep every normal inside its bin)."""
+    from estimation.errors import InputError
     from estimation.forward import visible_measure
 
     L, a = _params(prof)
@@ -699,9 +700,14 @@ def _jacobian(prof, step: float) -> np.ndarray:
         L2 = L.copy()
         L2[k] += dl
         out[k] = (visible_measure(_from_params(L2, a), step) - base) / dl
-        a2 = a.copy()
-        a2[k] += da
-        out[n + k] = (visible_measure(_from_params(L, a2), step) - base) / da
+        for sign in (1.0, -1.0):  # a normal at the edge of the range: the other side
+            a2 = a.copy()
+            a2[k] += sign * da
+            try:
+                out[n + k] = (visible_measure(_from_params(L, a2), step) - base) / (sign * da)
+                break
+            except InputError:  # the turned facet no longer goes left to right
+                out[n + k] = 0.0
     return out
 
 
