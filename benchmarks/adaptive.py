@@ -57,13 +57,17 @@ STEP = 1.0
 
 
 def vertex_error(est, truth) -> float:
-    """Max vertex distance / width after both start at (0, 0); inf for another vertex count."""
+    """Max vertex distance / the truth's width after both start at (0, 0); inf for another
+    vertex count. (Before issue 16b this was the distance in length units: the sections are
+    2–9 units wide, so the old figures overstated the error by that factor.)"""
     if est is None:
         return float("inf")
     e, t = est.normalised(), truth.normalised()
     b = np.stack([e.x - e.x[0], e.z - e.z[0]], 1)
     a = np.stack([t.x - t.x[0], t.z - t.z[0]], 1)
-    return float(np.abs(a - b).max()) if a.shape == b.shape else float("inf")
+    if a.shape != b.shape:
+        return float("inf")
+    return float(np.abs(a - b).max()) / float(truth.width)
 
 
 def raster_error(prof, rng) -> tuple[float, int]:
@@ -165,16 +169,22 @@ def main() -> None:
                 break
             rng = np.random.default_rng(int(seed))
             prof = random_section(rng, STEP)
-            decided = determined(prof, visible_measure(prof, STEP), STEP, mask=mask)
+            Vt = visible_measure(prof, STEP)
+            decided = determined(prof, Vt, STEP, mask=mask)
             drawn[decided] += 1
+            # the same oracle with a tolerance of 2 % of max V (two samples' noise at the top):
+            # determined there means no other order hides under the noise at every pair
+            at_noise = decided and determined(prof, Vt, STEP, tol=0.02, mask=mask)
             if decided and len(rows) < args.samples:
                 r_err, reachable = raster_error(prof, np.random.default_rng(int(seed) + 1))
                 err, n, real_s, wall, planner = _run(args, prof, int(seed), tmp, k, motion)
                 plane = planner.status[90.0]
                 rows.append((prof.n_facets, err, r_err, n, reachable, real_s, wall,
-                             planner.stop_reason, plane.done_reason, plane.undecided))  # fmt: skip
+                             planner.stop_reason, plane.done_reason, plane.undecided,
+                             at_noise))  # fmt: skip
+                tag = "" if at_noise else ", near-ambiguous"
                 print(
-                    f"sample {len(rows):2d} (seed {int(seed)}): {prof.n_facets} facets, error "
+                    f"sample {len(rows):2d} (seed {int(seed)}{tag}): {prof.n_facets} facets, error "
                     f"{100 * err:.3f} % (raster {100 * r_err:.3f} %), {n} points "
                     f"({100 * n / reachable:.1f} % of {reachable}), real-mode "
                     f"{real_s / 60:.1f} min, here {wall:.0f} s; {plane.done_reason}",
@@ -220,6 +230,21 @@ def main() -> None:
         f"{real.max() / 60:.1f} min; here (wall): median {np.median(wall):.0f} s, worst "
         f"{wall.max():.0f} s"
     )
+    clear = [r for r in rows if r[10]]
+    if clear:
+        ce = np.array([r[1] for r in clear])
+        print(
+            f"of them determined also at the noise (oracle tol 2 % of max V): {len(clear)}; "
+            f"error median {100 * np.median(ce):.3f} %, worst {100 * ce.max():.3f} %, within 2 %:"
+            f" {int((ce <= 0.02).sum())}/{len(clear)}"
+        )
+    near = [r for r in rows if not r[10]]
+    if near:
+        print(
+            f"near-ambiguous (another order within 2 % of max V at every pair): {len(near)}; "
+            f"reported undecided: {sum(r[9] for r in near)}, decided and > 2 % off: "
+            f"{sum((not r[9]) and r[1] > 0.02 for r in near)}"
+        )
     flagged = [r for r in rows if r[9]]
     print(
         f"determined samples reported undecided: {len(flagged)}/{len(rows)} (of which within "

@@ -25,7 +25,23 @@ from estimation._kernels import _both_lit, _boundary, lit_boundaries
 
 @njit(cache=True, nogil=True)
 def search_other_order(
-    w, slot, slot_total, soff, si, sj, st, need, V, tol, s, co, right, step_deg, r0, max_nodes
+    w,
+    slot,
+    slot_total,
+    soff,
+    si,
+    sj,
+    st,
+    need,
+    V,
+    tol,
+    s,
+    co,
+    right,
+    step_deg,
+    r0,
+    max_nodes,
+    found_order,
 ):
     """Search the orders of the facet vectors ``w`` (n, 2; the true order) for one that is not
     the true profile and whose V is within ``tol`` of ``V`` at every sample.
@@ -42,7 +58,8 @@ def search_other_order(
     their true V (the mirror's from the mirrored V); need : (2, B, G − r0) per side, bin and
     direction past 90° the largest true V of a sample with that direction (the bin's facets'
     length lit from it must reach it: a sample is lit from both of its directions); s, co,
-    right : the grid's sines, cosines, phi > 90°. Returns (found, nodes, leaves); nodes >
+    right : the grid's sines, cosines, phi > 90°; found_order : (n,) int64, filled with the
+    order found (indices into ``w``, left to right). Returns (found, nodes, leaves); nodes >
     max_nodes: the search gave up.
     """
     n = w.shape[0]
@@ -94,6 +111,8 @@ def search_other_order(
             if not same and _matches(
                 order, w, V, tol, s, co, right, step_deg, x, z, slot, nb, line
             ):
+                for t in range(n):
+                    found_order[t] = order[t]
                 return True, nodes, leaves
             depth -= 1
             _unplace(pick, used, placed, acc, lit, slot, soff, si, sj, C, L, depth, r0)

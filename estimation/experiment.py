@@ -226,6 +226,19 @@ def other_order_matches(
     a prefix already fixes V wrongly on the samples with both angles past 90°), each complete
     order checked with the forward model. Raises RuntimeError if the search
     exceeds ``max_nodes`` (never seen for 8 facets)."""
+    return other_order(profile, V, step_deg, tol, max_nodes, mask) is not None
+
+
+def other_order(
+    profile: Profile,
+    V: np.ndarray,
+    step_deg: float,
+    tol: float = 1e-6,
+    max_nodes: int = 50_000_000,
+    mask: np.ndarray | None = None,
+) -> Profile | None:
+    """The profile of the other order :func:`other_order_matches` finds (from ``profile``'s
+    first vertex), or None when there is none."""
     from estimation._oracle import prefix_samples, search_other_order
 
     V = np.array(V, dtype=float)
@@ -237,6 +250,7 @@ def other_order_matches(
     m = half_vector_bin(profile.alpha_deg, step_deg)
     slot, total, off, si, sj, st, need = prefix_samples(m, V, r0)
     w = np.ascontiguousarray(np.stack([profile.dx, profile.dz], 1))
+    order = np.zeros(w.shape[0], np.int64)
     found, nodes, _ = search_other_order(
         w,
         slot,
@@ -254,10 +268,16 @@ def other_order_matches(
         float(step_deg),
         r0,
         int(max_nodes),
+        order,
     )
     if not found and nodes > max_nodes:
         raise RuntimeError(f"the determinedness search passed {max_nodes} nodes")
-    return bool(found)
+    if not found:
+        return None
+    v = np.vstack(
+        [[profile.x[0], profile.z[0]], [profile.x[0], profile.z[0]] + np.cumsum(w[order], 0)]
+    )
+    return Profile(v[:, 0], v[:, 1])
 
 
 def determined(

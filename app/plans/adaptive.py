@@ -82,6 +82,9 @@ HOT_FRACTION = 0.01
 #: (below 3: the raster tells such joins apart by many small differences, so they are measured
 #: until the estimator keeps one join or none are left).
 DISAGREE_SIGMA = 1.0
+#: Two joins are told apart by the reachable pairs when the chi-square of their V's difference
+#: (in units of one sample's noise) over those pairs reaches this (3 sigma together).
+CHI2_DECIDE = 9.0
 #: Faces above which the estimate is in the rough regime (the join search takes at most 16).
 ROUGH_FACES = 16
 
@@ -161,7 +164,9 @@ class AdaptivePlanner:
     ``limits``: what the goniometer reaches (only reachable points are chosen); ``motion``: the
     motion model (the per-second rule and the projected time); ``noise_floor``: the absolute
     noise of one V sample from the calibration (dark noise through the reference; 0: from the
-    data); ``estimate_budget_s``: the estimator's (counted-work) budget per estimate.
+    data); ``estimate_budget_s``: the estimator's (counted-work) budget per estimate;
+    ``final_budget_s``: the final estimator's, which has the last word before a plane is done
+    (that of ``estimate SESSION.h5``; not above ``estimate_budget_s``: no final check).
     """
 
     def __init__(
@@ -172,6 +177,7 @@ class AdaptivePlanner:
         *,
         noise_floor: float = 0.0,
         estimate_budget_s: float = 5.0,
+        final_budget_s: float = 20.0,
     ) -> None:
         if plan.adaptive is None:
             raise ValueError(f"plan '{plan.name}' is not adaptive")
@@ -182,6 +188,7 @@ class AdaptivePlanner:
         self.step = float(plan.step_deg)
         self.noise_floor = max(float(noise_floor), 0.0)
         self.estimate_budget_s = float(estimate_budget_s)
+        self.final_budget_s = float(final_budget_s)
         self.points: dict[int, PlanPoint] = {p.index: p for p in plan.points}
         check = check_plan(plan, self.limits)
         self.reachable_count = len(check.reachable)
@@ -201,6 +208,9 @@ class AdaptivePlanner:
         self._swept: set[tuple[float, int]] = set()
         self._surveyed: set[float] = set()
         self._done: dict[float, str] = {}
+        #: planes whose estimates use the final budget (the final estimate overruled the
+        #: planner's once; from the decisions' "[final estimate]" tag on resume)
+        self._final_mode: set[float] = set()
         self.status: dict[float, PlaneStatus] = {t: PlaneStatus(t) for t in self.thetas}
         self.stop_reason: str = ""
         self.last_position: PlanPoint | None = None
@@ -248,6 +258,8 @@ class AdaptivePlanner:
         self.decisions.append(d)
         if d.is_point:
             self._decided.add(d.index)
+            if d.reason.endswith("[final estimate]"):
+                self._final_mode.add(d.theta)
             if d.reason.startswith("survey"):
                 self._surveyed.add(d.theta)
             elif d.reason.startswith(("sweep", "seed")):
@@ -443,26 +455,52 @@ class AdaptivePlanner:
                 V[i, j] = v
         return V
 
-    def estimate(self, theta: float):
-        """The estimator on the plane's V (deterministic: counted work, a loose clock guard)."""
+    def estimate(self, theta: float, budget_s: float | None = None):
+        """The estimator on the plane's V (deterministic: counted work, a loose clock guard);
+        ``budget_s``: its work budget (s; default the planner's per-estimate budget)."""
         from estimation.estimator import EstimateOptions, estimate_profile
 
-        opts = EstimateOptions(
-            time_budget_s=self.estimate_budget_s,
-            guard_s=max(60.0, 8 * self.estimate_budget_s),
-            uncertainty=False,
-        )
+        b = self.estimate_budget_s if budget_s is None else float(budget_s)
+        opts = EstimateOptions(time_budget_s=b, guard_s=max(60.0, 8 * b), uncertainty=False)
         return estimate_profile(self.grid(theta), self.step, opts)
 
     def _estimate_step(self, pl: _Plane, batch: int) -> tuple[list[Decision], str]:
+        """Rule 4 and 5: the plane's estimate, then its points or why the plane is done. Before
+        a plane is declared done, the final estimator (``final_budget_s`` of counted work, the
+        one ``estimate SESSION.h5`` uses) has the last word: when its join differs from the
+        planner's by more than the target, the plane goes on with it (and from then on every
+        estimate of the plane uses that budget: the rows say "final estimate")."""
         from estimation.errors import InputError
+
+        final = pl.theta in self._final_mode
+        try:
+            est = self.estimate(pl.theta, self.final_budget_s if final else None)
+        except InputError as exc:
+            return [], f"plane {pl.theta:g} done: {exc}"
+        rows, done = self._decide(pl, batch, est, final)
+        if rows or final or self.final_budget_s <= self.estimate_budget_s:
+            return rows, done
+        if est.profile is None or len(est.faces) > ROUGH_FACES:
+            return rows, done
+        try:
+            fin = self.estimate(pl.theta, self.final_budget_s)
+        except InputError:
+            return rows, done
+        if fin.profile is not None and _vertex_difference(fin.profile, est.profile) <= (
+            self.settings.target
+        ):
+            return rows, done + f" (the final estimate agrees, {self.final_budget_s:g} s)"
+        rows2, done2 = self._decide(pl, batch, fin, True)
+        if rows2:
+            self._final_mode.add(pl.theta)
+            return rows2, ""
+        return [], done2 + f" (the final estimate, {self.final_budget_s:g} s)"
+
+    def _decide(self, pl: _Plane, batch: int, est, final: bool) -> tuple[list[Decision], str]:
+        """The rows an estimate calls for, or ([], why the plane is done)."""
         from estimation.forward import visible_measure
 
         st = self.status[pl.theta]
-        try:
-            est = self.estimate(pl.theta)
-        except InputError as exc:
-            return [], f"plane {pl.theta:g} done: {exc}"
         st.estimate = est
         self._new_estimates.append((pl.theta, est))
         if est.profile is None:
@@ -472,6 +510,7 @@ class AdaptivePlanner:
                 f"plane {pl.theta:g} done: rough ({len(est.faces)} faces): d(h) and V measured "
                 "to the noise along every face's sweep"
             )
+        tag = " [final estimate]" if final else ""
         prof = est.profile
         V = self.grid(pl.theta)
         floor, rel = est.noise
@@ -481,40 +520,145 @@ class AdaptivePlanner:
         Vb = visible_measure(prof, self.step)
         sigma = floor + rel * np.abs(Vb)
         cand = self._candidates(pl)
-        alts = [a for a in est.alternatives if not _same(a, prof)]
-        st.reproducing = max(int(est.joins_reproducing), 1 + len(alts)) if alts else 1
+        target = self.settings.target
+        # joins that differ from the best by no more than the target are the same answer
+        alts = [
+            a
+            for a in est.alternatives
+            if not _same(a, prof) and _vertex_difference(a, prof) > target
+        ]
+        st.reproducing = 1 + len(alts)
+        st.undecided = False
         cov, A = _vertex_covariance(prof, V, sigma, self.step)
         stds = _vertex_stds(cov, A) / prof.width
         st.vertex_std = stds
         st.uncertainty = float(stds.max()) if stds.size else math.nan
-        target = self.settings.target
+        q = self._other_order(pl, prof, Vb, (floor + rel * top) / top)
+        if q is not None and _vertex_difference(q, prof) > target:
+            if not any(_same(q, a) for a in alts):
+                alts.append(q)
+        alts, rows, notes = self._weigh_alternatives(pl, batch, prof, alts, V, Vb, sigma, cand, tag)
+        if rows:
+            return rows, ""
+        rows = self._model_edges(pl, batch, Vb, sigma, cand, tag)
+        if rows:
+            return rows, ""
+        amb = self._ambiguity(pl, prof, Vb, sigma)
+        if amb:
+            st.undecided = True
+            return [], f"plane {pl.theta:g} done: undecided: {amb}"
         if alts:
-            rows = self._disagreement(pl, batch, prof, alts, sigma, cand)
-            if rows:
-                return rows, ""
             where = self._unreachable_disagreement(pl, prof, alts, sigma)
             st.undecided = True
+            worst = max(_vertex_difference(a, prof) for a in alts)
+            differ = (
+                f"{1 + len(alts)} joins reproduce V (vertices up to "
+                f"{100 * min(worst, 9.99):.2f} % of the width apart; every reachable pair "
+                f"together tells them apart by {notes} sigma at most)"
+            )
             if where:
                 return [], (
-                    f"plane {pl.theta:g} done: undecided: {st.reproducing} joins reproduce V; "
-                    f"they differ only at pairs the arms cannot reach: {where}"
+                    f"plane {pl.theta:g} done: undecided: {differ}; they differ at pairs "
+                    f"the arms cannot reach: {where}"
                 )
             return [], (
-                f"plane {pl.theta:g} done: undecided: {st.reproducing} joins reproduce V and "
-                "no pair of the grid tells them apart"
+                f"plane {pl.theta:g} done: undecided: {differ} and no pair of the grid tells "
+                "them apart"
             )
         if st.uncertainty <= target:
             return [], (
                 f"plane {pl.theta:g} done: target reached: one join, worst vertex uncertainty "
                 f"{100 * st.uncertainty:.2f} % of the width <= {100 * target:g} %"
             )
-        rows = self._uncertainty_points(pl, batch, prof, cov, A, Vb, sigma, cand, stds)
+        rows = self._uncertainty_points(pl, batch, prof, cov, A, Vb, sigma, cand, stds, tag)
         if rows:
             return rows, ""
         return [], (
             f"plane {pl.theta:g} done: no reachable point reduces the uncertainty further "
             f"(worst vertex {100 * st.uncertainty:.2f} % of the width)"
         )
+
+    def _model_edges(self, pl: _Plane, batch: int, Vb, sigma, cand, tag: str) -> list[Decision]:
+        """The estimate checked where it is most easily wrong: along each half-vector bin the
+        model V's kinks (its shadow edges: a second difference above EDGE_SIGMA sigma) whose
+        two neighbours are not both measured get them measured, so that a join that reproduces
+        V only on the points measured so far meets the points that would rule it out."""
+        idx_left = set(int(k) for k in cand[0])
+        rows: list[Decision] = []
+        seen: set[int] = set()
+        for m in sorted(pl.bins):
+            order = pl.bins[m]
+            if len(order) < 3:
+                continue
+            ij = [self._cell(k) for k in order]
+            mv = np.array([Vb[i, j] for i, j in ij])
+            sg = np.array([sigma[i, j] for i, j in ij])
+            if float(mv.max()) <= HOT_SIGMA * float(sg.min()):
+                continue
+            d2 = np.abs(mv[:-2] - 2 * mv[1:-1] + mv[2:])
+            kinks = np.nonzero(d2 > EDGE_SIGMA * sg[1:-1])[0] + 1
+            for n in kinks:
+                todo = [order[q] for q in (n - 1, n, n + 1) if order[q] in idx_left]
+                todo = [k for k in todo if k not in seen]
+                if not todo:
+                    continue
+                phi = self.points[order[n]].phi_i_deg
+                reason = (
+                    f"model edge h={m * self.step / 2:g} at phi_i {phi:g}: the estimate's "
+                    f"shadow edge, not yet bracketed{tag}"
+                )
+                for k in todo:
+                    seen.add(k)
+                    rows.append(self._row(batch, k, reason, pl.theta))
+            if len(rows) >= 4 * self.settings.batch_points:
+                break
+        return rows
+
+    def _reach(self, pl: _Plane) -> np.ndarray:
+        """The plane's reachable pairs as a symmetric (G, G) bool grid [phi_i, phi_r]."""
+        from estimation.grid import check_step
+
+        g = check_step(self.step)
+        reach = np.zeros((g, g), bool)
+        for i, j in pl.cells:
+            reach[i, j] = reach[j, i] = True
+        return reach
+
+    def _ambiguity(self, pl: _Plane, prof, Vb: np.ndarray, sigma: np.ndarray) -> str:
+        """Would the reachable pairs measure the estimate's every facet, were it the truth?
+        The experiment oracle's first condition (estimation.experiment.fully_visible) applied
+        to the estimate itself: a facet that no reachable pair sees whole has a length the
+        data do not measure. '' when every facet is seen whole; else which and what would."""
+        from estimation.experiment import fully_visible
+
+        reach = self._reach(pl)
+        vis = fully_visible(prof, self.step, reach)
+        if vis.all():
+            return ""
+        k = int(np.argmin(vis))
+        where = ""
+        if fully_visible(prof, self.step)[k]:
+            where = "; pairs of its bin outside the arms' reach would see it whole"
+        return (
+            f"facet {k} (normal {float(prof.alpha_deg[k]):.1f} deg) is never lit and seen whole "
+            f"from a reachable pair, so its length is not measured{where}"
+        )
+
+    def _other_order(self, pl: _Plane, prof, Vb: np.ndarray, tol: float):
+        """The oracle's second condition applied to the estimate: another order of the
+        estimated facets whose V is within ``tol`` × max V of the estimate's at every reachable
+        pair (estimation.experiment.other_order; ``tol`` ~ two samples' noise), or None. It
+        joins the alternatives, weighed like them (:meth:`_weigh_alternatives`)."""
+        from estimation.experiment import other_order
+
+        try:
+            return other_order(prof, Vb, self.step, 2.0 * tol, 5_000_000, self._reach(pl))
+        except (RuntimeError, ValueError):
+            return None
+
+    def _cell(self, index: int) -> tuple[int, int]:
+        p = self.points[index]
+        return self._ij(p.phi_i_deg), self._ij(p.phi_r_deg)
 
     def _candidates(self, pl: _Plane) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
         """Reachable points of the plane not decided yet: (plan indices, i, j)."""
@@ -524,7 +668,60 @@ class AdaptivePlanner:
         arr = np.array(items, dtype=int)
         return arr[:, 0], arr[:, 1], arr[:, 2]
 
-    def _disagreement(self, pl, batch, prof, alts, sigma, cand) -> list[Decision]:
+    def _weigh_alternatives(self, pl, batch, prof, alts, V, Vb, sigma, cand, tag: str = ""):
+        """The joins that reproduce V besides the best, weighed by what the reachable pairs can
+        tell: per alternative, the chi-square of its V against the best's, in units of one
+        sample's noise, over every reachable pair (P) and over the measured ones (M).
+        P < CHI2_DECIDE: no measurement on the arms decides it (it stays: undecided);
+        M < CHI2_DECIDE <= P: the unmeasured pairs where they differ most are measured until
+        they would add up ("disagreement of joins"); else the measured points decide — the
+        alternative is dropped when it fits them worse than the best by CHI2_DECIDE / 2.
+        Returns (the alternatives left, the rows, sqrt of the largest P left as text)."""
+        from estimation.forward import visible_measure
+
+        if not alts:
+            return [], [], ""
+        ci = np.array([i for i, _ in pl.cells], int)
+        cj = np.array([j for _, j in pl.cells], int)
+        meas = np.isfinite(V[ci, cj])
+        idx, ii, jj = cand
+        n = len(alts) + 1
+        left, rows, seen, pmax = [], [], set(), 0.0
+        for a in alts:
+            Va = visible_measure(a, self.step)
+            D2 = ((Va - Vb) / sigma) ** 2
+            P = float(D2[ci, cj].sum())
+            M = float(D2[ci, cj][meas].sum())
+            if P < CHI2_DECIDE:
+                left.append(a)
+                pmax = max(pmax, P)
+                continue
+            if M < CHI2_DECIDE and idx.size:
+                d2 = D2[ii, jj]
+                order = np.argsort(-d2, kind="stable")
+                acc = M
+                for t in order[: 2 * self.settings.batch_points]:
+                    if acc >= 2 * CHI2_DECIDE or d2[t] <= 0.0:
+                        break
+                    acc += float(d2[t])
+                    k = int(idx[t])
+                    if k in seen:
+                        continue
+                    seen.add(k)
+                    reason = (
+                        f"disagreement of joins ({n} reproduce V; {math.sqrt(d2[t]):.1f} sigma "
+                        f"here, {math.sqrt(M):.1f} measured so far){tag}"
+                    )
+                    rows.append(self._row(batch, k, reason, pl.theta))
+                continue
+            r_alt = ((V[ci, cj][meas] - Va[ci, cj][meas]) / sigma[ci, cj][meas]) ** 2
+            r_best = ((V[ci, cj][meas] - Vb[ci, cj][meas]) / sigma[ci, cj][meas]) ** 2
+            if float(r_alt.sum() - r_best.sum()) < CHI2_DECIDE / 2:
+                left.append(a)  # the measured points do not rule it out
+                pmax = max(pmax, P)
+        return left, rows, f"{math.sqrt(pmax):.1f}"
+
+    def _disagreement(self, pl, batch, prof, alts, sigma, cand, tag: str = "") -> list[Decision]:
         from estimation.forward import visible_measure
 
         idx, ii, jj = cand
@@ -543,7 +740,7 @@ class AdaptivePlanner:
                 break
             rows.append(
                 self._row(batch, int(idx[t]), f"disagreement of joins ({n} reproduce V; "
-                          f"{D[t]:.1f} sigma)", pl.theta)
+                          f"{D[t]:.1f} sigma){tag}", pl.theta)
             )  # fmt: skip
         return rows
 
@@ -556,10 +753,7 @@ class AdaptivePlanner:
         D = np.zeros_like(Vb)
         for a in alts:
             D = np.maximum(D, np.abs(visible_measure(a, self.step) - Vb) / sigma)
-        reach = np.zeros(Vb.shape, bool)
-        for i, j in pl.cells:
-            reach[i, j] = reach[j, i] = True
-        D[reach] = 0.0
+        D[self._reach(pl)] = 0.0
         bad = np.argwhere(D > DISAGREE_SIGMA)
         if bad.size == 0:
             return ""
@@ -575,7 +769,9 @@ class AdaptivePlanner:
             why.append("outside the arm limits")
         return f"(phi_i, phi_r) = {pairs} ({len(bad)} pairs; {', '.join(why)})"
 
-    def _uncertainty_points(self, pl, batch, prof, cov, A, Vb, sigma, cand, stds) -> list[Decision]:
+    def _uncertainty_points(
+        self, pl, batch, prof, cov, A, Vb, sigma, cand, stds, tag: str = ""
+    ) -> list[Decision]:
         """Greedy: the point that shrinks the worst vertex's variance most per second of
         motion from where the arms are (then from that point), the covariance updated after
         each pick (rank one)."""
@@ -613,7 +809,7 @@ class AdaptivePlanner:
             Jc = J[c]
             CJ = C @ Jc
             C = C - np.outer(CJ, CJ) / (sig2[c] + Jc @ CJ)
-            reason = f"vertex uncertainty: vertex {k} at {100 * vs[k] / w:.2f} % of the width"
+            reason = f"vertex uncertainty: vertex {k} at {100 * vs[k] / w:.2f} % of the width{tag}"
             rows.append(self._row(batch, int(idx[c]), reason, pl.theta))
             here = self.points[int(idx[c])]
         return rows
@@ -669,6 +865,16 @@ def _same(a, b, tol: float = 1e-9) -> bool:
         np.allclose(a.x - a.x[0], b.x - b.x[0], atol=tol * b.width)
         and np.allclose(a.z - a.z[0], b.z - b.z[0], atol=tol * b.width)
     )
+
+
+def _vertex_difference(a, b) -> float:
+    """The largest distance between corresponding vertices of two profiles, both started at
+    (0, 0), as a fraction of ``b``'s width; inf for another vertex count."""
+    if a.x.shape != b.x.shape:
+        return math.inf
+    pa = np.stack([a.x - a.x[0], a.z - a.z[0]], 1)
+    pb = np.stack([b.x - b.x[0], b.z - b.z[0]], 1)
+    return float(np.abs(pa - pb).max()) / float(b.width)
 
 
 def _params(prof) -> tuple[np.ndarray, np.ndarray]:

@@ -10,6 +10,7 @@ from estimation.experiment import (
     determined,
     fully_visible,
     instrument_mask,
+    other_order,
     other_order_matches,
     random_section,
 )
@@ -91,6 +92,11 @@ def test_masked_oracle_agrees_with_brute_force_on_the_instruments_pairs():
         V = visible_measure(p, 1.0)
         got = other_order_matches(p, V, 1.0, mask=mask)
         assert got == _brute(p, V, mask=mask), (p.alpha_deg, p.lengths)
+        q = other_order(p, V, 1.0, mask=mask)
+        assert (q is not None) == got
+        if q is not None:  # the order found: another profile, the same V on the mask
+            assert q.x.shape == p.x.shape and not np.allclose(q.z, p.z)
+            assert np.abs(visible_measure(q, 1.0) - V)[mask].max() <= 1e-6 * V[mask].max()
         masked.append(got)
         full.append(other_order_matches(p, V, 1.0))
         Vn = np.where(mask, V, np.nan)
