@@ -37,13 +37,15 @@ from PySide6.QtWidgets import (
     QProgressBar,
     QPushButton,
     QSlider,
+    QSplitter,
     QTabWidget,
     QToolBar,
     QVBoxLayout,
     QWidget,
 )
 
-from app.documents import EstimateDoc, LogDoc, PointDoc, StartDoc, StopDoc
+from app.documents import DecisionDoc, EstimateDoc, LogDoc, PointDoc, StartDoc, StopDoc
+from app.gui.adaptive_panel import AdaptivePanel
 from app.gui.calibration_panel import CalibrationPanel
 from app.gui.controller import (
     InstrumentLink,
@@ -235,7 +237,17 @@ class MainWindow(QMainWindow):
         tl.addWidget(self.timeline_label)
         self.timeline_bar.setVisible(False)
         vl.addWidget(self.timeline_bar)
-        vl.addWidget(self.views, 1)
+        # an adaptive run's decisions beside the views (hidden for other plans)
+        self.adaptive_panel = AdaptivePanel()
+        self.adaptive_panel.setVisible(False)
+        split = QSplitter(Qt.Orientation.Horizontal)
+        split.addWidget(self.views)
+        split.addWidget(self.adaptive_panel)
+        split.setStretchFactor(0, 4)
+        split.setStretchFactor(1, 1)
+        split.setChildrenCollapsible(False)
+        self.views_split = split
+        vl.addWidget(split, 1)
 
         self.tabs = QTabWidget()
         self.tabs.addTab(self.instrument_panel, "Instrument")
@@ -607,6 +619,7 @@ class MainWindow(QMainWindow):
         self.data = RunData(plan.step_deg, plan.thetas_deg, len(plan))
         self.views.clear_results()
         self.views.show_data(self.data)
+        self._show_adaptive(plan)
         self.tabs.setCurrentIndex(2)
         try:
             run.launch()
@@ -676,12 +689,35 @@ class MainWindow(QMainWindow):
         elif isinstance(doc, EstimateDoc):
             self.data.add_estimate_doc(doc)
             self.views.mark_dirty()
+        elif isinstance(doc, DecisionDoc):
+            self.adaptive_panel.add_doc(doc)  # a few rows a batch: shown at once
         elif isinstance(doc, StopDoc):
             self._run_finished(doc)
         elif isinstance(doc, StartDoc):
             self.data.planned = doc.to_do
         elif isinstance(doc, LogDoc):
             pass  # the engine logs the same line through Python logging (Log panel)
+
+    def _show_adaptive(
+        self, plan: Plan | None, table: Any = None, reachable: int | None = None
+    ) -> None:
+        """The adaptive panel for ``plan`` (hidden when it is not adaptive); ``table``: a
+        session's decisions to show; ``reachable``: the candidate points (None: the plan's
+        reachable ones on the connected instrument)."""
+        settings = getattr(plan, "adaptive", None) if plan is not None else None
+        if settings is None and table is None:
+            self.adaptive_panel.setVisible(False)
+            return
+        target = settings.target if settings is not None else math.nan
+        if reachable is None:
+            limits = self.link.limits() if self.link is not None else Limits()
+            reachable = len(check_plan(plan, limits).reachable) if plan is not None else 0
+        n = int(reachable)
+        if table is not None:
+            self.adaptive_panel.show_table(table, target, n)
+        else:
+            self.adaptive_panel.reset(target, n)
+        self.adaptive_panel.setVisible(True)
 
     def _run_finished(self, stop: StopDoc) -> None:
         self.last_stop = stop
@@ -847,6 +883,7 @@ class MainWindow(QMainWindow):
         self.timeline.blockSignals(False)
         self._set_shown(len(self.source))
         self.session_text.setPlainText(describe_session(session))
+        self._show_session_decisions(session)
         live = not session.closed
         if live and follow is not False:
             from app.session import SessionTail
@@ -860,6 +897,23 @@ class MainWindow(QMainWindow):
                 self.message("warning", "Cannot follow session", str(exc))
         self.tabs.setCurrentIndex(2)
         log.info("opened %s: %d points", session.path, len(self.source))
+
+    def _show_session_decisions(self, session) -> None:
+        """A session's adaptive decisions in the adaptive panel (hidden for other plans)."""
+        table = getattr(session, "decisions", None)
+        if table is None or not len(table):
+            self.adaptive_panel.setVisible(False)
+            return
+        plan = None
+        try:
+            from app.plans.loader import parse_plan
+
+            plan = parse_plan(session.plan_toml, str(session.path))
+        except Exception:  # an unreadable stored plan: the decisions alone
+            plan = None
+        planned = getattr(session, "planned", {}) or {}
+        reach = planned.get("reachable")
+        self._show_adaptive(plan, table, int(reach.sum()) if reach is not None else 0)
 
     def _stop_tail(self) -> None:
         self.tail_timer.stop()
