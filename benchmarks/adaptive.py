@@ -181,7 +181,7 @@ def main() -> None:
                 plane = planner.status[90.0]
                 rows.append((prof.n_facets, err, r_err, n, reachable, real_s, wall,
                              planner.stop_reason, plane.done_reason, plane.undecided,
-                             at_noise))  # fmt: skip
+                             at_noise, plane.unconfirmed))  # fmt: skip
                 tag = "" if at_noise else ", near-ambiguous"
                 print(
                     f"sample {len(rows):2d} (seed {int(seed)}{tag}): {prof.n_facets} facets, error "
@@ -245,6 +245,11 @@ def main() -> None:
             f"reported undecided: {sum(r[9] for r in near)}, decided and > 2 % off: "
             f"{sum((not r[9]) and r[1] > 0.02 for r in near)}"
         )
+    unconf = [r for r in rows if r[11]]
+    print(
+        f"determined samples reported unconfirmed (no join reproduced V): {len(unconf)}/"
+        f"{len(rows)} (of which within 2 %: {sum(r[1] <= 0.02 for r in unconf)})"
+    )
     flagged = [r for r in rows if r[9]]
     print(
         f"determined samples reported undecided: {len(flagged)}/{len(rows)} (of which within "

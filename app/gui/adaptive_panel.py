@@ -80,8 +80,10 @@ class AdaptivePanel(QWidget):
         head.addWidget(title, 0, 0, 1, 2)
         head.addWidget(self.uncertainty_label, 1, 0, 1, 2)
         head.addWidget(self.uncertainty_bar, 2, 0, 1, 2)
-        head.addWidget(self.points_label, 3, 0)
-        head.addWidget(self.projected_label, 3, 1)
+        head.addWidget(self.points_label, 3, 0, 1, 2)
+        head.addWidget(self.projected_label, 4, 0, 1, 2)
+        for lab in (title, self.uncertainty_label, self.points_label, self.projected_label):
+            lab.setWordWrap(True)
 
         self.tree = QTreeWidget()
         self.tree.setColumnCount(3)
@@ -144,7 +146,8 @@ class AdaptivePanel(QWidget):
         for r in points:
             groups.setdefault(reason_kind(r.reason), []).append(r)
         kinds = ", ".join(f"{len(v)} {k}" for k, v in groups.items())
-        top = QTreeWidgetItem([str(batch), str(len(points)), kinds or others[0].reason])
+        ends = ", ".join(r.reason.split(":")[0] for r in others)
+        top = QTreeWidgetItem([str(batch), str(len(points)), kinds or ends])
         for k, v in groups.items():
             child = QTreeWidgetItem(["", str(len(v)), v[0].reason])
             angles = ", ".join(f"({r.phi_i:g}, {r.phi_r:g})" for r in v[:6])

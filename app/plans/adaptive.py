@@ -139,7 +139,8 @@ class PlaneStatus:
     """What the planner knows of one plane: its state (``survey``, ``sweeps``, ``estimate``,
     ``done``), the last estimate (:class:`estimation.estimator.Estimate` or None), the worst
     vertex uncertainty (fraction of the width), the joins that reproduce V, and why it is
-    done."""
+    done: ``undecided`` (the reachable pairs cannot tell materially different answers apart),
+    ``unconfirmed`` (no join reproduced V; the estimate is the closest)."""
 
     theta: float
     state: str = "survey"
@@ -149,6 +150,8 @@ class PlaneStatus:
     reproducing: int = 0
     done_reason: str = ""
     undecided: bool = False
+    #: no join reproduced V within the estimator's tolerance: the estimate is its closest
+    unconfirmed: bool = False
 
 
 @dataclass
@@ -271,6 +274,7 @@ class AdaptivePlanner:
             if st is not None:
                 st.state, st.done_reason = "done", d.reason
                 st.undecided = "undecided" in d.reason
+                st.unconfirmed = "unconfirmed" in d.reason
         elif d.reason.startswith("stop"):
             self.stop_reason = d.reason
 
@@ -528,11 +532,15 @@ class AdaptivePlanner:
             if not _same(a, prof) and _vertex_difference(a, prof) > target
         ]
         st.reproducing = 1 + len(alts)
-        st.undecided = False
+        st.undecided = st.unconfirmed = False
         cov, A = _vertex_covariance(prof, V, sigma, self.step)
         stds = _vertex_stds(cov, A) / prof.width
         st.vertex_std = stds
         st.uncertainty = float(stds.max()) if stds.size else math.nan
+        if int(est.joins_reproducing) == 0:
+            rows = self._misfit(pl, batch, est, V, sigma, tag)
+            if rows:
+                return rows, ""
         q = self._other_order(pl, prof, Vb, (floor + rel * top) / top)
         if q is not None and _vertex_difference(q, prof) > target:
             if not any(_same(q, a) for a in alts):
@@ -565,6 +573,14 @@ class AdaptivePlanner:
                 f"plane {pl.theta:g} done: undecided: {differ} and no pair of the grid tells "
                 "them apart"
             )
+        if int(est.joins_reproducing) == 0:
+            st.unconfirmed = True
+            return [], (
+                f"plane {pl.theta:g} done: unconfirmed: no join of the faces reproduces the "
+                "measured V within the estimator's tolerance, with every misfit bin measured "
+                f"whole; the estimate is the closest (worst vertex uncertainty "
+                f"{100 * st.uncertainty:.2f} % of the width)"
+            )
         if st.uncertainty <= target:
             return [], (
                 f"plane {pl.theta:g} done: target reached: one join, worst vertex uncertainty "
@@ -577,6 +593,34 @@ class AdaptivePlanner:
             f"plane {pl.theta:g} done: no reachable point reduces the uncertainty further "
             f"(worst vertex {100 * st.uncertainty:.2f} % of the width)"
         )
+
+    def _misfit(self, pl: _Plane, batch: int, est, V, sigma, tag: str) -> list[Decision]:
+        """No join reproduces V (the estimator's ``joins_reproducing`` is 0): the half-vector
+        bins where the model misses the measured points by more than EDGE_SIGMA sigma are
+        measured whole (the two worst first), so that the estimator gets the shadow edges'
+        every incidence, as the raster gives them."""
+        Vm = est.V_model if est.V_model is not None else None
+        if Vm is None:
+            return []
+        worst: dict[int, float] = {}
+        for m in pl.bins:
+            idx, v = self._bin_values(pl, m)
+            if not idx:
+                continue
+            ij = np.array([self._cell(k) for k in idx])
+            r = np.abs(v - Vm[ij[:, 0], ij[:, 1]]) / sigma[ij[:, 0], ij[:, 1]]
+            if float(r.max()) > EDGE_SIGMA and any(k not in self._decided for k in pl.bins[m]):
+                worst[m] = float(r.max())
+        rows: list[Decision] = []
+        for m in sorted(worst, key=lambda mm: (-worst[mm], mm))[:2]:
+            reason = (
+                f"misfit h={m * self.step / 2:g}: no join reproduces V "
+                f"({worst[m]:.1f} sigma here): the bin measured whole{tag}"
+            )
+            rows += [
+                self._row(batch, k, reason, pl.theta) for k in pl.bins[m] if k not in self._decided
+            ]
+        return rows
 
     def _model_edges(self, pl: _Plane, batch: int, Vb, sigma, cand, tag: str) -> list[Decision]:
         """The estimate checked where it is most easily wrong: along each half-vector bin the
@@ -852,6 +896,7 @@ class AdaptivePlanner:
                     "uncertainty": st.uncertainty,
                     "joins_reproducing": st.reproducing,
                     "undecided": st.undecided,
+                    "unconfirmed": st.unconfirmed,
                     "done": st.done_reason,
                 }
                 for t, st in self.status.items()
