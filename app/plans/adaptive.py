@@ -613,9 +613,9 @@ class AdaptivePlanner:
                 worst[m] = float(r.max())
         rows: list[Decision] = []
         for m in sorted(worst, key=lambda mm: (-worst[mm], mm))[:2]:
+            # (no number in the reason: it is compared on resume, the residual is not stable)
             reason = (
-                f"misfit h={m * self.step / 2:g}: no join reproduces V "
-                f"({worst[m]:.1f} sigma here): the bin measured whole{tag}"
+                f"misfit h={m * self.step / 2:g}: no join reproduces V: the bin measured whole{tag}"
             )
             rows += [
                 self._row(batch, k, reason, pl.theta) for k in pl.bins[m] if k not in self._decided

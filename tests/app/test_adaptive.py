@@ -149,14 +149,18 @@ def test_undecidable_sample_is_reported_with_what_would_decide_it():
     # a symmetric V-groove and its mirror give the same V everywhere: nothing decides it
     a = np.radians(40.0)
     prof = Profile(np.array([0.0, np.sin(a), 2 * np.sin(a)]), np.array([0.0, -np.cos(a), 0.0]))
+    from estimation.experiment import determined, instrument_mask
+
+    # the oracle (every order of the true facets, on the arms' pairs): not determined
+    assert not determined(prof, visible_measure(prof, 1.0), 1.0, mask=instrument_mask(1.0))
     planner = AdaptivePlanner(adaptive_plan(1.0), Limits())
     run_virtual(planner, _measure_fn(prof))
     st = planner.status[90.0]
-    assert planner.stopped
-    if st.undecided:
-        assert "undecided" in st.done_reason and "joins reproduce V" in st.done_reason
-    else:  # the estimator itself settled it: then it must be right
-        assert _vertex_error(st.estimate.profile, prof) <= 0.02
+    assert planner.stopped and "(undecided: plane 90)" in planner.stop_reason
+    assert st.undecided and "undecided" in st.done_reason
+    # and it says why: joins the reachable pairs cannot tell apart, or a facet they never see
+    # whole (its length unmeasured)
+    assert "joins reproduce V" in st.done_reason or "never lit and seen whole" in st.done_reason
 
 
 # ---------------------------------------------------------------------------- end to end
@@ -277,3 +281,78 @@ def test_gui_plan_tab_makes_the_adaptive_plan(qtbot):
     plan = panel.plan()
     assert plan.adaptive == AdaptiveSettings(target=0.01, max_points=600)
     assert plan.table().tobytes() == adaptive_plan(1.0).table().tobytes()
+
+
+def _rough_profile(n: int = 80, seed: int = 3):
+    """A rough section: n facets of equal width, slopes Gaussian-smoothed white noise of rms
+    20 deg (a continuum of normals: more faces than the join search takes)."""
+    from scipy.ndimage import gaussian_filter1d
+
+    from estimation.profile import Profile
+
+    rng = np.random.default_rng(seed)
+    sl = gaussian_filter1d(rng.standard_normal(n), 1.5)
+    sl *= np.tan(np.radians(20.0)) / sl.std()
+    x = np.linspace(0.0, 1.0, n + 1)
+    return Profile(x, np.concatenate([[0.0], np.cumsum(sl * np.diff(x))]))
+
+
+def test_rough_sample_stops_with_d_and_v_within_the_noise():
+    """The rough stop rule (issue 16): on a rough virtual sample with 1 % noise the plane is
+    done as 'rough' (no join search), and what was measured gives, on every bin that holds
+    signal, d(h) — the largest V along the bin — and V along the bin (interpolated between the
+    measured points in phi_i) within the noise of the truth at every reachable pair."""
+    prof = _rough_profile()
+    V = visible_measure(prof, 1.0)
+    planner = AdaptivePlanner(adaptive_plan(1.0), Limits())
+    route = run_virtual(planner, _measure_fn(prof, 0.01, seed=1))
+    st = planner.status[90.0]
+    assert planner.stopped and planner.stop_reason.startswith("stop: every plane done")
+    assert "rough" in st.done_reason and not st.undecided
+    assert len(route) < 0.2 * planner.reachable_count  # not the raster
+    G = planner.grid(90.0)
+    plane = planner._planes[90.0]
+    d_err, v_err = [], []
+    for idx in plane.bins.values():
+        ij = np.array([planner._cell(k) for k in idx])
+        truth = V[ij[:, 0], ij[:, 1]]
+        d = float(truth.max())
+        if d <= 0.01 * V.max():
+            continue
+        got = G[ij[:, 0], ij[:, 1]]
+        meas = np.isfinite(got)
+        d_err.append(abs(float(np.nanmax(got)) - d) / d)
+        phi = np.array([planner.points[k].phi_i_deg for k in idx])
+        v_err.append(float(np.abs(np.interp(phi, phi[meas], got[meas]) - truth).max()) / d)
+    assert len(d_err) >= 40  # a continuum of bins
+    # 1 % noise: one sample's sigma is 1 % of its V; measured 3.2 % worst, 1.9 % median
+    assert max(d_err) <= 0.045 and float(np.median(d_err)) <= 0.025, (max(d_err), d_err)
+    assert max(v_err) <= 0.05 and float(np.median(v_err)) <= 0.03, (max(v_err), v_err)
+
+
+def test_second_plane_survey_is_seeded_from_the_first_planes_estimate():
+    """Several planes (the 3-D structure, §3.6): the second plane's first batch sweeps at once
+    the bins the first plane found facets in ("seed from plane 90: sweep h=…"), so it needs no
+    sweep batch of its own for them; both planes reach an estimate within 2 % of the width."""
+    prof = read_profile(SAMPLE)
+    plan = adaptive_plan(1.0, (90.0, 60.0))
+    planner = AdaptivePlanner(plan, Limits())
+    route = run_virtual(planner, _measure_fn(prof, 0.01, seed=3))
+    assert planner.stopped and planner.stop_reason.startswith("stop: every plane done")
+    assert [t for t in planner.thetas] == [90.0, 60.0]
+    first = [d for d in planner.decisions if d.theta == 90.0 and d.is_point]
+    second = [d for d in planner.decisions if d.theta == 60.0 and d.is_point]
+    swept90 = {d.reason.split("h=")[1] for d in first if d.reason.startswith("sweep h=")}
+    b0 = min(d.batch for d in second)
+    seeds = [d for d in second if d.batch == b0 and d.reason.startswith("seed from plane 90")]
+    assert seeds and {d.reason.split("h=")[1] for d in seeds} == swept90
+    # plane 90 is done before plane 60 starts; plane 60 sweeps no bin plane 90 seeded
+    assert max(d.batch for d in first) < b0
+    assert not {d.reason.split("h=")[1] for d in second if d.reason.startswith("sweep h=")} & (
+        swept90
+    )
+    for theta in (90.0, 60.0):
+        st = planner.status[theta]
+        assert st.state == "done" and st.estimate is not None
+        assert _vertex_error(st.estimate.profile, prof) <= 0.02, theta
+    assert len(route) <= 0.10 * planner.reachable_count
