@@ -15,6 +15,7 @@ from __future__ import annotations
 
 import math
 import re
+import textwrap
 from collections.abc import Sequence
 from typing import Any
 
@@ -32,6 +33,9 @@ from PySide6.QtWidgets import (
 
 from app.plans import format_duration
 
+#: Characters per line of a reason in the tree (wrapped there, never elided; the whole reason
+#: is also the item's tooltip).
+WRAP = 30
 #: Tree items kept (the oldest batches go first; a run has tens of batches).
 MAX_BATCHES = 500
 
@@ -45,7 +49,8 @@ def reason_kind(reason: str) -> str:
 
 class AdaptivePanel(QWidget):
     """The decisions of an adaptive run: per batch its points, grouped by the reason (the
-    rule), with one full reason each; plane-done and stop rows as they are; above, the worst
+    rule), with one full reason each (wrapped; unwrapped in the item's ``UserRole`` data and
+    tooltip); plane-done and stop rows as they are; above, the worst
     vertex uncertainty against the target, the points decided and the projected time to stop.
     """
 
@@ -89,8 +94,8 @@ class AdaptivePanel(QWidget):
         self.tree.setColumnCount(3)
         self.tree.setHeaderLabels(["batch", "points", "why"])
         self.tree.setRootIsDecorated(True)
-        self.tree.setUniformRowHeights(True)
-        self.tree.setWordWrap(False)
+        self.tree.setUniformRowHeights(False)
+        self.tree.setWordWrap(False)  # the reasons come wrapped (WRAP): every line shown
         self.tree.header().setStretchLastSection(True)
         self.tree.setColumnWidth(0, 64)
         self.tree.setColumnWidth(1, 56)
@@ -103,7 +108,7 @@ class AdaptivePanel(QWidget):
         lay.addWidget(self.status_label)
         lay.addWidget(line)
         lay.addWidget(self.tree, 1)
-        self.setMinimumWidth(340)
+        self.setMinimumWidth(380)
 
     # ---------------------------------------------------------------- input
     def reset(self, target: float = math.nan, candidates: int = 0) -> None:
@@ -147,18 +152,22 @@ class AdaptivePanel(QWidget):
             groups.setdefault(reason_kind(r.reason), []).append(r)
         kinds = ", ".join(f"{len(v)} {k}" for k, v in groups.items())
         ends = ", ".join(r.reason.split(":")[0] for r in others)
-        top = QTreeWidgetItem([str(batch), str(len(points)), kinds or ends])
+        top = QTreeWidgetItem([str(batch), str(len(points)), textwrap.fill(kinds or ends, WRAP)])
         for k, v in groups.items():
-            child = QTreeWidgetItem(["", str(len(v)), v[0].reason])
+            child = QTreeWidgetItem(["", str(len(v)), textwrap.fill(v[0].reason, WRAP)])
+            child.setData(2, Qt.ItemDataRole.UserRole, v[0].reason)
             angles = ", ".join(f"({r.phi_i:g}, {r.phi_r:g})" for r in v[:6])
             more = f" … and {len(v) - 6} more" if len(v) > 6 else ""
             child.setToolTip(2, f"{k}: (phi_i, phi_r) = {angles}{more}; plane {v[0].theta:g}")
             top.addChild(child)
         for r in others:
-            top.addChild(QTreeWidgetItem(["", "", r.reason]))
+            item = QTreeWidgetItem(["", "", textwrap.fill(r.reason, WRAP)])
+            item.setData(2, Qt.ItemDataRole.UserRole, r.reason)
+            item.setToolTip(2, r.reason)
+            top.addChild(item)
             if r.reason.startswith("plane"):
                 self.planes_done.append(r.reason)
-        top.setToolTip(2, top.text(2))
+        top.setToolTip(2, kinds or ends)
         self.tree.addTopLevelItem(top)
         while self.tree.topLevelItemCount() > MAX_BATCHES:
             self.tree.takeTopLevelItem(0)
@@ -186,12 +195,12 @@ class AdaptivePanel(QWidget):
     def _refresh(self) -> None:
         u, t = self.uncertainty, self.target
         if math.isfinite(u):
-            text = f"worst vertex uncertainty: <b>{100 * u:.2f} %</b> of the width"
+            text = f"worst vertex uncertainty: <b>{100 * u:.2f}&nbsp;%</b> of the width"
             if math.isfinite(t):
                 ok = u <= t
                 colour = "#007000" if ok else "#a05000"
                 text += (
-                    f" — target <b>{100 * t:g} %</b> "
+                    f" — target <b>{100 * t:g}&nbsp;%</b> "
                     f"<span style='color:{colour}'>({'reached' if ok else 'not yet'})</span>"
                 )
                 self.uncertainty_bar.setValue(int(1000 * min(t / max(u, 1e-12), 1.0)))
@@ -225,4 +234,4 @@ class AdaptivePanel(QWidget):
             f"{self.uncertainty_label.text()} | {self.points_label.text()} | "
             f"{self.projected_label.text()} | {self.status_label.text()}"
         )
-        return re.sub(r"<[^>]+>", "", text)
+        return re.sub(r"<[^>]+>", "", text).replace("&nbsp;", " ")

@@ -7,6 +7,8 @@ from __future__ import annotations
 
 import math
 
+from PySide6.QtCore import Qt
+
 from app.gui.adaptive_panel import reason_kind
 from app.plans.adaptive import decisions_from_table
 from app.session import read_session
@@ -42,7 +44,7 @@ def test_adaptive_panel_shows_the_decisions_live(qtbot, window, messages, tmp_pa
         pts = [r for r in rows if r.batch == b and r.is_point]
         assert int(top.text(1)) == len(pts)
         for c in range(top.childCount()):
-            shown.add(reason_kind(top.child(c).text(2)))
+            shown.add(reason_kind(top.child(c).data(2, Qt.ItemDataRole.UserRole)))
     assert {"survey", "sweep"} <= shown
     assert {reason_kind(r.reason) for r in rows if r.is_point} <= shown
     # why it stopped, the uncertainty against the target, the projection finished
