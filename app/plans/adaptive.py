@@ -20,14 +20,26 @@ left to do:
    the shadow edges (where the grazing lines of eqs. 13–14 begin, change occluder and end) are
    located, the flat parts are not sampled densely.
 4. **estimate-driven** — the estimator (:func:`estimation.estimator.estimate_profile`) runs on the
-   plane's V. When several joins reproduce V, the points where they **disagree most** (in units
-   of the noise) are chosen ("disagreement of joins"); otherwise the points that shrink the worst
-   vertex's uncertainty most **per second of motion** ("vertex uncertainty", a linearised
-   least-squares covariance of the facet lengths and normals, updated point by point).
-5. **plane done** when the estimate is determined (one join) and every vertex's standard
-   uncertainty is below ``target`` × the width; or *undecided* (the joins differ only at pairs
-   the arms cannot reach — the report names them — or nowhere on the grid); or *rough* (more
-   faces than the join search takes: d(h) and V are measured to the noise along every face).
+   plane's V, then, in this order: **misfit** — no join reproduces V: the bins where the model
+   misses the measured points by > EDGE_SIGMA sigma are measured whole; **disagreement of
+   joins** — the joins that reproduce V and differ from the best by more than ``target`` in a
+   vertex (and another order of the *estimated* facets with the same V within 2 sigma at every
+   reachable pair: the experiment's oracle run on the estimate) are weighed by the chi-square of
+   their V's difference over the reachable pairs; where every reachable pair together reaches
+   CHI2_DECIDE but the measured ones do not, the pairs where they differ most are measured;
+   **model edge** — the estimate's own shadow edges (kinks of its model V along a bin) not yet
+   bracketed by measured neighbours; **vertex uncertainty** — the points that shrink the worst
+   vertex's uncertainty most **per second of motion** (a linearised least-squares covariance of
+   the facet lengths and normals, updated point by point).
+5. **plane done** — first the final estimator (``final_budget_s``, the one ``estimate
+   SESSION.h5`` uses) has the last word (when it differs by more than the target, the plane goes
+   on with it: rows tagged "[final estimate]"). Then: *target reached* (one join, every vertex's
+   standard uncertainty below ``target`` × the width); *undecided* — joins more than the target
+   apart that no measurement on the arms tells apart (chi-square over every reachable pair <
+   CHI2_DECIDE; the report gives the pairs that would decide), or a facet of the estimate no
+   reachable pair sees whole; *unconfirmed* (no join reproduces V even with the misfit bins
+   measured whole); or *rough* (more faces than the join search takes: d(h) and V are measured
+   to the noise along every face).
 
 The run **stops** when every plane is done, or at the point budget (``max_points``) or the time
 budget (``max_minutes`` of instrument time). Every decision — the point (index, angles) and the
