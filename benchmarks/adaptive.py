@@ -54,6 +54,8 @@ from estimation.experiment import determined, instrument_mask, random_section  #
 from estimation.forward import visible_measure  # noqa: E402
 
 STEP = 1.0
+#: seeds whose first simulated run a device fault stopped (run again once)
+FAULTS: list[int] = []
 
 
 def vertex_error(est, truth) -> float:
@@ -85,6 +87,10 @@ def raster_error(prof, rng) -> tuple[float, int]:
     return vertex_error(est.profile, prof), int(reach.sum())
 
 
+class DeviceFault(RuntimeError):
+    """A simulated run a device fault stopped (lamp off, motion halted)."""
+
+
 def run_instrument(prof, seed: int, tmp: Path, k: int):
     """One adaptive run on the simulated instrument; (final profile, planner, route, seconds)."""
     from app.run.estimate_job import estimate_plane
@@ -105,9 +111,11 @@ def run_instrument(prof, seed: int, tmp: Path, k: int):
             say=lambda _m: None,
         )
         run.start()
-        run.wait()
+        state = run.wait()
         run.close()
         planner = run.engine.planner
+    if state == "failed":  # a device fault stopped it safely (the emulators under load)
+        raise DeviceFault(path)
     dt = time.perf_counter() - t0
     s = read_session(path)
     step, grids = session_grids(s)
@@ -139,7 +147,12 @@ def _run(args, prof, seed: int, tmp: Path, k: int, motion):
     if args.virtual:
         est, planner, route, wall = run_virtual_sample(prof, np.random.default_rng(seed + 2))
     else:
-        est, planner, route, wall = run_instrument(prof, seed + 2, tmp, k)
+        try:
+            est, planner, route, wall = run_instrument(prof, seed + 2, tmp, k)
+        except DeviceFault:  # counted and run again, once, from the start
+            FAULTS.append(seed)
+            print(f"seed {seed}: a device fault stopped the run; running it again", flush=True)
+            est, planner, route, wall = run_instrument(prof, seed + 2, tmp, k + 10_000)
     cpu = time.process_time() - t_est0
     move_s, _ = route_time(route, motion)
     real_s = move_s + len(route) * motion.per_point_s + cpu
@@ -255,6 +268,8 @@ def main() -> None:
         f"determined samples reported undecided: {len(flagged)}/{len(rows)} (of which within "
         f"2 % anyway: {sum(r[1] <= 0.02 for r in flagged)})"
     )
+    if not args.virtual:
+        print(f"runs a device fault stopped (run again from the start): {len(FAULTS)}")
     if und:
         hit = sum(u[3] for u in und)
         wrong = sum((not u[3]) and u[1] > 0.02 for u in und)
