@@ -19,18 +19,19 @@ left to do:
    measured neighbours whose V differ by more than the noise is bisected, down to one grid step:
    the shadow edges (where the grazing lines of eqs. 13–14 begin, change occluder and end) are
    located, the flat parts are not sampled densely.
-4. **estimate-driven** — the estimator (:func:`estimation.estimator.estimate_profile`) runs on the
-   plane's V, then, in this order: **misfit** — no join reproduces V: the bins where the model
-   misses the measured points by > EDGE_SIGMA sigma are measured whole; **disagreement of
-   joins** — the joins that reproduce V and differ from the best by more than ``target`` in a
-   vertex (and another order of the *estimated* facets with the same V within 2 sigma at every
-   reachable pair: the experiment's oracle run on the estimate) are weighed by the chi-square of
-   their V's difference over the reachable pairs; where every reachable pair together reaches
-   CHI2_DECIDE but the measured ones do not, the pairs where they differ most are measured;
-   **model edge** — the estimate's own shadow edges (kinks of its model V along a bin) not yet
-   bracketed by measured neighbours; **vertex uncertainty** — the points that shrink the worst
-   vertex's uncertainty most **per second of motion** (a linearised least-squares covariance of
-   the facet lengths and normals, updated point by point).
+4. **estimate-driven** — the estimator (:func:`estimation.estimator.estimate_profile`) runs on
+   the plane's V, then, in this order: **fill** — no join reproduces V (the swept bins where the
+   model misses a measured point by > EDGE_SIGMA sigma), or a facet of the estimate no reachable
+   pair sees whole (every swept bin): those bins are measured whole, within FILL_MAX_FRACTION;
+   **disagreement of joins** — the joins that reproduce V and differ from the best by more than
+   ``target`` in a vertex (and another order of the *estimated* facets with the same V within 2
+   sigma at every reachable pair: the experiment's oracle run on the estimate) are weighed by
+   the chi-square of their V's difference over the reachable pairs; where every reachable pair
+   together reaches CHI2_DECIDE but the measured ones do not, the pairs where they differ most
+   are measured; **model edge** — the estimate's own shadow edges (kinks of its model V along a
+   bin) not yet bracketed by measured neighbours; **vertex uncertainty** — the points that
+   shrink the worst vertex's uncertainty most **per second of motion** (a linearised least-
+   squares covariance of the facet lengths and normals, updated point by point).
 5. **plane done** — first the final estimator (``final_budget_s``, the one ``estimate
    SESSION.h5`` uses) has the last word (when it differs by more than the target, the plane goes
    on with it: rows tagged "[final estimate]"). Then: *target reached* (one join, every vertex's
@@ -97,6 +98,9 @@ DISAGREE_SIGMA = 1.0
 #: Two joins are told apart by the reachable pairs when the chi-square of their V's difference
 #: (in units of one sample's noise) over those pairs reaches this (3 sigma together).
 CHI2_DECIDE = 9.0
+#: The bins measured whole (misfit, unseen facet) only while the plane's points decided stay
+#: below this fraction of its reachable ones (the plan's point economy: <= 10 % of the raster).
+FILL_MAX_FRACTION = 0.08
 #: Faces above which the estimate is in the rough regime (the join search takes at most 16).
 ROUGH_FACES = 16
 
@@ -565,6 +569,11 @@ class AdaptivePlanner:
             return rows, ""
         amb = self._ambiguity(pl, prof, Vb, sigma)
         if amb:
+            # a facet seen whole from no reachable pair: the truth's, or one the estimator
+            # put where the data are thin; the swept bins measured whole first, then the verdict
+            rows = self._fill(pl, batch, est, V, sigma, "unseen facet in the estimate", tag)
+            if rows:
+                return rows, ""
             st.undecided = True
             return [], f"plane {pl.theta:g} done: undecided: {amb}"
         if alts:
@@ -611,27 +620,37 @@ class AdaptivePlanner:
         bins where the model misses the measured points by more than EDGE_SIGMA sigma are
         measured whole (the two worst first), so that the estimator gets the shadow edges'
         every incidence, as the raster gives them."""
+        return self._fill(pl, batch, est, V, sigma, "no join reproduces V", tag, EDGE_SIGMA)
+
+    def _fill(
+        self, pl: _Plane, batch: int, est, V, sigma, why: str, tag: str, above: float = -1.0
+    ) -> list[Decision]:
+        """The swept bins whose model misses a measured point by more than ``above`` sigma,
+        and that have points left, measured whole: the two worst first. Not beyond
+        FILL_MAX_FRACTION of the plane's reachable points (the plan's point economy)."""
         Vm = est.V_model if est.V_model is not None else None
         if Vm is None:
             return []
+        room = int(FILL_MAX_FRACTION * len(pl.cells)) - sum(
+            1 for k in self._decided if self.points[k].theta_deg == pl.theta
+        )
         worst: dict[int, float] = {}
-        for m in pl.bins:
+        for m in sorted(mm for t, mm in self._swept if t == pl.theta):
             idx, v = self._bin_values(pl, m)
-            if not idx:
+            if not idx or all(k in self._decided for k in pl.bins[m]):
                 continue
             ij = np.array([self._cell(k) for k in idx])
-            r = np.abs(v - Vm[ij[:, 0], ij[:, 1]]) / sigma[ij[:, 0], ij[:, 1]]
-            if float(r.max()) > EDGE_SIGMA and any(k not in self._decided for k in pl.bins[m]):
-                worst[m] = float(r.max())
+            r = float((np.abs(v - Vm[ij[:, 0], ij[:, 1]]) / sigma[ij[:, 0], ij[:, 1]]).max())
+            if r > above:
+                worst[m] = r
         rows: list[Decision] = []
         for m in sorted(worst, key=lambda mm: (-worst[mm], mm))[:2]:
+            todo = [k for k in pl.bins[m] if k not in self._decided]
+            if len(rows) + len(todo) > room:
+                break
             # (no number in the reason: it is compared on resume, the residual is not stable)
-            reason = (
-                f"misfit h={m * self.step / 2:g}: no join reproduces V: the bin measured whole{tag}"
-            )
-            rows += [
-                self._row(batch, k, reason, pl.theta) for k in pl.bins[m] if k not in self._decided
-            ]
+            reason = f"fill h={m * self.step / 2:g}: {why}: the bin measured whole{tag}"
+            rows += [self._row(batch, k, reason, pl.theta) for k in todo]
         return rows
 
     def _model_edges(self, pl: _Plane, batch: int, Vb, sigma, cand, tag: str) -> list[Decision]:
@@ -692,9 +711,10 @@ class AdaptivePlanner:
         if vis.all():
             return ""
         k = int(np.argmin(vis))
-        where = ""
         if fully_visible(prof, self.step)[k]:
             where = "; pairs of its bin outside the arms' reach would see it whole"
+        else:
+            where = "; no pair of the grid sees it whole (always partly shadowed)"
         return (
             f"facet {k} (normal {float(prof.alpha_deg[k]):.1f} deg) is never lit and seen whole "
             f"from a reachable pair, so its length is not measured{where}"
