@@ -553,7 +553,10 @@ class AdaptivePlanner:
         stds = _vertex_stds(cov, A) / prof.width
         st.vertex_std = stds
         st.uncertainty = float(stds.max()) if stds.size else math.nan
-        if int(est.joins_reproducing) == 0:
+        # a misfit that counts: beyond EDGE_SIGMA of the noise and of REL_GUESS of V (with
+        # near-exact data the estimator's own tolerance flips with the last digits of V)
+        misfit = int(est.joins_reproducing) == 0 and self._misfit_bins(pl, est, sigma)
+        if misfit:
             rows = self._misfit(pl, batch, est, V, sigma, tag)
             if rows:
                 return rows, ""
@@ -594,11 +597,11 @@ class AdaptivePlanner:
                 f"plane {pl.theta:g} done: undecided: {differ} and no pair of the grid tells "
                 "them apart"
             )
-        if int(est.joins_reproducing) == 0:
+        if misfit:
             st.unconfirmed = True
             return [], (
                 f"plane {pl.theta:g} done: unconfirmed: no join of the faces reproduces the "
-                "measured V within the estimator's tolerance, with every misfit bin measured "
+                "measured V (misfits above 3 sigma and 1 % of V), with every misfit bin measured "
                 f"whole; the estimate is the closest (worst vertex uncertainty "
                 f"{100 * st.uncertainty:.2f} % of the width)"
             )
@@ -620,7 +623,32 @@ class AdaptivePlanner:
         bins where the model misses the measured points by more than EDGE_SIGMA sigma are
         measured whole (the two worst first), so that the estimator gets the shadow edges'
         every incidence, as the raster gives them."""
-        return self._fill(pl, batch, est, V, sigma, "no join reproduces V", tag, EDGE_SIGMA)
+        return self._fill(pl, batch, est, V, self._misfit_sigma(est, sigma), "no join reproduces V",
+                          tag, EDGE_SIGMA)  # fmt: skip
+
+    def _misfit_sigma(self, est, sigma: np.ndarray) -> np.ndarray:
+        """The misfit scale: one sample's noise, and at least REL_GUESS of the model's V."""
+        Vm = est.V_model
+        if Vm is None:
+            return sigma
+        return np.maximum(sigma, REL_GUESS * np.abs(Vm))
+
+    def _misfit_bins(self, pl: _Plane, est, sigma: np.ndarray) -> bool:
+        """Does the model miss a measured point of a swept bin by more than EDGE_SIGMA of
+        :meth:`_misfit_sigma`?"""
+        Vm = est.V_model
+        if Vm is None:
+            return False
+        sg = self._misfit_sigma(est, sigma)
+        for m in sorted(mm for t, mm in self._swept if t == pl.theta):
+            idx, v = self._bin_values(pl, m)
+            if not idx:
+                continue
+            ij = np.array([self._cell(k) for k in idx])
+            r = np.abs(v - Vm[ij[:, 0], ij[:, 1]]) / sg[ij[:, 0], ij[:, 1]]
+            if float(r.max()) > EDGE_SIGMA:
+                return True
+        return False
 
     def _fill(
         self, pl: _Plane, batch: int, est, V, sigma, why: str, tag: str, above: float = -1.0
