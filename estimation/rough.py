@@ -31,6 +31,7 @@ the unit-width profile's quantity (1 for a calibrated BRDF; the profile's width 
 from __future__ import annotations
 
 from dataclasses import dataclass, field
+from functools import lru_cache
 
 import numpy as np
 from scipy.ndimage import gaussian_filter1d
@@ -255,11 +256,18 @@ def out_of_plane_gain(prof: Profile, quantity: str, g: int, step_deg: float):
         return 1.0
     law = profile_slope_law(prof)
     work.charge(work.MISFIT_CELL_UNITS * g * g)  # the law's fit and the per-cell gather
-    m = np.arange(2 * g + 2)
-    h = np.radians(m * step_deg / 2.0)
+    p, cells = _bin_slopes(g, float(step_deg))
+    return law.gain(p)[cells]
+
+
+@lru_cache(maxsize=8)
+def _bin_slopes(g: int, step_deg: float) -> tuple[np.ndarray, np.ndarray]:
+    """tan θh of each half-vector bin m (h = m·s/2; 0 outside (0°, 180°)) and the (G, G) bin
+    index of each grid cell: the same for every evaluation of one estimate."""
+    h = np.radians(np.arange(2 * g + 2) * step_deg / 2.0)
     with np.errstate(divide="ignore"):
-        p = np.where((h > 0) & (h < np.pi), -np.cos(h) / np.sin(h), 0.0)  # tan θh per bin
-    return law.gain(p)[half_vector_index(g)]
+        p = np.where((h > 0) & (h < np.pi), -np.cos(h) / np.sin(h), 0.0)
+    return p, half_vector_index(g)
 
 
 def _model(prof: Profile, step_deg, K0, quantity, mask, lam, yz, w, fit_diffuse: bool):
