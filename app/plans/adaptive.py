@@ -232,6 +232,9 @@ class AdaptivePlanner:
         self._final_mode: set[float] = set()
         self.status: dict[float, PlaneStatus] = {t: PlaneStatus(t) for t in self.thetas}
         self.stop_reason: str = ""
+        #: where the greedy uncertainty rule starts its motion costs: the last point decided
+        #: (a function of the decisions alone, so that a resumed run, whose last batch the
+        #: engine reorders from wherever the arms stopped, decides as the uninterrupted one)
         self.last_position: PlanPoint | None = None
         #: estimates made by :meth:`next_batch` not yet taken by :meth:`take_estimates`
         self._new_estimates: list[tuple[float, object]] = []
@@ -251,9 +254,6 @@ class AdaptivePlanner:
     def observe(self, index: int, value: float) -> None:
         """A measured point: its plan index and V (NaN when it did not count)."""
         self.values[int(index)] = float(value)
-        p = self.points.get(int(index))
-        if p is not None:
-            self.last_position = p
 
     def preload(self, decisions: Iterable[Decision], points: np.ndarray | None = None) -> None:
         """A resumed session: its recorded decisions and point rows (``plan_index``, ``V``,
@@ -277,6 +277,7 @@ class AdaptivePlanner:
         self.decisions.append(d)
         if d.is_point:
             self._decided.add(d.index)
+            self.last_position = self.points.get(d.index, self.last_position)
             if d.reason.endswith("[final estimate]"):
                 self._final_mode.add(d.theta)
             if d.reason.startswith("survey"):

@@ -112,8 +112,11 @@ def test_resumed_planner_makes_the_same_decisions():
         rows["V"] = [measure(p) for p in head]
         again = AdaptivePlanner(plan, Limits())
         again.preload(decisions_from_table(table), rows)
-        rest = run_virtual(again, measure)
-        assert [p.index for p in head + rest] == [p.index for p in route]
+        # where the uncertainty rule's motion costs start: from the decisions, not the arms
+        assert again.last_position.index == [d.index for d in recorded if d.is_point][-1]
+        # the engine orders what is left of the batch from where the arms stopped: any order
+        rest = run_virtual(again, measure, order=lambda todo: todo[::-1])
+        assert sorted(p.index for p in head + rest) == sorted(p.index for p in route)
         key = [(d.batch, d.index, d.reason) for d in again.decisions]
         assert key == [(d.batch, d.index, d.reason) for d in whole.decisions]
 
@@ -192,10 +195,16 @@ def _decisions(path: Path) -> list[tuple[int, int, str]]:
 
 
 def test_acquire_adaptive_end_to_end_resume_after_kill_and_replay(data_dir, tmp_path):
-    """acquire --plan adaptive on the simulated instrument (no noise, so that an interrupted
-    and an uninterrupted run see the same values): the estimate within 2 % of the width with at
-    most 10 % of the raster's points; kill -9 in the middle, --resume: the same decision table,
-    no point twice; replay and info say why it stopped."""
+    """acquire --plan adaptive on the simulated instrument: the estimate within 2 % of the width
+    with at most 10 % of the raster's points; kill -9 in the middle, --resume: the decisions
+    recorded before the kill kept as they are (and the uninterrupted run's, whose process read
+    the same values up to there), every decided point measured once, the same stop; replay and
+    info say why it stopped.
+
+    After the restart the simulated lamp's flicker and the detector's reading noise are new
+    draws, as on a real instrument, so the later decisions may differ where a rule sits on a
+    threshold; that a resumed planner decides as an uninterrupted one on the same values is
+    test_resumed_planner_makes_the_same_decisions's."""
     from app.run.estimate_job import estimate_plane
     from app.session_estimate import session_grids
 
@@ -236,11 +245,18 @@ def test_acquire_adaptive_end_to_end_resume_after_kill_and_replay(data_dir, tmp_
         proc.send_signal(signal.SIGKILL)
         proc.wait(10)
     assert 0 < n < len(s.points)
+    before = _decisions(cut)
+    assert 0 < len(before) and before == _decisions(whole)[: len(before)]
     r2 = _cli(data_dir, "acquire", "--resume", str(cut), "--no-progress")
     assert r2.returncode == 0, r2.stderr
-    assert _decisions(cut) == _decisions(whole)
+    after = _decisions(cut)
+    assert after[: len(before)] == before and len(after) > len(before)
+    assert after[-1][2] == "stop: every plane done"
     c = read_session(cut)
-    assert c.duplicates == 0 and len(c.points) == len(s.points)
+    decided = {i for _b, i, _r in after if i >= 0}
+    assert c.duplicates == 0 and set(c.points["plan_index"].tolist()) == decided
+    step, grids = session_grids(c)
+    assert _vertex_error(estimate_plane(grids[90.0], step).profile, read_profile(SAMPLE)) <= 0.02
 
     rp = _cli(data_dir, "replay", str(cut), "--no-estimate", "--json")
     assert rp.returncode == 0, rp.stderr
