@@ -57,9 +57,9 @@ def _same(a, b) -> bool:
 @pytest.mark.parametrize(
     "kind, seeds, max_nodes",
     [
-        ("exact", range(0, 10), 20_000),
-        ("off-grid", range(10, 16), 20_000),
-        ("noisy", range(20, 26), 20_000),
+        ("exact", range(0, 10), 5_000),
+        ("off-grid", range(10, 16), 5_000),
+        ("noisy", range(20, 26), 5_000),
         # 12 to 16 faces (the reference is slow there: a few sections and fewer nodes): 16 faces
         # cut by the node budget, 13 and 12 with joins
         ("many", (33, 54, 69), 2_000),
