@@ -172,7 +172,7 @@ def test_format1_session_still_reads_and_upgrades(tmp_path, capsys):
     assert (
         main(["estimate", str(work), "--out", str(tmp_path / "e.csv"), "--time-budget", "3"]) == 0
     )
-    assert main(["replay", str(work), "--rate", "0"]) == 0
+    assert main(["replay", str(work), "--rate", "0", "--no-estimate"]) == 0  # reads every point
     from calibration.records import CalibrationRecord
 
     ref = CalibrationRecord.from_session_group(old.calibration["reference"])
