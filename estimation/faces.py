@@ -32,6 +32,8 @@ class HalfVectorLine:
     phi_b: np.ndarray
     value: np.ndarray
     n_measurements: np.ndarray  # 1 or 2 (both orders measured)
+    #: max of ``value``: d(h) of eq. 11 before the noise is taken into account
+    vmax: float = np.nan
 
 
 @lru_cache(maxsize=8)
@@ -61,8 +63,10 @@ def half_vector_lines(V: np.ndarray, step_deg: float) -> list[HalfVectorLine]:
     # gather once, then hand out contiguous slices (the pairs are sorted by bin)
     phi_a, phi_b = (ii + 1) * step_deg, (jj + 1) * step_deg
     value, count = sym[ii, jj], n_meas[ii, jj]
-    bounds = np.concatenate(([0], np.flatnonzero(np.diff(m)) + 1, [m.size])).tolist()
-    for lo, hi in zip(bounds[:-1], bounds[1:], strict=True):
+    starts = np.concatenate(([0], np.flatnonzero(np.diff(m)) + 1))
+    maxima = np.maximum.reduceat(value, starts).tolist()
+    bounds = [*starts.tolist(), m.size]
+    for k, (lo, hi) in enumerate(zip(bounds[:-1], bounds[1:], strict=True)):
         mm = int(m[lo])
         lines.append(
             HalfVectorLine(
@@ -72,6 +76,7 @@ def half_vector_lines(V: np.ndarray, step_deg: float) -> list[HalfVectorLine]:
                 phi_b=phi_b[lo:hi],
                 value=value[lo:hi],
                 n_measurements=count[lo:hi],
+                vmax=maxima[k],
             )
         )
     return lines
@@ -98,8 +103,8 @@ def estimate_noise(V: np.ndarray, lines: list[HalfVectorLine]) -> tuple[float, f
     if finite.size == 0:
         return 0.0, 0.0
     top = float(np.max(np.abs(finite)))
-    maxima = np.array([np.max(line.value) for line in lines]) if lines else np.zeros(1)
-    empty = [line.value for line in lines if np.max(line.value) < 0.02 * top]
+    maxima = np.array([line.vmax for line in lines]) if lines else np.zeros(1)
+    empty = [line.value for line in lines if line.vmax < 0.02 * top]
     floor = 0.0
     if empty:
         vals = np.concatenate(empty)

@@ -44,7 +44,7 @@ class FaceEstimate:
 
 
 def _face_length(line: HalfVectorLine, noise) -> float:
-    top = float(np.max(line.value))
+    top = float(line.vmax)
     if noise[0] == 0 and noise[1] == 0:
         return top
     # noisy: the maximum is biased upward; average the samples within the noise of the top
@@ -193,7 +193,7 @@ def extract_faces(
     faces = []
     half_bin = step_deg / 4.0
     for line in lines:
-        if line.value.size == 0 or np.max(line.value) <= threshold:
+        if line.value.size == 0 or line.vmax <= threshold:
             continue
         L = _face_length(line, noise)
         sig = float(sigma_v(L, noise))
