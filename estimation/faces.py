@@ -49,25 +49,29 @@ def _pairs_by_half_vector(g: int) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
 def half_vector_lines(V: np.ndarray, step_deg: float) -> list[HalfVectorLine]:
     """Split a (G, G) grid [phi_i, phi_r] (NaN = missing) into its half-vector lines."""
     g = V.shape[0]
-    both = np.stack([V, V.T])
-    n_meas = np.sum(np.isfinite(both), axis=0)
-    total = np.nansum(both, axis=0)
+    # V(i, r) and V(r, i), the missing ones as 0 (what np.nansum of the two does, 5x faster)
+    finite = np.isfinite(V)
+    Vz = np.where(finite, V, 0.0)
+    n_meas = finite.astype(np.int64)
+    n_meas = n_meas + n_meas.T
+    total = Vz + Vz.T
     with np.errstate(invalid="ignore", divide="ignore"):
         sym = np.where(n_meas > 0, total / np.maximum(n_meas, 1), np.nan)
     ii, jj, m = _pairs_by_half_vector(g)
-    keep = np.isfinite(sym[ii, jj])
-    ii, jj, m = ii[keep], jj[keep], m[keep]
+    value = sym[ii, jj]
+    keep = np.isfinite(value)
+    if not keep.all():
+        ii, jj, m, value = ii[keep], jj[keep], m[keep], value[keep]
     lines = []
     if m.size == 0:
         return lines
     # gather once, then hand out contiguous slices (the pairs are sorted by bin)
     phi_a, phi_b = (ii + 1) * step_deg, (jj + 1) * step_deg
-    value, count = sym[ii, jj], n_meas[ii, jj]
+    count = n_meas[ii, jj]
     starts = np.concatenate(([0], np.flatnonzero(np.diff(m)) + 1))
     maxima = np.maximum.reduceat(value, starts).tolist()
     bounds = [*starts.tolist(), m.size]
-    for k, (lo, hi) in enumerate(zip(bounds[:-1], bounds[1:], strict=True)):
-        mm = int(m[lo])
+    for mm, lo, hi, top in zip(m[starts].tolist(), bounds[:-1], bounds[1:], maxima, strict=True):
         lines.append(
             HalfVectorLine(
                 m=mm,
@@ -76,7 +80,7 @@ def half_vector_lines(V: np.ndarray, step_deg: float) -> list[HalfVectorLine]:
                 phi_b=phi_b[lo:hi],
                 value=value[lo:hi],
                 n_measurements=count[lo:hi],
-                vmax=maxima[k],
+                vmax=top,
             )
         )
     return lines
@@ -112,9 +116,15 @@ def estimate_noise(V: np.ndarray, lines: list[HalfVectorLine]) -> tuple[float, f
     return floor, _relative_noise_plateau(lines, maxima, top)
 
 
+@lru_cache(maxsize=8)
+def _upper_pairs(g: int) -> tuple[np.ndarray, np.ndarray]:
+    """np.triu_indices(g, k=1): the pairs i < r of a (G, G) grid, computed once per size."""
+    return np.triu_indices(g, k=1)
+
+
 def _reciprocity_noise(V: np.ndarray, min_pairs: int = 20) -> tuple[float, float] | None:
     """Per-sample (floor, rel) from the pairs measured in both orders; None if too few."""
-    ii, jj = np.triu_indices(V.shape[0], k=1)
+    ii, jj = _upper_pairs(V.shape[0])
     a, b = V[ii, jj], V[jj, ii]
     ok = np.isfinite(a) & np.isfinite(b)
     if ok.sum() < min_pairs:
