@@ -61,6 +61,20 @@ def _vertices(w: np.ndarray) -> np.ndarray:
     return np.vstack([[0.0, 0.0], np.cumsum(w, axis=0)])
 
 
+def _vertex_xz(p: np.ndarray, is_face: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """The vertices' x and z (contiguous, from 0) of :func:`_vertices` (:func:`_vectors`),
+    the same values without the (n, 2) arrays: the least squares' model calls it every
+    evaluation."""
+    first, second = p[0::2], p[1::2]
+    a = np.radians(second)
+    n = is_face.size
+    x = np.zeros(n + 1)
+    z = np.zeros(n + 1)
+    np.cumsum(np.where(is_face, first * np.sin(a), first), out=x[1:])
+    np.cumsum(np.where(is_face, -first * np.cos(a), second), out=z[1:])
+    return x, z
+
+
 def _vertex_jacobian(p: np.ndarray, is_face: np.ndarray) -> np.ndarray:
     """d(vertices)/d(parameters) as an ((n+1)·2, 2n) matrix (alpha in degrees); parameters
     interleaved per item: (L_k, alpha_k) for a face, (dx_k, dz_k) for a filler."""
@@ -150,15 +164,8 @@ def refine_profile(
         # every face's normal inside its bin (a filler's dx is bounded above 0), so x increases
         p = full_p.copy()
         p[free] = q
-        v = _vertices(_vectors(p, is_face))
-        return grid_visible(
-            np.ascontiguousarray(v[:, 0]),
-            np.ascontiguousarray(v[:, 1]),
-            sin_phi,
-            cos_phi,
-            past,
-            float(step_deg),
-        )
+        x, z = _vertex_xz(p, is_face)
+        return grid_visible(x, z, sin_phi, cos_phi, past, float(step_deg))
 
     best = {"cost": np.inf, "p": x0[free]}
     budget = work.current()
