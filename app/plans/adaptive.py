@@ -11,8 +11,8 @@ left to do:
 
 1. **survey** — one point per half-vector bin, the reachable pair nearest retro-reflection
    (phi_r = phi_i + the minimum arm separation, or one step more for the other parity). From the
-   second plane on the survey is **seeded** with the sweeps of the bins that held facets in the
-   plane before ("seed from plane …").
+   second plane on the survey is **seeded** with the sweeps of the bins of the facets of the
+   plane before's estimate (its final estimator's; "seed from plane …").
 2. **sweep h=…** — every bin whose survey (or any) value is above the noise gets a coarse sweep
    (every ``sweep_every`` grid steps along phi_i, and both ends).
 3. **edge bisect h=… between phi_i a and b** — along each swept bin, an interval between two
@@ -103,6 +103,8 @@ CHI2_DECIDE = 9.0
 FILL_MAX_FRACTION = 0.08
 #: Faces above which the estimate is in the rough regime (the join search takes at most 16).
 ROUGH_FACES = 16
+#: facets shorter than this fraction of the width do not seed the next plane's survey
+SEED_MIN_LENGTH = 0.01
 
 
 @dataclass(frozen=True)
@@ -236,6 +238,8 @@ class AdaptivePlanner:
         #: (a function of the decisions alone, so that a resumed run, whose last batch the
         #: engine reorders from wherever the arms stopped, decides as the uninterrupted one)
         self.last_position: PlanPoint | None = None
+        #: the final estimate that seeds the next plane's survey, by (theta, values measured)
+        self._seed_estimates: dict[tuple[float, int], object] = {}
         #: estimates made by :meth:`next_batch` not yet taken by :meth:`take_estimates`
         self._new_estimates: list[tuple[float, object]] = []
 
@@ -376,9 +380,9 @@ class AdaptivePlanner:
             k = pl.bins[m][-1]  # the largest phi_i: nearest retro-reflection
             rows.append(self._row(batch, k, f"survey h={m * self.step / 2:g}", pl.theta))
         k = self.thetas.index(pl.theta)
-        if k > 0:  # seeded from the plane before: its facets' bins swept at once
+        if k > 0:  # seeded from the plane before: its estimate's facets' bins swept at once
             prev = self.thetas[k - 1]
-            for m in sorted(mm for t, mm in self._swept if t == prev):
+            for m in self._seed_bins(prev):
                 if m not in pl.bins:
                     continue
                 reason = f"seed from plane {prev:g}: sweep h={m * self.step / 2:g}"
@@ -386,6 +390,28 @@ class AdaptivePlanner:
                     if idx != pl.bins[m][-1]:
                         rows.append(self._row(batch, idx, reason, pl.theta))
         return rows
+
+    def _seed_bins(self, theta: float) -> list[int]:
+        """The half-vector bins of the facets of plane ``theta``'s estimate (facets of at least
+        SEED_MIN_LENGTH of its width), from the final estimator on the plane's values (the one
+        that has the last word before a plane is done; made again, with the same result, when
+        a resumed run has not got it). With no profile: the bins the plane swept."""
+        from estimation.errors import InputError
+        from estimation.grid import half_vector_bin
+
+        key = (theta, len(self.values))
+        est = self._seed_estimates.get(key)
+        if est is None:
+            try:
+                est = self.estimate(theta, max(self.final_budget_s, self.estimate_budget_s))
+            except InputError:
+                est = None
+            self._seed_estimates = {key: est}
+        prof = getattr(est, "profile", None)
+        if prof is None or len(est.faces) > ROUGH_FACES:
+            return sorted(mm for t, mm in self._swept if t == theta)
+        keep = prof.lengths >= SEED_MIN_LENGTH * prof.width
+        return sorted(set(half_vector_bin(prof.alpha_deg[keep], self.step).tolist()))
 
     # ---- noise
     def _floor(self, pl: _Plane) -> float:
@@ -483,7 +509,10 @@ class AdaptivePlanner:
 
         b = self.estimate_budget_s if budget_s is None else float(budget_s)
         opts = EstimateOptions(time_budget_s=b, guard_s=max(60.0, 8 * b), uncertainty=False)
-        return estimate_profile(self.grid(theta), self.step, opts)
+        est = estimate_profile(self.grid(theta), self.step, opts)
+        if b == max(self.final_budget_s, self.estimate_budget_s):  # what seeds the next plane
+            self._seed_estimates = {(theta, len(self.values)): est}
+        return est
 
     def _estimate_step(self, pl: _Plane, batch: int) -> tuple[list[Decision], str]:
         """Rule 4 and 5: the plane's estimate, then its points or why the plane is done. Before

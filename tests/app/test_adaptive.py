@@ -346,20 +346,25 @@ def test_rough_sample_stops_with_d_and_v_within_the_noise():
 
 def test_second_plane_survey_is_seeded_from_the_first_planes_estimate():
     """Several planes (the 3-D structure, §3.6): the second plane's first batch sweeps at once
-    the bins the first plane found facets in ("seed from plane 90: sweep h=…"), so it needs no
-    sweep batch of its own for them; both planes reach an estimate within 2 % of the width."""
+    the bins of the facets of the first plane's estimate ("seed from plane 90: sweep h=…"; here
+    the sample's own facets, the estimate being right), so it needs no sweep batch of its own
+    for them; both planes reach an estimate within 2 % of the width."""
+    from estimation.grid import half_vector_bin
+
     prof = read_profile(SAMPLE)
     plan = adaptive_plan(1.0, (90.0, 60.0))
     planner = AdaptivePlanner(plan, Limits())
-    route = run_virtual(planner, _measure_fn(prof, 0.01, seed=3))
+    measure = _measure_fn(prof, 0.01, seed=3)
+    route = run_virtual(planner, measure)
     assert planner.stopped and planner.stop_reason.startswith("stop: every plane done")
     assert [t for t in planner.thetas] == [90.0, 60.0]
     first = [d for d in planner.decisions if d.theta == 90.0 and d.is_point]
     second = [d for d in planner.decisions if d.theta == 60.0 and d.is_point]
     swept90 = {d.reason.split("h=")[1] for d in first if d.reason.startswith("sweep h=")}
+    facets = {f"{m * 0.5:g}" for m in half_vector_bin(prof.alpha_deg, 1.0).tolist()}
     b0 = min(d.batch for d in second)
     seeds = [d for d in second if d.batch == b0 and d.reason.startswith("seed from plane 90")]
-    assert seeds and {d.reason.split("h=")[1] for d in seeds} == swept90
+    assert seeds and {d.reason.split("h=")[1] for d in seeds} == facets
     # plane 90 is done before plane 60 starts; plane 60 sweeps no bin plane 90 seeded
     assert max(d.batch for d in first) < b0
     assert not {d.reason.split("h=")[1] for d in second if d.reason.startswith("sweep h=")} & (
@@ -370,3 +375,15 @@ def test_second_plane_survey_is_seeded_from_the_first_planes_estimate():
         assert st.state == "done" and st.estimate is not None
         assert _vertex_error(st.estimate.profile, prof) <= 0.02, theta
     assert len(route) <= 0.10 * planner.reachable_count
+    # resumed after plane 90's last point (a planner that never made plane 90's estimates):
+    # the same seeds, the same decisions
+    head = [p for p in route if p.theta_deg == 90.0]
+    recorded = [d for d in planner.decisions if d.batch < b0]
+    rows = np.zeros(len(head), [("plan_index", "<i8"), ("V", "<f8"), ("status", "<i1")])
+    rows["plan_index"] = [p.index for p in head]
+    rows["V"] = [measure(p) for p in head]
+    again = AdaptivePlanner(plan, Limits())
+    again.preload(decisions_from_table(decisions_table(recorded)), rows)
+    run_virtual(again, measure)
+    key = [(d.batch, d.index, d.reason) for d in again.decisions]
+    assert key == [(d.batch, d.index, d.reason) for d in planner.decisions]
