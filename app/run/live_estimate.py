@@ -276,6 +276,8 @@ class LiveEstimator:
             est = self._run_job(V, req.step, (req.key, theta), req.final)
             error = "" if est.profile is not None else "no facets found"
         except Exception as exc:  # an estimate that fails must not touch the run
+            if self._closing:  # its process stopped by close()
+                return
             est, error = None, " ".join(str(exc).split()) or type(exc).__name__
             msg = f"live estimate after {req.count} points (theta {theta:g}): {error}"
             log.info(msg)
@@ -321,11 +323,16 @@ class LiveEstimator:
             return not (self._busy or self._pending is not None or self._browse is not None)
 
     def close(self, timeout: float = 30.0) -> None:
-        """Stop the worker (an estimate in progress finishes first, unpublished) and its process."""
+        """Stop the worker and its process. An estimate in progress in the process is stopped
+        (its result would not be published: closing the window does not wait for it); one in
+        this process (``process=False``) finishes first, unpublished."""
         with self._lock:
             self._closing = True
             self._pending = self._browse = None
             self._cv.notify_all()
+        if self._pool is not None:
+            for proc in list(getattr(self._pool, "_processes", {}).values()):
+                proc.terminate()
         if self._thread is not None:
             self._thread.join(timeout)
             self._thread = None
