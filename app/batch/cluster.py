@@ -11,6 +11,7 @@ workers that join later, so no task pays for it.
 from __future__ import annotations
 
 import contextlib
+import gc
 import io
 import logging
 import os
@@ -71,6 +72,10 @@ class WarmNumba(WorkerPlugin):
 
         pin_blas()
         warm_kernels()
+        # the worker's own ~175k objects (dask, tornado, the kernels) out of the cyclic
+        # collector's reach: a full collection then walks only what the tasks made
+        # (1200 sections on the local cluster: wall 0.90x, 0.88-1.00x in 3 pairs)
+        gc.freeze()
 
 
 def local_workers(n_workers: int | None = None) -> int:
