@@ -3,6 +3,7 @@ user's folders (Qt settings, data) point into a temporary folder, so no test —
 starts — writes into the real ``~/.config/microbrdf`` or ``~/.local/share/microbrdf``."""
 
 import atexit
+import gc
 import os
 import shutil
 import tempfile
@@ -14,6 +15,7 @@ os.environ["XDG_CONFIG_HOME"] = os.path.join(_HOME, "config")
 os.environ["XDG_DATA_HOME"] = os.path.join(_HOME, "data")
 os.environ.setdefault("MICROBRDF_DATA_DIR", os.path.join(_HOME, "microbrdf-data"))
 
+import pytest  # noqa: E402
 from hypothesis import HealthCheck, settings  # noqa: E402
 
 from common.blas import pin_blas  # noqa: E402
@@ -24,3 +26,14 @@ settings.register_profile(
     "ci", max_examples=40, deadline=None, suppress_health_check=[HealthCheck.too_slow]
 )
 settings.load_profile("ci")
+
+
+@pytest.fixture(autouse=True)
+def _qt_garbage_collected_in_the_main_thread(request):
+    """After a test with Qt widgets (torn down after qtbot closed them), their garbage cycles are
+    collected here, in the GUI thread: left to the automatic collector, a later test's engine
+    thread could collect them, and PySide destroying a QObject outside the GUI thread can
+    deadlock with it (app/gui/gui_gc.py)."""
+    yield
+    if "qtbot" in request.fixturenames:
+        gc.collect()

@@ -54,6 +54,7 @@ from app.gui.controller import (
     RunController,
     default_session_path,
 )
+from app.gui.gui_gc import GuiThreadCollector
 from app.gui.instrument_panel import InstrumentPanel
 from app.gui.log_panel import LogPanel
 from app.gui.plan_panel import PlanPanel
@@ -140,6 +141,8 @@ class MainWindow(QMainWindow):
         estimate_interval_s: float = 0.5,
     ) -> None:
         super().__init__()
+        # garbage cycles (Qt objects among them) collected in this thread only (app/gui/gui_gc.py)
+        self._collector = GuiThreadCollector(self)
         self.setWindowTitle("microbrdf")
         self.settings = settings if settings is not None else QSettings(ORGANISATION, "gui")
         self.messages: list[tuple[str, str, str]] = []
@@ -1100,6 +1103,7 @@ class MainWindow(QMainWindow):
         logging.getLogger().removeHandler(self.log_panel.handler)
         for b in list(self._boxes):
             b.close()
+        self._collector.stop()
 
 
 class OperatorPrompt(QObject):
