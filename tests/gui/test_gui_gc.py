@@ -24,7 +24,7 @@ class _Cycle:
 def test_cycles_made_and_dropped_in_a_worker_are_collected_in_the_gui_thread(qtbot):
     was = gc.isenabled()
     gc.collect()
-    collector = GuiThreadCollector(interval_ms=20)
+    collector = GuiThreadCollector(interval_ms=60_000)  # its timer left out: check() by hand
     try:
         assert not gc.isenabled()
         _Cycle.freed_in.clear()
@@ -39,7 +39,9 @@ def test_cycles_made_and_dropped_in_a_worker_are_collected_in_the_gui_thread(qtb
         t.start()
         t.join()
         assert _Cycle.freed_in == []  # the worker's allocations collected nothing
-        qtbot.waitUntil(lambda: _Cycle.freed_in != [], timeout=5_000)
+        # what the collector's GUI-thread timer calls: the first generation's threshold crossed
+        assert collector.check() >= 0
+        assert len(_Cycle.freed_in) == 2000
         assert set(_Cycle.freed_in) == {threading.main_thread().name}
     finally:
         collector.stop()
