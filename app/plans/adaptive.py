@@ -238,8 +238,11 @@ class AdaptivePlanner:
         #: (a function of the decisions alone, so that a resumed run, whose last batch the
         #: engine reorders from wherever the arms stopped, decides as the uninterrupted one)
         self.last_position: PlanPoint | None = None
-        #: the final estimate that seeds the next plane's survey, by (theta, values measured)
-        self._seed_estimates: dict[tuple[float, int], object] = {}
+        #: the last estimate and its inputs (theta, budget, observations so far): the same
+        #: estimate asked for again (the final one that ends a plane, then seeds the next) is
+        #: not made twice
+        self._last_estimate: tuple[tuple[float, float, int], object] | None = None
+        self._observed = 0
         #: estimates made by :meth:`next_batch` not yet taken by :meth:`take_estimates`
         self._new_estimates: list[tuple[float, object]] = []
 
@@ -258,6 +261,7 @@ class AdaptivePlanner:
     def observe(self, index: int, value: float) -> None:
         """A measured point: its plan index and V (NaN when it did not count)."""
         self.values[int(index)] = float(value)
+        self._observed += 1
 
     def preload(self, decisions: Iterable[Decision], points: np.ndarray | None = None) -> None:
         """A resumed session: its recorded decisions and point rows (``plan_index``, ``V``,
@@ -399,14 +403,10 @@ class AdaptivePlanner:
         from estimation.errors import InputError
         from estimation.grid import half_vector_bin
 
-        key = (theta, len(self.values))
-        est = self._seed_estimates.get(key)
-        if est is None:
-            try:
-                est = self.estimate(theta, max(self.final_budget_s, self.estimate_budget_s))
-            except InputError:
-                est = None
-            self._seed_estimates = {key: est}
+        try:
+            est = self.estimate(theta, max(self.final_budget_s, self.estimate_budget_s))
+        except InputError:
+            est = None
         prof = getattr(est, "profile", None)
         if prof is None or len(est.faces) > ROUGH_FACES:
             return sorted(mm for t, mm in self._swept if t == theta)
@@ -509,9 +509,11 @@ class AdaptivePlanner:
 
         b = self.estimate_budget_s if budget_s is None else float(budget_s)
         opts = EstimateOptions(time_budget_s=b, guard_s=max(60.0, 8 * b), uncertainty=False)
+        key = (theta, b, self._observed)
+        if self._last_estimate is not None and self._last_estimate[0] == key:
+            return self._last_estimate[1]
         est = estimate_profile(self.grid(theta), self.step, opts)
-        if b == max(self.final_budget_s, self.estimate_budget_s):  # what seeds the next plane
-            self._seed_estimates = {(theta, len(self.values)): est}
+        self._last_estimate = (key, est)
         return est
 
     def _estimate_step(self, pl: _Plane, batch: int) -> tuple[list[Decision], str]:
