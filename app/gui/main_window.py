@@ -918,6 +918,7 @@ class MainWindow(QMainWindow):
             try:
                 self.tail = SessionTail(session.path)
                 self.tail.poll()  # skip what read_session already gave
+                self.tail.poll_decisions()
                 self.tail_timer.start()
                 log.info("following %s while it is written", session.path)
             except InputError as exc:
@@ -956,10 +957,15 @@ class MainWindow(QMainWindow):
             return
         try:
             pts = self.tail.poll()
+            decisions = self.tail.poll_decisions()
         except Exception as exc:
             self.message("warning", "Session follow stopped", f"{self.tail.path}: {exc}")
             self._stop_tail()
             return
+        if decisions is not None and self.session is not None:
+            # the whole table again: a batch written across two polls is then one batch
+            self.session.decisions = decisions
+            self._show_session_decisions(self.session)
         if len(pts) == 0:
             return
         at_end = self.timeline.value() == self.timeline.maximum()

@@ -122,6 +122,11 @@ class HeatMap(pg.PlotWidget):
         self.bar = pg.ColorBarItem(values=(0, 1), colorMap=cm, interactive=False, width=12)
         self.bar.setImageItem(self.image, insert_in=self.getPlotItem())
         self.bar.axis.setWidth(54)  # room for tick labels like -0.005 (45 cut them)
+        # the title spans the whole row: in the view's column alone its width was the view's
+        # minimum, and in a narrow map the colour bar's labels went past the widget's edge
+        item = self.getPlotItem()
+        item.layout.removeItem(item.titleLabel)
+        item.layout.addItem(item.titleLabel, 0, 0, 1, 6)
         self.setMinimumSize(240, 200)
         self._shape: tuple[int, int] | None = None
 

@@ -453,6 +453,8 @@ class SessionTail:
         self._ds = {k: self._g[k] for k in POINT_FIELDS if k in self._g}
         self._later = [k for k in POINT_FIELDS if k not in self._ds]  # an older file's
         self._n = 0
+        self._adaptive = self._f["entry/adaptive"] if "entry/adaptive" in self._f else None
+        self._n_decisions = 0
 
     def poll(self) -> np.ndarray:
         for ds in self._ds.values():
@@ -469,6 +471,24 @@ class SessionTail:
         first_bad = int(np.argmin(ok)) if not ok.all() else len(ok)
         self._n += first_bad
         return pts[:first_bad]
+
+    def poll_decisions(self) -> np.ndarray | None:
+        """An adaptive session's whole decision table (as :func:`read_decisions`, complete
+        rows only) when rows were added since the last call; None when none were (or the
+        session is not adaptive)."""
+        if self._adaptive is None:
+            return None
+        from app.session.layout import DECISION_FIELDS
+
+        for k in DECISION_FIELDS:
+            self._adaptive[k].refresh()
+        table = read_decisions(self._adaptive)
+        ok = (table["batch"] >= 0) & np.isfinite(table["time"]) & (table["reason"] != b"")
+        n = int(np.argmin(ok)) if not ok.all() else len(ok)
+        if n <= self._n_decisions:
+            return None
+        self._n_decisions = n
+        return table[:n]
 
     def close(self) -> None:
         self._f.close()

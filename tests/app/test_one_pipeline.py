@@ -11,6 +11,7 @@ Subprocesses run the real command line and the real window (offscreen)."""
 
 from __future__ import annotations
 
+import contextlib
 import json
 import os
 import subprocess
@@ -28,12 +29,15 @@ ROOT = Path(__file__).resolve().parents[2]
 KEYS = ("planned", "reachable", "completed", "duplicates", "calibration", "status", "sample")
 
 
+def _env(tmp: Path, data: str) -> dict[str, str]:
+    return {**os.environ, "MICROBRDF_DATA_DIR": str(tmp / data), "QT_QPA_PLATFORM": "offscreen",
+            "XDG_CONFIG_HOME": str(tmp / "config")}  # fmt: skip
+
+
 def _run(tmp: Path, data: str, *args: str, timeout: float = 180.0) -> subprocess.CompletedProcess:
-    env = {**os.environ, "MICROBRDF_DATA_DIR": str(tmp / data), "QT_QPA_PLATFORM": "offscreen",
-           "XDG_CONFIG_HOME": str(tmp / "config")}  # fmt: skip
     return subprocess.run(
-        [sys.executable, "-m", "app", *args], cwd=ROOT, env=env, capture_output=True, text=True,
-        timeout=timeout,
+        [sys.executable, "-m", "app", *args], cwd=ROOT, env=_env(tmp, data), capture_output=True,
+        text=True, timeout=timeout,
     )  # fmt: skip
 
 
@@ -60,13 +64,30 @@ def sessions(tmp_path_factory):
     prof = tmp / "p.csv"
     prof.write_text("x,z\n" + "".join(f"{a:.15g},{b:.15g}\n" for a, b in zip(x, z, strict=True)))
     cli, gui = tmp / "cli.h5", tmp / "gui.h5"
-    r = _run(tmp, "data-cli", "acquire", "--simulated", "--plan", "paper@5", "--sample",
-             str(prof), "--out", str(cli), "--no-progress")  # fmt: skip
-    assert r.returncode == 0, r.stderr
-    r = _run(tmp, "data-gui", "gui", "--simulated", "--plan", "paper@5", "--sample", str(prof),
-             "--out", str(gui), "--screenshot", str(tmp / "gui.png"),
-             "--after-points", "end")  # fmt: skip
-    assert r.returncode == 0, r.stderr
+    # the two runs side by side: separate processes, data folders and session files
+    runs = {
+        "cli": ("data-cli", ["acquire", "--simulated", "--plan", "paper@5", "--sample",
+                             str(prof), "--out", str(cli), "--no-progress"]),
+        "gui": ("data-gui", ["gui", "--simulated", "--plan", "paper@5", "--sample", str(prof),
+                             "--out", str(gui), "--screenshot", str(tmp / "gui.png"),
+                             "--after-points", "end"]),
+    }  # fmt: skip
+    with contextlib.ExitStack() as stack:
+        procs = {}
+        for k, (data, argv) in runs.items():
+            err = stack.enter_context(open(tmp / f"{k}.err", "w"))
+            procs[k] = stack.enter_context(
+                subprocess.Popen([sys.executable, "-m", "app", *argv], cwd=ROOT,
+                                 env=_env(tmp, data), stdout=subprocess.DEVNULL, stderr=err)
+            )  # fmt: skip
+        # a failed assertion below: kill what still runs before the Popens are waited for
+        stack.callback(lambda: [p.kill() for p in procs.values() if p.poll() is None])
+        for k, p in procs.items():
+            try:
+                p.wait(timeout=240)
+            except subprocess.TimeoutExpired:
+                p.kill()
+            assert p.returncode == 0, f"{k}: {(tmp / f'{k}.err').read_text()}"
     return tmp, (x, z), {"cli": cli, "gui": gui}
 
 

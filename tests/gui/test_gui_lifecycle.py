@@ -14,6 +14,7 @@ import time
 from pathlib import Path
 
 import numpy as np
+import pytest
 
 from app.session import read_session
 from tests.gui.conftest import connect_simulated
@@ -117,6 +118,30 @@ def test_plain_axis_labels_and_noise_not_magnified(qtbot, window):
     lo, hi = views.slice.getViewBox().viewRange()[1]
     assert hi - lo >= 1e-3  # pure noise stays flat, it is not scaled up to look like data
     assert "e-12" not in views.slice.getAxis("left").labelString()
+
+
+@pytest.mark.parametrize("size", [(236, 330), (236, 420)])
+def test_colour_bar_labels_fit_inside_a_narrow_heat_map(qtbot, size):
+    """A narrow residual map (the adaptive screenshot's column): every tick label of the
+    colour bar lies inside the widget. The title had set the view's minimum width, which
+    pushed the bar's labels past the right edge ("0.00" for 0.005)."""
+    from app.gui.views import HeatMap
+
+    phi = np.arange(0.5, 180.0, 1.0)
+    grid = np.full((180, 180), np.nan)
+    rng = np.random.default_rng(0)
+    grid[rng.integers(0, 180, 100), rng.integers(0, 180, 100)] = rng.normal(0, 0.003, 100)
+    grid[10, 10] = 0.00619
+    hm = HeatMap("residual V_model - V", "CET-D1", symmetric=True)
+    qtbot.addWidget(hm)
+    hm.resize(*size)
+    hm.set_grid(phi, grid)
+    hm.show()
+    qtbot.waitExposed(hm)
+    axis = hm.bar.axis
+    right = hm.mapFromScene(axis.mapToScene(axis.boundingRect().topRight())).x()
+    assert right <= hm.width(), (right, hm.width())
+    assert axis.geometry().width() >= 54  # its fixed width was kept, not squeezed
 
 
 def test_estimate_text_while_estimating_and_stored(qtbot, window):

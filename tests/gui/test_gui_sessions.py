@@ -145,3 +145,49 @@ def test_follow_session_being_written(qtbot, window, messages, tmp_path):
     finally:
         inst.close()
     assert not [m for m in messages if m[0] == "error"], messages.texts()
+
+
+def test_follow_adaptive_session_updates_the_decisions(qtbot, window, messages, tmp_path):
+    """An adaptive session written by another process: the adaptive panel follows its
+    decisions batch by batch (SessionTail.poll_decisions), up to the stop."""
+    import subprocess
+    import sys
+    from pathlib import Path
+
+    from tests.gui.decision_writer import STOP
+
+    root = Path(__file__).resolve().parents[2]
+    path = tmp_path / "adaptive-live.h5"
+    child = subprocess.Popen(
+        [sys.executable, "-m", "tests.gui.decision_writer", str(path)],
+        cwd=root, stdin=subprocess.PIPE, stdout=subprocess.PIPE, text=True,
+    )  # fmt: skip
+
+    def say(line: str) -> None:
+        child.stdin.write(line + "\n")
+        child.stdin.flush()
+        assert child.stdout.readline().strip() == "ok"
+
+    w = window
+    panel = w.adaptive_panel
+    try:
+        say("batch 1 12")
+        w.open_session(path)
+        qtbot.waitUntil(lambda: w.mode == "replay" and w.tail is not None, timeout=10_000)
+        qtbot.waitUntil(lambda: panel.isVisible() and panel.points_decided == 12, timeout=5_000)
+        assert panel.tree.topLevelItemCount() == 1
+        say("batch 2 5")
+        qtbot.waitUntil(lambda: panel.points_decided == 17, timeout=5_000)
+        assert panel.tree.topLevelItemCount() == 2
+        assert panel.tree.topLevelItem(1).text(1) == "5"
+        assert "2.00 %" in panel.summary_text()
+        say("stop")
+        qtbot.waitUntil(lambda: STOP in panel.summary_text(), timeout=5_000)
+        assert panel.points_decided == 17 and "stopped" in panel.projected_label.text()
+        say("quit")
+        assert child.wait(10) == 0
+    finally:
+        if child.poll() is None:
+            child.kill()
+            child.wait(10)
+    assert not [m for m in messages if m[0] == "error"], messages.texts()
