@@ -21,8 +21,11 @@ setup: $(STAMP)
 demo: $(STAMP)
 	bash scripts/demo.sh
 
+# two pytest-xdist workers, a test module each at a time (its module fixtures made once);
+# TEST_JOBS=0 runs the suite in one process
+TEST_JOBS ?= 2
 test: $(STAMP)
-	QT_QPA_PLATFORM=offscreen $(BIN)/python -m pytest -q
+	QT_QPA_PLATFORM=offscreen $(BIN)/python -m pytest -q -n $(TEST_JOBS) --dist loadscope
 
 lint: $(STAMP)
 	$(BIN)/ruff check . && $(BIN)/ruff format --check .

@@ -14,6 +14,9 @@ atexit.register(shutil.rmtree, _HOME, ignore_errors=True)
 os.environ["XDG_CONFIG_HOME"] = os.path.join(_HOME, "config")
 os.environ["XDG_DATA_HOME"] = os.path.join(_HOME, "data")
 os.environ.setdefault("MICROBRDF_DATA_DIR", os.path.join(_HOME, "microbrdf-data"))
+# device lock files too: a test's simulated endpoints never meet a real run's (or another
+# test process's, under pytest-xdist) in ~/.cache/microbrdf/locks
+os.environ.setdefault("MICROBRDF_LOCK_DIR", os.path.join(_HOME, "locks"))
 
 import pytest  # noqa: E402
 from hypothesis import HealthCheck, settings  # noqa: E402
