@@ -110,6 +110,38 @@ def single_estimates(paths: list[Path], out: Path) -> tuple[float, float]:
     return total, cpu
 
 
+def _warm_process() -> None:
+    from app.batch.cluster import warm_kernels
+    from common.blas import pin_blas
+
+    pin_blas()
+    warm_kernels()
+
+
+def pool_batch(paths: list[Path], workers: int = 2) -> tuple[float, float]:
+    """The yardstick without Dask: the batch's own task (``run_estimate`` on each file's bytes)
+    in a plain process pool of ``workers``, warm: (wall, the pool's CPU) seconds."""
+    from concurrent.futures import ProcessPoolExecutor
+
+    from app.batch.tasks import EstimateTask, run_estimate
+
+    tasks = [EstimateTask(p.stem, str(p), p.name, p.read_bytes(), ()) for p in paths]
+    with ProcessPoolExecutor(workers, initializer=_warm_process) as pool:
+        list(pool.map(run_estimate, tasks[:workers]))  # every process up and warm
+        c0 = sum(pool.map(_cpu_after, [0.05] * workers))
+        t = time.perf_counter()
+        results = list(pool.map(run_estimate, tasks))
+        wall = time.perf_counter() - t
+        c1 = sum(pool.map(_cpu_after, [0.05] * workers))
+    assert all(r.status == 0 for r in results)
+    return wall, c1 - c0
+
+
+def _cpu_after(pause: float) -> float:
+    time.sleep(pause)  # so each worker of the pool takes one of these
+    return _cpu()
+
+
 def _cpu() -> float:
     import resource
 
@@ -187,6 +219,10 @@ def run() -> int:
             total, cpu = single_estimates(paths, tmp / "single")
             print(f"  sum of the single estimates (in-process, warm): {total:.2f} s "
                   f"(CPU {cpu:.2f} s); /2 = {total / 2:.2f} s ({load()})")  # fmt: skip
+            t_p, c_p = pool_batch(paths)
+            print(f"  the same 500 in a plain process pool of 2 (no Dask, the same task): "
+                  f"{t_p:.2f} s = {t_p / (total / 2):.3f} x (sum/2); CPU {c_p:.2f} s = "
+                  f"{c_p / cpu:.3f} x the singles' CPU ({load()})")  # fmt: skip
             (tmp / "warm").mkdir()
             for p in paths[:4]:
                 (tmp / "warm" / p.name).write_bytes(p.read_bytes())

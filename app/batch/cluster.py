@@ -33,6 +33,18 @@ CONNECT_TIMEOUT_S = 10.0  # how long to try an existing scheduler before saying 
 #: the same from config/dask/ (``DASK_CONFIG``, docs/batch.md).
 NO_MALLOC_TRIM = {"distributed.nanny.pre-spawn-environ.MALLOC_TRIM_THRESHOLD_": None}
 
+#: a worker's own periodic work, made rarer: its event loop's health tick (every 20 ms by
+#: default), its and the nanny's memory checks (100 ms) and its system monitor (500 ms) each take
+#: the GIL from the task's thread. A task here is seconds of compute, its memory small: a check
+#: a second is enough (docs/benchmarks.md: 3000 sections, A/B against dask's defaults).
+QUIET_WORKERS = {
+    "distributed.admin.tick.interval": "1s",
+    "distributed.worker.memory.monitor-interval": "1s",
+    "distributed.admin.system-monitor.interval": "5s",
+    # the workers' statistical profiler samples each task's stack 100 times a second
+    "distributed.worker.profile.enabled": False,
+}
+
 _warmed = False  # per worker process: the kernels are warm
 warm_runs = 0  # how many times this process ran the warm-up (1 on a worker, whatever its tasks)
 
@@ -96,9 +108,8 @@ def open_client(
     if address is None:
         n = local_workers(n_workers)
         with (
-            # the workers' statistical profiler samples each task's stack 100 times a second,
-            # CPU the estimates need (docs/benchmarks.md); the nannies pass this on
-            dask.config.set({"distributed.worker.profile.enabled": False, **NO_MALLOC_TRIM}),
+            # the nannies pass this on to their workers
+            dask.config.set({**QUIET_WORKERS, **NO_MALLOC_TRIM}),
             LocalCluster(
                 n_workers=n,
                 threads_per_worker=1,

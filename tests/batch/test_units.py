@@ -2,6 +2,8 @@
 
 from __future__ import annotations
 
+from pathlib import Path
+
 import pytest
 
 from app.batch import cluster
@@ -106,3 +108,24 @@ def test_workers_must_be_positive(tmp_path, capsys, bad):
     argv = ["batch", "estimate", str(tmp_path), "--out", str(tmp_path / "o"), "--workers", bad]
     assert main(argv) == 2
     assert "--workers" in capsys.readouterr().err
+
+
+def test_workers_started_by_hand_get_the_local_clusters_settings():
+    """config/dask/microbrdf.yaml (DASK_CONFIG for `dask worker`) holds exactly what the local
+    cluster sets (app/batch/cluster.py), read through dask's own config loader."""
+    import dask.config
+
+    root = Path(__file__).resolve().parents[2]
+    loaded = dask.config.collect(paths=[str(root / "config" / "dask")], env={})
+    expected = {**cluster.QUIET_WORKERS, **cluster.NO_MALLOC_TRIM}
+    flat: dict[str, object] = {}
+
+    def walk(prefix: str, node: object) -> None:
+        if isinstance(node, dict):
+            for k, v in node.items():
+                walk(f"{prefix}.{k}" if prefix else k, v)
+        else:
+            flat[prefix] = node
+
+    walk("", loaded)
+    assert flat == expected
