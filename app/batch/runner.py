@@ -24,7 +24,7 @@ from pathlib import Path
 
 from app import __version__
 from app.batch.inputs import BatchInput, expand
-from app.batch.tasks import EstimateResult, EstimateTask, run_estimate
+from app.batch.tasks import SESSION_SUFFIXES, EstimateResult, EstimateTask, run_estimates
 
 SUMMARY_FIELDS = (
     "input",
@@ -226,10 +226,38 @@ def run_batch(
     return (2 if failed else 0), batch
 
 
+#: inputs a task at most: small BRDF files go several to a task (a file's estimate is tens of
+#: milliseconds, the scheduler's and client's work a few per task); sessions one to a task
+MAX_INPUTS_PER_TASK = 8
+TASKS_PER_WORKER = 8  # at least, when there are enough inputs, so the last ones balance
+
+
+def task_groups(batch: Batch, todo: list[int], workers: int) -> list[list[int]]:
+    """The inputs ``todo`` (indices, in order) grouped into tasks: each session alone, the
+    files between them in runs of up to :data:`MAX_INPUTS_PER_TASK` (fewer when the batch is
+    small, so every worker gets :data:`TASKS_PER_WORKER` tasks)."""
+    files = sum(batch.inputs[k].path.suffix.lower() not in SESSION_SUFFIXES for k in todo)
+    size = max(1, min(MAX_INPUTS_PER_TASK, files // (TASKS_PER_WORKER * max(1, workers))))
+    groups: list[list[int]] = []
+    run: list[int] = []
+    for k in todo:
+        if batch.inputs[k].path.suffix.lower() in SESSION_SUFFIXES:
+            groups.extend([run, [k]] if run else [[k]])
+            run = []
+            continue
+        run.append(k)
+        if len(run) == size:
+            groups.append(run)
+            run = []
+    if run:
+        groups.append(run)
+    return groups
+
+
 def _run_tasks(client, batch: Batch, todo: list[int], bar, address: str | None) -> None:
-    """Run the inputs ``todo`` (indices) on the cluster, storing each result as it arrives.
-    At most 4 tasks a worker are in flight, so a batch of thousands of files does not sit in
-    the scheduler's memory; each input's bytes are read (and hashed) when it is sent."""
+    """Run the inputs ``todo`` (indices) on the cluster, storing each result as its task
+    returns. At most 4 tasks a worker are in flight, so a batch of thousands of files does not
+    sit in the scheduler's memory; each input's bytes are read (and hashed) when it is sent."""
     from distributed import as_completed
 
     from app.batch.cluster import worker_count
@@ -237,38 +265,49 @@ def _run_tasks(client, batch: Batch, todo: list[int], bar, address: str | None) 
     workers = worker_count(client)
     if workers == 0:
         print(f"microbrdf batch: waiting for workers at {address}", file=sys.stderr)
-    pending = list(reversed(todo))
-    keys: dict[str, tuple[int, str]] = {}  # task key -> (input index, content key)
+    pending = list(reversed(task_groups(batch, todo, workers)))
+    keys: dict[str, list[tuple[int, str]]] = {}  # task key -> [(input index, content key)]
     ac = as_completed()
 
     def submit_next() -> None:
         while pending:
-            k = pending.pop()
-            item, row = batch.inputs[k], batch.rows[k]
-            try:
-                data = item.path.read_bytes()
-            except OSError as exc:
-                row.status, row.error = "failed", f"{item.path}: cannot read ({exc.strerror})"
-                bar.advance()
+            tasks, sent = [], []
+            for k in pending.pop():
+                item, row = batch.inputs[k], batch.rows[k]
+                try:
+                    data = item.path.read_bytes()
+                except OSError as exc:
+                    row.status, row.error = "failed", f"{item.path}: cannot read ({exc.strerror})"
+                    bar.advance()
+                    continue
+                tasks.append(
+                    EstimateTask(item.name, str(item.path), item.path.name, data, batch.options)
+                )
+                sent.append((k, content_key(item.path.name, data, batch.options)))
+            if not tasks:
                 continue
-            task = EstimateTask(item.name, str(item.path), item.path.name, data, batch.options)
-            fut = client.submit(run_estimate, task, pure=False, retries=0)
-            keys[fut.key] = (k, content_key(item.path.name, data, batch.options))
+            fut = client.submit(run_estimates, tasks, pure=False, retries=0)
+            keys[fut.key] = sent
             ac.add(fut)
             return
 
     for _ in range(max(4, 4 * workers)):
         submit_next()
     for fut in ac:
-        k, key = keys.pop(fut.key)
+        sent = keys.pop(fut.key)
         try:
-            batch.store(k, key, fut.result())
-        except Exception as exc:  # noqa: BLE001 - e.g. KilledWorker: this input only
-            row = batch.rows[k]
-            row.status = "failed"
-            row.error = f"{row.input}: the task failed ({type(exc).__name__}: {exc})"
+            results = fut.result()
+        except Exception as exc:  # noqa: BLE001 - e.g. KilledWorker: these inputs only
+            for k, _key in sent:
+                row = batch.rows[k]
+                row.status = "failed"
+                row.error = f"{row.input}: the task failed ({type(exc).__name__}: {exc})"
+                bar.advance()
+        else:
+            for (k, key), res in zip(sent, results, strict=True):
+                batch.store(k, key, res)
+                bar.advance()
         fut.release()
-        bar.advance()
         submit_next()
 
 

@@ -137,6 +137,12 @@ def run_estimate(task: EstimateTask) -> EstimateResult:
     )
 
 
+def run_estimates(tasks: list[EstimateTask]) -> list[EstimateResult]:
+    """Several inputs in one task (:func:`run_estimate` each, in order): the scheduler's and the
+    client's few milliseconds a task are then paid once for the lot."""
+    return [run_estimate(t) for t in tasks]
+
+
 def run_sections(jobs: list) -> list:
     """A chunk of the experiment's sections (jobs of ``estimation.experiment.section_job``)."""
     from estimation.experiment import section_job

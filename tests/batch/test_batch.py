@@ -164,7 +164,25 @@ def test_a_rerun_skips_what_is_done_for_the_same_content_and_options(
     assert set(_warm_runs(dask_scheduler).values()) == {1}  # once a worker, not per task/batch
 
 
-def test_bad_inputs_give_one_line_each_and_lose_no_result(dask_scheduler, tmp_path, capsys):
+@pytest.mark.parametrize("chunked", [False, True], ids=["one-a-task", "several-a-task"])
+def test_bad_inputs_give_one_line_each_and_lose_no_result(
+    dask_scheduler, tmp_path, capsys, monkeypatch, chunked
+):
+    """Also with several inputs a task (app.batch.runner.task_groups; forced here, as a
+    larger batch has them): a bad input fails alone, its task's good inputs are the bytes of
+    their single estimates."""
+    from app.batch import runner
+
+    groups: list[list[int]] = []
+    real = runner.task_groups
+
+    def recorded(*a, **k):
+        groups.extend(real(*a, **k))
+        return groups
+
+    monkeypatch.setattr(runner, "task_groups", recorded)
+    if chunked:
+        monkeypatch.setattr(runner, "TASKS_PER_WORKER", 1)
     good = brdf_inputs(tmp_path / "in", 2)
     empty = tmp_path / "bad" / "empty.csv"
     empty.parent.mkdir()
@@ -192,6 +210,7 @@ def test_bad_inputs_give_one_line_each_and_lose_no_result(dask_scheduler, tmp_pa
     for path in good:
         assert rows[path.stem]["status"] == "ok"
         assert_same_as_single(path, out / f"{path.stem}.csv", tmp_path)
+    assert max(len(g) for g in groups) == (2 if chunked else 1), groups
 
 
 def test_killing_a_worker_mid_batch_loses_no_result(dask_scheduler, tmp_path):

@@ -129,3 +129,25 @@ def test_workers_started_by_hand_get_the_local_clusters_settings():
 
     walk("", loaded)
     assert flat == expected
+
+
+def test_task_groups_send_files_several_to_a_task_and_sessions_alone(tmp_path):
+    """Every input in exactly one task, in order; a session alone; files in runs of at most
+    MAX_INPUTS_PER_TASK, fewer when the batch is small (each worker still gets
+    TASKS_PER_WORKER tasks)."""
+    from app.batch.inputs import BatchInput
+    from app.batch.runner import MAX_INPUTS_PER_TASK, TASKS_PER_WORKER, Batch, task_groups
+
+    names = [f"f{k}.csv" for k in range(300)]
+    names[40] = names[41] = "s.h5"
+    inputs = [BatchInput(tmp_path / n, f"i{k}") for k, n in enumerate(names)]
+    batch = Batch(inputs, tmp_path / "out", ())
+    todo = list(range(len(inputs)))
+    groups = task_groups(batch, todo, workers=2)
+    assert [k for g in groups for k in g] == todo
+    assert [40] in groups and [41] in groups
+    assert max(len(g) for g in groups) == MAX_INPUTS_PER_TASK
+    small = task_groups(batch, todo[:60], workers=2)  # 58 files, 2 sessions
+    assert max(len(g) for g in small) == 58 // (TASKS_PER_WORKER * 2) == 3
+    assert [k for g in small for k in g] == todo[:60]
+    assert all(len(g) == 1 for g in task_groups(batch, todo[:10], workers=2))
