@@ -298,6 +298,13 @@ def _run_tasks(client, batch: Batch, todo: list[int], bar, address: str | None) 
         try:
             results = fut.result()
         except Exception as exc:  # noqa: BLE001 - e.g. KilledWorker: these inputs only
+            if len(sent) > 1:
+                # a task of several inputs failed as a whole (an input that kills its worker,
+                # say): each input again in a task of its own, so only the culprit fails
+                pending.extend([k] for k, _key in reversed(sent))
+                fut.release()
+                submit_next()
+                continue
             for k, _key in sent:
                 row = batch.rows[k]
                 row.status = "failed"

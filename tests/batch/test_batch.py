@@ -213,6 +213,35 @@ def test_bad_inputs_give_one_line_each_and_lose_no_result(
     assert max(len(g) for g in groups) == (2 if chunked else 1), groups
 
 
+def _poisoned(tasks):
+    """The batch's task, failing as a whole when it carries the input named ``poison`` (as a
+    task whose input kills its worker fails): runs on the cluster's workers."""
+    from app.batch.tasks import run_estimates
+
+    if any(t.name == "poison" for t in tasks):
+        raise RuntimeError("poison")
+    return run_estimates(tasks)
+
+
+def test_a_shared_task_that_fails_is_split_so_only_its_culprit_fails(
+    dask_scheduler, tmp_path, monkeypatch
+):
+    from app.batch import runner
+
+    monkeypatch.setattr(runner, "run_estimates", _poisoned)
+    monkeypatch.setattr(runner, "TASKS_PER_WORKER", 1)  # 6 files, 2 workers: 3 a task
+    good = brdf_inputs(tmp_path / "in", 5)
+    (tmp_path / "in" / "poison.csv").write_bytes(good[1].read_bytes())
+    out = tmp_path / "out"
+    assert main(batch_argv([tmp_path / "in"], out, dask_scheduler)) == 2
+    rows = summary(out)
+    assert rows["poison"]["status"] == "failed"
+    assert "the task failed (RuntimeError: poison)" in rows["poison"]["error"]
+    assert {k for k, r in rows.items() if r["status"] == "ok"} == {p.stem for p in good}
+    for path in good[:2]:  # the poison's task-mates among them
+        assert_same_as_single(path, out / f"{path.stem}.csv", tmp_path)
+
+
 def test_killing_a_worker_mid_batch_loses_no_result(dask_scheduler, tmp_path):
     """A third worker (no nanny) joins; once it holds tasks it is killed: they run elsewhere."""
     from distributed import Client
