@@ -46,6 +46,7 @@ QUIET_WORKERS = {
 }
 
 _warmed = False  # per worker process: the kernels are warm
+_commands = False  # per worker process: every command module imported
 warm_runs = 0  # how many times this process ran the warm-up (1 on a worker, whatever its tasks)
 
 
@@ -56,15 +57,20 @@ def resolve_address(arg: str | None) -> str | None:
     return None if address == LOCAL else address
 
 
-def warm_kernels() -> bool:
-    """Run :mod:`estimation.warmup` once in this process (quietly); True if it ran now."""
-    global _warmed, warm_runs
+def warm_kernels(commands: bool = True) -> bool:
+    """Run :mod:`estimation.warmup` once in this process (quietly); True if it ran now.
+    ``commands``: also import every command module (``batch estimate``'s tasks run the command
+    line; the experiment's sections need only the estimator: 0.9 s less at a cluster's start)."""
+    global _warmed, warm_runs, _commands
+    if commands and not _commands:
+        import app.cli
+
+        app.cli.build_parser()  # imports every command module, so the first task does not
+        _commands = True
     if _warmed:
         return False
-    import app.cli
     from estimation.warmup import main
 
-    app.cli.build_parser()  # imports every command module, so the first task does not
     with contextlib.redirect_stdout(io.StringIO()):
         main()
     _warmed = True
@@ -77,13 +83,16 @@ class WarmNumba(WorkerPlugin):
 
     name = "microbrdf-warm-numba"
 
+    def __init__(self, commands: bool = True) -> None:
+        self.commands = commands  # import the command modules too (warm_kernels)
+
     def setup(self, worker) -> None:  # noqa: D102 - WorkerPlugin API
         # a worker process is an entry point too: one BLAS thread, as the CLI has
         # (common/blas.py), so a task's estimate is the CLI's estimate
         from common.blas import pin_blas
 
         pin_blas()
-        warm_kernels()
+        warm_kernels(self.commands)
         # the worker's own ~175k objects (dask, tornado, the kernels) out of the cyclic
         # collector's reach: a full collection then walks only what the tasks made
         # (1200 sections on the local cluster: wall 0.90x, 0.88-1.00x in 3 pairs)
@@ -97,11 +106,15 @@ def local_workers(n_workers: int | None = None) -> int:
 
 @contextlib.contextmanager
 def open_client(
-    address: str | None, n_workers: int | None = None, timeout_s: float | None = None
+    address: str | None,
+    n_workers: int | None = None,
+    timeout_s: float | None = None,
+    commands: bool = True,
 ) -> Iterator:
     """A connected ``distributed.Client`` with warm workers (closed, and a local cluster
     stopped, on exit). ``address`` None starts a local cluster of ``n_workers`` processes
-    (default: one per core). An unreachable scheduler is an :class:`InputError`."""
+    (default: one per core). ``commands``: the workers import the command line too (for
+    ``batch estimate``'s tasks). An unreachable scheduler is an :class:`InputError`."""
     import dask
     from distributed import Client, LocalCluster
 
@@ -122,7 +135,7 @@ def open_client(
             ) as cluster,
             Client(cluster) as client,
         ):
-            client.register_plugin(WarmNumba())
+            client.register_plugin(WarmNumba(commands))
             yield client
         return
     try:
@@ -130,7 +143,7 @@ def open_client(
     except (OSError, TimeoutError) as exc:
         raise InputError(f"--scheduler {address}: cannot connect ({exc})") from None
     try:
-        client.register_plugin(WarmNumba())
+        client.register_plugin(WarmNumba(commands))
         yield client
     finally:
         client.close()

@@ -33,7 +33,7 @@ def map_sections(
     or None / ``local`` for a local cluster; ``advance(k)`` is called as k sections finish."""
     from distributed import as_completed
 
-    with open_client(resolve_address(scheduler), n_workers) as client:
+    with open_client(resolve_address(scheduler), n_workers, commands=False) as client:
         n = worker_count(client)
         size = chunk or chunk_size(len(jobs), n)
         chunks = [jobs[i : i + size] for i in range(0, len(jobs), size)]

@@ -151,3 +151,21 @@ def test_task_groups_send_files_several_to_a_task_and_sessions_alone(tmp_path):
     assert max(len(g) for g in small) == 58 // (TASKS_PER_WORKER * 2) == 3
     assert [k for g in small for k in g] == todo[:60]
     assert all(len(g) == 1 for g in task_groups(batch, todo[:10], workers=2))
+
+
+@pytest.mark.parametrize("commands", [False, True])
+def test_the_experiment_warms_only_the_estimator(commands):
+    """A worker for the experiment's sections loads the estimator's kernels but not the command
+    line (0.5 s less at a local cluster's start); one for ``batch estimate`` imports both."""
+    import subprocess
+    import sys
+
+    root = Path(__file__).resolve().parents[2]
+    code = (
+        "import sys; from app.batch.cluster import warm_kernels; "
+        f"assert warm_kernels({commands}); "
+        "print('app.commands.acquire' in sys.modules, 'estimation.estimator' in sys.modules)"
+    )
+    out = subprocess.run([sys.executable, "-c", code], cwd=root, capture_output=True, text=True)
+    assert out.returncode == 0, out.stderr
+    assert out.stdout.split() == [str(commands), "True"]
