@@ -302,11 +302,8 @@ def _run_tasks(client, batch: Batch, todo: list[int], bar, address: str | None) 
                 # a task of several inputs failed as a whole (an input that kills its worker,
                 # say): each input again in a task of its own, so only the culprit fails
                 pending.extend([k] for k, _key in reversed(sent))
-                fut.release()
-                submit_next()
-                continue
-            for k, _key in sent:
-                row = batch.rows[k]
+            else:
+                row = batch.rows[sent[0][0]]
                 row.status = "failed"
                 row.error = f"{row.input}: the task failed ({type(exc).__name__}: {exc})"
                 bar.advance()

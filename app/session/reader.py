@@ -482,6 +482,8 @@ class SessionTail:
 
         for k in DECISION_FIELDS:
             self._adaptive[k].refresh()
+        if min(self._adaptive[k].shape[0] for k in DECISION_FIELDS) <= self._n_decisions:
+            return None  # nothing new: the table is not read again every poll
         table = read_decisions(self._adaptive)
         ok = (table["batch"] >= 0) & np.isfinite(table["time"]) & (table["reason"] != b"")
         n = int(np.argmin(ok)) if not ok.all() else len(ok)
