@@ -22,8 +22,9 @@ complete run would take in ``real`` mode with ``config/hardware-example.toml``'s
 estimates as timed here).
 
     .venv/bin/python benchmarks/adaptive.py [--samples 20] [--undecidable 10] [--seed 0]
-        [--virtual]
+        [--virtual] [--keep DIR]
 
+``--keep DIR`` keeps the sessions (``DIR/s<k>.h5``, k the draw's index) for a look afterwards.
 ``--virtual`` measures with the forward model and the same noise instead of the instrument
 (faster; the same planner).
 """
@@ -50,7 +51,12 @@ from app.plans.adaptive import AdaptivePlanner, run_virtual  # noqa: E402
 from app.plans.check import Limits, route_time  # noqa: E402
 from app.plans.model import adaptive_plan  # noqa: E402
 from estimation.estimator import EstimateOptions, estimate_profile  # noqa: E402
-from estimation.experiment import determined, instrument_mask, random_section  # noqa: E402
+from estimation.experiment import (  # noqa: E402
+    closest_other_order_chi2,
+    determined,
+    instrument_mask,
+    random_section,
+)
 from estimation.forward import visible_measure  # noqa: E402
 
 STEP = 1.0
@@ -166,6 +172,7 @@ def main() -> None:
     ap.add_argument("--seed", type=int, default=0)
     ap.add_argument("--virtual", action="store_true")
     ap.add_argument("--max-tries", type=int, default=200)
+    ap.add_argument("--keep", type=Path, help="keep the sessions (s<k>.h5) in this folder")
     args = ap.parse_args()
     hw = load_config(ROOT / "config" / "hardware-example.toml")
     motion = hw.motion()
@@ -176,6 +183,9 @@ def main() -> None:
     drawn = {True: 0, False: 0}
     with tempfile.TemporaryDirectory() as tmpd:
         tmp = Path(tmpd)
+        if args.keep:
+            tmp = args.keep
+            tmp.mkdir(parents=True, exist_ok=True)
         os.environ["MICROBRDF_DATA_DIR"] = str(tmp)
         for k, seed in enumerate(seeds):
             if len(rows) >= args.samples and len(und) >= args.undecidable:
@@ -188,14 +198,18 @@ def main() -> None:
             # the same oracle with a tolerance of 2 % of max V (two samples' noise at the top):
             # determined there means no other order hides under the noise at every pair
             at_noise = decided and determined(prof, Vt, STEP, tol=0.02, mask=mask)
+            # the noise's own oracle: every other order apart by χ² ≥ 9 at 1 % noise (a 1e-4
+            # floor of max V) over the reachable pairs: the data decide it at the noise
+            chi2 = closest_other_order_chi2(prof, STEP, 0.01, 1e-4, mask) if decided else 0.0
             if decided and len(rows) < args.samples:
                 r_err, reachable = raster_error(prof, np.random.default_rng(int(seed) + 1))
                 err, n, real_s, wall, planner = _run(args, prof, int(seed), tmp, k, motion)
                 plane = planner.status[90.0]
                 rows.append((prof.n_facets, err, r_err, n, reachable, real_s, wall,
                              planner.stop_reason, plane.done_reason, plane.undecided,
-                             at_noise, plane.unconfirmed))  # fmt: skip
+                             at_noise, plane.unconfirmed, chi2 >= 9.0))  # fmt: skip
                 tag = "" if at_noise else ", near-ambiguous"
+                tag += "" if chi2 >= 9.0 else f", chi2 {chi2:.1f} < 9"
                 print(
                     f"sample {len(rows):2d} (seed {int(seed)}{tag}): {prof.n_facets} facets, error "
                     f"{100 * err:.3f} % (raster {100 * r_err:.3f} %), {n} points "
@@ -250,6 +264,15 @@ def main() -> None:
             f"of them determined also at the noise (oracle tol 2 % of max V): {len(clear)}; "
             f"error median {100 * np.median(ce):.3f} %, worst {100 * ce.max():.3f} %, within 2 %:"
             f" {int((ce <= 0.02).sum())}/{len(clear)}"
+        )
+    chi = [r for r in rows if r[12]]
+    if chi:
+        ce = np.array([r[1] for r in chi])
+        print(
+            f"of them decided at the noise (every other order chi2 >= 9 at 1 % noise): "
+            f"{len(chi)}; error median {100 * np.median(ce):.3f} %, worst {100 * ce.max():.3f} %,"
+            f" within 2 %: {int((ce <= 0.02).sum())}/{len(chi)}; the others reported undecided: "
+            f"{sum(r[9] for r in rows if not r[12])}/{len(rows) - len(chi)}"
         )
     near = [r for r in rows if not r[10]]
     if near:

@@ -43,7 +43,11 @@ from estimation.stages.fillers import (
     without_fillers,
 )
 from estimation.stages.joins import find_joins, join_faces, misses_note, rough_pieces
-from estimation.stages.refine import refine_candidates, refine_join
+from estimation.stages.refine import (
+    refine_candidates,
+    refine_join,
+    without_fillers_if_as_good,
+)
 
 # the stages' names that other code and the tests import from here
 __all__ = [
@@ -279,6 +283,7 @@ def _estimate(V: np.ndarray, step_deg: float, opts: EstimateOptions, budget: Wor
         budget.split("second_chance")
         timings["second_chance"] = time.perf_counter() - t6
     measured_lengths = [f.length for f in faces]
+    joined_faces = [replace(f) for f in faces]  # as the join search left them
     for k, dk in enumerate(best.ext):
         faces[k].length += dk
     if best.max > tol_max and not fillers_in(best.profile, faces) and len(faces) > 2:
@@ -337,11 +342,6 @@ def _estimate(V: np.ndarray, step_deg: float, opts: EstimateOptions, budget: Wor
         if plain.max <= tol_max:
             best, fillers = plain, False
             notes.append("the faces alone reproduce V: the fillers the join had are dropped")
-    if fillers:
-        notes.append(
-            f"{best.profile.n_facets - len(faces)} filler facet(s) where the light never reaches "
-            "(no main face shows them)"
-        )
     if need_refine and (not fillers or best.max > tol_max):
         t3 = time.perf_counter()
         fit = refine_join(
@@ -360,6 +360,26 @@ def _estimate(V: np.ndarray, step_deg: float, opts: EstimateOptions, budget: Wor
             refined = True
         budget.split("refine")
         timings["refine"] = time.perf_counter() - t3
+    if fillers and not exact and not budget.exhausted(0.9):
+        t7 = time.perf_counter()
+        plain = without_fillers_if_as_good(
+            best, candidates, joined_faces, V, mask, step_deg, noise, opts.uncertainty, budget
+        )
+        if plain is not None:
+            best, plain_faces, vstd = plain
+            for f, p in zip(faces, plain_faces, strict=True):
+                f.length, f.alpha_deg = p.length, p.alpha_deg
+            fillers, refined = False, refined or vstd is not None
+            notes.append(
+                "the faces alone fit V as well (within Δχ² 9): the fillers the join had are dropped"
+            )
+        budget.split("plain_join")
+        timings["plain_join"] = time.perf_counter() - t7
+    if fillers:
+        notes.append(
+            f"{best.profile.n_facets - len(faces)} filler facet(s) where the light never reaches "
+            "(no main face shows them)"
+        )
     occ_abs = absolute_occluders(
         faces,
         best.order,

@@ -304,6 +304,41 @@ def determined(
     return not other_order_matches(profile, V, step_deg, tol, mask=mask)
 
 
+def closest_other_order_chi2(
+    profile: Profile,
+    step_deg: float,
+    noise_rel: float,
+    floor_rel: float,
+    mask: np.ndarray | None = None,
+) -> float:
+    """The smallest χ² by which the samples of ``mask`` tell ``profile``'s own V from the V of
+    any other order of its facets (a different profile; inf for one facet): Σ ((V_o − V) / σ)²
+    with σ = √((noise_rel·V)² + (floor_rel·max V)²), V the true (exact) one. Brute force over
+    every permutation through the forward model (8 facets: 40,320 profiles, a few seconds), so
+    it is a reference for the noise, not a search: the oracle of the adaptive benchmark's
+    "decided at the noise" class (χ² ≥ 9: the data tell every other order apart by 3 σ). It
+    knows the truth and uses none of the estimator."""
+    from itertools import permutations
+
+    V = visible_measure(profile, step_deg)
+    m = np.ones(V.shape, bool) if mask is None else np.asarray(mask, bool)
+    v = V[m]
+    top = float(np.max(v, initial=0.0))
+    sig = np.sqrt((noise_rel * v) ** 2 + (floor_rel * top) ** 2)
+    sig = np.where(sig > 0, sig, 1e-300)
+    w = np.stack([profile.dx, profile.dz], 1)
+    own = np.concatenate([[[0.0, 0.0]], np.cumsum(w, 0)])
+    scale = float(np.abs(w).sum())
+    best = np.inf
+    for perm in permutations(range(w.shape[0])):
+        verts = np.concatenate([[[0.0, 0.0]], np.cumsum(w[list(perm)], 0)])
+        if np.abs(verts - own).max() <= 1e-12 * scale:
+            continue  # the same profile (identical facets swapped, or the order itself)
+        Vo = visible_measure(Profile(verts[:, 0], verts[:, 1]), step_deg)
+        best = min(best, float(np.sum(((Vo[m] - v) / sig) ** 2)))
+    return best
+
+
 def section_job(job: tuple) -> SectionOutcome:
     """One section of the experiment from its job ``(seed, step_deg, noise, instrument,
     generator settings, time budget s)``: the section drawn from its own seed, estimated and

@@ -10,7 +10,7 @@ import numpy as np
 
 from estimation.budget import WorkBudget
 from estimation.profile import Profile
-from estimation.stages.common import JoinCandidate, facet_positions, residual
+from estimation.stages.common import JoinCandidate, facet_positions, residual, sigma_v
 from estimation.stages.fillers import relax_fillers
 
 
@@ -128,3 +128,49 @@ def refine_join(
     return replace(
         best, rms=rrms, max=rmax, profile=fit.profile, V_model=fit.V_model
     ), fit.vertex_std
+
+
+#: Δχ² over the measured samples (σ of each from the noise model) that fillers must buy to
+#: stay: below it the same faces without them fit V as well, and the simpler profile is kept
+#: (3 σ, the threshold the adaptive planner tells joins apart by; docs/estimator.md §4.3)
+FILLER_CHI2 = 9.0
+
+
+def chi_square(Vm: np.ndarray, V: np.ndarray, mask: np.ndarray, noise: tuple[float, float]):
+    """Σ ((Vm − V) / σ)² over the measured samples, σ = sigma_v(V, noise) (sr⁻¹ units cancel),
+    at least 1e-9 of max V: with no noise floor a zero sample has σ = 0, and a model that is not
+    zero there costs a finite but overwhelming amount instead of inf (inf − inf is no answer)."""
+    v = V[mask]
+    sig = np.maximum(sigma_v(v, noise), 1e-9 * float(np.max(np.abs(v), initial=0.0)) or 1e-300)
+    return float(np.sum(((Vm[mask] - v) / sig) ** 2))
+
+
+def without_fillers_if_as_good(
+    best: JoinCandidate,
+    candidates: list[JoinCandidate],
+    start_faces,
+    V: np.ndarray,
+    mask: np.ndarray,
+    step_deg: float,
+    noise: tuple[float, float],
+    uncertainty: bool,
+    budget: WorkBudget,
+) -> tuple[JoinCandidate, list, np.ndarray | None] | None:
+    """Noisy data, the chosen join ``best`` has fillers (facets no main face shows): the best
+    join of the faces alone among ``candidates`` (``start_faces``: the faces as the join search
+    left them, before any candidate's extensions), refined with the rest of the budget, when
+    its χ² is within :data:`FILLER_CHI2` of ``best``'s — (that join, its faces, each vertex's σ
+    or None) — else None. A filler the data need (a hidden facet that moves a shadow edge) buys
+    far more than that; one that only stands in for noisy occluders (a crevasse no light
+    reaches: the adaptive benchmark's seed 1355359843) buys nothing."""
+    plain = [c for c in candidates if c.profile.n_facets == len(start_faces)]
+    if not plain:
+        return None
+    c = min(plain, key=lambda c: c.rms)
+    trial = [replace(f, length=f.length + c.ext[k]) for k, f in enumerate(start_faces)]
+    fit = refine_join(
+        c, trial, V, mask, step_deg, noise, uncertainty, hold_known=False, budget=budget
+    )
+    cand, vstd = fit if fit is not None else (c, None)
+    gain = chi_square(cand.V_model, V, mask, noise) - chi_square(best.V_model, V, mask, noise)
+    return (cand, trial, vstd) if gain < FILLER_CHI2 else None

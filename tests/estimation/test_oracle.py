@@ -7,6 +7,7 @@ import pytest
 
 from estimation.experiment import (
     GeneratorSettings,
+    closest_other_order_chi2,
     determined,
     fully_visible,
     instrument_mask,
@@ -110,3 +111,28 @@ def test_masked_oracle_agrees_with_brute_force_on_the_instruments_pairs():
     # fewer pairs can only admit more orders, and here they do for some sections
     assert all(m or not f for m, f in zip(masked, full, strict=True))
     assert sum(masked) > sum(full) and sum(masked) <= 27
+
+
+def test_noise_oracle_chi2_is_bounded_by_the_max_abs_oracle():
+    """closest_other_order_chi2 against the max-abs oracle on the instrument's pairs: no other
+    order within t of max V at every pair forces χ² ≥ t² / (rel² + floor²) (one pair alone is
+    that far, at σ ≤ √(rel² + floor²)·max V); some order within t everywhere bounds it by
+    N·t² / floor² (σ ≥ floor·max V at each of the N pairs)."""
+    rel, floor, t = 0.01, 1e-4, 0.02
+    mask = instrument_mask(1.0)
+    n_pairs = int(mask.sum())
+    gen = GeneratorSettings(n_min=3, n_max=5)
+    seen = {True: 0, False: 0}
+    for seed in range(40):
+        prof = random_section(np.random.default_rng(seed), 1.0, gen)
+        V = visible_measure(prof, 1.0)
+        chi2 = closest_other_order_chi2(prof, 1.0, rel, floor, mask=mask)
+        near = other_order_matches(prof, V, 1.0, tol=t, mask=mask)
+        seen[near] += 1
+        if near:
+            assert chi2 <= n_pairs * t**2 / floor**2
+        else:
+            assert chi2 >= t**2 / (rel**2 + floor**2) * (1 - 1e-9)
+        if other_order_matches(prof, V, 1.0, tol=1e-9, mask=mask):
+            assert chi2 <= n_pairs * 1e-18 / floor**2 + 1e-6  # the same V: no χ² at all
+    assert seen[True] and seen[False]  # both branches were tested
