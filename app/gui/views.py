@@ -114,7 +114,10 @@ class HeatMap(pg.PlotWidget):
         self.setLabel("bottom", "phi_r (deg)")
         self.setLabel("left", "phi_i (deg)")
         _plain_axes(self)
-        self.setAspectLocked(True)
+        # not aspect-locked: in a narrow cell (the adaptive panel beside the views) a locked map
+        # kept its width and padded the height to φ from −300° to 480°, the data a thin diagonal
+        # in the middle; the angles are always 0°–180° on both axes, so the map fills its cell
+        self.getViewBox().setLimits(xMin=-5, xMax=185, yMin=-5, yMax=185)
         self.image = pg.ImageItem()
         self.addItem(self.image)
         self.symmetric = symmetric
@@ -196,8 +199,8 @@ class LiveViews(QWidget):
         # a diverging map for the signed residual, centred on 0
         self.resid = HeatMap("residual V_model - V", "CET-D1", symmetric=True)
 
-        # the V heat map spans both rows and the wide first column (it is square and
-        # aspect-locked); the six other views share three columns; the estimate's text below
+        # the V heat map spans both rows and the wide first column; the six other views share
+        # three columns; the estimate's text below
         grid = QGridLayout()
         grid.setSpacing(4)
         grid.addWidget(self.heat, 0, 0, 2, 1)

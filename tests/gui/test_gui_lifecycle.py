@@ -144,6 +144,25 @@ def test_colour_bar_labels_fit_inside_a_narrow_heat_map(qtbot, size):
     assert axis.geometry().width() >= 54  # its fixed width was kept, not squeezed
 
 
+@pytest.mark.parametrize("size", [(240, 530), (600, 300)])
+def test_a_heat_map_fills_its_cell_whatever_its_shape(qtbot, size):
+    """The V map in a tall narrow cell (the adaptive window) or a wide short one shows the
+    angles 0°–180° on both axes across the whole view. Aspect-locked, the narrow map padded its
+    height to φ_i from about −300° to 480°, the data a thin diagonal in the middle."""
+    from app.gui.views import HeatMap
+
+    phi = np.arange(0.5, 180.0, 1.0)
+    grid = np.where(phi[:, None] < phi[None, :], 0.1, np.nan)
+    hm = HeatMap("V", "viridis")
+    qtbot.addWidget(hm)
+    hm.resize(*size)
+    hm.set_grid(phi, grid)
+    hm.show()
+    qtbot.waitExposed(hm)
+    for lo, hi in hm.getViewBox().viewRange():
+        assert -10 <= lo <= 0 and 180 <= hi <= 190, (lo, hi)
+
+
 def test_estimate_text_while_estimating_and_stored(qtbot, window):
     from app.gui.rundata import RunData, StoredEstimate
 
