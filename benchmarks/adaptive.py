@@ -22,8 +22,10 @@ complete run would take in ``real`` mode with ``config/hardware-example.toml``'s
 estimates as timed here).
 
     .venv/bin/python benchmarks/adaptive.py [--samples 20] [--undecidable 10] [--seed 0]
-        [--virtual] [--keep DIR]
+        [--virtual] [--keep DIR] [--rough K]
 
+``--rough K`` runs only K rough sections (80 facets, rms slope 20°: the rough stop rule) and
+prints d(h) and V along the bins from what was measured against the truth, the raster's beside.
 ``--keep DIR`` keeps the sessions (``DIR/s<k>.h5``, k the draw's index) for a look afterwards.
 ``--virtual`` measures with the forward model and the same noise instead of the instrument
 (faster; the same planner).
@@ -52,10 +54,12 @@ from app.plans.check import Limits, route_time  # noqa: E402
 from app.plans.model import adaptive_plan  # noqa: E402
 from estimation.estimator import EstimateOptions, estimate_profile  # noqa: E402
 from estimation.experiment import (  # noqa: E402
+    bin_fidelity,
     closest_other_order_chi2,
     determined,
     instrument_mask,
     random_section,
+    rough_section,
 )
 from estimation.forward import visible_measure  # noqa: E402
 
@@ -165,6 +169,59 @@ def _run(args, prof, seed: int, tmp: Path, k: int, motion):
     return vertex_error(est, prof), len(route), real_s, wall, planner
 
 
+def rough(args) -> None:
+    """The rough goal: ``--rough K`` rough sections (``rough_section`` of seeds 0..K−1: 80
+    facets, rms slope 20°, a continuum of normals), each run adaptively; d(h) and V along every
+    bin holding signal (:func:`estimation.experiment.bin_fidelity`, fractions of the bin's d)
+    from what was measured, against the truth, beside the 1° raster's (every reachable pair
+    with the same 1 % noise)."""
+    hw = load_config(ROOT / "config" / "hardware-example.toml")
+    motion = hw.motion()
+    rows = []
+    with tempfile.TemporaryDirectory() as tmpd:
+        tmp = args.keep or Path(tmpd)
+        tmp.mkdir(parents=True, exist_ok=True)
+        os.environ["MICROBRDF_DATA_DIR"] = str(tmp)
+        for k in range(args.rough):
+            prof = rough_section(np.random.default_rng(k))
+            V = visible_measure(prof, STEP)
+            _, n, real_s, wall, planner = _run(args, prof, k, tmp, k, motion)
+            plane = planner.status[90.0]
+            bins = planner.bin_cells(90.0)
+            d_err, v_err = bin_fidelity(planner.grid(90.0), V, bins, STEP)
+            R = V * (1 + 0.01 * np.random.default_rng(k + 1).standard_normal(V.shape))
+            raster = np.full(V.shape, np.nan)
+            for ij in bins.values():
+                raster[ij[:, 0], ij[:, 1]] = R[ij[:, 0], ij[:, 1]]
+            rd, rv = bin_fidelity(raster, V, bins, STEP)
+            reach = planner.reachable_count
+            rows.append((n / reach, real_s, d_err, v_err, rd, rv))
+            print(
+                f"rough {k}: {n} points ({100 * n / reach:.1f} % of {reach}), real-mode "
+                f"{real_s / 60:.1f} min, here {wall:.0f} s; {len(d_err)} bins with signal: d(h) "
+                f"error median {100 * np.median(d_err):.2f} % / worst {100 * d_err.max():.2f} % "
+                f"(raster {100 * np.median(rd):.2f} / {100 * rd.max():.2f}), V along the bins "
+                f"median {100 * np.median(v_err):.2f} % / worst {100 * v_err.max():.2f} % "
+                f"(raster {100 * np.median(rv):.2f} / {100 * rv.max():.2f}); {plane.done_reason}",
+                flush=True,
+            )
+    frac = np.array([r[0] for r in rows])
+    real = np.array([r[1] for r in rows])
+    cat = [np.concatenate([r[i] for r in rows]) for i in (2, 3, 4, 5)]
+    print()
+    print(
+        f"{len(rows)} rough sections, 1 % noise (one sample's sigma = 1 % of its V): points "
+        f"{100 * np.median(frac):.2f} % median / {100 * frac.max():.2f} % worst of the raster's; "
+        f"real mode median {np.median(real) / 60:.1f} min, worst {real.max() / 60:.1f} min"
+    )
+    for name, a, b in (("d(h)", cat[0], cat[2]), ("V along the bins", cat[1], cat[3])):
+        print(
+            f"{name}, % of each bin's d: adaptive median {100 * np.median(a):.2f}, worst "
+            f"{100 * a.max():.2f}; raster median {100 * np.median(b):.2f}, worst "
+            f"{100 * b.max():.2f}"
+        )
+
+
 def main() -> None:
     ap = argparse.ArgumentParser()
     ap.add_argument("--samples", type=int, default=20)
@@ -173,7 +230,13 @@ def main() -> None:
     ap.add_argument("--virtual", action="store_true")
     ap.add_argument("--max-tries", type=int, default=200)
     ap.add_argument("--keep", type=Path, help="keep the sessions (s<k>.h5) in this folder")
+    ap.add_argument(
+        "--rough", type=int, default=0, help="only this many rough sections (the rough stop rule)"
+    )
     args = ap.parse_args()
+    if args.rough:
+        rough(args)
+        return
     hw = load_config(ROOT / "config" / "hardware-example.toml")
     motion = hw.motion()
     mask = instrument_mask(STEP)

@@ -58,6 +58,49 @@ def random_section(rng: np.random.Generator, step_deg: float, gen=GeneratorSetti
     return Profile(v[:, 0], v[:, 1])
 
 
+def rough_section(
+    rng: np.random.Generator, n: int = 80, rms_slope_deg: float = 20.0, smooth: float = 1.5
+) -> Profile:
+    """A rough cross-section of width 1: ``n`` facets of equal width whose slopes are white
+    noise smoothed by a Gaussian of ``smooth`` facets, scaled to an rms slope of
+    ``rms_slope_deg`` — a continuum of normals, more faces than the join search takes (the
+    rough regime, docs/rough-regime.md)."""
+    from scipy.ndimage import gaussian_filter1d
+
+    sl = gaussian_filter1d(rng.standard_normal(n), smooth)
+    sl *= np.tan(np.radians(rms_slope_deg)) / sl.std()
+    x = np.linspace(0.0, 1.0, n + 1)
+    return Profile(x, np.concatenate([[0.0], np.cumsum(sl * np.diff(x))]))
+
+
+def bin_fidelity(
+    G: np.ndarray,
+    V: np.ndarray,
+    bins: dict[int, np.ndarray],
+    step_deg: float,
+    min_fraction: float = 0.01,
+) -> tuple[np.ndarray, np.ndarray]:
+    """How well a partly measured grid ``G`` (NaN where not measured) gives each half-vector
+    bin's d(h) and V against the truth ``V`` (both (G, G) [phi_i, phi_r], sr⁻¹ or any one unit):
+    for every bin of ``bins`` (m → (n, 2) grid indices along it, phi_i ascending) whose true
+    d(h) = max V along it is above ``min_fraction`` of max V, (|max G − d| / d, max |G
+    interpolated linearly in phi_i between the measured pairs − V| / d). Returns the two arrays
+    (fractions of each bin's d). Eq. 11: d(h) is the largest V along the bin."""
+    top = float(np.max(V))
+    d_err, v_err = [], []
+    for ij in bins.values():
+        truth = V[ij[:, 0], ij[:, 1]]
+        d = float(truth.max())
+        got = G[ij[:, 0], ij[:, 1]]
+        meas = np.isfinite(got)
+        if d <= min_fraction * top or not meas.any():
+            continue
+        phi = (ij[:, 0] + 1) * step_deg
+        d_err.append(abs(float(got[meas].max()) - d) / d)
+        v_err.append(float(np.abs(np.interp(phi, phi[meas], got[meas]) - truth).max()) / d)
+    return np.array(d_err), np.array(v_err)
+
+
 def instrument_mask(
     step_deg: float, min_separation: float = 6.0, lo: float = 5.0, hi: float = 175.0
 ) -> np.ndarray:

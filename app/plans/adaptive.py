@@ -502,6 +502,14 @@ class AdaptivePlanner:
                 V[i, j] = v
         return V
 
+    def bin_cells(self, theta: float) -> dict[int, np.ndarray]:
+        """The plane's reachable pairs by half-vector bin m (h = m·step/2): each an (n, 2) array
+        of grid indices [i(phi_i), j(phi_r)], phi_i ascending."""
+        return {
+            m: np.array([self._cell(k) for k in idx], dtype=int)
+            for m, idx in self._planes[theta].bins.items()
+        }
+
     def estimate(self, theta: float, budget_s: float | None = None):
         """The estimator on the plane's V (deterministic: counted work, a loose clock guard);
         ``budget_s``: its work budget (s; default the planner's per-estimate budget)."""

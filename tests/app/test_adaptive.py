@@ -22,6 +22,7 @@ from app.plans.loader import parse_plan, resolve_plan
 from app.plans.model import AdaptiveSettings, adaptive_plan
 from app.session import read_session
 from estimation.csvio import read_profile
+from estimation.experiment import bin_fidelity, rough_section
 from estimation.forward import visible_measure
 
 ROOT = Path(__file__).resolve().parents[2]
@@ -297,26 +298,12 @@ def test_gui_plan_tab_makes_the_adaptive_plan(qtbot):
     assert plan.table().tobytes() == adaptive_plan(1.0).table().tobytes()
 
 
-def _rough_profile(n: int = 80, seed: int = 3):
-    """A rough section: n facets of equal width, slopes Gaussian-smoothed white noise of rms
-    20 deg (a continuum of normals: more faces than the join search takes)."""
-    from scipy.ndimage import gaussian_filter1d
-
-    from estimation.profile import Profile
-
-    rng = np.random.default_rng(seed)
-    sl = gaussian_filter1d(rng.standard_normal(n), 1.5)
-    sl *= np.tan(np.radians(20.0)) / sl.std()
-    x = np.linspace(0.0, 1.0, n + 1)
-    return Profile(x, np.concatenate([[0.0], np.cumsum(sl * np.diff(x))]))
-
-
 def test_rough_sample_stops_with_d_and_v_within_the_noise():
     """The rough stop rule (issue 16): on a rough virtual sample with 1 % noise the plane is
     done as 'rough' (no join search), and what was measured gives, on every bin that holds
     signal, d(h) — the largest V along the bin — and V along the bin (interpolated between the
     measured points in phi_i) within the noise of the truth at every reachable pair."""
-    prof = _rough_profile()
+    prof = rough_section(np.random.default_rng(3))
     V = visible_measure(prof, 1.0)
     planner = AdaptivePlanner(adaptive_plan(1.0), Limits())
     route = run_virtual(planner, _measure_fn(prof, 0.01, seed=1))
@@ -324,20 +311,7 @@ def test_rough_sample_stops_with_d_and_v_within_the_noise():
     assert planner.stopped and planner.stop_reason.startswith("stop: every plane done")
     assert "rough" in st.done_reason and not st.undecided
     assert len(route) < 0.2 * planner.reachable_count  # not the raster
-    G = planner.grid(90.0)
-    plane = planner._planes[90.0]
-    d_err, v_err = [], []
-    for idx in plane.bins.values():
-        ij = np.array([planner._cell(k) for k in idx])
-        truth = V[ij[:, 0], ij[:, 1]]
-        d = float(truth.max())
-        if d <= 0.01 * V.max():
-            continue
-        got = G[ij[:, 0], ij[:, 1]]
-        meas = np.isfinite(got)
-        d_err.append(abs(float(np.nanmax(got)) - d) / d)
-        phi = np.array([planner.points[k].phi_i_deg for k in idx])
-        v_err.append(float(np.abs(np.interp(phi, phi[meas], got[meas]) - truth).max()) / d)
+    d_err, v_err = bin_fidelity(planner.grid(90.0), V, planner.bin_cells(90.0), 1.0)
     assert len(d_err) >= 40  # a continuum of bins
     # 1 % noise: one sample's sigma is 1 % of its V; measured 3.2 % worst, 1.9 % median
     assert max(d_err) <= 0.045 and float(np.median(d_err)) <= 0.025, (max(d_err), d_err)

@@ -4,6 +4,7 @@ from __future__ import annotations
 
 from pathlib import Path
 
+import numpy as np
 import pytest
 
 from app.batch import cluster
@@ -169,3 +170,24 @@ def test_the_experiment_warms_only_the_estimator(commands):
     out = subprocess.run([sys.executable, "-c", code], cwd=root, capture_output=True, text=True)
     assert out.returncode == 0, out.stderr
     assert out.stdout.split() == [str(commands), "True"]
+
+
+@pytest.mark.parametrize("n_jobs, workers", [(6000, 2), (1200, 2), (6000, 64), (37, 2), (1, 4)])
+def test_the_experiments_chunks_shrink_to_single_sections_at_the_end(n_jobs, workers):
+    """Guided chunks: every section once (sizes sum to n), never above MAX_CHUNK,
+    non-increasing, each a share of what is left, and single sections last, so no
+    worker waits at the end for a chunk of many; no more than 2x the tasks of equal chunks."""
+    from app.batch.sections import CHUNKS_PER_WORKER, MAX_CHUNK, chunk_size, chunk_sizes
+
+    sizes = chunk_sizes(n_jobs, workers)
+    assert sum(sizes) == n_jobs
+    assert all(1 <= k <= MAX_CHUNK for k in sizes)
+    assert all(a >= b for a, b in zip(sizes, sizes[1:], strict=False))
+    # the chunk that leaves r sections is at most r / (CHUNKS_PER_WORKER * workers) + 1
+    left = n_jobs - np.cumsum(sizes) + np.asarray(sizes)
+    assert (np.asarray(sizes) <= left / (CHUNKS_PER_WORKER * workers) + 1).all()
+    assert sizes[-1] == 1
+    assert (
+        len(sizes)
+        <= 2 * -(-n_jobs // chunk_size(n_jobs, workers)) + 2 * CHUNKS_PER_WORKER * workers
+    )
