@@ -360,7 +360,7 @@ def _estimate(V: np.ndarray, step_deg: float, opts: EstimateOptions, budget: Wor
             refined = True
         budget.split("refine")
         timings["refine"] = time.perf_counter() - t3
-    if fillers and not exact and not budget.exhausted(0.9):
+    if fillers and not exact and not many and not budget.exhausted(0.9):
         t7 = time.perf_counter()
         plain = without_fillers_if_as_good(
             best, candidates, joined_faces, V, mask, step_deg, noise, opts.uncertainty, budget
