@@ -320,22 +320,19 @@ def main() -> None:
         f"{real.max() / 60:.1f} min; here (wall): median {np.median(wall):.0f} s, worst "
         f"{wall.max():.0f} s"
     )
-    clear = [r for r in rows if r[10]]
-    if clear:
-        ce = np.array([r[1] for r in clear])
+    for label, col in (
+        ("determined also at the noise (oracle tol 2 % of max V)", 10),
+        ("decided at the noise (every other order chi2 >= 9 at 1 % noise)", 12),
+    ):
+        sub = [r for r in rows if r[col]]
+        if not sub:
+            continue
+        ce = np.array([r[1] for r in sub])
+        rest = [r for r in rows if not r[col]]
         print(
-            f"of them determined also at the noise (oracle tol 2 % of max V): {len(clear)}; "
-            f"error median {100 * np.median(ce):.3f} %, worst {100 * ce.max():.3f} %, within 2 %:"
-            f" {int((ce <= 0.02).sum())}/{len(clear)}"
-        )
-    chi = [r for r in rows if r[12]]
-    if chi:
-        ce = np.array([r[1] for r in chi])
-        print(
-            f"of them decided at the noise (every other order chi2 >= 9 at 1 % noise): "
-            f"{len(chi)}; error median {100 * np.median(ce):.3f} %, worst {100 * ce.max():.3f} %,"
-            f" within 2 %: {int((ce <= 0.02).sum())}/{len(chi)}; the others reported undecided: "
-            f"{sum(r[9] for r in rows if not r[12])}/{len(rows) - len(chi)}"
+            f"of them {label}: {len(sub)}; error median {100 * np.median(ce):.3f} %, worst "
+            f"{100 * ce.max():.3f} %, within 2 %: {int((ce <= 0.02).sum())}/{len(sub)}; the "
+            f"others reported undecided: {sum(r[9] for r in rest)}/{len(rest)}"
         )
     near = [r for r in rows if not r[10]]
     if near:
