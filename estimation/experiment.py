@@ -73,6 +73,30 @@ def rough_section(
     return Profile(x, np.concatenate([[0.0], np.cumsum(sl * np.diff(x))]))
 
 
+def ray_cast_section(
+    profile: Profile,
+    rng: np.random.Generator,
+    samples: int = 240,
+    rows: int = 6,
+    relief_jitter: float = 0.003,
+    step_deg: float = 1.0,
+) -> np.ndarray:
+    """V of ``profile`` as a measured surface gives it, through the 3-D ray caster rather than
+    the flatland model: the section sampled at ``samples`` heights (a kink between two samples
+    becomes a small facet of its own), ``rows`` rows whose relief is scaled by 1 + N(0,
+    ``relief_jitter``) each (a little 3-D: normals move by up to ~0.2°), one width apart in y so
+    that no normal leaves the plane; V3 in the plane θ = 90° per unit depth (the flatland unit),
+    (G, G) [phi_i, phi_r], noise-free."""
+    from estimation.forward3d import HeightField, visible_measure3d
+
+    p = profile.normalised()
+    x = np.linspace(p.x[0], p.x[-1], samples)
+    z = np.interp(x, p.x, p.z)
+    relief = [z * c for c in 1 + relief_jitter * rng.standard_normal(rows)]
+    hf = HeightField(np.array(relief), float(x[1] - x[0]), float(p.width))
+    return visible_measure3d(hf, 90.0, step_deg) / ((rows - 1) * hf.dy)
+
+
 def bin_fidelity(
     G: np.ndarray,
     V: np.ndarray,

@@ -125,6 +125,26 @@ def sample_noise(y: np.ndarray, mask: np.ndarray) -> tuple[float, float]:
     return rel, ab
 
 
+#: a paper-regime estimate claims to reproduce every sample: more samples than this many σ off
+#: (Gaussian noise: 6e-7 of them) than :func:`local_misfit` allows mean a local misfit, which an
+#: rms over the whole grid — most of it zeros or floor the estimate matches — dilutes
+OUTLIER_SIGMA = 5.0
+
+
+def local_misfit(z: np.ndarray) -> str | None:
+    """``z``: |model − data| / σ of each measured sample. None when at most max(3, 0.1 %) of the
+    samples are more than :data:`OUTLIER_SIGMA` off; else what to say ("N of M samples off by
+    more than 5 σ, up to K σ"). On a ray-cast 3-D surface of three facets (docs/rough-regime.md) the
+    rms was 2.1 σ over 32,041 samples while 149 of them were off by up to 88 σ (24 % of max V)."""
+    n_out = int(np.count_nonzero(z > OUTLIER_SIGMA))
+    if n_out <= max(3, int(0.001 * z.size)):
+        return None
+    return (
+        f"{n_out} of {z.size} samples off by more than {OUTLIER_SIGMA:g} σ "
+        f"(up to {float(np.max(z)):.3g} σ)"
+    )
+
+
 def lobe_misfit(model: np.ndarray, y: np.ndarray, mask: np.ndarray, phi: np.ndarray) -> dict:
     """Relative L2 per incidence angle (row φi) on the lobe (samples ≥ 1 % of their row's
     maximum), with one global scale fitted over all lobe samples: the acceptance metric of
@@ -234,7 +254,7 @@ def _estimate(y, mask, top, step_deg, opts, budget) -> MeasuredEstimate:
         return c, rho, c * K * Vp + rho * lam
 
     if regime == "paper":
-        paper = _paper(v, step_deg, opts, auto_noise, rel, ab, K0, mask)
+        paper = _paper(v, step_deg, opts, auto_noise, rel, ab, K0, mask, budget)
         if paper.profile.n_facets > opts.max_facets:
             notes.append(
                 f"the paper's join gave {paper.profile.n_facets} facets, more than --max-facets "
@@ -354,12 +374,16 @@ def _estimate(y, mask, top, step_deg, opts, budget) -> MeasuredEstimate:
         within = float(np.max(np.abs(r))) <= 1e-6 * top
         chi = None
     else:
-        chi = float(np.sqrt(np.mean((r / np.maximum(s_mask, 1e-300)) ** 2)))
+        zr = np.abs(r) / np.maximum(s_mask, 1e-300)
+        chi = float(np.sqrt(np.mean(zr**2)))
         within = chi <= 3.0
+        outliers = local_misfit(zr) if regime == "paper" else None
+        within = within and outliers is None
     if not within:
         flags.append(
             "the estimate does not reproduce the input within its noise: "
             + (f"rms residual {chi:.3g} σ, " if chi is not None else "exact input, ")
+            + (f"{outliers}, " if not exact and outliers else "")
             + f"worst incidence {lobe['worst']:.1%} relative L2 on the lobe"
         )
     if q != "visible" and not (0.5 <= scale <= 2.0):
@@ -411,14 +435,20 @@ def _estimate(y, mask, top, step_deg, opts, budget) -> MeasuredEstimate:
     )
 
 
-def _paper(v, step_deg, opts, auto_noise, rel, ab, K0, mask):
+def _paper(v, step_deg, opts, auto_noise, rel, ab, K0, mask, budget):
+    """The paper's estimator on V, under what is left of this estimate's wall-clock guard
+    (``budget``'s); a guard that fires there is this estimate's, and the report says so."""
     eopts = EstimateOptions(
         noise_rel=None if auto_noise else rel,
         noise_abs=None if auto_noise else ab / float(np.median(K0[mask])),
         refine=opts.refine,
         time_budget_s=opts.time_budget_s,
+        guard_s=max(1e-3, budget.guard_at - time.perf_counter()),
     )
-    return estimate_profile(v, step_deg, eopts)
+    est = estimate_profile(v, step_deg, eopts)
+    if est.work.get("wall_clock_guard_fired"):
+        budget.guard_fired = True
+    return est
 
 
 def _shallowest_fillers(prof: Profile, bottoms, V, mask, step_deg, sigma_v):

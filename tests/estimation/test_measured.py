@@ -266,3 +266,58 @@ def test_a_single_sample_is_estimated_and_a_pure_floor_is_named(tmp_path, capsys
     )
     err = capsys.readouterr().err
     assert err.count("\n") == 1 and "diffuse floor" in err and "nothing is left for facets" in err
+
+
+def _ray_cast_section(seed: int) -> np.ndarray:
+    """A few-facet section (3–6) through the 3-D ray caster (estimation.experiment
+    ray_cast_section: sampled at 240 heights, six rows of slightly different relief), with 1 %
+    multiplicative noise."""
+    from estimation.experiment import GeneratorSettings, random_section, ray_cast_section
+
+    rng = np.random.default_rng(1000 + seed)
+    prof = random_section(rng, 1.0, GeneratorSettings(n_min=3, n_max=6))
+    V3 = ray_cast_section(prof, rng)
+    return V3 * (1 + 0.01 * rng.standard_normal(V3.shape))
+
+
+def test_a_local_misfit_is_flagged_though_the_rms_is_small():
+    """A ray-cast 3-facet surface (seed 7) whose paper-regime estimate misses part of the data
+    (relative L2 10 %, up to 24 % of max V) while the rms over the whole grid, most of it zeros
+    the estimate matches, is 2.1 σ: the report must not say it reproduces the data. And a
+    section the estimate does fit (seed 0, relative L2 at the noise) stays unflagged."""
+    from estimation.measured import MeasuredOptions, estimate_measured
+
+    for seed, misfit in ((7, True), (0, False)):
+        data = _ray_cast_section(seed)
+        est = estimate_measured(data, 1.0, MeasuredOptions(time_budget_s=10.0))
+        rep = est.report()
+        rel = float(np.sqrt(np.sum((est.model - data) ** 2) / np.sum(data**2)))
+        assert est.regime == "paper"
+        assert (rel > 0.05) == misfit, rel
+        assert rep["reproduces_within_noise"] is (not misfit), (seed, rep["flags"])
+        if misfit:
+            assert rep["residual_rms_sigma"] < 3.0  # the rms alone would have passed it
+            assert any("samples off by more than 5 σ" in f for f in rep["flags"])
+
+
+def test_local_misfit_counts_samples_beyond_five_sigma():
+    from estimation.measured import local_misfit
+
+    z = np.abs(np.random.default_rng(0).standard_normal(40_000))  # pure noise: none beyond 5
+    assert local_misfit(z) is None
+    z[:40] = 6.0  # 40 = 0.1 % of the samples: still allowed
+    assert local_misfit(z) is None
+    z[:41] = 7.5
+    msg = local_misfit(z)
+    assert msg is not None and msg.startswith("41 of 40000 samples") and "7.5 σ" in msg
+
+
+def test_the_wall_clock_guard_of_the_paper_regime_is_flagged():
+    """--wall-guard reaches the paper regime's estimator, and when it stops it early the report
+    says so (before, the paper stage ran under its own guard, and a firing went unreported)."""
+    from estimation.measured import MeasuredOptions, estimate_measured
+
+    data = _ray_cast_section(3)
+    est = estimate_measured(data, 1.0, MeasuredOptions(time_budget_s=10.0, guard_s=0.05))
+    assert est.regime == "paper"
+    assert any("wall-clock guard" in f for f in est.report()["flags"])
