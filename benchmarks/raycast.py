@@ -74,10 +74,7 @@ def main() -> None:
             f"{'reproduces' if ok else 'FLAGGED: ' + rep['flags'][0][:110]}; CPU {cpu:.1f} s",
             flush=True,
         )
-    rel = np.array([r[0] for r in rows])
-    herr = np.array([r[1] for r in rows])
-    ok = np.array([r[2] for r in rows])
-    cpu = np.array([r[3] for r in rows])
+    rel, herr, ok, cpu = (np.array(col) for col in zip(*rows, strict=True))
     fits = rel <= 0.02
     print()
     print(
