@@ -380,19 +380,19 @@ def closest_other_order_chi2(
 ) -> float:
     """The smallest χ² by which the samples of ``mask`` tell ``profile``'s own V from the V of
     any other order of its facets (a different profile; inf for one facet): Σ ((V_o − V) / σ)²
-    with σ = √((noise_rel·V)² + (floor_rel·max V)²), V the true (exact) one. Brute force over
+    with σ = √((noise_rel·V)² + (floor_rel·max V)²), V the true (exact) one
+    (:func:`estimation.stages.common.chi_square`). Brute force over
     every permutation through the forward model (8 facets: 40,320 profiles, a few seconds), so
     it is a reference for the noise, not a search: the oracle of the adaptive benchmark's
     "decided at the noise" class (χ² ≥ 9: the data tell every other order apart by 3 σ). It
     knows the truth and uses none of the estimator."""
     from itertools import permutations
 
+    from estimation.stages.common import chi_square
+
     V = visible_measure(profile, step_deg)
     m = np.ones(V.shape, bool) if mask is None else np.asarray(mask, bool)
-    v = V[m]
-    top = float(np.max(v, initial=0.0))
-    sig = np.sqrt((noise_rel * v) ** 2 + (floor_rel * top) ** 2)
-    sig = np.where(sig > 0, sig, 1e-300)
+    noise = (floor_rel * float(np.max(V[m], initial=0.0)), noise_rel)
     w = np.stack([profile.dx, profile.dz], 1)
     own = np.concatenate([[[0.0, 0.0]], np.cumsum(w, 0)])
     scale = float(np.abs(w).sum())
@@ -402,7 +402,7 @@ def closest_other_order_chi2(
         if np.abs(verts - own).max() <= 1e-12 * scale:
             continue  # the same profile (identical facets swapped, or the order itself)
         Vo = visible_measure(Profile(verts[:, 0], verts[:, 1]), step_deg)
-        best = min(best, float(np.sum(((Vo[m] - v) / sig) ** 2)))
+        best = min(best, chi_square(Vo, V, m, noise))
     return best
 
 

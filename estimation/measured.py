@@ -370,6 +370,7 @@ def _estimate(y, mask, top, step_deg, opts, budget) -> MeasuredEstimate:
     lobe = lobe_misfit(model, y, mask, phi)
     s_mask = sigma[mask]
     exact = rel == 0 and ab == 0
+    outliers = None
     if exact:
         within = float(np.max(np.abs(r))) <= 1e-6 * top
         chi = None
@@ -383,7 +384,7 @@ def _estimate(y, mask, top, step_deg, opts, budget) -> MeasuredEstimate:
         flags.append(
             "the estimate does not reproduce the input within its noise: "
             + (f"rms residual {chi:.3g} σ, " if chi is not None else "exact input, ")
-            + (f"{outliers}, " if not exact and outliers else "")
+            + (f"{outliers}, " if outliers else "")
             + f"worst incidence {lobe['worst']:.1%} relative L2 on the lobe"
         )
     if q != "visible" and not (0.5 <= scale <= 2.0):

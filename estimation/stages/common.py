@@ -53,6 +53,18 @@ def face_vectors(faces) -> np.ndarray:
     return np.stack([L * np.sin(a), -L * np.cos(a)], axis=1)
 
 
+def chi_square(
+    Vm: np.ndarray, V: np.ndarray, mask: np.ndarray, noise: tuple[float, float]
+) -> float:
+    """Σ ((Vm − V) / σ)² over the samples of ``mask``, σ = :func:`sigma_v` of V (the units
+    cancel), at least 1e-9 of max V: with no noise floor a zero sample has σ = 0, and a model
+    that is not zero there costs a finite but overwhelming amount instead of inf (inf − inf is
+    no answer)."""
+    v = V[mask]
+    sig = np.maximum(sigma_v(v, noise), 1e-9 * float(np.max(np.abs(v), initial=0.0)) or 1e-300)
+    return float(np.sum(((Vm[mask] - v) / sig) ** 2))
+
+
 def residual(Vm: np.ndarray, V: np.ndarray, mask: np.ndarray) -> tuple[float, float]:
     """(max |Vm − V|, rms of Vm − V) over the measured samples."""
     # the full grid (exact experiment data) needs no gather: the same values in the same order

@@ -10,7 +10,7 @@ import numpy as np
 
 from estimation.budget import WorkBudget
 from estimation.profile import Profile
-from estimation.stages.common import JoinCandidate, facet_positions, residual, sigma_v
+from estimation.stages.common import JoinCandidate, chi_square, facet_positions, residual
 from estimation.stages.fillers import relax_fillers
 
 
@@ -134,15 +134,6 @@ def refine_join(
 #: stay: below it the same faces without them fit V as well, and the simpler profile is kept
 #: (3 σ, the threshold the adaptive planner tells joins apart by; docs/estimator.md §4.3)
 FILLER_CHI2 = 9.0
-
-
-def chi_square(Vm: np.ndarray, V: np.ndarray, mask: np.ndarray, noise: tuple[float, float]):
-    """Σ ((Vm − V) / σ)² over the measured samples, σ = sigma_v(V, noise) (sr⁻¹ units cancel),
-    at least 1e-9 of max V: with no noise floor a zero sample has σ = 0, and a model that is not
-    zero there costs a finite but overwhelming amount instead of inf (inf − inf is no answer)."""
-    v = V[mask]
-    sig = np.maximum(sigma_v(v, noise), 1e-9 * float(np.max(np.abs(v), initial=0.0)) or 1e-300)
-    return float(np.sum(((Vm[mask] - v) / sig) ** 2))
 
 
 def without_fillers_if_as_good(
