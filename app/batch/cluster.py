@@ -23,6 +23,7 @@ from common.errors import InputError
 
 SCHEDULER_ENV = "DASK_SCHEDULER_ADDRESS"
 LOCAL = "local"
+LOOPBACK = "127.0.0.1"  # every socket a local cluster opens listens here only
 CONNECT_TIMEOUT_S = 10.0  # how long to try an existing scheduler before saying it is not there
 
 #: dask's nannies start workers with MALLOC_TRIM_THRESHOLD_=65536, which makes glibc give memory
@@ -110,11 +111,16 @@ def open_client(
     n_workers: int | None = None,
     timeout_s: float | None = None,
     commands: bool = True,
+    dashboard: bool = False,
 ) -> Iterator:
     """A connected ``distributed.Client`` with warm workers (closed, and a local cluster
     stopped, on exit). ``address`` None starts a local cluster of ``n_workers`` processes
     (default: one per core). ``commands``: the workers import the command line too (for
-    ``batch estimate``'s tasks). An unreachable scheduler is an :class:`InputError`."""
+    ``batch estimate``'s tasks). ``dashboard``: a local cluster serves Dask's dashboard pages
+    (off by default). Every socket of a local cluster listens on 127.0.0.1 only (issue 27):
+    the scheduler, the nannies, the workers and the scheduler's HTTP server (health and
+    metrics, and the dashboard when asked for). An unreachable scheduler is an
+    :class:`InputError`."""
     import dask
     from distributed import Client, LocalCluster
 
@@ -127,10 +133,14 @@ def open_client(
                 n_workers=n,
                 threads_per_worker=1,
                 processes=True,
-                host="127.0.0.1",
-                # the scheduler serves HTTP (health, metrics) even without a dashboard: on a
-                # free port, not 8787, which another cluster may hold
-                dashboard_address=":0",
+                host=LOOPBACK,
+                # the scheduler serves HTTP (health, metrics) even without a dashboard: on
+                # loopback (":0" would be every interface, and showed the cluster's addresses
+                # and memory to the network), on a free port, not 8787, which another cluster
+                # may hold; the dashboard's pages only when asked for
+                dashboard_address=f"{LOOPBACK}:0",
+                scheduler_kwargs={"dashboard": bool(dashboard)},
+                worker_dashboard_address=None,
                 silence_logs=logging.ERROR,
             ) as cluster,
             Client(cluster) as client,

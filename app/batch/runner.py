@@ -182,6 +182,7 @@ def run_batch(
     address: str | None,
     n_workers: int | None = None,
     progress: bool = True,
+    dashboard: bool = False,
 ) -> tuple[int, Batch]:
     """Estimate every input on the cluster; (exit status, the batch). Exit status 0 when every
     input is ok or skipped, 2 when some failed (each named on stderr)."""
@@ -210,7 +211,9 @@ def run_batch(
     bar = _progress(progress, len(batch.rows), done)
     try:
         if todo:
-            with open_client(address, n_workers) as client:
+            with open_client(address, n_workers, dashboard=dashboard) as client:
+                if dashboard and address is None:
+                    print(f"dashboard: {client.dashboard_link}", file=sys.stderr, flush=True)
                 _run_tasks(client, batch, todo, bar, address)
     finally:
         bar.close()

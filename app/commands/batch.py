@@ -48,6 +48,12 @@ def register(sub: argparse._SubParsersAction) -> None:
         help="worker processes of the local cluster (default: one per core)",
     )
     e.add_argument("--no-progress", action="store_true", help="no progress bar")
+    e.add_argument(
+        "--dashboard",
+        action="store_true",
+        help="the local cluster serves Dask's dashboard, on 127.0.0.1 only (a free port, "
+        "printed); off by default",
+    )
     group = e.add_argument_group("estimate's options (passed to every estimate)")
     e.set_defaults(func=run, passed=_copy_estimate_options(group))
     p.set_defaults(func=lambda args: (p.print_help(), 2)[1])
@@ -118,5 +124,6 @@ def run(args: argparse.Namespace) -> int:
         resolve_address(args.scheduler),
         n_workers=args.workers,
         progress=not args.no_progress,
+        dashboard=args.dashboard,
     )
     return status
