@@ -27,6 +27,7 @@ from pathlib import Path
 from typing import Any
 
 from app.plans.check import AxisMotion, Limits, MotionParams
+from common import files
 from drivers.detector import DetectorConfig
 from drivers.goniometer import GoniometerConfig
 from drivers.light_source import LampConfig
@@ -242,11 +243,21 @@ def parse_config(text: str, source: str = "<config>") -> InstrumentConfig:
     return config_from_dict(d, source, text)
 
 
+#: the most a TOML config may hold (issue 27: bounded reads); ours are a few KiB
+CONFIG_MAX_BYTES = 1 * files.MiB
+
+
+def read_config_text(path: str | Path) -> str:
+    """A config file's text: a regular file of at most CONFIG_MAX_BYTES (InputError), UTF-8
+    (UnicodeDecodeError); OSError for a missing file or a directory."""
+    return files.read_text(path, CONFIG_MAX_BYTES, "TOML config file")
+
+
 def load_config(path: str | Path) -> InstrumentConfig:
     """Read and validate an instrument config file."""
     p = Path(path)
     try:
-        text = p.read_text(encoding="utf-8")
+        text = read_config_text(p)
     except FileNotFoundError:
         raise InputError(f"{p}: config file not found") from None
     except (OSError, UnicodeDecodeError) as exc:
@@ -258,7 +269,7 @@ def read_toml(path: str | Path) -> dict[str, Any]:
     """A TOML file as a dict (InputError naming the file on failure)."""
     p = Path(path)
     try:
-        return tomllib.loads(p.read_text(encoding="utf-8"))
+        return tomllib.loads(read_config_text(p))
     except FileNotFoundError:
         raise InputError(f"{p}: config file not found") from None
     except (OSError, UnicodeDecodeError, tomllib.TOMLDecodeError) as exc:

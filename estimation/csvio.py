@@ -16,6 +16,7 @@ from pathlib import Path
 
 import numpy as np
 
+from common import files
 from estimation.errors import InputError
 from estimation.grid import GRID_TOL, MAX_GRID
 from estimation.profile import Profile
@@ -28,6 +29,14 @@ MAX_VALUE = 1e150
 MIN_TOP_VALUE = 1e-150
 #: Signed-zenith column pairs accepted instead of phi_i_deg,phi_r_deg (docs/conventions.md §3).
 _ZENITH_PAIRS = (("theta_i_deg", "theta_o_deg"), ("theta_i_deg", "theta_r_deg"))
+#: What a profile file may hold (issue 27: bounded reads, checked before parsing): far more
+#: vertices than `forward` takes (MAX_FACET_DIRECTIONS over the coarsest grid), at ~40 bytes each
+PROFILE_MAX_LINES = 1_000_000
+PROFILE_MAX_BYTES = 64 * files.MiB
+#: What a BRDF CSV may hold: a full grid at the finest step (MAX_GRID² rows) and then some,
+#: at ~50 bytes a row
+BRDF_MAX_LINES = 4_000_000
+BRDF_MAX_BYTES = 256 * files.MiB
 
 
 def _zenith_columns(header: list[str]) -> tuple[str, str] | None:
@@ -39,9 +48,16 @@ def _zenith_columns(header: list[str]) -> tuple[str, str] | None:
     return None
 
 
-def _read_text(path: Path) -> str:
+def read_text(
+    path: Path,
+    max_bytes: int = PROFILE_MAX_BYTES,
+    max_lines: int = PROFILE_MAX_LINES,
+    what: str = "profile file",
+) -> str:
+    """The file's text: a regular file within the byte and line limits (common/files.py), UTF-8
+    (a BOM allowed); InputError naming the file otherwise."""
     try:
-        data = path.read_bytes()
+        data = files.read_bytes(path, max_bytes, what)
     except FileNotFoundError:
         raise InputError(f"{path}: no such file") from None
     except IsADirectoryError:
@@ -49,9 +65,12 @@ def _read_text(path: Path) -> str:
     except OSError as exc:
         raise InputError(f"{path}: cannot be read ({exc.strerror})") from None
     try:
-        return data.decode("utf-8-sig")
+        text = data.decode("utf-8-sig")
     except UnicodeDecodeError:
         raise InputError(f"{path}: is not a text file (not UTF-8)") from None
+    del data
+    files.check_lines(path, text, max_lines, what)
+    return text
 
 
 def _number(cell: str, path: Path, line: int, name: str) -> float:
@@ -74,7 +93,7 @@ def read_profile(path: str | Path, periodic: bool | None = None) -> Profile:
     ``periodic`` overrides the file's declaration when not None.
     """
     path = Path(path)
-    text = _read_text(path)
+    text = read_text(path)
     declared = False
     rows: list[tuple[int, list[str]]] = []
     for number, raw in enumerate(text.splitlines(), start=1):
@@ -140,7 +159,7 @@ def read_profile_comments(path: str | Path) -> dict[str, str]:
     """The ``# key: value`` comment lines of a profile file (what `estimate` writes there: the
     quantity, the refractive index, the diffuse albedo, the fitted scale), keys lower-cased."""
     out: dict[str, str] = {}
-    for raw in _read_text(Path(path)).splitlines():
+    for raw in read_text(Path(path)).splitlines():
         m = _META.match(raw.strip())
         if m:
             out[m.group(1).lower()] = m.group(2)
@@ -233,7 +252,7 @@ def read_brdf(path: str | Path, *, allow_negative_fraction: float = 0.01) -> Brd
     values only within the noise (no lower than ``allow_negative_fraction`` × the largest value).
     """
     path = Path(path)
-    text = _read_text(path)
+    text = read_text(path, BRDF_MAX_BYTES, BRDF_MAX_LINES, "BRDF file")
     lines = [(n, raw) for n, raw in enumerate(text.splitlines(), 1) if raw.strip()]
     lines = [(n, raw) for n, raw in lines if not raw.lstrip().startswith("#")]
     if not lines:

@@ -23,6 +23,7 @@ radians. For a surface extruded along y, z(x, y) = p(x), in the plane θ = 90°:
 
 from __future__ import annotations
 
+import os
 import zipfile
 from dataclasses import dataclass
 from pathlib import Path
@@ -46,6 +47,8 @@ _BLOCK = 8192
 #: the largest height field accepted (nodes): the cost grows with the triangles, and 128×128
 #: already takes ~20 s, so a larger field is refused at once instead of running for hours
 MAX_NODES = 512 * 512
+#: the most a height-field file may hold (MAX_NODES float64 heights take 2 MiB)
+MAX_FILE_BYTES = 64 << 20
 
 
 @dataclass(frozen=True, eq=False)
@@ -142,29 +145,48 @@ def load_heightfield(path: str | Path, spacing: float | None = None) -> HeightFi
     """Read a height field: ``.npy`` (a 2-D array z[j, i], rows along y, spacing ``spacing``,
     default 1) or ``.npz`` with array ``z`` (or a single array) and optional 1-D uniform ``x``
     (along columns) and ``y`` (along rows). Raises :class:`InputError` naming the file."""
+    from common import files
+    from common.npyfiles import NPY_MAGIC, ZIP_MAGIC, check_npy_header, check_npz
+
     path = Path(path)
     if not path.exists():
         raise InputError(f"{path}: no such file")
     if path.is_dir():
         raise InputError(f"{path}: is a directory, not a file")
     x = y = None
+    # bounded (issue 27): a regular file of at most MAX_FILE_BYTES whose headers claim at most
+    # MAX_NODES numbers an array, checked before numpy allocates anything
+    try:
+        fd = files.open_regular(path, "height field (.npy/.npz)", MAX_FILE_BYTES)
+    except OSError as exc:
+        raise InputError(f"{path}: cannot be read ({exc.strerror or exc})") from None
+    with open(fd, "rb") as fh:
+        size = os.fstat(fh.fileno()).st_size
+        magic = fh.read(len(NPY_MAGIC))
+        fh.seek(0)
+        if magic.startswith(NPY_MAGIC):
+            check_npy_header(fh, str(path), ndims=(2,), max_elements=MAX_NODES, available=size)
+        elif magic.startswith(ZIP_MAGIC):
+            check_npz(path, max_elements=MAX_NODES, max_member_bytes=MAX_FILE_BYTES)
+        else:
+            raise InputError(f"{path}: not a .npy or .npz array file (no NumPy or zip signature)")
     try:
         data = np.load(path, allow_pickle=False)
+        if isinstance(data, np.lib.npyio.NpzFile):
+            with data:
+                keys = list(data.keys())
+                if "z" in keys:
+                    z = data["z"]
+                elif len(keys) == 1:
+                    z = data[keys[0]]
+                else:
+                    raise InputError(f"{path}: the .npz holds no array 'z' (it holds {keys})")
+                x = data["x"] if "x" in keys else None
+                y = data["y"] if "y" in keys else None
+        else:
+            z = data
     except (ValueError, OSError, EOFError, zipfile.BadZipFile) as exc:
         raise InputError(f"{path}: not a readable .npy/.npz array file ({exc})") from None
-    if isinstance(data, np.lib.npyio.NpzFile):
-        with data:
-            keys = list(data.keys())
-            if "z" in keys:
-                z = data["z"]
-            elif len(keys) == 1:
-                z = data[keys[0]]
-            else:
-                raise InputError(f"{path}: the .npz holds no array 'z' (it holds {keys})")
-            x = data["x"] if "x" in keys else None
-            y = data["y"] if "y" in keys else None
-    else:
-        z = data
     z = np.asarray(z)
     try:
         hf = HeightField(z, 1.0, 1.0)

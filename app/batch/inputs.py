@@ -38,6 +38,8 @@ def expand(paths: list[Path]) -> list[BatchInput]:
             found.extend((f, "") for f in files)
         elif p.is_file():
             found.append((p, ""))
+        elif p.exists():  # a device, a FIFO, a socket (or a symlink to one): never read
+            found.append((p, f"{p}: is not a regular file (a device, FIFO or socket)"))
         else:
             found.append((p, f"{p}: no such file or folder"))
     used: set[str] = {"summary"}  # DIR/summary.csv is the batch's table

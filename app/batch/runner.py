@@ -25,6 +25,7 @@ from pathlib import Path
 from app import __version__
 from app.batch.inputs import BatchInput, expand
 from app.batch.tasks import SESSION_SUFFIXES, EstimateResult, EstimateTask, run_estimates
+from common import files
 
 SUMMARY_FIELDS = (
     "input",
@@ -68,6 +69,20 @@ def content_key(filename: str, data: bytes, options: tuple[str, ...]) -> str:
     h.update(b"\0")
     h.update(data)
     return h.hexdigest()
+
+
+#: the most a session input may hold (its bytes go to a worker): ours are a few MiB
+SESSION_MAX_BYTES = 2 * files.GiB
+
+
+def read_input(path: Path) -> bytes:
+    """An input's bytes, bounded (issue 27): a regular file within the BRDF CSV's limits
+    (estimation/csvio.py) or, for a session, SESSION_MAX_BYTES; InputError naming it."""
+    from estimation.csvio import BRDF_MAX_BYTES
+
+    if path.suffix.lower() == ".csv":
+        return files.read_bytes(path, BRDF_MAX_BYTES, "BRDF file")
+    return files.read_bytes(path, SESSION_MAX_BYTES, "session file")
 
 
 def _write_atomic(path: Path, data: bytes) -> None:
@@ -199,7 +214,11 @@ def run_batch(
         if item.error:
             continue
         try:
-            data = item.path.read_bytes()
+            data = read_input(item.path)
+        except InputError as exc:
+            batch.rows[k].status = "failed"
+            batch.rows[k].error = str(exc)
+            continue
         except OSError as exc:
             batch.rows[k].status = "failed"
             batch.rows[k].error = f"{item.path}: cannot read ({exc.strerror})"

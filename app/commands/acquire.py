@@ -228,8 +228,10 @@ def _show_config_changes(stored_text: str, config: Path, session: Path) -> None:
     from app.config import config_differences
 
     try:
-        local = Path(config).read_text(encoding="utf-8")
-    except (OSError, UnicodeDecodeError):
+        from app.config import read_config_text
+
+        local = read_config_text(config)
+    except (OSError, UnicodeDecodeError, InputError):
         return  # load_config names the problem next
     if not stored_text:
         _say(f"{session} stores no config: resuming with {config}")

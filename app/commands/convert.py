@@ -17,7 +17,7 @@ from pathlib import Path
 
 import numpy as np
 
-from estimation.csvio import read_brdf
+from estimation.csvio import BRDF_MAX_BYTES, BRDF_MAX_LINES, read_brdf, read_text
 from estimation.errors import InputError
 
 
@@ -88,12 +88,7 @@ def _renamed(path: Path, columns: str, angles: str) -> Path:
     names = [c.strip().lower() for c in columns.split(",")]
     if len(names) != 3 or not all(names):
         raise InputError(f"--columns: expected three names IN,OUT,VALUE, got {columns!r}")
-    try:
-        text = path.read_text(encoding="utf-8-sig")
-    except FileNotFoundError:
-        raise InputError(f"{path}: no such file") from None
-    except (OSError, UnicodeDecodeError) as exc:
-        raise InputError(f"{path}: cannot be read as UTF-8 text ({exc})") from None
+    text = read_text(path, BRDF_MAX_BYTES, BRDF_MAX_LINES, "BRDF file")  # bounded, or one line
     lines = text.splitlines()
     k = next((i for i, line in enumerate(lines) if line.strip() and line[:1] != "#"), None)
     if k is None:

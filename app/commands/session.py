@@ -19,6 +19,7 @@ import argparse
 import math
 from pathlib import Path
 
+from common import files
 from estimation.errors import InputError
 
 
@@ -66,11 +67,30 @@ def _pick_reference(store, instrument: str, step: float):
     return refs[-1]
 
 
+#: the most a calibration record file may hold (issue 27: bounded reads); ours are a few KiB
+RECORD_MAX_BYTES = 16 * files.MiB
+
+
+def load_record(path: Path):
+    """A calibration record file (``--reference``, ``--dark``): a regular file of at most
+    RECORD_MAX_BYTES, read before it is parsed; InputError naming the file otherwise."""
+    from calibration.records import CalibrationRecord
+
+    try:
+        text = files.read_text(path, RECORD_MAX_BYTES, "calibration record (JSON)")
+    except (OSError, UnicodeDecodeError) as exc:
+        raise InputError(f"{path}: cannot read calibration record ({exc})") from None
+    return CalibrationRecord.from_json(text, where=str(path))
+
+
 def run_calibrate(args: argparse.Namespace) -> int:
     from app.session import read_session
     from app.session.calibrate import calibrate_session
     from calibration.records import CalibrationStore
 
+    # the record files first: each is read bounded, and a bad one is named before the session
+    dark = load_record(args.dark) if args.dark else None
+    given_ref = load_record(args.reference) if args.reference is not None else None
     s = read_session(args.session)
     ior = None
     if args.ior:
@@ -80,9 +100,8 @@ def run_calibrate(args: argparse.Namespace) -> int:
             ior = parse_index(args.ior)
         except ValueError:
             raise InputError(f"--ior: {args.ior!r} is not a refractive index") from None
-    dark = CalibrationStore.load(args.dark) if args.dark else None
-    if args.reference is not None:
-        ref = CalibrationStore.load(args.reference)
+    if given_ref is not None:
+        ref = given_ref
         source = f"--reference {args.reference.name}"
     else:
         store = CalibrationStore(args.store)

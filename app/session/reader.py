@@ -27,6 +27,7 @@ from app.session.layout import (
 )
 from app.session.lock import lock_holder
 from app.session.superblock import read_superblock
+from common import files
 from estimation.errors import InputError
 
 
@@ -114,6 +115,19 @@ class SessionLeftOpen(InputError):
     kill outside SWMR mode): only a recovered copy can be read."""
 
 
+def check_session_file(p: Path) -> None:
+    """A session must be a regular file (issue 27): HDF5 on a symlink to /dev/zero or a FIFO
+    would read forever (a FIFO's open would wait for a writer)."""
+    try:
+        files.check_regular(p, "session file")
+    except FileNotFoundError:
+        raise InputError(f"{p}: session file not found") from None
+    except IsADirectoryError:
+        raise InputError(f"{p}: is a directory, not a session file") from None
+    except OSError as exc:
+        raise InputError(f"{p}: cannot read session file ({exc.strerror or exc})") from None
+
+
 def open_session_file(path: str | Path, swmr: bool | None = None) -> h5py.File:
     """Open read-only; a file that HDF5 cannot open → InputError naming it. ``swmr`` None: as a
     SWMR reader only if the file is open for writing (or its writer was killed), since a SWMR
@@ -123,6 +137,7 @@ def open_session_file(path: str | Path, swmr: bool | None = None) -> h5py.File:
         raise InputError(f"{p}: session file not found")
     if p.is_dir():
         raise InputError(f"{p}: is a directory, not a session file")
+    check_session_file(p)
     sb = None
     try:
         sb = read_superblock(p)
@@ -157,6 +172,7 @@ def _check_not_truncated(p: Path) -> None:
     """A file shorter than the end address in its superblock lost its tail."""
     if not p.exists():
         return
+    check_session_file(p)
     for attempt in range(2):
         sb = read_superblock(p)
         eof = sb.eof if sb is not None else None

@@ -18,7 +18,7 @@ from pathlib import Path
 import h5py
 
 from app.session.layout import LIBVER
-from app.session.reader import Session, _read, check_version
+from app.session.reader import Session, _read, check_session_file, check_version
 from app.session.superblock import clear_consistency_flags, read_superblock
 from app.session.writer import write_session
 from estimation.errors import InputError
@@ -43,6 +43,7 @@ def recover_session(src: str | Path, dst: str | Path) -> RecoveryReport:
     src, dst = Path(src), Path(dst)
     if not src.exists():
         raise InputError(f"{src}: session file not found")
+    check_session_file(src)  # a regular file: copying /dev/zero would never end
     if dst.exists() and dst.resolve() == src.resolve():
         raise InputError(f"{dst}: recovery must write a new file, not the damaged one")
     padded = 0
