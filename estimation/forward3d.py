@@ -169,7 +169,9 @@ def load_heightfield(path: str | Path, spacing: float | None = None) -> HeightFi
         elif magic.startswith(ZIP_MAGIC):
             check_npz(path, max_elements=MAX_NODES, max_member_bytes=MAX_FILE_BYTES)
         else:
-            raise InputError(f"{path}: not a .npy or .npz array file (no NumPy or zip signature)")
+            raise InputError(
+                f"{path}: not a readable .npy/.npz array file (no NumPy or zip signature)"
+            )
     try:
         data = np.load(path, allow_pickle=False)
         if isinstance(data, np.lib.npyio.NpzFile):
