@@ -52,7 +52,7 @@ def dark_current(rec: CalibrationRecord | None) -> float:
 
 
 def calibrate_simulated(
-    inst: Any, say: Callable[[str], None] = print
+    inst: Any, say: Callable[[str], None] = print, hook: Any = None
 ) -> dict[str, CalibrationRecord]:
     """Take a dark and a reference on the (connected) simulated instrument now, with the
     calibration procedures run by the engine (:func:`app.run.procedure.run_procedure`); the
@@ -67,8 +67,8 @@ def calibrate_simulated(
         i.detector.configure()  # the procedures range automatically: back to the config's range
         return rec
 
-    dark = run_procedure(inst, "dark", procedures.run_dark)
-    ref = run_procedure(inst, "reference", reference)
+    dark = run_procedure(inst, "dark", procedures.run_dark, hook=hook)
+    ref = run_procedure(inst, "reference", reference, hook=hook)
     say(
         f"calibration: dark {dark_current(dark):.3g} A, reference K = "
         f"{reference_constants(ref)['K_A']:.4g} A"

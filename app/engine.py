@@ -1,6 +1,8 @@
 """The run engine: executes a plan on the devices in a worker thread and publishes documents.
 
-States: ``idle`` → ``running`` ⇄ ``paused`` → (``aborting``) → ``done`` | ``failed``.
+States: ``idle`` → ``running`` ⇄ ``paused`` → (``aborting``) → ``done`` | ``aborted`` |
+``failed``. An abort or an emergency stop given before :meth:`RunEngine.start` (a run still being
+prepared) is kept: the run then ends at its first checkpoint, before the lamp is switched on.
 
 Per point: move (``Goniometer.move`` returns the measured angles), settle (``settle_s``), read
 (``Detector.read(n_average)``), dark subtraction (``dark_a``), lamp check, publish. Pause, resume
@@ -68,7 +70,7 @@ log = logging.getLogger(__name__)
 #: what the run, its log and its session say when the lamp could not be confirmed off
 LAMP_UNKNOWN = "lamp state unknown (could not switch it off)"
 
-State = Literal["idle", "running", "paused", "aborting", "done", "failed"]
+State = Literal["idle", "running", "paused", "aborting", "done", "aborted", "failed"]
 Subscriber = Callable[[Document], Any]
 
 
@@ -150,6 +152,27 @@ class DeviceOwner:
     def __init__(self) -> None:
         self._cond = threading.Condition()
         self._engine: RunEngine | None = None
+        self._activity: Any = None
+
+    @property
+    def activity(self) -> Any:
+        """The multi-step activity in progress on these devices (a run's preparation, a
+        calibration sequence: :class:`app.run.procedure.StepHook`), whose steps are engines
+        that take the devices one after another; an abort or an emergency stop given to the
+        instrument (:mod:`app.run.commands`) ends it too, between its steps as well as in one
+        (None: none)."""
+        return self._activity
+
+    def begin_activity(self, activity: Any) -> None:
+        """``activity`` is in progress (see :attr:`activity`)."""
+        with self._cond:
+            self._activity = activity
+
+    def end_activity(self, activity: Any) -> None:
+        """``activity`` is over (only the one in progress can end)."""
+        with self._cond:
+            if self._activity is activity:
+                self._activity = None
 
     @property
     def engine(self) -> RunEngine | None:
@@ -239,6 +262,8 @@ class RunEngine:
         self._done = 0
         self._t_start = math.nan
         self._t_end = math.nan  # the run's end: the elapsed time stops there
+        self._paused_s = 0.0  # time spent paused (not counted as elapsed)
+        self._pause_t0 = math.nan  # when the present pause began
         self.stop_doc: StopDoc | None = None
         self.subscriber_errors: list[str] = []
         #: set when the lamp could not be switched off or read back off at the end
@@ -366,7 +391,7 @@ class RunEngine:
                 raise RuntimeError(f"the run engine is {self._state}, not idle")
             if self.owner is not None:
                 self.owner.take(self, self.take_wait_s)
-            self._state = "running"
+            self._state = "running" if self._abort_reason is None else "aborting"
             self._thread = threading.Thread(target=self._worker, name="run-engine", daemon=True)
             self._thread.start()
 
@@ -397,12 +422,20 @@ class RunEngine:
             self._wake.notify_all()
 
     def abort(self, reason: str = "aborted by the user") -> None:
-        """Stop at the next point boundary: lamp off, arms parked, exit status ``aborted``."""
+        """Stop at the next point boundary: lamp off, arms parked, exit status ``aborted``.
+        Before :meth:`start` the abort is kept: the run ends at its first checkpoint."""
         with self._lock:
-            if self._state in ("running", "paused"):
+            if self._state == "idle" and self._abort_reason is None:
+                self._abort_reason = reason
+            elif self._state in ("running", "paused"):
                 self._abort_reason = reason
                 self._state = "aborting"
                 self._wake.notify_all()
+
+    @property
+    def abort_requested(self) -> str | None:
+        """The reason of an abort or emergency stop asked for (None: none)."""
+        return self._abort_reason
 
     def emergency_stop(self, reason: str = "emergency stop") -> None:
         """Halt motion now (torque stays on), then end the run without parking: lamp off,
@@ -421,6 +454,10 @@ class RunEngine:
             done, total = self._done, len(self._route)
             end = self._t_end if math.isfinite(self._t_end) else time.monotonic()
             elapsed = end - self._t_start if math.isfinite(self._t_start) else 0.0
+            paused = self._paused_s
+            if math.isfinite(self._pause_t0):  # paused now: the clock stopped at the pause
+                paused += end - self._pause_t0
+            elapsed = max(elapsed - paused, 0.0)
             if total == 0:
                 return Progress(self._state, done, total, elapsed, 0.0)
             remaining = float(self._remaining_model[min(done, total)])
@@ -452,9 +489,11 @@ class RunEngine:
                 if not self._pause_requested:
                     if self._state == "paused":
                         self._state = "running"
+                    self._end_pause()
                     return
                 if self._state != "paused":
                     self._state = "paused"
+                    self._pause_t0 = time.monotonic()
                     self._lock.release()
                     try:
                         self._log("paused")
@@ -467,6 +506,12 @@ class RunEngine:
                         self._log("resumed")
                     finally:
                         self._lock.acquire()
+
+    def _end_pause(self) -> None:
+        """The pause (if any) is over: its time is not elapsed time (lock held)."""
+        if math.isfinite(self._pause_t0):
+            self._paused_s += time.monotonic() - self._pause_t0
+            self._pause_t0 = math.nan
 
     def _settle(self, seconds: float) -> None:
         if seconds <= 0:
@@ -612,7 +657,8 @@ class RunEngine:
                     self.stop_doc = stop
         with self._lock:
             self._t_end = time.monotonic()
-            self._state = "done" if stop.exit_status in ("success", "aborted") else "failed"
+            self._end_pause()
+            self._state = {"success": "done", "aborted": "aborted"}.get(stop.exit_status, "failed")
             self._wake.notify_all()
 
     def _run_route(self) -> None:
@@ -624,8 +670,8 @@ class RunEngine:
             self._remaining_model = self._model_remaining(route)
         with self._dispatch_lock:  # the number and the delivery in one step
             self._dispatch(self._start_doc(route))
+        self._checkpoint()  # an abort given while the run was prepared ends it here
         if route:
-            self._checkpoint()
             self.lamp.on(s.lamp_intensity)
             lamp = self.lamp.wait_ready(s.lamp_timeout_s)
             self._check_lamp(lamp, "after warm-up")

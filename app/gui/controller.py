@@ -123,6 +123,10 @@ class RunController(QObject):
         self.session_path: Path | None = None
         self.publish_every = 0
         self.records: dict[str, Any] = {}
+        from app.run.procedure import StepHook
+
+        #: Abort / EMERGENCY STOP while the run is prepared (its calibration, its session)
+        self.hook = StepHook("the run's preparation")
 
     @property
     def active(self) -> bool:
@@ -164,6 +168,7 @@ class RunController(QObject):
             estimate_every=self.publish_every,
             live=self.live,
             settings_hook=settings_hook,
+            hook=self.hook,
         )
         self.run = prepare_run(self.link.instrument, request, say=log.info)
         self.engine = self.run.engine
@@ -178,7 +183,7 @@ class RunController(QObject):
         if engine is None:
             raise RuntimeError("prepare() the run first")
         engine.subscribe(self.bridge)
-        engine.start()
+        self.run.start()  # a stop given while it was prepared: it ends at once, aborted
         return engine
 
     def discard(self) -> None:
@@ -208,8 +213,15 @@ class RunController(QObject):
             self.engine.resume()
 
     def abort(self, reason: str = "aborted by the user") -> None:
+        """Abort the run, or its preparation (the calibration step running ends, no other
+        starts, the run ends before its first point)."""
+        self.hook.abort(reason)
         if self.engine is not None:
             self.engine.abort(reason)
+
+    def stop_preparation(self, reason: str = "emergency stop") -> None:
+        """The emergency stop's flags, at once (no device I/O: the halt command does that)."""
+        self.hook.mark(reason, emergency=True)
 
     def emergency_stop(self) -> SafeResult:
         """Stop the run and halt the devices now, through the engine (from a worker thread)."""

@@ -171,7 +171,12 @@ class MainWindow(QMainWindow):
         self._calibrating = False
         self._closing = False
         self._prompter = OperatorPrompt(self)
-        self._procedure = None  # the engine of a calibration step in progress
+        self._procedure = None  # the StepHook of a calibration step in progress
+        self._preparing: RunController | None = None  # a run being prepared (calibration…)
+        #: an Abort or EMERGENCY STOP pressed while connecting: ("abort"|"emergency", reason)
+        self._stop_on_connect: tuple[str, str] | None = None
+        #: what the last Abort or EMERGENCY STOP ended outside a run ('' : nothing yet)
+        self.last_abort = ""
         self.last_stop: StopDoc | None = None
         #: the last device command's (title, result or exception)
         self.last_command: tuple[str, object] | None = None
@@ -426,7 +431,10 @@ class MainWindow(QMainWindow):
         if self.link is not None or self._connecting:
             return
         self._connecting = True
+        self.last_abort = ""
+        self.state_label.setText("  connecting…")
         self.instrument_panel.conn_state.setText("connecting…")
+        self._update_controls()
         self.settings.setValue("instrument/config", config_path)
 
         def make():
@@ -439,12 +447,17 @@ class MainWindow(QMainWindow):
                 return
             self.link = InstrumentLink(inst, simulated=simulated)
             log.info("connected: %s", self.link.name)
+            stop, self._stop_on_connect = self._stop_on_connect, None
+            if stop is not None:  # pressed while connecting: made safe before anything else
+                self._halt(stop[1], emergency=stop[0] == "emergency")
             self._update_controls()
             self._load_calibration_records()
-            self._poll()
+            if stop is None:
+                self._poll()
 
         def failed(exc: BaseException) -> None:
             self._connecting = False
+            self._stop_on_connect = None
             self.instrument_panel.conn_state.setText("not connected")
             where = config_path or "simulated instrument"
             title = "Config error" if isinstance(exc, InputError) else "Cannot connect"
@@ -606,6 +619,8 @@ class MainWindow(QMainWindow):
         run = RunController(self.link, self, live=self.live)
         run.bridge.document.connect(self._on_document)
         self._starting = True
+        self._preparing = run
+        self.last_abort = ""
         self.state_label.setText("  preparing the run (calibration, session file)…")
         self._update_controls()
 
@@ -617,6 +632,10 @@ class MainWindow(QMainWindow):
 
         def failed(exc: BaseException) -> None:
             self._starting = False
+            self._preparing = None
+            if run.hook.reason is not None:  # Abort / EMERGENCY STOP while it was prepared
+                self._aborted(f"run not started: {run.hook.reason} while it was prepared")
+                return
             self.message("error", "Cannot start the run", str(exc))
             self._update_controls()
 
@@ -624,6 +643,7 @@ class MainWindow(QMainWindow):
 
     def _launch(self, run: RunController, plan: Plan, path: Path) -> None:
         self._starting = False
+        self._preparing = None
         if self._closing:
             run.discard()
             return
@@ -654,7 +674,25 @@ class MainWindow(QMainWindow):
         log.info("run started: plan %s, session %s", plan.name, path)
         self._update_controls()
 
+    def phase(self) -> str:
+        """What the window is doing: connecting, calibrating, preparing, running, paused,
+        aborting, replaying (a session playing), or idle."""
+        if self._connecting:
+            return "connecting"
+        if self._calibrating:
+            return "calibrating"
+        if self._starting:
+            return "preparing"
+        if self.run is not None and self.run.active:
+            return self.run.state()
+        if self.mode == "replay" and self.play_btn.isChecked():
+            return "replaying"
+        return "idle"
+
     def toggle_pause(self) -> None:
+        if self._procedure is not None:
+            (self.resume_run if self._procedure.paused else self.pause_run)()
+            return
         if self.run is None:
             return
         if self.run.state() == "paused":
@@ -665,6 +703,7 @@ class MainWindow(QMainWindow):
     def pause_run(self) -> None:
         if self._procedure is not None:
             self._procedure.pause()
+            self._update_controls()
         if self.run is not None and self.run.active:
             self.run.pause()
             self._update_controls()
@@ -672,36 +711,88 @@ class MainWindow(QMainWindow):
     def resume_run(self) -> None:
         if self._procedure is not None:
             self._procedure.resume()
+            self._update_controls()
         if self.run is not None and self.run.active:
             self.run.resume()
             self._update_controls()
 
     def abort_run(self) -> None:
-        proc = self._procedure
-        if proc is not None:
-            proc.abort("calibration aborted by the user")
+        """Abort whatever is going on: a run (lamp off, arms parked), its preparation (the
+        calibration step ends, no other starts, the run does not start), a calibration step,
+        a connection (the instrument made safe as soon as it answers), a replay (it stops);
+        outside a run the lamp is switched off and motion halted, both read back."""
+        phase = self.phase()
+        log.warning("Abort (%s)", phase)
+        if phase == "connecting":
+            self._stop_on_connect = self._stop_on_connect or ("abort", "aborted while connecting")
+            self.state_label.setText("  aborting: the instrument is made safe once connected")
+            return
+        if self._procedure is not None:
+            self._procedure.abort("calibration aborted by the user")
+        if self._preparing is not None:
+            self._preparing.abort("aborted by the user")
         if self.run is not None and self.run.active:
             self.run.abort()
-            self._update_controls()
+        elif self._procedure is None and self._preparing is None:
+            reason = "abort"
+            if phase == "replaying":
+                self.play_btn.setChecked(False)
+                reason = f"replay stopped at point {self.timeline.value()}"
+            self._halt(reason, emergency=False)
+        self._update_controls()
 
     def emergency_stop(self) -> None:
-        """Halt motion and switch the lamp off now, through the engine (it stops the run or
-        calibration step holding the devices first), in a worker: never blocks the GUI."""
+        """Halt motion and switch the lamp off now, through the engine (it stops the run,
+        calibration step or preparation holding the devices first, without parking), on a
+        thread of its own: never blocks the GUI, never waits behind other work."""
+        log.warning("EMERGENCY STOP")
+        if self._connecting:
+            self._stop_on_connect = ("emergency", "emergency stop while connecting")
+            self.state_label.setText("  emergency stop: the instrument is halted once connected")
+            return
+        if self._procedure is not None:
+            self._procedure.mark("emergency stop", emergency=True)
+        if self._preparing is not None:
+            self._preparing.stop_preparation("emergency stop")
+        in_run = self.run is not None and self.run.active and self._preparing is None
+        if self.mode == "replay" and self.play_btn.isChecked():
+            self.play_btn.setChecked(False)
+        what = ""
+        if self._preparing is not None:
+            what = "run not started: "
+        elif self._procedure is not None:
+            what = f"{self._procedure.what}: "
+        self._halt("emergency stop", emergency=True, report=not in_run, what=what)
+        self._update_controls()
+
+    def _halt(self, reason: str, *, emergency: bool, report: bool = True, what: str = "") -> None:
+        """The instrument's halt (app/run/commands.py): the activity and the engine holding
+        the devices stopped, motion halted, lamp off, both read back; in a thread of its own."""
         link = self.link
         if link is None:
             return
-        log.warning("EMERGENCY STOP")
+        title = "Emergency stop" if emergency else "Abort"
 
         def done(result: SafeResult) -> None:
-            self.last_command = ("Emergency stop", result)
-            log.warning("emergency stop: %s", result.summary())
+            self.last_command = (title, result)
+            log.warning("%s: %s", reason, result.summary())
             for e in result.errors:
                 self.instrument_panel.show_device_error(e)
-                self.message("error", "Emergency stop", e)
+                self.message("error", title, e)
+            if report:
+                self._aborted(f"{what}{reason}: {result.summary()}")
 
-        self.tasks.submit(
-            link.emergency_stop, done, lambda exc: self.message("error", "Emergency stop", str(exc))
+        self.tasks.urgent(
+            lambda: link.commands.halt(reason),
+            done,
+            lambda exc: self.message("error", title, str(exc)),
         )
+
+    def _aborted(self, text: str) -> None:
+        """Outside a run, an Abort or EMERGENCY STOP ended something: the run bar says so."""
+        self.last_abort = text
+        self.state_label.setText(f"  aborted: {text}")
+        self._update_controls()
 
     # ================================================================ documents
     def _on_document(self, doc) -> None:
@@ -829,11 +920,35 @@ class MainWindow(QMainWindow):
         self._update_progress()
 
     def _update_progress(self) -> None:
+        """The run bar: the state of what is going on (the phase), never a stale one."""
+        phase = self.phase()
+        if phase != self._shown_state:
+            self._shown_state = phase
+            self._update_controls()
         run = self.run
-        if run is None or run.engine is None:
-            if self.mode == "replay" and self.source is not None:
-                self.state_label.setText(f"  replay: {self.timeline.value()} of {len(self.source)}")
+        if phase in ("connecting", "preparing"):
+            return  # their label is set when they start (and by an Abort pressed in them)
+        if phase == "calibrating":
+            hook = self._procedure
+            what = hook.what if hook is not None else "calibration"
+            state = "stopping" if hook is not None and hook.reason else (
+                "paused" if hook is not None and hook.paused else "calibrating"
+            )  # fmt: skip
+            self.state_label.setText(f"  {state}: {what}")
             return
+        live_run = run is not None and run.engine is not None and self.mode == "live"
+        if not live_run or not run.active:
+            if self.last_abort:
+                self.state_label.setText(f"  aborted: {self.last_abort}")
+                return
+            if self.mode == "replay" and self.source is not None:
+                state = "replaying" if phase == "replaying" else "replay"
+                self.state_label.setText(
+                    f"  {state}: {self.timeline.value()} of {len(self.source)} points"
+                )
+                return
+            if not live_run:
+                return
         p = run.progress()
         self.progress.setMaximum(max(p.total, 1))
         self.progress.setValue(p.done)
@@ -841,24 +956,24 @@ class MainWindow(QMainWindow):
         self.state_label.setText(
             f"  {p.state}: {p.done}/{p.total}, elapsed {format_duration(p.elapsed_s)}, ETA {eta}"
         )
-        if p.state != self._shown_state:
-            self._shown_state = p.state
-            self._update_controls()
 
     def _update_controls(self) -> None:
         connected = self.link is not None
+        phase = self.phase()
         state = self.run.state() if self.run is not None else "idle"
-        active = state in ("running", "paused", "aborting") or self._starting or self._calibrating
-        self.act_start.setEnabled(connected and not active)
-        self.act_pause.setEnabled(state == "running")
-        self.act_pause.setEnabled(active and state != "aborting")
-        self.act_resume.setEnabled(state == "paused")
-        self.act_abort.setEnabled(active and state != "aborting")
-        self.estop_btn.setEnabled(connected)
-        self.act_estop.setEnabled(connected)
-        self.instrument_panel.set_connected(connected, self.link.name if self.link else "", active)
-        self.calibration_panel.set_enabled(connected, active or self._calibrating)
-        self.act_pause.setText("Resume" if state == "paused" else "Pause")
+        busy = phase in ("connecting", "calibrating", "preparing", "running", "paused", "aborting")
+        stoppable = busy and phase != "aborting"
+        self.act_start.setEnabled(connected and not busy)
+        paused = state == "paused" or (self._procedure is not None and self._procedure.paused)
+        self.act_pause.setEnabled(phase in ("running", "paused", "calibrating"))
+        self.act_resume.setEnabled(paused)
+        # Abort stops whatever goes on, and outside a run makes a connected instrument safe
+        self.act_abort.setEnabled(stoppable or phase == "replaying" or connected)
+        self.estop_btn.setEnabled(connected or self._connecting)
+        self.act_estop.setEnabled(connected or self._connecting)
+        self.instrument_panel.set_connected(connected, self.link.name if self.link else "", busy)
+        self.calibration_panel.set_enabled(connected, busy)
+        self.act_pause.setText("Resume" if paused else "Pause")
 
     # ================================================================ sessions
     def _open_dialog(self) -> None:
@@ -896,6 +1011,7 @@ class MainWindow(QMainWindow):
 
     def _show_session(self, session, follow: bool | None) -> None:
         self._stop_tail()
+        self.last_abort = ""
         self.session = session
         self.source = from_session(session)
         self.mode = "replay"
@@ -998,6 +1114,7 @@ class MainWindow(QMainWindow):
 
     def _toggle_play(self, on: bool) -> None:
         if on:
+            self.last_abort = ""
             if self.timeline.value() >= self.timeline.maximum():
                 self.timeline.setValue(0)
             self.play_btn.setText("❚❚ Pause")
@@ -1029,13 +1146,20 @@ class MainWindow(QMainWindow):
         )
 
     def _calibrate(self, kind: str) -> None:
-        """One calibration step in a worker (calibration.procedures), saved to the store."""
+        """One calibration step in a worker (calibration.procedures run by the engine, with a
+        :class:`app.run.procedure.StepHook` the run bar's Pause / Abort / EMERGENCY STOP act
+        on), saved to the store."""
         fn = self.calibration_panel.function(kind)
         link = self.link
-        if link is None or self._starting or (self.run is not None and self.run.active):
+        if link is None or self.phase() not in ("idle", "replaying"):
             return
+        from app.run.procedure import StepHook
+
+        hook = StepHook(f"calibration {kind}")
+        self._procedure = hook
         self._calibrating = True
-        self.calibration_panel.set_enabled(True, busy=True)
+        self.last_abort = ""
+        self._update_controls()  # the run bar: Abort on, Start off, for the whole step
         inst = link.instrument
         prompt = None if link.simulated else self._prompter.ask
 
@@ -1056,13 +1180,14 @@ class MainWindow(QMainWindow):
             from app.run.procedure import run_procedure
 
             # run by the engine: the run bar's pause / abort / stop apply
-            rec = run_procedure(inst, kind, partial(fn, **kw), on_engine=self._set_procedure)
-            self._procedure = None
+            with hook.active(inst):
+                rec = run_procedure(inst, kind, partial(fn, **kw), hook=hook)
             return rec, store.save(rec)
 
         def done(result) -> None:
             rec, path = result
             self._calibrating = False
+            self._procedure = None
             self.calibration_panel.show_record(kind, rec)
             log.info("calibration %s saved to %s", kind, path)
             self._update_controls()
@@ -1070,15 +1195,15 @@ class MainWindow(QMainWindow):
 
         def failed(exc: BaseException) -> None:
             self._calibrating = False
+            self._procedure = None
             self.calibration_panel.show_failure(kind, str(exc))
-            self.message("error", f"Calibration: {kind}", str(exc))
+            if hook.reason is not None:  # Abort / EMERGENCY STOP: said on the run bar
+                self._aborted(f"calibration {kind}: {hook.reason}")
+            else:
+                self.message("error", f"Calibration: {kind}", str(exc))
             self._update_controls()
 
         self.tasks.submit(work, done, failed)
-
-    def _set_procedure(self, engine) -> None:
-        """The engine running a calibration step (worker thread): the run bar acts on it."""
-        self._procedure = engine
 
     # ================================================================ closing
     def closeEvent(self, event) -> None:  # noqa: N802 - Qt API

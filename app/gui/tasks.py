@@ -8,6 +8,7 @@ for running work and joins the threads.
 from __future__ import annotations
 
 import logging
+import threading
 from collections.abc import Callable
 from concurrent.futures import Future, ThreadPoolExecutor
 from typing import Any
@@ -28,6 +29,7 @@ class BackgroundTasks(QObject):
         self._done.connect(self._deliver)
         self._closed = False
         self.pending = 0
+        self._urgent: list[threading.Thread] = []
 
     def submit(
         self,
@@ -50,6 +52,32 @@ class BackgroundTasks(QObject):
 
         return self._pool.submit(job)
 
+    def urgent(
+        self,
+        fn: Callable[[], Any],
+        on_done: Callable[[Any], None] | None = None,
+        on_error: Callable[[BaseException], None] | None = None,
+    ) -> threading.Thread | None:
+        """Run ``fn`` at once on a thread of its own, never queued behind pool work (a
+        calibration step or a run's preparation may hold both pool threads): the emergency
+        stop and the abort's lamp off. Callbacks as :meth:`submit`'s."""
+        if self._closed:
+            return None
+        self.pending += 1
+
+        def job() -> None:
+            try:
+                value = fn()
+            except BaseException as exc:
+                self._emit(on_error, exc, True)
+                return
+            self._emit(on_done, value, False)
+
+        t = threading.Thread(target=job, name="gui-urgent", daemon=True)
+        self._urgent = [u for u in self._urgent if u.is_alive()] + [t]
+        t.start()
+        return t
+
     def _emit(self, cb, value, is_error: bool) -> None:
         try:
             self._done.emit(cb, value, is_error)
@@ -66,4 +94,6 @@ class BackgroundTasks(QObject):
     def close(self) -> None:
         """Wait for running tasks and join the threads (queued ones are cancelled)."""
         self._closed = True
+        for t in self._urgent:
+            t.join(30.0)
         self._pool.shutdown(wait=True, cancel_futures=True)

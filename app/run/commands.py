@@ -207,12 +207,14 @@ class DeviceCommands:
 
         return self._run(f"torque {'on' if on else 'off'}", torque)
 
-    def halt(self) -> SafeResult:
-        """The emergency stop: the engine holding the devices is stopped at once (motion
-        halted, no parking), then the goniometer is halted and the lamp switched off and read
-        back, each tried whatever the other does. Never refused: when the run does not end
-        within :data:`END_WAIT_S` the halt acts beside it."""
-        ended = self._end_holder("emergency stop", emergency=True)
+    def halt(self, reason: str = "emergency stop") -> SafeResult:
+        """The emergency stop: the activity and the engine holding the devices are stopped at
+        once (motion halted, no parking, no further step), the goniometer is halted and the
+        lamp switched off and read back at once beside them (a step stuck in a long device
+        call cannot delay it), and again, through the engine, once the holder has ended (up
+        to :data:`END_WAIT_S`); each tried whatever the other does. Never refused.
+        ``reason``: what the stopped run's stop document says."""
+        busy = self._stop_activity(reason, emergency=True)
 
         def halt(e: CommandEngine) -> SafeResult:
             errors: list[str] = []
@@ -225,12 +227,19 @@ class DeviceCommands:
             lamp_off = e._lamp_off_verified()
             if not lamp_off:
                 errors.append(f"lamp off failed: {LAMP_UNKNOWN}")
-            res = SafeResult(lamp_off, halted, ended, tuple(errors))
-            e.say(f"emergency stop: {res.summary()}", "warning" if errors else "info")
+            res = SafeResult(lamp_off, halted, "", tuple(errors))
+            e.say(f"{reason}: {res.summary()}", "warning" if errors else "info")
             return res
 
+        if busy:  # at once, beside the holder (the drivers' stop and lamp off are thread-safe)
+            try:
+                self._run("halt", halt, actuates=False, exclusive=False)
+            except Exception as exc:  # the exclusive halt below reports it again
+                log.error("%s: immediate halt failed: %s", reason, one_line(exc))
+        ended = self._wait_holder(reason)
         # a halt commands nothing the safe stop could make safer
-        return self._run_safety("halt", halt, actuates=False, take_wait_s=1.0)
+        res = self._run_safety("halt", halt, actuates=False, take_wait_s=1.0)
+        return SafeResult(res.lamp_off, res.motion_halted, ended or busy, res.errors)
 
     # ------------------------------------------------------------------ helpers
     def _run(self, name: str, fn: Callable[[CommandEngine], Any], **kw: Any) -> Any:
@@ -249,18 +258,39 @@ class DeviceCommands:
             log.warning("%s: %s; acting anyway", name, exc)
             return self._run(name, fn, exclusive=False, **kw)
 
-    def _end_holder(self, reason: str, *, emergency: bool) -> str:
-        """End the run or calibration that holds the devices (abort, or emergency stop) and
-        wait for its end; returns what it was ('' when nobody held them)."""
+    def _stop_activity(self, reason: str, *, emergency: bool) -> str:
+        """Stop the activity (a run's preparation, a calibration sequence) and the run or
+        calibration that hold the devices (abort, or emergency stop), without waiting;
+        returns what was stopped ('' when nothing)."""
+        owner = self.instrument.owner
+        what = []
+        activity = owner.activity
+        if activity is not None:
+            (activity.emergency_stop if emergency else activity.abort)(reason)
+            what.append(activity.describe())
+        holder = owner.engine
+        if holder is not None and not holder.brief:
+            what.append(holder.describe())
+            log.warning("%s: ending %s", reason, holder.describe())
+            if emergency:
+                holder.emergency_stop(reason)
+            else:
+                holder.abort(reason)
+        return ", ".join(dict.fromkeys(what))
+
+    def _wait_holder(self, reason: str) -> str:
+        """Wait for the run or calibration holding the devices to end; what it was."""
         holder = self.instrument.owner.engine
         if holder is None or holder.brief:
             return ""
         what = holder.describe()
-        log.warning("%s: ending %s", reason, what)
-        if emergency:
-            holder.emergency_stop(reason)
-        else:
-            holder.abort(reason)
         if not self.instrument.owner.wait_free(END_WAIT_S):
             log.error("%s: %s did not end within %g s", reason, what, END_WAIT_S)
         return what
+
+    def _end_holder(self, reason: str, *, emergency: bool) -> str:
+        """End the activity and the run or calibration that holds the devices (abort, or
+        emergency stop) and wait for its end; returns what it was ('' when nobody held
+        them)."""
+        stopped = self._stop_activity(reason, emergency=emergency)
+        return self._wait_holder(reason) or stopped

@@ -13,12 +13,22 @@ waits are the engine's (cut short by an abort). The stream carries a start docum
 
 :data:`SEQUENCE` is the one order of a full calibration, for ``calibrate all`` and the GUI alike:
 dark → mirror zero → reference (corrected by that zero).
+
+:class:`StepHook` is the abort / emergency-stop hook of a *sequence* of steps (a run's
+preparation: the automatic dark and reference before its first point; ``calibrate all``; a GUI
+step): each step is an engine; the hook forwards an abort or an emergency stop to the step
+running, and refuses to start the next one, so a press between two steps is honoured as well
+as one during a step. While it is active it is the instrument's
+:attr:`app.engine.DeviceOwner.activity`, so the instrument's own lamp off and halt
+(:mod:`app.run.commands`, the GUI's EMERGENCY STOP) end it too.
 """
 
 from __future__ import annotations
 
 import logging
-from collections.abc import Callable
+import threading
+from collections.abc import Callable, Iterator
+from contextlib import contextmanager
 from typing import Any
 
 from app.engine import RunEngine, RunSettings, _CriticalSubscriberError, one_line
@@ -100,6 +110,7 @@ class ProcedureEngine(RunEngine):
             self._dispatch(self._start_doc([]))
         self._log(f"calibration {self.kind}: started")
         self.record = self.fn(self.view)
+        self._checkpoint()  # an abort during the procedure's last device command
         self._log(f"calibration {self.kind}: done")
         self._finish_devices(park=self.settings.park_on_success)
 
@@ -118,6 +129,104 @@ class ProcedureEngine(RunEngine):
     error: BaseException | None = None
 
 
+class StepHook:
+    """Abort, emergency stop and pause of a sequence of engine steps (see the module
+    docstring). Thread-safe: the GUI thread, a signal handler or the instrument's halt command
+    call it while a worker runs the steps."""
+
+    def __init__(self, what: str = "the calibration") -> None:
+        self.what = what
+        self._lock = threading.Lock()
+        #: why the sequence was stopped (None: it was not)
+        self.reason: str | None = None
+        #: the stop was an emergency stop (no parking)
+        self.emergency = False
+        self._paused = False
+        self.engine: RunEngine | None = None
+
+    def describe(self) -> str:
+        return self.what
+
+    def attach(self, engine: RunEngine) -> None:
+        """``engine`` is the step now (before its start): a stop or pause already asked for
+        is given to it at once (an engine keeps an abort given before its start)."""
+        with self._lock:
+            self.engine = engine
+            reason, emergency, paused = self.reason, self.emergency, self._paused
+        if reason is not None:
+            (engine.emergency_stop if emergency else engine.abort)(reason)
+        elif paused:
+            engine.pause()
+
+    def detach(self, engine: RunEngine) -> None:
+        with self._lock:
+            if self.engine is engine:
+                self.engine = None
+
+    def abort(self, reason: str = "aborted by the user") -> None:
+        """Stop the step running (lamp off, arms parked) and start no other."""
+        with self._lock:
+            if self.reason is None:
+                self.reason = reason
+            eng = self.engine
+        if eng is not None:
+            eng.abort(reason)
+
+    def emergency_stop(self, reason: str = "emergency stop") -> None:
+        """Halt the step running now (no parking, lamp off) and start no other."""
+        with self._lock:
+            self.emergency = True
+            if self.reason is None:
+                self.reason = reason
+            eng = self.engine
+        if eng is not None:
+            eng.emergency_stop(reason)
+
+    def mark(self, reason: str, *, emergency: bool) -> None:
+        """Record a stop without touching a device (the caller's halt does that): no further
+        step starts, and the one running is ended by whoever halts the instrument."""
+        with self._lock:
+            self.emergency = self.emergency or emergency
+            if self.reason is None:
+                self.reason = reason
+
+    def pause(self) -> None:
+        with self._lock:
+            self._paused = True
+            eng = self.engine
+        if eng is not None:
+            eng.pause()
+
+    def resume(self) -> None:
+        with self._lock:
+            self._paused = False
+            eng = self.engine
+        if eng is not None:
+            eng.resume()
+
+    @property
+    def paused(self) -> bool:
+        return self._paused
+
+    def check(self, what: str) -> None:
+        """Raise :class:`ProcedureAborted` when the sequence was stopped (before ``what``)."""
+        if self.reason is not None:
+            raise ProcedureAborted(f"{what}: not started ({self.reason})")
+
+    @contextmanager
+    def active(self, instrument: Any) -> Iterator[StepHook]:
+        """The instrument's activity while the block runs (see the module docstring)."""
+        owner = getattr(instrument, "owner", None)
+        if owner is None:
+            yield self
+            return
+        owner.begin_activity(self)
+        try:
+            yield self
+        finally:
+            owner.end_activity(self)
+
+
 def run_procedure(
     instrument: Any,
     kind: str,
@@ -125,19 +234,31 @@ def run_procedure(
     *,
     subscribers: tuple[Callable[[Any], object], ...] = (),
     on_engine: Callable[[ProcedureEngine], object] | None = None,
+    hook: StepHook | None = None,
 ) -> Any:
     """Run one procedure through the engine and wait; returns its record. A device fault
     raises the DeviceError (after the safe stop), bad input its InputError, an abort a
     DeviceError-free ``RuntimeError`` naming the reason. ``on_engine`` gets the engine before
-    it starts (the GUI keeps it for pause/abort; the command line for Ctrl-C)."""
+    it starts (the command line keeps it for Ctrl-C); ``hook``: the :class:`StepHook` of the
+    sequence this step belongs to (a stopped sequence starts no step)."""
+    if hook is not None:
+        hook.check(f"calibration {kind}")
     eng = ProcedureEngine(instrument, kind, fn)
     for cb in subscribers:
         eng.subscribe(cb)
     if on_engine is not None:
         on_engine(eng)
-    eng.run()
+    if hook is not None:
+        hook.attach(eng)
+    try:
+        eng.run()
+    finally:
+        if hook is not None:
+            hook.detach(eng)
     stop = eng.stop_doc
     if stop is not None and stop.exit_status == "success":
+        if hook is not None and hook.reason is not None:  # stopped as the step ended
+            raise ProcedureAborted(f"calibration {kind} {hook.reason}")
         return eng.record
     if eng.error is not None:
         raise eng.error

@@ -62,6 +62,10 @@ class RunRequest:
     settings_hook: Callable[[RunSettings], RunSettings] | None = None
     #: the session's one-writer lock, if the caller took it early (app/session/lock.py)
     lock: Any = None
+    #: the abort / emergency-stop hook of the preparation (:class:`app.run.procedure.StepHook`;
+    #: None: one is made): a stop given while the run is prepared ends the calibration step
+    #: running, starts no other, and the run ends at its first checkpoint, before any point
+    hook: Any = None
 
 
 @dataclass
@@ -75,12 +79,32 @@ class Run:
     path: Path
     plan: Plan
     owns_live: bool = True
+    hook: Any = None
+    owner: Any = None
+
+    def stopped_while_prepared(self) -> bool:
+        """An abort or emergency stop came while the run was prepared: it is given to the
+        engine (kept until its start, so the run ends at once, the session marked aborted)."""
+        hook = self.hook
+        if hook is None or hook.reason is None:
+            return False
+        (self.engine.emergency_stop if hook.emergency else self.engine.abort)(hook.reason)
+        return True
 
     def subscribe(self, callback: Callable[[Any], object]) -> int:
         return self.engine.subscribe(callback)
 
     def start(self) -> None:
-        self.engine.start()
+        self.stopped_while_prepared()
+        try:
+            self.engine.start()
+        finally:
+            self._end_preparation()
+        self.stopped_while_prepared()  # a stop given as it started
+
+    def _end_preparation(self) -> None:
+        if self.owner is not None:
+            self.owner.end_activity(self.hook)
 
     def wait(self, timeout: float | None = None) -> str:
         return self.engine.wait(timeout)
@@ -88,10 +112,21 @@ class Run:
     def close(self) -> None:
         """After the run (or instead of it): the live estimator stopped (when this run made
         it) and the session file closed if the stop document did not close it."""
+        self._end_preparation()
         if self.live is not None and self.owns_live:
             self.live.close()
         if self.writer is not None:
             self.writer.close()
+
+
+class _NoOwner:
+    """An instrument without a device owner (tests' stand-ins): no activity to record."""
+
+    def begin_activity(self, activity: Any) -> None:
+        pass
+
+    def end_activity(self, activity: Any) -> None:
+        pass
 
 
 def _step(plan: Plan) -> float:
@@ -108,6 +143,7 @@ def pick_records(
     store: Any = None,
     say: Callable[[str], None] = log.info,
     session_path: Any = "SESSION.h5",
+    hook: Any = None,
 ) -> dict[str, Any]:
     """The dark and reference records for a run (see the module docstring)."""
     from app.calibration_use import calibrate_simulated, records_from_session, stored_records
@@ -134,7 +170,7 @@ def pick_records(
         if found:
             say("calibration: stored " + ", ".join(f"{k} of {records[k].created}" for k in found))
     if instrument.simulated and (records["dark"] is None or records["reference"] is None):
-        made = calibrate_simulated(instrument, say)
+        made = calibrate_simulated(instrument, say, hook=hook)
         for rec in made.values():
             store.save(rec)
         say(f"calibration: saved in {store.root}")
@@ -198,21 +234,34 @@ def prepare_run(
         dark_current,
         session_calibration,
     )
+    from app.run.procedure import StepHook
     from app.session import SessionWriter
     from estimation.fresnel import parse_index
 
     plan = request.plan
     step = _step(plan)
+    hook = request.hook if request.hook is not None else StepHook("the run's preparation")
+    hook.check("the run")
     instrument.prepare_for(plan)
-    records = pick_records(
-        instrument,
-        plan,
-        request.calibration,
-        session=request.resume,
-        store=store,
-        say=say,
-        session_path=request.session_path,
-    )
+    # the instrument's activity until the engine starts (Run.start): its halt and lamp off
+    # commands end the preparation too, between two calibration steps as well as in one
+    owner = getattr(instrument, "owner", None) or _NoOwner()
+    owner.begin_activity(hook)
+    try:
+        records = pick_records(
+            instrument,
+            plan,
+            request.calibration,
+            session=request.resume,
+            store=store,
+            say=say,
+            session_path=request.session_path,
+            hook=hook,
+        )
+        hook.check("the run")  # stopped while calibrating: no session, no run
+    except BaseException:
+        owner.end_activity(hook)
+        raise
     cfg = instrument.config
     ior_text = request.ior or cfg.sample.ior or ""
     try:
@@ -270,7 +319,10 @@ def prepare_run(
                 live.preload(request.resume.points)
             engine.subscribe(live)
             engine.before_stop(live.finish)
-    except Exception:
+    except BaseException:
+        owner.end_activity(hook)
         writer.close()
         raise
-    return Run(engine, writer, records, live, path, plan, owns)
+    run = Run(engine, writer, records, live, path, plan, owns, hook, owner)
+    run.stopped_while_prepared()  # a stop during the session's creation: kept by the engine
+    return run

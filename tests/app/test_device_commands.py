@@ -103,7 +103,7 @@ def test_lamp_off_during_a_run_ends_it_then_reads_the_lamp_back(inst, commands):
     assert inst.devices.lamp.is_on
     res = commands.lamp_off()
     assert res.lamp_off and res.ended == "the run of plan paper"
-    assert eng.state == "done" and eng.stop_doc.exit_status == "aborted"
+    assert eng.state == "aborted" and eng.stop_doc.exit_status == "aborted"
     assert eng.stop_doc.reason == "lamp switched off by the user"
     assert not inst.devices.lamp.is_on
 

@@ -130,7 +130,7 @@ def test_abort_switches_lamp_off_and_parks():
     eng.subscribe(rec)
     eng.subscribe(aborter)
     stop = eng.run(timeout=10)
-    assert eng.state == "done"
+    assert eng.state == "aborted"  # the state says what happened
     assert stop.exit_status == "aborted" and stop.reason == "operator pressed stop"
     assert len(rec.points()) == 4 == stop.points
     assert not lamp.is_on and lamp.history[-1] == "off"
@@ -170,7 +170,7 @@ def test_abort_while_paused():
     while eng.state != "paused" and time.monotonic() < deadline:
         time.sleep(0.005)
     eng.abort()
-    assert eng.wait(10) == "done"
+    assert eng.wait(10) == "aborted"
     assert eng.stop_doc.exit_status == "aborted" and len(rec.points()) == 2
     assert not lamp.is_on
 
