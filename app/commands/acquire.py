@@ -332,7 +332,7 @@ def _read_or_recover(path: Path):
 
 
 def _run(args: argparse.Namespace, lock) -> int:
-    from app.run.service import RunRequest, prepare_run
+    from app.run.service import RunRequest
 
     resumed = args.resume is not None
     session = None
@@ -391,14 +391,16 @@ def _run(args: argparse.Namespace, lock) -> int:
             estimate_every=args.estimate_every,
             lock=lock,
         )
-        run_ = prepare_run(inst, request, say=_say)
+        run_ = _prepare(inst, request)
+        if run_ is None:
+            return EXIT_INTERRUPTED
         writer = run_.writer
         progress = ProgressConsumer(
             eta=lambda: run_.engine.progress().eta_s, enabled=not args.no_progress
         )
         run_.subscribe(progress)
         try:
-            status = _run_engine(run_.engine, progress)
+            status = _run_engine(run_.engine, progress, start=run_.start)
         finally:
             run_.close()
         stop = run_.engine.stop_doc
@@ -426,8 +428,39 @@ def _report_adaptive(planner) -> None:
             )
 
 
-def _run_engine(engine, progress: ProgressConsumer) -> str:
-    """Run with SIGINT/SIGTERM turned into an abort at the next point boundary."""
+def _prepare(inst, request):
+    """The run service's preparation with SIGINT/SIGTERM turned into an abort of it (the
+    calibration step running ends, lamp off; no other step, no run); None when interrupted."""
+    from app.run.procedure import ProcedureAborted, StepHook
+    from app.run.service import prepare_run
+
+    hook = request.hook = StepHook("the run's preparation")
+
+    def on_signal(signum, _frame):
+        name = "Ctrl-C" if signum == signal.SIGINT else signal.Signals(signum).name
+        hook.abort(f"interrupted ({name})")
+
+    old = {}
+    if threading.current_thread() is threading.main_thread():
+        for s in (signal.SIGINT, signal.SIGTERM):
+            old[s] = signal.signal(s, on_signal)
+    try:
+        return prepare_run(inst, request, say=_say)
+    except ProcedureAborted:
+        print(
+            f"microbrdf: {hook.reason} while the run was prepared: lamp off, no run started, "
+            "no session written",
+            file=sys.stderr,
+        )
+        return None
+    finally:
+        for s, h in old.items():
+            signal.signal(s, h)
+
+
+def _run_engine(engine, progress: ProgressConsumer, start=None) -> str:
+    """Run with SIGINT/SIGTERM turned into an abort at the next point boundary (``start``:
+    the prepared run's start, which hands it a stop given while it was prepared)."""
     interrupted = threading.Event()
 
     def on_signal(signum, _frame):
@@ -444,7 +477,7 @@ def _run_engine(engine, progress: ProgressConsumer) -> str:
             old[s] = signal.signal(s, on_signal)
     try:
         with progress:
-            engine.start()
+            (start or engine.start)()
             while engine.wait(0.2) in ("running", "paused", "aborting", "idle"):
                 pass
     finally:
