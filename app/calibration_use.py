@@ -6,7 +6,7 @@ procedures); this module only wires them into a run:
 
 - :func:`stored_records` — the newest ``dark`` and ``reference`` records of an instrument;
 - :func:`calibrate_simulated` — on the simulated instrument, a dark and a reference taken now
-  (``calibration.procedures.run_dark`` / ``run_reference``), the sample under test put back;
+  by the calibration service (:mod:`app.run.calibrations`), not stored;
 - :class:`PointConverter` — ``PointDoc → PointDoc`` with ``brdf`` (1/rad, via
   ``calibration.convert.signal_to_brdf``) and ``visible`` (V per unit width, via
   ``brdf_to_visible``), NaN without a reference or for an overflowed reading;
@@ -54,26 +54,13 @@ def dark_current(rec: CalibrationRecord | None) -> float:
 def calibrate_simulated(
     inst: Any, say: Callable[[str], None] = print, hook: Any = None
 ) -> dict[str, CalibrationRecord]:
-    """Take a dark and a reference on the (connected) simulated instrument now, with the
-    calibration procedures run by the engine (:func:`app.run.procedure.run_procedure`); the
-    sample under test is put back in the beam afterwards."""
-    from app.run.procedure import run_procedure
-    from calibration import procedures
+    """A dark and a reference taken now on the (connected) simulated instrument, by the
+    calibration service (:func:`app.run.calibrations.calibrate`) with a store of its own that
+    is not kept (the caller saves what it wants); the sample under test is put back."""
+    from app.run.calibrations import MemoryStore, calibrate
 
-    say("calibration: no stored dark/reference for the simulated instrument; measuring them")
-
-    def reference(i: Any) -> CalibrationRecord:
-        rec = procedures.run_reference(i)  # its sample changer puts the sample back
-        i.detector.configure()  # the procedures range automatically: back to the config's range
-        return rec
-
-    dark = run_procedure(inst, "dark", procedures.run_dark, hook=hook)
-    ref = run_procedure(inst, "reference", reference, hook=hook)
-    say(
-        f"calibration: dark {dark_current(dark):.3g} A, reference K = "
-        f"{reference_constants(ref)['K_A']:.4g} A"
-    )
-    return {"dark": dark, "reference": ref}
+    cal = calibrate(inst, measure=("dark", "reference"), store=MemoryStore(), hook=hook, say=say)
+    return {"dark": cal.records["dark"], "reference": cal.records["reference"]}
 
 
 class PointConverter:

@@ -341,6 +341,15 @@ def _mirror_peaks(
     return peaks, scans
 
 
+def _scan_size(acc: float, span_deg: float | None, step_deg: float | None) -> tuple[float, float]:
+    """The mirror scans' span and step (deg): given, else 3° in 0.1° steps for an acceptance up
+    to 1.5°, and for a wider one a span of twice the acceptance in 60 steps, so that the scan
+    sees both edges of the acceptance box whatever the plan's grid step is."""
+    span = float(span_deg) if span_deg is not None else max(3.0, 2.0 * acc)
+    step = float(step_deg) if step_deg is not None else max(0.1, round(span / 60.0, 3))
+    return span, step
+
+
 def _mirror_sample(divergence_deg: float, ior) -> Artefact:
     return Artefact("mirror", width=1.0, beam_divergence_deg=divergence_deg, ior=ior)
 
@@ -355,8 +364,8 @@ def _zero_offset(instrument: Any, axis: str) -> float | None:
 def run_mirror_zero(
     instrument: Any,
     phi_i_list: Sequence[float] = DEFAULT_MIRROR_PHI_I,
-    span_deg: float = 3.0,
-    step_deg: float = 0.1,
+    span_deg: float | None = None,
+    step_deg: float | None = None,
     *,
     light_zero: str = "home",
     n_average: int = 2,
@@ -374,7 +383,8 @@ def run_mirror_zero(
     """Arm zero errors from the specular peak of a flat mirror.
 
     For each light-arm angle φi the detector arm scans ``span_deg`` around 180 − φi in steps of
-    ``step_deg``; each scan is FITTED with the acceptance box ⊗ Gaussian beam (centre c,
+    ``step_deg`` (default: 3° in 0.1° steps, wider for an acceptance over 1.5°: ``_scan_size``);
+    each scan is FITTED with the acceptance box ⊗ Gaussian beam (centre c,
     amplitude, σ, baseline). The true specular condition φi_true + φr_true = 180 gives, with
     true = driver + δ, the SUM Σ = δ_light + δ_detector = 180 − φi − c only. ``light_zero``
     says where the split comes from:
@@ -397,6 +407,7 @@ def run_mirror_zero(
         raise InputError("mirror zero: phi_i_list is empty")
     if light_zero == "amplitude" and len(phi_i_list) < 3:
         raise InputError("mirror zero: light_zero='amplitude' needs at least 3 light angles")
+    span_deg, step_deg = _scan_size(acceptance_of(instrument, acceptance_deg), span_deg, step_deg)
     if not (span_deg > 0 and 0 < step_deg <= span_deg / 6):
         raise InputError("mirror zero: need span_deg > 0 and at most span/6 for step_deg")
     acc = acceptance_of(instrument, acceptance_deg)
@@ -472,8 +483,8 @@ def run_direct_beam(
     instrument: Any,
     mirror_reflectance: float = 1.0,
     phi_i_list: Sequence[float] = (30.0, 45.0, 60.0),
-    span_deg: float = 3.0,
-    step_deg: float = 0.1,
+    span_deg: float | None = None,
+    step_deg: float | None = None,
     *,
     zero: CalibrationRecord | None = None,
     u_mirror_reflectance: float = 0.0,
@@ -501,6 +512,7 @@ def run_direct_beam(
     if not 0 < mirror_reflectance <= 1:
         raise InputError(f"mirror_reflectance must be in (0, 1], not {mirror_reflectance!r}")
     acc = acceptance_of(instrument, acceptance_deg)
+    span_deg, step_deg = _scan_size(acc, span_deg, step_deg)
     d_light, d_det = _zero_errors(zero)
     d_sum = d_light + d_det
     with _safe(instrument):

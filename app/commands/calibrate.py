@@ -7,10 +7,13 @@
 
 Each record is saved to the store (``$MICROBRDF_DATA_DIR/calibrations`` or the user data folder,
 or ``--store DIR``) and printed with its uncertainties. ``all`` runs dark, mirror-zero, reference
-(with the arm errors just found) and detector-range. On hardware the operator is asked to place
-the standard and the mirror (Enter to go on); on a terminal without an operator each question has
-a flag that answers it (``--standard-in-place``, ``--mirror-in-place``, ``--yes`` for all), and a
-closed standard input is one line of error (exit 2) naming the flag. The physics and the equations:
+(with the arm errors just found) and detector-range. The steps are the calibration service's
+(:mod:`app.run.calibrations`, as the GUI's and a run's preparation): a lone ``reference`` uses
+the stored dark and mirror zero of the instrument, as ``all`` uses the ones it just measured.
+On hardware the operator is asked to place the standard and the mirror (Enter to go on); on a
+terminal without an operator each question has a flag that answers it
+(``--standard-in-place``, ``--mirror-in-place``, ``--yes`` for all), and a closed standard input
+is one line of error (exit 2) naming the flag. The physics and the equations:
 docs/calibration.md. Exit status: 0 done, 1 a device fault (lamp off), 2 bad input.
 """
 
@@ -20,7 +23,6 @@ import argparse
 import math
 import sys
 from collections.abc import Callable
-from functools import partial
 from pathlib import Path
 from typing import Any
 
@@ -169,36 +171,34 @@ def _check_acceptance(args: argparse.Namespace, inst: Any) -> None:
         ) from None
 
 
-def _through_engine(inst: Any, step: str, fn: Any) -> Any:
-    """One step run by the engine (app/run/procedure.py); Ctrl-C or SIGTERM aborts it at the
-    next device command: lamp off, arms parked."""
+def _interruptible(hook: Any):
+    """Ctrl-C or SIGTERM abort the sequence (its step at the next device command: lamp off,
+    arms parked; no further step)."""
     import signal
     import threading
+    from contextlib import contextmanager
 
-    from app.run.procedure import ProcedureAborted, run_procedure
+    @contextmanager
+    def handlers():
+        def on_signal(signum, _frame) -> None:
+            hook.abort(f"interrupted ({signal.Signals(signum).name})")
 
-    engines: list[Any] = []
+        old = {}
+        if threading.current_thread() is threading.main_thread():
+            for sig in (signal.SIGINT, signal.SIGTERM):
+                old[sig] = signal.signal(sig, on_signal)
+        try:
+            yield
+        finally:
+            for sig, h in old.items():
+                signal.signal(sig, h)
 
-    def on_signal(signum, _frame) -> None:
-        for e in engines:
-            e.abort(f"interrupted ({signal.Signals(signum).name})")
-
-    old = {}
-    if threading.current_thread() is threading.main_thread():
-        for sig in (signal.SIGINT, signal.SIGTERM):
-            old[sig] = signal.signal(sig, on_signal)
-    try:
-        return run_procedure(inst, step.replace("-", "_"), fn, on_engine=engines.append)
-    except ProcedureAborted as exc:
-        print(f"microbrdf: {exc}: lamp off, arms parked", file=sys.stderr)
-        raise KeyboardInterrupt from None
-    finally:
-        for sig, h in old.items():
-            signal.signal(sig, h)
+    return handlers()
 
 
 def run(args: argparse.Namespace) -> int:
-    from app.run.procedure import SEQUENCE
+    from app.run.calibrations import ALL, calibrate
+    from app.run.procedure import ProcedureAborted, StepHook
     from calibration import procedures as P
     from calibration.records import CalibrationStore
 
@@ -214,43 +214,41 @@ def run(args: argparse.Namespace) -> int:
     store = CalibrationStore(args.store)
     inst = _instrument(args)
     prompt = None if args.simulated else make_prompt(args)
-    common = {"prompt": prompt, "acceptance_deg": args.acceptance_deg}
+    params = {
+        "prompt": prompt,
+        "acceptance_deg": args.acceptance_deg,
+        "rho": args.rho,
+        "u_rho": args.u_rho,
+        "light_zero": args.light_zero,
+        "mirror_reflectance": args.mirror_reflectance,
+    }
+    steps = list(ALL) if args.what == "all" else [args.what.replace("-", "_")]
+    done: dict[str, Any] = {}
+
+    def printed(kind: str, rec: Any, path: Path) -> None:
+        done[kind] = rec
+        print(P.describe(rec))
+        print(f"  saved {path}")
+
+    hook = StepHook(f"calibrate {args.what}")
     with inst:
         _check_acceptance(args, inst)
-        iid = P.instrument_id(inst)
-        steps = (
-            [k.replace("_", "-") for k in SEQUENCE] + ["detector-range"]  # the GUI's order too
-            if args.what == "all"
-            else [args.what]
-        )
         if prompt is not None:
-            _preflight(args, steps)
-        done: dict[str, Any] = {}
-        for step in steps:
-            dark = done.get("dark") or store.latest("dark", iid)
-            zero = done.get("mirror-zero")
-            if step == "dark":
-                fn = P.run_dark
-            elif step == "reference":
-                fn = partial(P.run_reference, rho=args.rho, dark=dark, zero=zero,
-                             u_rho=args.u_rho, **common)  # fmt: skip
-            elif step == "mirror-zero":
-                fn = partial(P.run_mirror_zero, light_zero=args.light_zero, **common)
-            elif step == "direct-beam":
-                zero = store.latest("mirror_zero", iid)
-                fn = partial(
-                    P.run_direct_beam, mirror_reflectance=args.mirror_reflectance, zero=zero,
-                    **common,
+            _preflight(args, [k.replace("_", "-") for k in steps])
+        try:
+            with _interruptible(hook), hook.active(inst):
+                # the one calibration service (the GUI's tab and a run's preparation too):
+                # the stored dark and mirror zero of this instrument reused where a step needs
+                # them; one line saying what was reused and what was measured
+                calibrate(
+                    inst, measure=steps, store=store, params=params, hook=hook,
+                    say=print, on_record=printed, unattended=False,
                 )  # fmt: skip
-            else:
-                fn = partial(P.run_detector_range, rho=args.rho, dark=dark, prompt=prompt)
-            rec = _through_engine(inst, step, fn)  # documents, Ctrl-C aborts safely
-            done[step] = rec
-            path = store.save(rec)
-            print(P.describe(rec))
-            print(f"  saved {path}")
-    if "mirror-zero" in done and not args.simulated:
-        z = done["mirror-zero"].values
+        except ProcedureAborted as exc:
+            print(f"microbrdf: {exc}: lamp off, arms parked", file=sys.stderr)
+            raise KeyboardInterrupt from None
+    if "mirror_zero" in done and not args.simulated:
+        z = done["mirror_zero"].values
         if "light_zero_offset_deg" in z:
             print(
                 "mirror zero: put these into the instrument config: "

@@ -1,8 +1,9 @@
 """The Calibration tab: a guided dark → mirror-zero → reference sequence, with the records.
 
-The steps call ``calibration.procedures`` (``run_dark``, ``run_mirror_zero``, ``run_reference``),
-run by the engine (:mod:`app.run.procedure`: documents, pause, abort, safe stop). The main
-window runs each step in a worker thread and hands the result (a
+Each step is the calibration service's (:mod:`app.run.calibrations`, as ``microbrdf calibrate``
+and a run's preparation: the stored dark and mirror zero reused), run by the engine
+(:mod:`app.run.procedure`: documents, pause, abort, safe stop). The main window runs each step
+in a worker thread and hands the result (a
 :class:`calibration.records.CalibrationRecord`) to :meth:`CalibrationPanel.show_record`. The
 table lists the stored records of the connected instrument, newest first, with their dates.
 """
@@ -78,12 +79,6 @@ class CalibrationPanel(QWidget):
         lay.addWidget(self.table, 1)
         lay.addWidget(self.detail)
         self.set_enabled(False)
-
-    def function(self, kind: str):
-        """The procedure of a step (``calibration.procedures.run_*``)."""
-        from calibration import procedures
-
-        return getattr(procedures, {k: fn for k, _, fn, _ in STEPS}[kind])
 
     def set_enabled(self, connected: bool, busy: bool = False) -> None:
         if not connected:

@@ -1149,7 +1149,6 @@ class MainWindow(QMainWindow):
         """One calibration step in a worker (calibration.procedures run by the engine, with a
         :class:`app.run.procedure.StepHook` the run bar's Pause / Abort / EMERGENCY STOP act
         on), saved to the store."""
-        fn = self.calibration_panel.function(kind)
         link = self.link
         if link is None or self.phase() not in ("idle", "replaying"):
             return
@@ -1162,27 +1161,26 @@ class MainWindow(QMainWindow):
         self._update_controls()  # the run bar: Abort on, Start off, for the whole step
         inst = link.instrument
         prompt = None if link.simulated else self._prompter.ask
+        try:  # at the acceptance of the plan chosen: the run that follows reuses the record
+            plan = self.plan_panel.plan()
+        except InputError:
+            plan = None
 
         def work():
-            from calibration import procedures as P
+            from app.run.calibrations import calibrate
             from calibration.records import CalibrationStore
 
-            store = CalibrationStore()
-            iid = P.instrument_id(inst)
-            kw: dict[str, Any] = {}
-            if kind != "dark":
-                kw["prompt"] = prompt
-            if kind == "reference":
-                kw["dark"] = store.latest("dark", iid)
-                kw["zero"] = store.latest("mirror_zero", iid)
-            from functools import partial
-
-            from app.run.procedure import run_procedure
-
-            # run by the engine: the run bar's pause / abort / stop apply
+            if plan is not None:
+                inst.prepare_for(plan)
+            # the one calibration service (as `microbrdf calibrate` and a run's preparation):
+            # the stored dark and mirror zero reused, each step run by the engine under the
+            # hook the run bar's Pause / Abort / EMERGENCY STOP act on
             with hook.active(inst):
-                rec = run_procedure(inst, kind, partial(fn, **kw), hook=hook)
-            return rec, store.save(rec)
+                cal = calibrate(
+                    inst, measure=[kind], store=CalibrationStore(), params={"prompt": prompt},
+                    hook=hook, say=log.info, unattended=False,
+                )  # fmt: skip
+            return cal.records[kind], cal.paths[kind]
 
         def done(result) -> None:
             rec, path = result

@@ -5,11 +5,14 @@ way whatever starts it:
 
 1. the instrument is readied for the plan (:meth:`app.instrument.Instrument.prepare_for`: the
    simulated detector's acceptance is set to the plan's step);
-2. the calibration records are picked by the :data:`CalibrationPolicy`:
-   ``"stored"`` — the newest stored dark and reference of the instrument; on the simulated
-   instrument, those missing (or made with another acceptance) are measured now and saved to the
-   store; ``"session"`` — the records stored in the resumed session; ``"measure"`` — measured now
-   (simulated instrument) and saved;
+2. the calibration records are picked by the :data:`CalibrationPolicy`, through the one
+   calibration service (:mod:`app.run.calibrations`, as ``microbrdf calibrate`` and the GUI's
+   Calibration tab): ``"stored"`` — the latest valid dark and reference of the instrument (a
+   reference at the detector's acceptance now); on the simulated instrument, those missing are
+   measured now (the reference corrected by the stored mirror zero) and saved to the store;
+   ``"session"`` — the records stored in the resumed session; ``"measure"`` — measured now
+   (simulated instrument) and saved. Abort and EMERGENCY STOP end this preparation too
+   (:class:`app.run.procedure.StepHook`): the step running ends, no other starts, no run;
 3. the session file is created (or reopened to resume) with the same plan, limits, config,
    instrument attributes, sample, calibration and metadata;
 4. the engine gets the point converter (BRDF and V), the session writer (critical) and the live
@@ -145,9 +148,11 @@ def pick_records(
     session_path: Any = "SESSION.h5",
     hook: Any = None,
 ) -> dict[str, Any]:
-    """The dark and reference records for a run (see the module docstring)."""
-    from app.calibration_use import calibrate_simulated, records_from_session, stored_records
-    from calibration.convert import reference_constants
+    """The dark and reference records for a run (see the module docstring): the calibration
+    service's (:func:`app.run.calibrations.calibrate`), as ``microbrdf calibrate`` and the GUI's
+    Calibration tab use it."""
+    from app.calibration_use import records_from_session
+    from app.run.calibrations import calibrate
     from calibration.records import CalibrationStore
 
     if policy not in POLICIES:
@@ -158,23 +163,10 @@ def pick_records(
         say("calibration: using the records stored in the session")
         return records_from_session(session.calibration)
     store = store if store is not None else CalibrationStore()
-    step = _step(plan)
-    records: dict[str, Any] = {"dark": None, "reference": None}
-    if policy == "stored":
-        records = stored_records(instrument.name, store)
-        ref = records["reference"]
-        if instrument.simulated and ref is not None and math.isfinite(step):
-            if abs(reference_constants(ref)["acceptance_deg"] - step) > 1e-9:
-                records = {"dark": records["dark"], "reference": None}  # another acceptance
-        found = [k for k, r in records.items() if r is not None]
-        if found:
-            say("calibration: stored " + ", ".join(f"{k} of {records[k].created}" for k in found))
-    if instrument.simulated and (records["dark"] is None or records["reference"] is None):
-        made = calibrate_simulated(instrument, say, hook=hook)
-        for rec in made.values():
-            store.save(rec)
-        say(f"calibration: saved in {store.root}")
-        records = {**records, **made}
+    need = ("dark", "reference")
+    measure = need if policy == "measure" and instrument.simulated else ()
+    cal = calibrate(instrument, measure=measure, need=need, store=store, hook=hook, say=say)
+    records: dict[str, Any] = {k: cal.records.get(k) for k in need}
     if records["reference"] is None:
         say(
             "calibration: no reference record: BRDF and V are stored as NaN "

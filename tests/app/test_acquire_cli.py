@@ -100,7 +100,9 @@ def paper10(calibrated_store, tmp_path_factory) -> tuple[Path, subprocess.Comple
 def test_simulated_paper_10deg_stores_calibrated_points(paper10):
     out, r = paper10
     assert "136 points, 136 reachable" in r.stdout  # the dry run
-    assert "calibration: stored dark" in r.stdout  # the store's records are used
+    # the store's records are used (the calibration service's one line)
+    assert "calibration at acceptance 10 deg: reused dark of" in r.stdout
+    assert "reference of" in r.stdout and "measured dark" not in r.stdout
     i = info(out)
     assert i["completed"] == i["planned"] == 136 and i["duplicates"] == 0
     assert i["status"] == "success" and i["calibration"] == ["dark", "reference"]
@@ -273,7 +275,8 @@ def test_simulated_without_records_calibrates_and_says_so(tmp_path):
         capture_output=True, text=True, timeout=60,
     )  # fmt: skip
     assert r.returncode == 0, r.stderr
-    assert "measuring them" in r.stdout and "saved in" in r.stdout
+    assert "measuring them" in r.stdout
+    assert "measured dark, reference (acceptance" in r.stdout and "saved in" in r.stdout
     assert len(list((env_root / "calibrations").rglob("*.json"))) == 2
     s = read_session(tmp_path / "q.h5")
     assert sorted(s.calibration) == ["dark", "reference"]
