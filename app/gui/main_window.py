@@ -450,6 +450,8 @@ class MainWindow(QMainWindow):
             stop, self._stop_on_connect = self._stop_on_connect, None
             if stop is not None:  # pressed while connecting: made safe before anything else
                 self._halt(stop[1], emergency=stop[0] == "emergency")
+            else:
+                self.state_label.setText(f"  idle: connected to {self.link.name}")
             self._update_controls()
             self._load_calibration_records()
             if stop is None:
@@ -458,6 +460,7 @@ class MainWindow(QMainWindow):
         def failed(exc: BaseException) -> None:
             self._connecting = False
             self._stop_on_connect = None
+            self.state_label.setText("  idle: not connected")
             self.instrument_panel.conn_state.setText("not connected")
             where = config_path or "simulated instrument"
             title = "Config error" if isinstance(exc, InputError) else "Cannot connect"

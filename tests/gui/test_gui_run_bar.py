@@ -1,0 +1,48 @@
+"""The run bar says what is true (issue 24): connected is not "connecting…"; during a
+Calibration-tab step Abort is on and Start off (and does nothing); after the step Start is back;
+a replay after a run shows the replay, not the run's "done"."""
+
+from __future__ import annotations
+
+from PySide6.QtCore import Qt
+
+from tests.gui.conftest import connect_simulated
+from tests.gui.sessions import record_session
+
+
+def test_the_run_bar_during_a_calibration_step(qtbot, window, messages):
+    w = window
+    connect_simulated(qtbot, w)
+    qtbot.waitUntil(lambda: "idle: connected to simulated" in w.state_label.text(), timeout=2_000)
+    assert w.act_start.isEnabled()
+    w.calibration_panel.buttons["dark"].click()
+    assert w.phase() == "calibrating"
+    assert w.act_abort.isEnabled() and w.act_pause.isEnabled()
+    assert not w.act_start.isEnabled()
+    assert not w.calibration_panel.buttons["reference"].isEnabled()
+    qtbot.keyClick(w, Qt.Key.Key_F5)  # Start: disabled, and the window refuses it too
+    w.start_run()
+    assert w.run is None and w._preparing is None
+    w._update_progress()
+    assert w.state_label.text().strip() == "calibrating: calibration dark"
+    qtbot.waitUntil(lambda: "done" in w.calibration_panel.results["dark"].text(), timeout=10_000)
+    qtbot.waitUntil(w.act_start.isEnabled, timeout=2_000)
+    assert w.phase() == "idle" and w.run is None
+    assert not messages, messages.texts()
+
+
+def test_a_replay_after_a_run_shows_the_replay(qtbot, window, tmp_path):
+    w = window
+    connect_simulated(qtbot, w)
+    w.plan_panel.select_builtin("paper@10")
+    w.start_run()
+    qtbot.waitUntil(lambda: w.last_stop is not None and w.run_closed, timeout=30_000)
+    w._update_progress()
+    assert w.state_label.text().strip().startswith("done: ")
+    path = record_session(tmp_path / "other.h5", "paper@5")
+    w.open_session(path)
+    qtbot.waitUntil(lambda: w.mode == "replay" and w.source is not None, timeout=10_000)
+    n = len(w.source)
+    qtbot.wait(200)  # a few ticks of the run bar
+    assert w.state_label.text().strip() == f"replay: {n} of {n} points"
+    assert "done" not in w.state_label.text()
