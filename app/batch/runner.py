@@ -17,7 +17,6 @@ import csv
 import hashlib
 import io
 import json
-import os
 import sys
 from dataclasses import dataclass, field
 from pathlib import Path
@@ -26,6 +25,7 @@ from app import __version__
 from app.batch.inputs import BatchInput, expand
 from app.batch.tasks import SESSION_SUFFIXES, EstimateResult, EstimateTask, run_estimates
 from common import files
+from common.atomic import write_atomic
 
 SUMMARY_FIELDS = (
     "input",
@@ -86,9 +86,8 @@ def read_input(path: Path) -> bytes:
 
 
 def _write_atomic(path: Path, data: bytes) -> None:
-    tmp = path.with_name(f".{path.name}.part")
-    tmp.write_bytes(data)
-    os.replace(tmp, path)
+    """A temporary file beside ``path``, fsynced and renamed (common/atomic.py)."""
+    write_atomic(path, data)
 
 
 def _figures(report: dict) -> dict:

@@ -52,6 +52,13 @@ def register(sub: argparse._SubParsersAction) -> None:
 
 
 def run(args: argparse.Namespace) -> int:
+    """--out is written atomically, and never over the input (common/atomic.py)."""
+    from common.atomic import run_with_outputs
+
+    return run_with_outputs(args, {"out": "--out"}, [args.input], _run)
+
+
+def _run(args: argparse.Namespace) -> int:
     if not (np.isfinite(args.scale) and args.scale > 0):
         raise InputError(f"--scale: {args.scale!r} must be a positive number")
     if args.columns is None:
@@ -79,7 +86,7 @@ def run(args: argparse.Namespace) -> int:
         raise InputError(f"{args.out}: cannot write ({exc.strerror})") from None
     print(
         f"{args.input}: {table.value.size} samples, grid step {s:.10g}°, "
-        f"{np.unique(table.phi_i).size} incidence angles -> {args.out}"
+        f"{np.unique(table.phi_i).size} incidence angles -> {args.final_outputs['out']}"
     )
     return 0
 

@@ -106,9 +106,16 @@ def run(args: argparse.Namespace) -> int:
     before the one-line message that says what is wrong (or are harmless), never instead."""
     import warnings
 
+    from common.atomic import run_with_outputs
+
     with np.errstate(all="ignore"), warnings.catch_warnings():
         warnings.simplefilter("ignore", RuntimeWarning)
-        return _run(args)
+        # the profile (or structure), the report and the plot: written all or none, each
+        # atomically (common/atomic.py); an output that names the input is refused
+        return run_with_outputs(args, _OUTPUTS, [args.brdf], _run)
+
+
+_OUTPUTS = {"out": "--out", "report": "--report", "plot": "--plot"}
 
 
 def _run(args: argparse.Namespace) -> int:
@@ -196,7 +203,9 @@ def _run(args: argparse.Namespace) -> int:
             else:
                 plot_estimate(args.plot, prof, occ, phi, grid, est.model)
         except (OSError, ValueError) as exc:
-            raise InputError(f"{args.plot}: cannot write the plot ({exc})") from None
+            from common.atomic import describe
+
+            raise InputError(f"{args.plot}: cannot write the plot ({describe(exc)})") from None
     lobe = report["lobe_relative_l2"]
     print(
         f"{est.regime} regime: {prof.n_facets} facets, residual max {report['residual_max']:.3g} "

@@ -54,6 +54,13 @@ def register(sub: argparse._SubParsersAction) -> None:
 
 
 def run(args: argparse.Namespace) -> int:
+    """The outputs (--out, --plot) are written atomically, all or none (common/atomic.py)."""
+    from common.atomic import run_with_outputs
+
+    return run_with_outputs(args, {"out": "--out", "plot": "--plot"}, [args.profile], _run)
+
+
+def _run(args: argparse.Namespace) -> int:
     try:
         g = check_step(args.step_deg)
     except InputError as exc:

@@ -78,6 +78,14 @@ def register(sub: argparse._SubParsersAction) -> None:
 
 
 def run(args: argparse.Namespace) -> int:
+    """--out and --compare are written atomically, all or none (common/atomic.py)."""
+    from common.atomic import run_with_outputs
+
+    outputs = {"out": "--out", "compare": "--compare"}
+    return run_with_outputs(args, outputs, [args.heightfield], _run)
+
+
+def _run(args: argparse.Namespace) -> int:
     try:
         check_step(args.step_deg)
     except InputError as exc:

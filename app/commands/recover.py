@@ -17,6 +17,7 @@ from pathlib import Path
 
 from app.session.lock import SessionLock
 from app.session.recovery import RecoveryReport, recover_session
+from common.atomic import describe
 from estimation.errors import InputError
 
 
@@ -61,12 +62,16 @@ def recover_in_place(session: Path) -> tuple[RecoveryReport, Path]:
     # the original is kept under a second name first, then the copy takes the session's name
     # in one rename: at every moment SESSION.h5 exists (a kill between the steps leaves the
     # original in place, and the next resume recovers it again)
-    kept.unlink(missing_ok=True)
     try:
-        os.link(session, kept)
-    except OSError:  # a file system without hard links
-        shutil.copyfile(session, kept)
-    os.replace(tmp, session)
+        kept.unlink(missing_ok=True)
+        try:
+            os.link(session, kept)
+        except OSError:  # a file system without hard links
+            shutil.copyfile(session, kept)
+        os.replace(tmp, session)
+    except OSError as exc:
+        tmp.unlink(missing_ok=True)
+        raise InputError(f"{session}: cannot replace it in place ({describe(exc)})") from None
     return report, kept
 
 

@@ -9,6 +9,7 @@ NaN time or signal) or that point outside the plan are dropped.
 
 from __future__ import annotations
 
+import io
 import os
 import shutil
 import tempfile
@@ -21,6 +22,7 @@ from app.session.layout import LIBVER
 from app.session.reader import Session, _read, check_session_file, check_version
 from app.session.superblock import clear_consistency_flags, read_superblock
 from app.session.writer import write_session
+from common.atomic import Outputs
 from estimation.errors import InputError
 
 
@@ -79,7 +81,11 @@ def recover_session(src: str | Path, dst: str | Path) -> RecoveryReport:
         why += f", file was {padded} bytes short"
     reason = f"{s.exit_reason}; {why}" if s.exit_reason else why
     s.log.append((os.path.getmtime(src), "warning", why))
-    tmp = dst.with_name(dst.name + ".tmp")
-    write_session(s, tmp, exit_status=status, exit_reason=reason)
-    os.replace(tmp, dst)
+    # atomically (common/atomic.py): a temporary file beside dst, fsynced and renamed; on a
+    # read-only or full file system one line and no temporary file left behind. The file is
+    # made in memory first: HDF5 writing onto a full disk fails in its destructors (a crash)
+    image = io.BytesIO()
+    write_session(s, image, exit_status=status, exit_reason=reason)
+    with Outputs([src]) as out:
+        out.write_bytes(dst, image.getvalue(), "--out")
     return RecoveryReport(str(src), str(dst), len(s.points), len(s.log), padded, tuple(s.notes))

@@ -508,8 +508,10 @@ class SessionWriter:
 def write_session(
     s: Session, path: str | Path, *, exit_status: str | None = None, exit_reason: str | None = None
 ) -> None:
-    """Write a whole :class:`Session` into a new, closed file at ``path`` (resume, recovery)."""
-    p = Path(path)
+    """Write a whole :class:`Session` into a new, closed file at ``path`` (resume, recovery),
+    or into a binary file object (``io.BytesIO``: the file's image in memory, for a caller that
+    writes it out atomically)."""
+    p = path if hasattr(path, "write") else Path(path)
     sample, profile = dict(s.sample), s.sample_profile
     if profile is None and isinstance(sample.get("profile"), str) and sample["profile"]:
         profile = profile_record(sample["profile"])  # a format-1 session named its path
