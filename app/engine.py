@@ -6,7 +6,8 @@ prepared) is kept: the run then ends at its first checkpoint, before the lamp is
 
 Per point: move (``Goniometer.move`` returns the measured angles), settle (``settle_s``), read
 (``Detector.read(n_average)``), dark subtraction (``dark_a``), lamp check, publish. Pause, resume
-and abort act at point boundaries (abort also cuts a settle wait or a pause short). Abort switches
+and abort act at point boundaries (abort also cuts a settle wait, a pause or a move in progress
+short: a long move is not waited for). Abort switches
 the lamp off and parks the arms; any device error is a *safe stop*: lamp off, motion halted
 (``Goniometer.stop``), no parking, and the stop document carries the one-line reason.
 
@@ -64,6 +65,7 @@ from app.plans.model import Plan, PlanPoint
 from app.plans.ordering import order_points
 from drivers.base import Detector, Goniometer, LightSource, check_lamp
 from drivers.errors import DeviceError
+from drivers.goniometer import MoveAborted
 
 log = logging.getLogger(__name__)
 
@@ -262,6 +264,8 @@ class RunEngine:
         self._done = 0
         self._t_start = math.nan
         self._t_end = math.nan  # the run's end: the elapsed time stops there
+        self._in_move = False  # the worker waits in a goniometer move
+        self._cut = False  # an abort cut the move in progress short (gonio.stop)
         self._paused_s = 0.0  # time spent paused (not counted as elapsed)
         self._pause_t0 = math.nan  # when the present pause began
         self.stop_doc: StopDoc | None = None
@@ -424,6 +428,7 @@ class RunEngine:
     def abort(self, reason: str = "aborted by the user") -> None:
         """Stop at the next point boundary: lamp off, arms parked, exit status ``aborted``.
         Before :meth:`start` the abort is kept: the run ends at its first checkpoint."""
+        cut = False
         with self._lock:
             if self._state == "idle" and self._abort_reason is None:
                 self._abort_reason = reason
@@ -431,6 +436,27 @@ class RunEngine:
                 self._abort_reason = reason
                 self._state = "aborting"
                 self._wake.notify_all()
+                cut = self._in_move and not self._cut and not self._no_park
+                self._cut = self._cut or cut
+        if cut:  # a long move is not waited for: cut short, then lamp off and park
+            threading.Thread(target=self._cut_move, name="abort-cut", daemon=True).start()
+
+    def _cut_move(self) -> None:
+        try:
+            self.gonio.stop()
+        except Exception as exc:  # the worker's own end handles the devices
+            log.error("abort: goniometer stop failed: %s", exc)
+
+    def move(self, targets: Mapping[str, float], **kw: Any) -> Mapping[str, float]:
+        """A goniometer move of this engine's worker (plans and procedures): an abort cuts
+        it short (the engine then switches the lamp off and parks)."""
+        with self._lock:
+            self._in_move = True
+        try:
+            return self.gonio.move(targets, **kw)
+        finally:
+            with self._lock:
+                self._in_move = False
 
     @property
     def abort_requested(self) -> str | None:
@@ -606,9 +632,14 @@ class RunEngine:
         except DeviceError as exc:
             with self._lock:
                 emergency = self._no_park and self._abort_reason is not None
+                cut = self._cut and isinstance(exc, MoveAborted)
             if emergency:  # the move the emergency stop cut short (MoveAborted): not a fault
                 log.info("emergency stop ended %s", one_line(exc))
                 self._finish_devices(park=False)
+                return "aborted", str(self._abort_reason)
+            if cut:  # the move an abort cut short: lamp off, then park
+                self._on_abort()
+                self._finish_devices(park=True)
                 return "aborted", str(self._abort_reason)
             self._safe_stop()
             return "failed", one_line(exc)
@@ -804,7 +835,7 @@ class RunEngine:
         s = self.settings
         axes = tuple(self.gonio.axes)
         targets = {k: v for k, v in point_targets(p).items() if k in axes}
-        measured = self.gonio.move(targets, timeout_s=s.move_timeout_s)
+        measured = self.move(targets, timeout_s=s.move_timeout_s)
         missing = [k for k in targets if k not in measured]
         if missing:
             raise DeviceError("goniometer", f"move returned no measured angle for {missing}")

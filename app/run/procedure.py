@@ -58,6 +58,8 @@ class _Checked:
 
         def checked(*args: Any, **kw: Any) -> Any:
             self._engine._checkpoint()
+            if name == "move" and self._device is self._engine.gonio:
+                return self._engine.move(*args, **kw)  # an abort cuts it short
             return attr(*args, **kw)
 
         return checked

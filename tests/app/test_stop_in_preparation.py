@@ -157,3 +157,43 @@ def test_ctrl_c_while_acquire_prepares(tmp_path):
     assert "run success" not in rest and "points measured" not in rest
     assert not out.exists()
     assert took < 5.0  # the step ends at its next device command, then the process
+
+
+def test_abort_at_real_speed_cuts_the_move_short():
+    """Real servo speed: an abort during a calibration step's move (lamp on) does not wait for
+    the move's end: the move is cut, the lamp is off at once (read back from the emulated
+    controller), then the arms are parked."""
+    with SimulatedInstrument(speed="real", acceptance_deg=2.0) as inst:
+        hook = StepHook()
+        engines: list = []
+        errors: list = []
+
+        def step():
+            try:
+                run_procedure(
+                    inst, "reference", P.run_reference, hook=hook, on_engine=engines.append
+                )
+            except ProcedureAborted as exc:
+                errors.append(exc)
+
+        t = threading.Thread(target=step)
+        t.start()
+        deadline = time.monotonic() + 30
+        while time.monotonic() < deadline:
+            if inst.devices.lamp.is_on and engines and engines[0]._in_move:
+                break
+            time.sleep(0.002)
+        else:
+            pytest.fail("no move with the lamp on was seen")
+        t0 = time.monotonic()
+        hook.abort("operator pressed Abort")
+        while inst.devices.lamp.is_on and time.monotonic() - t0 < 2:
+            time.sleep(0.002)
+        lamp_off_s = time.monotonic() - t0
+        t.join(20)
+        assert lamp_off_s < 0.5, f"lamp off {lamp_off_s:.2f} s after the abort"
+        assert errors and engines[0].stop_doc.exit_status == "aborted"
+        assert inst.devices.lamp.is_on is False
+        pos = inst.gonio.positions()  # parked after the cut move (an abort parks)
+        assert pos["light"] == pytest.approx(20.0, abs=0.5)
+        assert pos["detector"] == pytest.approx(160.0, abs=0.5)
