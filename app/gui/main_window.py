@@ -470,7 +470,7 @@ class MainWindow(QMainWindow):
         self.tasks.submit(make, done, failed)
 
     def disconnect_instrument(self) -> None:
-        if self.link is None or (self.run is not None and self.run.active):
+        if self.link is None or self.phase() in ("calibrating", "preparing", "running", "paused"):
             return
         link, self.link = self.link, None
         self.run = None
@@ -1222,6 +1222,10 @@ class MainWindow(QMainWindow):
             self.save_settings()
         except Exception as exc:
             log.warning("settings not saved: %s", exc)
+        if self._procedure is not None:  # a calibration step: ended (lamp off), not stored
+            self._procedure.abort("the application is closing")
+        if self._preparing is not None:  # a run's preparation: no run starts
+            self._preparing.abort("the application is closing")
         if self.run is not None:
             if self.run.active:
                 self.run.abort("the application is closing")

@@ -270,3 +270,22 @@ def test_stop_while_replaying(qtbot, window, action, recorded):
     assert lamp_off(inst)
     w._update_progress()
     assert "aborted" in w.state_label.text()
+
+
+def test_closing_the_window_while_a_run_is_prepared(qtbot, window):
+    """Quit during the preparation's reference (lamp on): the step ends, no run starts, no
+    session is written, and the window closes without waiting for a whole calibration."""
+    w = window
+    connect_simulated(qtbot, w)
+    inst = w.link.instrument
+    w.plan_panel.select_builtin("paper@2")
+    w.start_run()
+    lamp = inst.devices.lamp  # the emulated controller (the instrument closes with the window)
+    qtbot.waitUntil(lambda: lamp.is_on, timeout=10_000)
+    t0 = time.monotonic()
+    w.shutdown()
+    assert time.monotonic() - t0 < 10.0
+    assert lamp.is_on is False
+    assert w.run is None
+    assert not (w.session_dir.exists() and list(w.session_dir.glob("*.h5")))
+    assert CalibrationStore().latest("reference", inst.name) is None
