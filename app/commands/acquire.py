@@ -165,14 +165,10 @@ def _step(plan: Plan) -> float:
 
 
 def _simulated(args: argparse.Namespace, step: float, meta: dict[str, Any] | None = None):
-    from drivers.sim.instrument import SimulatedInstrument
-    from drivers.sim.serve import DEFAULT_SAMPLE, load_sample
+    from app.run.factory import build_instrument
 
     m = meta or {}
     sample_path = args.sample or (Path(m["sample_profile"]) if m.get("sample_profile") else None)
-    if sample_path is None:
-        sample_path = DEFAULT_SAMPLE
-    profile, name = load_sample(sample_path)
     acceptance = step if math.isfinite(step) else 1.0
     zero = m.get("zero_error_deg")
     if args.zero_error is not None:
@@ -180,17 +176,16 @@ def _simulated(args: argparse.Namespace, step: float, meta: dict[str, Any] | Non
     noise = args.noise if args.noise is not None else m.get("noise_rel")
     if noise is not None and not 0 <= noise < 1:
         raise InputError(f"--noise: must be in [0, 1), not {noise}")
-    inst = SimulatedInstrument(
-        profile,
+    inst = build_instrument(
+        backend="simulated",
+        sample=sample_path,
         speed=args.speed or m.get("speed") or "fast",
         noise_rel=noise,
         zero_error_deg=zero,
         acceptance_deg=acceptance,
         seed=args.seed if args.seed is not None else m.get("seed"),
-        sample_name=name,
-        sample_path=sample_path,
     )
-    return inst, name, inst.session_metadata()
+    return inst, inst.sample_name, inst.session_metadata()
 
 
 def _hardware(config_path: Path | None, config_text: str = ""):

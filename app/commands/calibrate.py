@@ -77,25 +77,23 @@ NEEDS_ACCEPTANCE = ("reference", "mirror-zero", "direct-beam", "all")
 
 
 def _instrument(args: argparse.Namespace) -> Any:
-    if args.simulated:
-        from drivers.sim.instrument import SimulatedInstrument
+    from app.run.factory import build_instrument
 
+    if args.simulated:
         if args.noise is not None and not 0 <= args.noise < 1:
             raise InputError(f"--noise: must be in [0, 1), not {args.noise}")
         zero = None
         if args.zero_error is not None:
             zero = {"light": args.zero_error[0], "detector": args.zero_error[1]}
-        return SimulatedInstrument(
-            None,
+        return build_instrument(
+            backend="simulated",
             speed=args.speed,
             noise_rel=args.noise,
             zero_error_deg=zero,
             acceptance_deg=args.acceptance_deg,
             seed=args.seed,
         )
-    from app.instrument import open_instrument
-
-    return open_instrument(args.config)
+    return build_instrument(args.config)
 
 
 def _answer_flag(message: str) -> str:

@@ -26,8 +26,7 @@ from PySide6.QtCore import QObject, Signal
 from app.documents import Document
 from app.engine import RunEngine, RunSettings
 from app.plans import Limits, MotionParams, Plan
-from app.run.commands import DeviceCommands, SafeResult
-from drivers.base import LampStatus
+from app.run.commands import DeviceCommands, LampStatus, SafeResult
 
 log = logging.getLogger(__name__)
 

@@ -158,7 +158,7 @@ class InstrumentPanel(QWidget):
         if isinstance(errs, str):
             self._error(self.servo_errors, errs)
         elif errs:
-            from drivers.goniometer import describe_hardware_error
+            from app.run.commands import describe_hardware_error
 
             self._error(
                 self.servo_errors,

@@ -78,36 +78,13 @@ ORGANISATION = "microbrdf"
 def default_instrument_factory(
     simulated: bool, config_path: str, sample: str | Path | None = None
 ) -> Any:
-    """A connected instrument: :class:`drivers.sim.instrument.SimulatedInstrument` (with the
-    config's tables when a path is given; ``sample``: the profile CSV in its beam, None: the
-    bundled one) or :class:`app.instrument.Instrument` from the config file."""
-    from app.instrument import Instrument
+    """A connected instrument from the one factory (:func:`app.run.factory.build_instrument`):
+    the simulated one (with the config's tables when a path is given; ``sample``: the profile
+    CSV in its beam, None: the bundled one) or the hardware of the config file."""
+    from app.run.factory import build_instrument
 
-    if simulated:  # the simulator is imported only when it is chosen
-        from drivers.sim.instrument import SimulatedInstrument
-        from drivers.sim.serve import DEFAULT_SAMPLE, load_sample
-
-        profile, name = load_sample(sample)
-        base = None
-        if config_path:
-            from app.config import read_toml
-
-            base = read_toml(config_path)
-        inst = SimulatedInstrument(
-            profile, base=base, sample_name=name, sample_path=sample or DEFAULT_SAMPLE
-        )
-    else:
-        if not config_path:
-            raise InputError("instrument: choose a config file (or the simulated instrument)")
-        from app.config import load_config
-
-        inst = Instrument(load_config(config_path))
-    try:
-        inst.connect()
-    except Exception:
-        inst.close()
-        raise
-    return inst
+    backend = "simulated" if simulated else "hardware"
+    return build_instrument(config_path or None, backend, sample=sample, connect=True)
 
 
 def default_size(screen) -> tuple[int, int]:
@@ -1138,9 +1115,9 @@ class MainWindow(QMainWindow):
         name = self.link.name if self.link is not None else None
 
         def work():
-            from calibration.records import CalibrationStore
+            from app.run.calibrations import stored_records
 
-            return CalibrationStore().list(instrument=name)
+            return stored_records(name)
 
         self.tasks.submit(
             work,
@@ -1171,7 +1148,6 @@ class MainWindow(QMainWindow):
 
         def work():
             from app.run.calibrations import calibrate
-            from calibration.records import CalibrationStore
 
             if plan is not None:
                 inst.prepare_for(plan)
@@ -1180,8 +1156,8 @@ class MainWindow(QMainWindow):
             # hook the run bar's Pause / Abort / EMERGENCY STOP act on
             with hook.active(inst):
                 cal = calibrate(
-                    inst, measure=[kind], store=CalibrationStore(), params={"prompt": prompt},
-                    hook=hook, say=log.info, unattended=False,
+                    inst, measure=[kind], params={"prompt": prompt}, hook=hook, say=log.info,
+                    unattended=False,
                 )  # fmt: skip
             return cal.records[kind], cal.paths[kind]
 

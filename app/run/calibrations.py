@@ -74,6 +74,14 @@ class MemoryStore:
         return found[-1] if found else None
 
 
+def stored_records(instrument_name: str | None, store: Any = None) -> list[Any]:
+    """Every stored record of an instrument, oldest first (the GUI's Calibration table)."""
+    from calibration.records import CalibrationStore
+
+    store = store if store is not None else CalibrationStore()
+    return store.list(instrument=instrument_name)
+
+
 def _acceptance_now(instrument: Any, given: float | None) -> float | None:
     v = given if given is not None else getattr(instrument, "acceptance_deg", None)
     try:

@@ -33,6 +33,13 @@ from app.plans.model import points_plan
 from common.errors import InputError
 from drivers.base import LampStatus
 from drivers.errors import DeviceError
+from drivers.goniometer import describe_hardware_error
+
+#: what the GUI shows of the devices (it imports no driver: the engine's commands are its
+#: only way to them)
+__all__ = [
+    "DeviceCommands", "CommandEngine", "LampStatus", "SafeResult", "describe_hardware_error",
+]  # fmt: skip
 
 log = logging.getLogger(__name__)
 
