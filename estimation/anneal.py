@@ -16,6 +16,7 @@ from __future__ import annotations
 import numpy as np
 
 from estimation import budget as work
+from estimation import linalg
 from estimation.forward import visible_measure
 from estimation.join import vertices_of
 from estimation.profile import Profile
@@ -41,8 +42,8 @@ def order_cost(order, vectors, V, mask, step_deg, norm_v: float | None = None) -
     v = vertices_of(order, vectors)
     Vm = visible_measure(Profile(v[:, 0], v[:, 1]), step_deg)
     if norm_v is None:
-        norm_v = np.linalg.norm(V[mask])
-    return float(np.linalg.norm((Vm - V)[mask]) / norm_v)
+        norm_v = linalg.norm(V[mask])
+    return linalg.norm((Vm - V)[mask]) / norm_v
 
 
 def anneal_order(
@@ -55,7 +56,7 @@ def anneal_order(
     rng = np.random.default_rng(seed)
     order = list(order0)
     n = len(order)
-    norm_v = np.linalg.norm(Vz[mask])
+    norm_v = linalg.norm(Vz[mask])
     cost = order_cost(order, vectors, Vz, mask, step_deg, norm_v)
     best, best_cost = list(order), cost
     if n < 2 or steps < 1:

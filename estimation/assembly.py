@@ -40,6 +40,7 @@ import numpy as np
 from scipy.optimize import linear_sum_assignment
 from scipy.stats import chi2 as chi2_dist
 
+from estimation import budget as work
 from estimation.csvio import BrdfTable
 from estimation.errors import InputError
 from estimation.estimator import Estimate, EstimateOptions, estimate_profile
@@ -147,7 +148,7 @@ class PlaneEstimates:
                 for t, e in zip(self.thetas, self.estimates, strict=True)
             ],
             "notes": list(self.notes),
-            "timings_s": dict(self.timings),
+            "timings": work.timings_report(self.timings, sum(self.timings.values())),
         }
 
 

@@ -6,9 +6,11 @@ regime's iterations) counts *work*: forward-model evaluations weighted by their 
 nodes. A time budget in seconds is turned into work units once, with a fixed rate measured on the
 project's reference machine (docs/benchmarks.md), never with a clock reading.
 
-The wall clock is kept only as an outer guard: when it fires (a machine several times slower than
+The wall clock is kept only as an outer guard: when it fires (a machine many times slower than
 the reference, or heavily loaded) the estimate stops early and its report says so, because that
-output may then differ from run to run.
+output may then differ from run to run. Its default, :data:`GUARD_FACTOR` times the time budget,
+is far above what the counted work takes on a slow and loaded machine (the worst measured,
+docs/benchmarks.md: 1.8× the budget with two CPU hogs), so that it fires in no normal use.
 
 Units: one unit is about one microsecond of the reference machine's work. A forward model of N
 facets on a grid of G directions costs ``forward_cost(N, G)`` = 20 + N·G/180 units (measured:
@@ -28,6 +30,10 @@ UNITS_PER_SECOND = 1.0e6
 #: (Python overhead, least-squares linear algebra), so that the reference machine finishes well
 #: inside the budget and the wall-clock guard does not fire.
 WORK_SHARE = 0.6
+#: The default wall-clock guard, in time budgets: ≥ 5× the worst wall time of the counted work
+#: measured (a 20 s budget took up to 36 s under two CPU hogs on the 2-core reference machine,
+#: including the first run's compilation of the kernels)
+GUARD_FACTOR = 10.0
 #: Fixed cost of one forward-model call, and facet-directions per unit.
 _CALL_UNITS = 20.0
 _FACET_DIRECTIONS_PER_UNIT = 180.0
@@ -57,7 +63,7 @@ class WorkBudget:
 
     ``seconds``: the user's time budget (``--time-budget``); the work limit is
     ``seconds × UNITS_PER_SECOND × WORK_SHARE``. ``guard_s``: seconds after creation at which the
-    wall-clock guard fires (default: ``seconds``).
+    wall-clock guard fires (default: :data:`GUARD_FACTOR` × ``seconds``).
     """
 
     seconds: float
@@ -76,7 +82,12 @@ class WorkBudget:
     @property
     def guard_at(self) -> float:
         """perf_counter() value at which the wall-clock guard fires."""
-        return self._t0 + (self.seconds if self.guard_s is None else self.guard_s)
+        return self._t0 + self.guard_seconds
+
+    @property
+    def guard_seconds(self) -> float:
+        """Seconds from creation after which the wall-clock guard fires."""
+        return GUARD_FACTOR * self.seconds if self.guard_s is None else float(self.guard_s)
 
     def charge(self, units: float) -> None:
         self.used += float(units)
@@ -111,14 +122,55 @@ class WorkBudget:
         self._split_at = self.used
 
     def report(self) -> dict:
+        """What the work decided (the same on every machine); the wall time is in
+        :meth:`timings`."""
         return {
             "work_units": self.used,
             "work_limit": self.limit,
             "work_units_by_stage": dict(self.stages),
             "time_budget_s": self.seconds,
+            "wall_clock_guard_s": self.guard_seconds,
             "wall_clock_guard_fired": self.guard_fired,
-            "wall_s": time.perf_counter() - self._t0,
         }
+
+    def wall_s(self) -> float:
+        """Wall seconds since creation (a timing: machine and load dependent)."""
+        return time.perf_counter() - self._t0
+
+
+def timings_report(stages_s: dict, wall_s: float) -> dict:
+    """A report's ``timings`` section: wall seconds (in all and by stage), the machine and its
+    threads. The only part of a report that differs between machines, thread counts and load:
+    any comparison of two reports leaves it out (docs/estimator.md §10)."""
+    import os
+    import platform
+
+    try:
+        from numba import get_num_threads
+
+        numba_threads = int(get_num_threads())
+    except Exception:  # noqa: BLE001 - a report never fails on its timings
+        numba_threads = None
+    try:
+        from threadpoolctl import threadpool_info
+
+        blas = [
+            {k: i.get(k) for k in ("internal_api", "architecture", "num_threads")}
+            for i in threadpool_info()
+            if i.get("user_api") == "blas"
+        ]
+    except Exception:  # noqa: BLE001
+        blas = []
+    return {
+        "wall_s": float(wall_s),
+        "stages_s": {k: float(v) for k, v in stages_s.items()},
+        "machine": {
+            "processor": platform.processor() or platform.machine(),
+            "cpus": os.cpu_count(),
+            "numba_threads": numba_threads,
+            "blas": blas,
+        },
+    }
 
 
 _ACTIVE: contextvars.ContextVar[WorkBudget | None] = contextvars.ContextVar(

@@ -168,7 +168,7 @@ class Estimate:
                 "missing": self.missing_samples,
                 "grid": self.total_samples,
             },
-            "timings_s": self.timings,
+            "timings": work.timings_report(self.timings, self.timings.get("total", 0.0)),
             "work": self.work,
             "notes": self.notes,
         }
@@ -181,16 +181,16 @@ def estimate_profile(
 
     Deterministic: every stop counts work (estimation.budget) from ``options.time_budget_s``;
     the wall clock stops the estimate only when its outer guard (``options.guard_s``, default
-    the time budget) fires, and the estimate's ``work`` report and notes then say so."""
+    budget.GUARD_FACTOR × the time budget) fires, and the estimate's ``work`` report and notes
+    then say so."""
     opts = options or EstimateOptions()
     budget = WorkBudget(float(opts.time_budget_s), opts.guard_s)
     with work.active(budget):
         est = _estimate(V, step_deg, opts, budget)
     est.work = budget.report()
     if budget.guard_fired:
-        after = budget.seconds if budget.guard_s is None else budget.guard_s
         est.notes.append(
-            f"the wall-clock guard fired after {after:g} s (machine "
+            f"the wall-clock guard fired after {budget.guard_seconds:g} s (machine "
             "slow or loaded): the estimate stopped early and may differ from run to run"
         )
     return est

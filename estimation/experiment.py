@@ -183,8 +183,9 @@ def run_section(
     """Estimate one section from its V (with the noise and gaps asked for) and compare.
     ``normals_on_grid=False`` (the off-grid generator): a section counts as determined only if
     V also pins every normal inside its bin (normals_pinned). The estimator's work budget comes
-    from ``time_budget_s``; its wall-clock guard from ``guard_s`` (default 4× the budget, so
-    that on a loaded machine the table still depends on counted work only)."""
+    from ``time_budget_s``; its wall-clock guard from ``guard_s`` (default
+    estimation.budget.GUARD_FACTOR × the budget, so that on a loaded machine the table still
+    depends on counted work only)."""
     V = visible_measure(profile, step_deg)
     top = V.max()
     data = V.copy()
@@ -202,7 +203,7 @@ def run_section(
             step_deg,
             EstimateOptions(
                 time_budget_s=time_budget_s,
-                guard_s=4.0 * time_budget_s if guard_s is None else guard_s,
+                guard_s=guard_s,
                 noise_rel=None if noise == (0.0, 0.0) else noise[0],
                 noise_abs=None if noise == (0.0, 0.0) else noise[1] * top,
             ),

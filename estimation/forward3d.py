@@ -244,7 +244,10 @@ def triangles(hf: HeightField) -> Triangles:
 def plane_angles(normal: np.ndarray, theta_deg: float) -> tuple[np.ndarray, np.ndarray]:
     """In-plane angle alpha (degrees; NaN where n·e_θ ≤ 0: no bin) and tilt beta (radians)."""
     e_x, e_t, m_t = plane_basis(theta_deg)
-    a, b, c = normal @ e_x, normal @ e_t, normal @ m_t
+    # each a 3-term sum in a fixed order (a matrix product would run the CPU's BLAS kernel)
+    a, b, c = (
+        normal[:, 0] * e[0] + normal[:, 1] * e[1] + normal[:, 2] * e[2] for e in (e_x, e_t, m_t)
+    )
     alpha = np.where(b > 0, np.degrees(np.arctan2(b, a)), np.nan)
     return alpha, np.arcsin(np.clip(c, -1.0, 1.0))
 
@@ -294,8 +297,6 @@ def visible_measure3d(
     ``tilt_deg`` is the detector's out-of-plane acceptance T (default: the step s); ``samples``
     the lines per triangle and points per line of the area sampling (see module docstring).
     """
-    from numba import get_num_threads
-
     from estimation._kernels3d import visible3d
 
     theta = check_theta(theta_deg)
@@ -330,8 +331,23 @@ def visible_measure3d(
         n,
         n,
         N_BISECT,
-        max(1, 2 * get_num_threads()),
+        work_chunks(int(cand.size), d.shape[0]),
     )
+
+
+#: at most this many chunks of triangles (each with its own (G, G) partial sum), and at most this
+#: many bytes for all of them
+MAX_CHUNKS = 32
+CHUNK_BYTES = 256 * 2**20
+
+
+def work_chunks(n_triangles: int, g: int) -> int:
+    """The number of chunks :func:`visible_measure3d` splits its triangles into: a function of
+    the problem's size alone, never of the thread count, so that the partial sums (one per
+    chunk, each summed in triangle order, then added in chunk order) are the same on any
+    machine. Threads take the chunks as they come; 32 keep up to 32 cores busy."""
+    by_memory = max(1, CHUNK_BYTES // (8 * g * g))
+    return int(max(1, min(MAX_CHUNKS, by_memory, n_triangles // 64)))
 
 
 def brdf3d_factor(

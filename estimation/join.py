@@ -36,6 +36,8 @@ from dataclasses import dataclass, field
 
 import numpy as np
 
+from estimation import linalg
+
 
 @dataclass(frozen=True)
 class JoinFace:
@@ -126,9 +128,9 @@ def _search_joins_compiled(
     LH, lhoff = _rows([none if f.left_hp is None else f.left_hp for f in faces], 3)
     masks = np.arange(1 << n)
     bits = (masks[:, None] >> np.arange(n)[None, :]) & 1
-    sums = np.ascontiguousarray(bits @ (length[:, None] * unit))
+    sums = linalg.matmul(bits, length[:, None] * unit)  # order-fixed (estimation.linalg)
     npart = bits[:, part].sum(axis=1).astype(np.int64) if part.any() else np.zeros(1 << n, np.int64)
-    ray = np.ascontiguousarray((bits * part[None, :]) @ unit)
+    ray = linalg.matmul(bits * part[None, :], unit)
     fz = (
         unit,
         length,

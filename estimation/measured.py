@@ -26,6 +26,7 @@ from dataclasses import dataclass, field
 import numpy as np
 
 from estimation import budget as work
+from estimation import linalg
 from estimation.errors import InputError
 from estimation.estimator import EstimateOptions, estimate_profile, rough_pieces
 from estimation.forward import grid_directions, visible_measure
@@ -157,14 +158,15 @@ def lobe_misfit(model: np.ndarray, y: np.ndarray, mask: np.ndarray, phi: np.ndar
         if top > 0:
             lobe[i] = mask[i] & (y0[i] >= 0.01 * top)
     m, d = model[lobe], y0[lobe]
-    s = float(m @ d / (m @ m)) if m.size and float(m @ m) > 0 else 1.0
+    mm = linalg.dot(m, m)
+    s = linalg.dot(m, d) / mm if m.size and mm > 0 else 1.0
     per = {}
     for i in rows:
         sel = lobe[i]
         if sel.sum() == 0:
             continue
-        num = float(np.linalg.norm(s * model[i][sel] - y0[i][sel]))
-        per[f"{phi[i]:.10g}"] = num / max(float(np.linalg.norm(y0[i][sel])), 1e-300)
+        num = linalg.norm(s * model[i][sel] - y0[i][sel])
+        per[f"{phi[i]:.10g}"] = num / max(linalg.norm(y0[i][sel]), 1e-300)
     worst = max(per.values()) if per else 0.0
     return {"scale": s, "per_incidence": per, "worst": worst, "incidences": len(per)}
 
@@ -394,7 +396,7 @@ def _estimate(y, mask, top, step_deg, opts, budget) -> MeasuredEstimate:
         )
     if budget.guard_fired:
         flags.append(
-            f"the wall-clock guard ({budget.guard_at - budget._t0:g} s) stopped the estimate "
+            f"the wall-clock guard ({budget.guard_seconds:g} s) stopped the estimate "
             "before its work budget: this output may differ from run to run (a slow or loaded "
             "machine: --wall-guard raises it)"
         )
@@ -426,6 +428,10 @@ def _estimate(y, mask, top, step_deg, opts, budget) -> MeasuredEstimate:
             "noise_estimate": {"rel": rel, "abs": ab, "source": "data" if auto_noise else "user"},
             "flags": flags,
             "budget": budget.report(),
+            "timings": work.timings_report(
+                {**extra.get("timings", {}).get("stages_s", {}), "estimate": budget.wall_s()},
+                budget.wall_s(),
+            ),
         }
     )
     extra["notes"] = list(extra.get("notes", [])) + [
@@ -437,16 +443,18 @@ def _estimate(y, mask, top, step_deg, opts, budget) -> MeasuredEstimate:
 
 
 def _paper(v, step_deg, opts, auto_noise, rel, ab, K0, mask, budget):
-    """The paper's estimator on V, under what is left of this estimate's wall-clock guard
-    (``budget``'s); a guard that fires there is this estimate's, and the report says so."""
+    """The paper's estimator on V, with what is left of this estimate's work budget and under
+    what is left of its wall-clock guard; its work is charged to this budget, and a guard that
+    fires there is this estimate's (the report says so)."""
     eopts = EstimateOptions(
         noise_rel=None if auto_noise else rel,
         noise_abs=None if auto_noise else ab / float(np.median(K0[mask])),
         refine=opts.refine,
-        time_budget_s=opts.time_budget_s,
+        time_budget_s=max(budget.left(), 0.0) / (work.UNITS_PER_SECOND * work.WORK_SHARE),
         guard_s=max(1e-3, budget.guard_at - time.perf_counter()),
     )
     est = estimate_profile(v, step_deg, eopts)
+    budget.charge(est.work["work_units"])
     if est.work.get("wall_clock_guard_fired"):
         budget.guard_fired = True
     return est

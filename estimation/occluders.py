@@ -39,6 +39,9 @@ from dataclasses import dataclass, field
 import numpy as np
 from numba import njit
 
+from estimation import linalg
+from estimation.linalg import _qr_solve
+
 
 @dataclass(frozen=True)
 class GrazingLine:
@@ -80,14 +83,16 @@ def fit_occluder(lines, alpha_deg: float, side: str) -> tuple[np.ndarray, np.nda
 
 def _fit_rows(A: np.ndarray, y: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
     # the 2×2 normal equations in closed form (lstsq costs more than the fit for ~10 lines)
-    a11, a12, a22 = A[:, 0] @ A[:, 0], A[:, 0] @ A[:, 1], A[:, 1] @ A[:, 1]
-    b1, b2 = A[:, 0] @ y, A[:, 1] @ y
+    # (order-fixed sums: estimation.linalg)
+    a0, a1 = np.ascontiguousarray(A[:, 0]), np.ascontiguousarray(A[:, 1])
+    a11, a12, a22 = linalg.dot(a0, a0), linalg.dot(a0, a1), linalg.dot(a1, a1)
+    b1, b2 = linalg.dot(a0, y), linalg.dot(a1, y)
     det = a11 * a22 - a12 * a12
     if det > 1e-12 * max(a11 * a22, 1e-300):
         q = np.array([(a22 * b1 - a12 * b2) / det, (a11 * b2 - a12 * b1) / det])
     else:
-        q, *_ = np.linalg.lstsq(A, y, rcond=None)
-    return q, A @ q - y
+        q = linalg.lstsq(A, y)[0]
+    return q, a0 * q[0] + a1 * q[1] - y
 
 
 def successive_intersections(lines, alpha_deg: float, side: str) -> list[tuple[float, float]]:
@@ -120,7 +125,7 @@ def refine_alpha(
     M = np.stack([np.sin(phi), -np.cos(phi), sign * sig * np.cos(phi), sign * sig * np.sin(phi)], 1)
     scale = np.abs(M).max(axis=0)
     scale[scale == 0] = 1.0
-    _, sv, vt = np.linalg.svd(M / scale)
+    sv, vt = linalg.singular(M / scale)
     if sv[-2] < 1e-8 * sv[0]:
         return None  # the null space is not one-dimensional: alpha is not fixed by these lines
     if rtol is not None and sv[-1] > rtol * sv[0]:
@@ -179,7 +184,7 @@ def _fits(A, y, idx, m, tol):
             Am[k, 0] = A[idx[k], 0]
             Am[k, 1] = A[idx[k], 1]
             ym[k] = y[idx[k]]
-        q = np.linalg.lstsq(Am, ym)[0]
+        q, _ = _qr_solve(Am, ym, 2.220446049250313e-16 * max(m, 2))
         qx = q[0]
         qz = q[1]
     for k in range(m):

@@ -2,7 +2,8 @@
 
 Started from the paper's estimate (the join's order, lengths d(h) and normals), the lengths L_k
 and normal angles alpha_k are adjusted to minimise Σ w_n (V_model − V_data)² over the measured
-samples, with scipy.optimize.least_squares (trust-region reflective; dogbox for exact data). The
+samples, with estimation.lsq (bounded Levenberg–Marquardt on order-fixed linear algebra, so the
+same on every machine; it replaced scipy's least_squares, whose kernels the CPU picks). The
 normals stay inside
 their half-vector bins, [h − s/4, h + s/4] (a facet that left its bin would change which samples
 it feeds, a jump the local model cannot see). Weights w_n = 1/σ_n² from the noise model
@@ -20,11 +21,12 @@ from __future__ import annotations
 from dataclasses import dataclass
 
 import numpy as np
-from scipy.optimize import least_squares
 
 from estimation import budget as work
+from estimation import linalg
 from estimation._kernels import grid_visible, masked_rss
 from estimation.forward import grid_directions, visible_measure
+from estimation.lsq import least_squares_box
 from estimation.profile import Profile
 
 
@@ -189,31 +191,27 @@ def refine_profile(
         r = (Vm.ravel().take(sel) - data) / sigma
         if outside is not None:
             r = np.append(r, masked_rss(Vm, V, outside) / sigma0)
-        cost = float(r @ r)
+        cost = linalg.dot(r, r)
         if cost < best["cost"]:
             best["cost"], best["p"] = cost, q.copy()
         return r
 
     exact = floor == 0 and rel == 0
     # exact data must be matched to 1e-6 of max V: the default tolerances (1e-8 on the cost)
-    # stop short of that; give it tight ones and more evaluations (the deadline still bounds it)
+    # stop short of that; give it tight ones and more evaluations (the budget still bounds it),
+    # and a second start from where the first stopped (fresh damping) when it stopped short
     tols = {"ftol": 1e-15, "xtol": 1e-15, "gtol": 1e-15} if exact else {}
-    # exact data: dogbox first. Off-grid normals sit anywhere in their bins, often near a bound,
-    # where trf's reflective scaling shrinks its steps to a crawl (hundreds of evaluations short
-    # of 1e-6 where dogbox needs 4–9); trf from the same start when dogbox stops short (it does
-    # around some fillers)
-    methods = ("dogbox", "trf") if exact else ("trf",)
     done = None
-    for method in methods:
+    start = x0[free]
+    for _ in range(2 if exact else 1):
         try:
-            fit = least_squares(
+            fit = least_squares_box(
                 residual,
-                x0[free],
-                bounds=(lo[free], hi[free]),
-                x_scale="jac",
-                diff_step=(diff / np.maximum(np.abs(x0), 1e-12))[free],
+                start,
+                lo[free],
+                hi[free],
+                diff[free],
                 max_nfev=max_nfev * 3 if exact else max_nfev,
-                method=method,
                 **tols,
             )
         except _OutOfTime:
@@ -222,6 +220,7 @@ def refine_profile(
             done = fit
         if not exact or float(np.max(np.abs(fit.fun))) <= 1.0:  # r in units of 1e-6 of max V
             break
+        start = fit.x
     if done is not None and 2.0 * done.cost <= best["cost"] * (1 + 1e-12):
         fit = done
         q, jac, fun, ok, nfev = fit.x, fit.jac, fit.fun, bool(fit.success), int(fit.nfev)
@@ -240,17 +239,15 @@ def refine_profile(
     vstd = None
     if uncertainty and jac is not None:
         dof = max(data.size - int(free.sum()), 1)
-        chi2 = float(np.sum(fun**2)) / dof
-        try:
-            cov = np.zeros((2 * n, 2 * n))  # held parameters: known exactly
-            cov[np.ix_(free, free)] = np.linalg.pinv(jac.T @ jac) * (
-                chi2 if exact else max(chi2, 1.0)
-            )
-            Jv = _vertex_jacobian(p, is_face)
-            cv = Jv @ cov @ Jv.T
-            vstd = np.sqrt(np.clip(np.diag(cv), 0, None)).reshape(n + 1, 2)
-        except np.linalg.LinAlgError:
-            vstd = None
+        chi2 = linalg.dot(fun, fun) / dof
+        cov = np.zeros((2 * n, 2 * n))  # held parameters: known exactly
+        cov[np.ix_(free, free)] = linalg.pinv_sym(linalg.gram(jac)) * (
+            chi2 if exact else max(chi2, 1.0)
+        )
+        Jv = _vertex_jacobian(p, is_face)
+        var = np.sum(linalg.matmul(Jv, cov) * Jv, axis=1)  # diag(Jv cov Jvᵀ)
+        if np.all(np.isfinite(var)):
+            vstd = np.sqrt(np.clip(var, 0, None)).reshape(n + 1, 2)
     lengths = np.hypot(w[:, 0], w[:, 1])
     alphas = np.degrees(np.arctan2(w[:, 0], -w[:, 1]))
     return RefineResult(prof, lengths, alphas, Vm, float(np.sqrt(np.mean(r**2))), vstd, ok, nfev)

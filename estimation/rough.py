@@ -37,6 +37,7 @@ import numpy as np
 from scipy.ndimage import gaussian_filter1d
 
 from estimation import budget as work
+from estimation import linalg
 from estimation._kernels import lit_boundaries
 from estimation.errors import InputError
 from estimation.forward import grid_directions, visible_measure
@@ -150,15 +151,15 @@ def extrapolated_tails(
         return out
     fits = []
     A = np.stack([np.ones(po.size), -0.5 * po**2], 1)
-    coef, *_ = np.linalg.lstsq(A, yo, rcond=None)
+    coef = linalg.lstsq(A, yo)[0]
     if coef[1] > 0:
-        res = float(np.sum((A @ coef - yo) ** 2))
+        res = float(np.sum((linalg.matmul(A, coef) - yo) ** 2))
         fits.append((res, lambda q, c=coef: c[0] - 0.5 * c[1] * q**2))
     for a in np.geomspace(0.01, 2.0, 30):
         A = np.stack([np.ones(po.size), -np.log1p((po / a) ** 2)], 1)
-        coef, *_ = np.linalg.lstsq(A, yo, rcond=None)
+        coef = linalg.lstsq(A, yo)[0]
         if coef[1] > 0.5:  # a density that integrates
-            res = float(np.sum((A @ coef - yo) ** 2))
+            res = float(np.sum((linalg.matmul(A, coef) - yo) ** 2))
             fits.append((res, lambda q, c=coef, a=a: c[0] - c[1] * np.log1p((q / a) ** 2)))
     if not fits:
         return out
@@ -541,8 +542,6 @@ def _polish(fit, yz, mask, w, lam, K0, quantity, step_deg, opts, budget) -> None
     lengths), then the geometry is recomputed; a few rounds. This removes most of the scatter
     that the random placement of a bin's few facets leaves between incidence angles. Work is
     charged as one forward model per round."""
-    from scipy.optimize import nnls
-
     st = fit.structure
     g = yz.shape[0]
     ii, jj = np.nonzero(mask)
@@ -601,7 +600,7 @@ def _polish(fit, yz, mask, w, lam, K0, quantity, step_deg, opts, budget) -> None
             lam_r = POLISH_RIDGE * np.sqrt(max(float(np.sum(A * A)) / fs.size, 1e-300))
             Aa = np.vstack([A, lam_r * np.eye(fs.size)])
             ba = np.concatenate([rhs, lam_r * cur["L"][fs]])
-            sol, _ = nnls(Aa, ba, maxiter=50 * fs.size)
+            sol, _ = linalg.nnls(Aa, ba, maxiter=50 * fs.size)
             newL[fs] = sol
         newL = np.maximum(newL, 1e-6 * newL.max())
         # the geometry moves with the lengths: a step is taken only where it lowers the misfit

@@ -30,9 +30,9 @@ from __future__ import annotations
 from dataclasses import dataclass
 
 import numpy as np
-from scipy.optimize import nnls
 from scipy.special import erf, logsumexp
 
+from estimation import linalg
 from estimation.profile import Profile
 
 #: the fewest facets whose slopes are fitted as a density (fewer: the Gaussian law of σ)
@@ -101,7 +101,7 @@ def profile_slope_law(profile: Profile) -> SlopeLaw:
     big = 10.0 * np.sqrt(N_LEVELS)  # Σ w = 1, held firmly
     A = np.vstack([A, big * np.ones(N_WIDTHS)])
     b = np.concatenate([levels, [big]])
-    w, _ = nnls(A, b, maxiter=50 * N_WIDTHS)
+    w, _ = linalg.nnls(A, b, maxiter=50 * N_WIDTHS)
     keep = w > 1e-9 * w.sum()
     if not keep.any():
         return gaussian_law(sigma)

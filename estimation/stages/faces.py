@@ -13,6 +13,7 @@ from dataclasses import dataclass, field
 
 import numpy as np
 
+from estimation import linalg
 from estimation.faces import HalfVectorLine, half_vector_lines
 from estimation.occluders import (
     GrazingLine,
@@ -98,10 +99,12 @@ def _run_occluder(run, alpha, side, tol, store):
     phi = np.radians([g.phi_deg for g in run])
     A = np.stack([np.sin(phi), -np.cos(phi)], 1)
     rms = float(np.sqrt(np.mean(res**2)))
-    try:
-        cov = np.linalg.inv(A.T @ A)
-        std = float(np.sqrt(max(np.trace(cov), 0.0))) * max(rms, tol / 3)
-    except np.linalg.LinAlgError:
+    # trace of (AᵀA)⁻¹ for the 2 × 2 normal matrix, in closed form (order-fixed sums)
+    G = linalg.gram(A)
+    det = G[0, 0] * G[1, 1] - G[0, 1] * G[1, 0]
+    if det > 0 and np.isfinite(det):
+        std = float(np.sqrt(max((G[0, 0] + G[1, 1]) / det, 0.0))) * max(rms, tol / 3)
+    else:
         std = np.inf
     phis = [g.phi_deg for g in run]
     return Occluder(

@@ -11,6 +11,7 @@ from dataclasses import replace
 import numpy as np
 
 from estimation import budget as work
+from estimation import linalg
 from estimation._kernels import max_abs_diff, residuals_of, slide_scan
 from estimation.budget import WorkBudget
 from estimation.forward import grid_directions, visible_measure
@@ -175,10 +176,10 @@ def _collapse_fillers(prof: Profile, faces, order, step_deg) -> Profile:
                 np.array([np.sin(np.radians(f.alpha_deg)), -np.cos(np.radians(f.alpha_deg))])
                 for f in (fa, fb)
             )
-            M = np.stack([ea, eb], 1)
-            if abs(np.linalg.det(M)) < 1e-12:
+            t = linalg.solve2(np.stack([ea, eb], 1), B - A)  # A + ta·ea = B − tb·eb
+            if t is None:
                 continue
-            ta, tb = np.linalg.solve(M, B - A)  # A + ta·ea = B − tb·eb
+            ta, tb = t
             grow_a, grow_b = ta - fa.length, tb - fb.length
             tol = 1e-9 * max(fa.length, fb.length)
             if grow_a < -tol or grow_b < -tol:

@@ -37,7 +37,7 @@ def brdf_inputs(folder: Path, n: int, step: float = 2.0, seed: int = 1) -> list[
     return out
 
 
-WALL_CLOCK_KEYS = {"timings_s", "wall_s"}  # a report's wall-clock times
+WALL_CLOCK_KEYS = {"timings"}  # a report's wall-clock times (docs/estimator.md §10)
 
 
 def without_timings(obj):
