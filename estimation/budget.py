@@ -129,7 +129,6 @@ class WorkBudget:
             "work_limit": self.limit,
             "work_units_by_stage": dict(self.stages),
             "time_budget_s": self.seconds,
-            "wall_clock_guard_s": self.guard_seconds,
             "wall_clock_guard_fired": self.guard_fired,
         }
 
