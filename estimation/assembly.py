@@ -119,7 +119,7 @@ class PlaneEstimates:
         th = np.asarray(thetas, dtype=float).ravel()
         if th.size != len(estimates):
             raise InputError(f"{th.size} plane angles for {len(estimates)} estimates")
-        order = np.argsort(th)
+        order = np.argsort(th, kind="stable")
         th = th[order]
         _check_thetas(th)
         ests = [estimates[k] for k in order]
@@ -416,7 +416,7 @@ def dedupe(points, tol: float) -> np.ndarray:
     out: list[list[np.ndarray]] = []
     for p in P:
         for c in out:
-            if np.linalg.norm(np.mean(c, axis=0) - p) <= tol:
+            if float(np.hypot(*(np.mean(c, axis=0) - p))) <= tol:
                 c.append(p)
                 break
         else:
@@ -560,7 +560,7 @@ def assemble(
         use_v = method[k] == "vertices"
         lm, pts = (lm_vert, verts[k]) if use_v else (lm_occ, occ[k])
         d = [
-            np.linalg.norm(pts[i] + offsets[k] - lm.pos[j])
+            float(np.hypot(*(pts[i] + offsets[k] - lm.pos[j])))
             for j, mem in enumerate(lm.members)
             if len(mem) > 1
             for (p, i) in mem

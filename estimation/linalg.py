@@ -249,6 +249,22 @@ def solve_spd(S, g) -> np.ndarray | None:
     return x if ok else None
 
 
+def inv_spd(S) -> np.ndarray:
+    """The inverse of a symmetric positive definite matrix (Cholesky, column by column), or its
+    pseudo-inverse (:func:`pinv_sym`) when it is not positive definite."""
+    S = np.ascontiguousarray(S, float)
+    n = S.shape[0]
+    out = np.empty((n, n))
+    for j in range(n):
+        e = np.zeros(n)
+        e[j] = 1.0
+        x, ok = _cholesky_solve(S, e)
+        if not ok:
+            return pinv_sym(S)
+        out[:, j] = x
+    return 0.5 * (out + out.T)
+
+
 def solve2(M, r) -> np.ndarray | None:
     """x with M x = r for a 2 × 2 M (Cramer's rule); None when |det M| < 1e-12."""
     a, b, c, d = float(M[0][0]), float(M[0][1]), float(M[1][0]), float(M[1][1])

@@ -171,6 +171,75 @@ def lobe_misfit(model: np.ndarray, y: np.ndarray, mask: np.ndarray, phi: np.ndar
     return {"scale": s, "per_incidence": per, "worst": worst, "incidences": len(per)}
 
 
+def directional_albedo(prof: Profile, step_deg: float, n, scale: float, rho: float) -> np.ndarray:
+    """The estimate's directional albedo at every incidence φi of the grid: the share of the
+    incident flux that its facets send into the grid's directions, scale × Σ_j F(θd)·V(i, j)·
+    cos θd / (W sin φi) — the flatland ∫ f2 cos θo dθo, which the isotropic 3-D extension
+    keeps — plus the floor's albedo ρ. Geometry alone keeps the facets' share ≤ 1 (a mirror
+    sends what its lit length intercepts; what it cannot see leaves the model); a fitted scale
+    above 1 can break it."""
+    from estimation.fresnel import fresnel_reflectance
+
+    phi, _, _, _ = grid_directions(float(step_deg))
+    PI, PR = np.meshgrid(np.radians(phi), np.radians(phi), indexing="ij")
+    td = 0.5 * (PI - PR)
+    V = visible_measure(prof, step_deg)
+    flux = np.sum(fresnel_reflectance(td, n) * V * np.cos(td), axis=1)
+    return scale * flux / (prof.width * np.sin(np.radians(phi))) + rho
+
+
+#: off the lobe, a sample enters the log misfit only above this many σ of its noise (the log of
+#: a reading near the noise is the noise's: at 10 σ it scatters by 0.1)
+LOG_MIN_SIGMA = 10.0
+
+
+def region_misfit(model, y, mask, sigma, floor_part, phi) -> dict:
+    """How well, region by region, on the measured samples of each incidence row: the **lobe**
+    (≥ 1 % of the row's maximum: relative L2, mean and worst over the incidences), the
+    **wings** (below it, where the facets give most of the model) and the **floor** (below it,
+    where the Lambertian part ``floor_part`` is at least half the model): each the rms of
+    ln(model / data) over its samples above :data:`LOG_MIN_SIGMA` σ, with their counts; off the
+    lobe, the rms residual in σ over every measured sample; and the incidences whose off-lobe
+    samples the model misses beyond the noise (rms above 3 σ)."""
+    y0 = np.where(mask, y, 0.0)
+    top = np.max(y0, axis=1, keepdims=True)
+    lobe = mask & (y0 >= 0.01 * top) & (top > 0)
+    usable = mask & ~lobe & (y0 > LOG_MIN_SIGMA * sigma) & (model > 0)
+    floor = usable & (floor_part >= 0.5 * model)
+    wings = usable & ~floor
+    logr = np.log(np.where(usable, model, 1.0) / np.where(usable, y0, 1.0))
+    off = mask & ~lobe
+    z2 = ((model - y0) / np.maximum(sigma, 1e-300)) ** 2
+
+    def log_rms(sel):
+        return float(np.sqrt(np.mean(logr[sel] ** 2))) if sel.any() else None
+
+    per = lobe_misfit(model, y, mask, phi)["per_incidence"]
+    off_rows, missed = {}, []
+    for i in np.flatnonzero(off.any(axis=1)):
+        row = (np.arange(y.shape[0]) == i)[:, None]
+        off_rows[f"{phi[i]:.10g}"] = log_rms(usable & row)
+        if (off & row).sum() >= 10 and np.sqrt(np.mean(z2[off & row])) > 3.0:
+            missed.append(f"{phi[i]:.10g}")
+    return {
+        "lobe": {
+            "samples": int(lobe.sum()),
+            "relative_l2_mean": float(np.mean(list(per.values()))) if per else None,
+            "relative_l2_worst": float(max(per.values())) if per else None,
+        },
+        "wings": {"samples": int(wings.sum()), "log_rms": log_rms(wings)},
+        "floor": {"samples": int(floor.sum()), "log_rms": log_rms(floor)},
+        "off_lobe": {
+            "samples": int(off.sum()),
+            "above_log_threshold": int(usable.sum()),
+            "log_rms": log_rms(usable),
+            "log_rms_per_incidence": off_rows,
+            "residual_rms_sigma": float(np.sqrt(np.mean(z2[off]))) if off.any() else None,
+        },
+        "incidences_not_followed": missed,
+    }
+
+
 #: Fewer measured samples than this and no floor is guessed (the 2 % quantile of a handful of
 #: samples is the facets' light itself).
 MIN_FLOOR_SAMPLES = 50
@@ -389,6 +458,32 @@ def _estimate(y, mask, top, step_deg, opts, budget) -> MeasuredEstimate:
             + (f"{outliers}, " if outliers else "")
             + f"worst incidence {lobe['worst']:.1%} relative L2 on the lobe"
         )
+    regions = region_misfit(model, yz, mask, sigma, rho * lam, phi)
+    off = regions["off_lobe"]
+    if not exact and off["samples"] >= 20 and off["residual_rms_sigma"] > 3.0:
+        flags.append(
+            f"off the lobe the estimate misses the data: rms residual "
+            f"{off['residual_rms_sigma']:.3g} σ over {off['samples']} samples, rms of "
+            f"ln(model/data) {_fmt(off['log_rms'])} (wings {_fmt(regions['wings']['log_rms'])}, "
+            f"floor {_fmt(regions['floor']['log_rms'])}); incidences not followed: "
+            + (", ".join(f"{k}°" for k in regions["incidences_not_followed"]) or "none alone")
+        )
+    albedo = directional_albedo(prof, step_deg, n, scale if q != "visible" else 1.0, rho)
+    rows = np.flatnonzero(mask.any(axis=1))
+    a_rows = albedo[rows]
+    energy = {
+        "directional_albedo": {f"{phi[i]:.10g}": float(albedo[i]) for i in rows},
+        "max": float(np.max(a_rows)) if rows.size else None,
+        "conserved": bool(rows.size == 0 or np.max(a_rows) <= 1.0 + 1e-9),
+    }
+    if not energy["conserved"]:
+        k = int(rows[int(np.argmax(a_rows))])
+        flags.append(
+            f"the estimate reflects more than it receives: directional albedo "
+            f"{energy['max']:.3g} at φi = {phi[k]:g}° (scale {scale:.3g} × the facets' share + "
+            f"floor {rho:.3g}): the input is not calibrated, or the surface is not single "
+            "scattering mirror facets"
+        )
     if q != "visible" and not (0.5 <= scale <= 2.0):
         flags.append(
             f"absolute scale {scale:.3g} fitted between the data and the unit-width profile's "
@@ -425,6 +520,8 @@ def _estimate(y, mask, top, step_deg, opts, budget) -> MeasuredEstimate:
             "residual_rms_sigma": chi,
             "reproduces_within_noise": bool(within),
             "lobe_relative_l2": lobe,
+            "regions": regions,
+            "energy": energy,
             "noise_estimate": {"rel": rel, "abs": ab, "source": "data" if auto_noise else "user"},
             "flags": flags,
             "budget": budget.report(),
@@ -440,6 +537,10 @@ def _estimate(y, mask, top, step_deg, opts, budget) -> MeasuredEstimate:
     return MeasuredEstimate(
         prof, regime, q, model, scale, rho, (rel, ab), flags, extra, paper, notes
     )
+
+
+def _fmt(x) -> str:
+    return "—" if x is None else f"{x:.3g}"
 
 
 def _paper(v, step_deg, opts, auto_noise, rel, ab, K0, mask, budget):

@@ -67,6 +67,7 @@ import numpy as np
 
 from app.plans.check import Limits, MotionParams, check_plan, coords, move_costs
 from app.plans.model import AdaptiveSettings, Plan, PlanPoint
+from estimation import linalg
 
 #: The decision table's row layout (also /entry/adaptive in a session file).
 DECISION_DTYPE = np.dtype(
@@ -936,9 +937,11 @@ class AdaptivePlanner:
             k = int(np.argmax(vs))
             if vs[k] / w <= self.settings.target:
                 break
-            U = A[k] @ C  # (2, P)
-            num = np.sum((J @ U.T) ** 2, axis=1)  # ||A_k C J_c||^2
-            den = sig2 + np.einsum("np,pq,nq->n", J, C, J)
+            # order-fixed products (estimation.linalg): the points chosen are the same on every
+            # machine
+            U = linalg.matmul(A[k], C)  # (2, P)
+            num = np.sum(linalg.matmul(J, U.T) ** 2, axis=1)  # ||A_k C J_c||^2
+            den = sig2 + np.sum(linalg.matmul(J, C) * J, axis=1)
             gain = num / den
             if here is not None:
                 a = np.array([[here.theta_deg, here.phi_i_deg, here.phi_r_deg]])
@@ -951,8 +954,8 @@ class AdaptivePlanner:
                 break
             taken[c] = True
             Jc = J[c]
-            CJ = C @ Jc
-            C = C - np.outer(CJ, CJ) / (sig2[c] + Jc @ CJ)
+            CJ = linalg.matmul(C, Jc)
+            C = C - np.outer(CJ, CJ) / (sig2[c] + linalg.dot(Jc, CJ))
             reason = f"vertex uncertainty: vertex {k} at {100 * vs[k] / w:.2f} % of the width{tag}"
             rows.append(self._row(batch, int(idx[c]), reason, pl.theta))
             here = self.points[int(idx[c])]
@@ -1070,15 +1073,11 @@ def _vertex_covariance(prof, V: np.ndarray, sigma: np.ndarray, step: float):
     J = _jacobian(prof, step)
     mask = np.isfinite(V)
     Jm = J[:, mask] / sigma[mask]  # (P, m)
-    F = Jm @ Jm.T
+    F = linalg.gram(Jm.T)
     prior = math.radians(step / 2.0) / math.sqrt(12.0)
     F[n:, n:] += np.eye(n) / prior**2
     F += np.eye(2 * n) / float(L.sum()) ** 2  # every length known within the width
-    try:
-        C = np.linalg.inv(F)
-    except np.linalg.LinAlgError:
-        C = np.linalg.pinv(F)
-    C = 0.5 * (C + C.T)
+    C = linalg.inv_spd(F)
     # vertex k = sum_{l<k} L_l e(a_l): d/dL_l = e(a_l), d/da_l = L_l (cos a_l, sin a_l)
     e = np.stack([np.sin(a), -np.cos(a)], 1)
     de = np.stack([L * np.cos(a), L * np.sin(a)], 1)
@@ -1093,8 +1092,13 @@ def _vertex_stds(C: np.ndarray | None, A: np.ndarray) -> np.ndarray:
     """Per vertex: the standard uncertainty along its worst direction (length unit)."""
     if C is None:
         return np.zeros(0)
-    cov = np.einsum("kip,pq,kjq->kij", A, C, A)
-    return np.sqrt(np.maximum(np.linalg.eigvalsh(cov)[:, -1], 0.0))
+    K, _, P = A.shape
+    AC = linalg.matmul(A.reshape(-1, P), C).reshape(K, 2, P)
+    a = np.sum(AC[:, 0] * A[:, 0], axis=1)
+    b = np.sum(AC[:, 0] * A[:, 1], axis=1)
+    d = np.sum(AC[:, 1] * A[:, 1], axis=1)
+    top = 0.5 * (a + d) + np.hypot(0.5 * (a - d), b)  # the 2 × 2 covariance's larger eigenvalue
+    return np.sqrt(np.maximum(top, 0.0))
 
 
 def run_virtual(

@@ -66,8 +66,58 @@ def _lab_case(tmp_path, model="beckmann", alpha=0.2, step=0.703125, floor=1e-3, 
     return src, float(np.max(f))
 
 
-def test_rough_regime_on_a_measured_metal_is_physical_and_reproduces_it(tmp_path, capsys):
+def _hemisphere_albedo(model: str, alpha: float, theta_i: float, n, rho: float) -> float:
+    """The directional albedo ∫ f cos θo dωo of the analytic 3-D BRDF f = F·D·G2/(4 cos θi
+    cos θo) + ρ/π (estimation.microfacet) at incidence θi (radians), by brute force: a midpoint
+    rule on 1600 × 1600 (θo, φo) cells of the whole hemisphere."""
+    from estimation.fresnel import fresnel_reflectance
+    from estimation.microfacet import _lambda, ndf
+
+    k = 1600
+    to = (np.arange(k) + 0.5) * (np.pi / 2) / k
+    po = (np.arange(k) + 0.5) * 2 * np.pi / k
+    T, P = np.meshgrid(to, po, indexing="ij")
+    wi = np.array([np.sin(theta_i), 0.0, np.cos(theta_i)])
+    wo = np.stack([np.sin(T) * np.cos(P), np.sin(T) * np.sin(P), np.cos(T)], -1)
+    h = wo + wi
+    h /= np.linalg.norm(h, axis=-1, keepdims=True)
+    th = np.arccos(np.clip(h[..., 2], -1, 1))
+    td = np.arccos(np.clip(h @ wi, -1, 1))
+    G = 1.0 / (1.0 + _lambda(model, alpha, theta_i) + _lambda(model, alpha, T))
+    f = fresnel_reflectance(td, n) * ndf(model, alpha, th) * G / (4 * np.cos(theta_i) * np.cos(T))
+    dw = np.sin(T) * (np.pi / 2 / k) * (2 * np.pi / k)
+    return float(np.sum(f * np.cos(T) * dw)) + rho
+
+
+def test_an_input_brighter_than_physics_allows_is_flagged_with_its_albedo(tmp_path):
+    """A calibrated metal (Beckmann α 0.2, n = 1.2+7.3j) plus a floor of albedo 0.21: the
+    input itself reflects more than it receives (its albedo, integrated over the hemisphere by
+    brute force, is 1.10–1.12). The estimate reproduces it, so it must say that it is not
+    physical: its directional albedo at each incidence within 5 % of the input's, and a flag."""
+    from estimation.measured import MeasuredOptions, estimate_measured
+
     src, top = _lab_case(tmp_path)
+    t = read_brdf(src)
+    est = estimate_measured(
+        t.to_grid(), t.step_deg, MeasuredOptions(quantity="brdf3d", ior=METAL, time_budget_s=20)
+    )
+    rep = est.report()
+    rho = np.pi * 1e-3 * top
+    truth = {
+        k: _hemisphere_albedo("beckmann", 0.2, np.radians(float(k) - 90.0), METAL, rho)
+        for k in rep["energy"]["directional_albedo"]
+    }
+    assert max(truth.values()) > 1.05  # the input's own excess
+    for k, a in rep["energy"]["directional_albedo"].items():
+        assert a == pytest.approx(truth[k], rel=0.05), k
+    assert rep["energy"]["conserved"] is False
+    assert any("reflects more than it receives" in f for f in rep["flags"])
+
+
+def test_rough_regime_on_a_measured_metal_is_physical_and_reproduces_it(tmp_path, capsys):
+    # a floor of 2e-4 of the peak (albedo 0.043): with it the calibrated metal reflects 0.96 of
+    # the light at most (a floor of 1e-3 would not be physical: the test above)
+    src, top = _lab_case(tmp_path, floor=2e-4)
     out, rep = tmp_path / "p.csv", tmp_path / "r.json"
     # a budget the estimate ends inside (it stops on its own), so a loaded test machine's
     # wall-clock guard does not cut it (test_determinism covers a budget's deterministic stop)
@@ -95,7 +145,8 @@ def test_rough_regime_on_a_measured_metal_is_physical_and_reproduces_it(tmp_path
     # Beckmann alpha: rms slope per direction alpha/√2
     assert rms_slope(prof) == pytest.approx(0.2 / np.sqrt(2), rel=0.10)
     # the Lambertian floor: separated and reported (albedo = π × floor)
-    assert r["diffuse_albedo"] == pytest.approx(np.pi * 1e-3 * top, rel=0.25)
+    assert r["diffuse_albedo"] == pytest.approx(np.pi * 2e-4 * top, rel=0.25)
+    assert r["energy"]["conserved"] is True and r["energy"]["max"] < 1.0
     assert r["scale"] == pytest.approx(1.0, abs=0.15)
     # forward(estimate(x)) compares with x: the floor and the index travel in the profile file
     meta = read_profile_comments(out)
