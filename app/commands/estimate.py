@@ -95,8 +95,8 @@ def register(sub: argparse._SubParsersAction) -> None:
         type=float,
         default=None,
         metavar="SECONDS",
-        help="the wall-clock outer guard (default: 10 × the time budget, far above what the "
-        "counted work takes on a slow, loaded machine); the report names it when it fires",
+        help="the wall-clock outer guard (default: the time budget); raise it on a loaded "
+        "machine so that the counted work, not the clock, ends the estimate",
     )
     p.set_defaults(func=run)
 
