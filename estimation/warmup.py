@@ -26,6 +26,18 @@ def main() -> None:
         V = visible_measure(p, 1.0)
         estimate_profile(V, 1.0, EstimateOptions(time_budget_s=2.0))
         determined(p, V, 1.0)  # the experiment's oracle (estimation._oracle)
+    # every order-fixed linear-algebra kernel (estimation.linalg), whichever path uses it
+    from estimation import linalg
+
+    A = rng.standard_normal((12, 4))
+    S = linalg.gram(A)
+    linalg.lstsq(A, A[:, 0])
+    linalg.nnls(np.abs(A), np.abs(A[:, 1]))
+    linalg.singular(A)
+    linalg.inv_spd(S)
+    linalg.pinv_sym(S)
+    linalg.matmul(A, S)
+    linalg.norm(A)
     print(f"estimator kernels compiled and cached in {time.perf_counter() - t:.1f} s")
 
 
