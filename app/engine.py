@@ -6,8 +6,9 @@ prepared) is kept: the run then ends at its first checkpoint, before the lamp is
 
 Per point: move (``Goniometer.move`` returns the measured angles), settle (``settle_s``), read
 (``Detector.read(n_average)``), dark subtraction (``dark_a``), lamp check, publish. Pause, resume
-and abort act at point boundaries (abort also cuts a settle wait, a pause or a move in progress
-short: a long move is not waited for). Abort switches
+and abort act at point boundaries; an abort does not wait for the device call in progress:
+it switches the lamp off at once beside the worker and cuts a move, a settle wait, a lamp
+warm-up or a pause short, then the worker's end reads the lamp back off and parks. Abort switches
 the lamp off and parks the arms; any device error is a *safe stop*: lamp off, motion halted
 (``Goniometer.stop``), no parking, and the stop document carries the one-line reason.
 
@@ -65,7 +66,6 @@ from app.plans.model import Plan, PlanPoint
 from app.plans.ordering import order_points
 from drivers.base import Detector, Goniometer, LightSource, check_lamp
 from drivers.errors import DeviceError
-from drivers.goniometer import MoveAborted
 
 log = logging.getLogger(__name__)
 
@@ -436,16 +436,37 @@ class RunEngine:
                 self._abort_reason = reason
                 self._state = "aborting"
                 self._wake.notify_all()
-                cut = self._in_move and not self._cut and not self._no_park
+                cut = not self._cut and not self._no_park
                 self._cut = self._cut or cut
-        if cut:  # a long move is not waited for: cut short, then lamp off and park
-            threading.Thread(target=self._cut_move, name="abort-cut", daemon=True).start()
+                moving = self._in_move
+        if cut:  # nothing is waited for: the lamp off and the move cut short now, beside the
+            # worker (whatever device call it is in); its end reads the lamp back and parks
+            threading.Thread(
+                target=self._cut_now, args=(moving,), name="abort-cut", daemon=True
+            ).start()
 
-    def _cut_move(self) -> None:
+    def _cut_now(self, moving: bool) -> None:
         try:
-            self.gonio.stop()
-        except Exception as exc:  # the worker's own end handles the devices
-            log.error("abort: goniometer stop failed: %s", exc)
+            self.lamp.off()
+        except Exception as exc:  # the worker's own end switches it off (and reads it back)
+            log.error("abort: lamp off failed: %s", exc)
+        if moving or self._in_move:
+            try:
+                self.gonio.stop()
+            except Exception as exc:
+                log.error("abort: goniometer stop failed: %s", exc)
+
+    def lamp_up(self, intensity: float, timeout_s: float) -> Any:
+        """Switch the lamp on and wait for it (plans and procedures): an abort given meanwhile
+        switches it off again at once (the wait then ends), never after the warm-up."""
+        self._checkpoint()
+        self.lamp.on(intensity)
+        self._checkpoint()  # an abort while it was switched on
+        return self.wait_lamp(timeout_s)
+
+    def wait_lamp(self, timeout_s: float) -> Any:
+        """The lamp's warm-up wait (an abort switches the lamp off: the wait ends at once)."""
+        return self.lamp.wait_ready(timeout_s)
 
     def move(self, targets: Mapping[str, float], **kw: Any) -> Mapping[str, float]:
         """A goniometer move of this engine's worker (plans and procedures): an abort cuts
@@ -632,12 +653,14 @@ class RunEngine:
         except DeviceError as exc:
             with self._lock:
                 emergency = self._no_park and self._abort_reason is not None
-                cut = self._cut and isinstance(exc, MoveAborted)
+                # a device call the abort cut short (the move stopped, the lamp switched off)
+                cut = self._cut and self._abort_reason is not None
             if emergency:  # the move the emergency stop cut short (MoveAborted): not a fault
                 log.info("emergency stop ended %s", one_line(exc))
                 self._finish_devices(park=False)
                 return "aborted", str(self._abort_reason)
-            if cut:  # the move an abort cut short: lamp off, then park
+            if cut:  # an abort cut the call short: lamp off (read back), then park
+                log.info("abort ended %s", one_line(exc))
                 self._on_abort()
                 self._finish_devices(park=True)
                 return "aborted", str(self._abort_reason)
@@ -703,8 +726,7 @@ class RunEngine:
             self._dispatch(self._start_doc(route))
         self._checkpoint()  # an abort given while the run was prepared ends it here
         if route:
-            self.lamp.on(s.lamp_intensity)
-            lamp = self.lamp.wait_ready(s.lamp_timeout_s)
+            lamp = self.lamp_up(s.lamp_intensity, s.lamp_timeout_s)
             self._check_lamp(lamp, "after warm-up")
             self._log(
                 f"lamp ready, output {lamp.output:.3f}; {len(route)} points to measure"
@@ -739,8 +761,7 @@ class RunEngine:
         with self._dispatch_lock:
             self._dispatch(self._start_doc([]))
         self._checkpoint()
-        self.lamp.on(s.lamp_intensity)
-        lamp = self.lamp.wait_ready(s.lamp_timeout_s)
+        lamp = self.lamp_up(s.lamp_intensity, s.lamp_timeout_s)
         self._check_lamp(lamp, "after warm-up")
         done_before = len(pl.values)
         self._log(

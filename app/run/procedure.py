@@ -60,7 +60,12 @@ class _Checked:
             self._engine._checkpoint()
             if name == "move" and self._device is self._engine.gonio:
                 return self._engine.move(*args, **kw)  # an abort cuts it short
-            return attr(*args, **kw)
+            if name == "wait_ready" and self._device is self._engine.lamp:
+                return self._engine.wait_lamp(*args, **kw)  # an abort ends the warm-up
+            out = attr(*args, **kw)
+            if name == "on":
+                self._engine._checkpoint()  # an abort while it was switched on: off again
+            return out
 
         return checked
 

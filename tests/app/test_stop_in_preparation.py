@@ -197,3 +197,51 @@ def test_abort_at_real_speed_cuts_the_move_short():
         pos = inst.gonio.positions()  # parked after the cut move (an abort parks)
         assert pos["light"] == pytest.approx(20.0, abs=0.5)
         assert pos["detector"] == pytest.approx(160.0, abs=0.5)
+
+
+@pytest.mark.parametrize("where", ["run", "calibration"])
+def test_abort_during_a_long_lamp_warm_up_switches_it_off_at_once(where):
+    """A lamp that takes long to warm up (30 s time constant, real clock): an abort while the
+    run or a calibration step waits for it does not wait for the warm-up."""
+    from app.engine import RunEngine
+    from drivers.sim.serve import simulator_base
+
+    base = simulator_base(speed="real", overrides={"lamp_warmup_tau_s": 30.0})
+    with SimulatedInstrument(base=base, acceptance_deg=10.0) as inst:
+        if where == "run":
+            eng = RunEngine(
+                inst.gonio, inst.lamp, inst.detector, resolve_plan("paper@10"),
+                inst.run_settings(lamp_timeout_s=300.0), owner=inst.owner,
+            )  # fmt: skip
+            eng.start()
+            stop = eng.abort
+        else:
+            hook = StepHook()
+            outcome: list = []
+
+            def step():
+                try:
+                    outcome.append(run_procedure(inst, "reference", P.run_reference, hook=hook))
+                except BaseException as exc:  # noqa: BLE001 - what the test looks at
+                    outcome.append(exc)
+
+            t = threading.Thread(target=step)
+            t.start()
+            stop = hook.abort
+        deadline = time.monotonic() + 20
+        while not inst.devices.lamp.is_on and time.monotonic() < deadline:
+            time.sleep(0.005)
+        assert inst.devices.lamp.is_on
+        time.sleep(0.5)  # warming up
+        t0 = time.monotonic()
+        stop("operator pressed Abort")
+        while inst.devices.lamp.is_on and time.monotonic() - t0 < 5:
+            time.sleep(0.002)
+        took = time.monotonic() - t0
+        if where == "run":
+            assert eng.wait(20) == "aborted" and eng.stop_doc.points == 0
+        else:
+            t.join(20)
+            assert not t.is_alive() and isinstance(outcome[0], ProcedureAborted), outcome
+        assert took < 0.5, f"lamp off {took:.2f} s after the abort"
+        assert inst.devices.lamp.is_on is False
