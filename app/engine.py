@@ -925,6 +925,9 @@ class RunEngine:
                     self.gonio.move(targets, timeout_s=self.settings.move_timeout_s)
                     self._log(f"arms parked at {targets}")
             except Exception as exc:
+                if self._no_park:  # an emergency stop during the parking: it stops there
+                    self._log(f"parking stopped by the emergency stop: {one_line(exc)}")
+                    return
                 self._log(f"parking failed: {exc}", "error")
                 try:
                     self.gonio.stop()

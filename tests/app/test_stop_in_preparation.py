@@ -245,3 +245,43 @@ def test_abort_during_a_long_lamp_warm_up_switches_it_off_at_once(where):
             assert not t.is_alive() and isinstance(outcome[0], ProcedureAborted), outcome
         assert took < 0.5, f"lamp off {took:.2f} s after the abort"
         assert inst.devices.lamp.is_on is False
+
+
+def test_emergency_stop_while_an_abort_parks_stops_the_arms_there():
+    """Real servo speed: Abort (the arms start to park), then EMERGENCY STOP: the parking
+    stops where it is (no error), the lamp stays off."""
+    from app.documents import LogDoc
+    from app.engine import RunEngine
+
+    with SimulatedInstrument(speed="real", acceptance_deg=10.0) as inst:
+        eng = RunEngine(
+            inst.gonio, inst.lamp, inst.detector, resolve_plan("paper@10"),
+            inst.run_settings(park={"light": 60.0, "detector": 120.0}), owner=inst.owner,
+        )  # fmt: skip
+        logs: list = []
+        eng.subscribe(lambda d: logs.append(d) if isinstance(d, LogDoc) else None)
+        eng.start()
+        deadline = time.monotonic() + 30
+        while eng.progress().done < 2 and time.monotonic() < deadline:
+            time.sleep(0.01)
+        eng.abort("operator pressed Abort")
+        servo = inst.devices.bus.servo("light")
+        axis = inst.config.goniometer.axis("light")
+
+        def parking() -> bool:  # the servo's goal is the park angle and it is on its way
+            goal = axis.to_deg(servo.value("goal_position"))
+            return abs(goal - 60.0) < 0.1 and servo.read(122, 1)[0] != 0
+
+        while not parking() and time.monotonic() < deadline:
+            time.sleep(0.002)
+        assert parking() and not inst.devices.lamp.is_on  # the lamp off first, then parking
+        res = DeviceCommands(inst).halt()
+        assert res.lamp_off and res.motion_halted
+        assert eng.wait(10) == "aborted"
+        pos = inst.gonio.positions()
+        assert abs(pos["light"] - 60.0) > 0.5  # stopped on its way, not parked
+        assert inst.devices.lamp.is_on is False
+        assert not [d for d in logs if d.level == "error"], [d.message for d in logs]
+        assert any("parking stopped by the emergency stop" in d.message for d in logs), [
+            d.message for d in logs
+        ]
