@@ -209,7 +209,11 @@ def from_session(session) -> RunData:
     step = session.step_deg
     if not (step > 0 and math.isfinite(step)):
         step = _guess_step(session.points)
-    data = RunData(step, tuple(session.thetas_deg), session.planned_count)
+    # the total a live run shows: the plan's reachable points (its start document's "to do"),
+    # not every planned one
+    reach = (getattr(session, "planned", None) or {}).get("reachable")
+    total = int(np.asarray(reach).sum()) if reach is not None else session.planned_count
+    data = RunData(step, tuple(session.thetas_deg), total)
     data.add_session_points(session.points)
     for e in session.estimates:
         data.estimates.append(StoredEstimate(e.point_count, e.theta_deg, e.x, e.z, e.residual_rms))

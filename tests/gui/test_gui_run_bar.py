@@ -7,7 +7,6 @@ from __future__ import annotations
 from PySide6.QtCore import Qt
 
 from tests.gui.conftest import connect_simulated
-from tests.gui.sessions import record_session
 
 
 def test_the_run_bar_during_a_calibration_step(qtbot, window, messages):
@@ -32,17 +31,24 @@ def test_the_run_bar_during_a_calibration_step(qtbot, window, messages):
 
 
 def test_a_replay_after_a_run_shows_the_replay(qtbot, window, tmp_path):
+    """After an aborted run the bar says aborted; its session replayed says "replay", with the
+    same total as the live run (the reachable points: paper@5 plans 595, reaches 561)."""
     w = window
     connect_simulated(qtbot, w)
-    w.plan_panel.select_builtin("paper@10")
+    w.plan_panel.select_builtin("paper@5")
     w.start_run()
+    qtbot.waitUntil(lambda: w.run is not None and w.points_seen >= 30, timeout=20_000)
+    live_total = w.data.planned
+    w.abort_run()
     qtbot.waitUntil(lambda: w.last_stop is not None and w.run_closed, timeout=30_000)
     w._update_progress()
-    assert w.state_label.text().strip().startswith("done: ")
-    path = record_session(tmp_path / "other.h5", "paper@5")
-    w.open_session(path)
+    assert w.state_label.text().strip().startswith("aborted: ")
+    n_run = w.last_stop.points
+    w.open_session(w.last_session_path)
     qtbot.waitUntil(lambda: w.mode == "replay" and w.source is not None, timeout=10_000)
     n = len(w.source)
+    assert n == n_run
     qtbot.wait(200)  # a few ticks of the run bar
     assert w.state_label.text().strip() == f"replay: {n} of {n} points"
-    assert "done" not in w.state_label.text()
+    assert "done" not in w.state_label.text() and "aborted" not in w.state_label.text()
+    assert live_total == w.source.planned == 561  # one total, live and replay
