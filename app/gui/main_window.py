@@ -669,9 +669,16 @@ class MainWindow(QMainWindow):
             return "replaying"
         return "idle"
 
-    def toggle_pause(self) -> None:
+    def _step_hook(self):
+        """The hook of the calibration step or the run's preparation going on (None: none)."""
         if self._procedure is not None:
-            (self.resume_run if self._procedure.paused else self.pause_run)()
+            return self._procedure
+        return self._preparing.hook if self._preparing is not None else None
+
+    def toggle_pause(self) -> None:
+        hook = self._step_hook()
+        if hook is not None:
+            (self.resume_run if hook.paused else self.pause_run)()
             return
         if self.run is None:
             return
@@ -681,16 +688,18 @@ class MainWindow(QMainWindow):
             self.pause_run()
 
     def pause_run(self) -> None:
-        if self._procedure is not None:
-            self._procedure.pause()
+        hook = self._step_hook()
+        if hook is not None:  # the step running holds at its next device command
+            hook.pause()
             self._update_controls()
         if self.run is not None and self.run.active:
             self.run.pause()
             self._update_controls()
 
     def resume_run(self) -> None:
-        if self._procedure is not None:
-            self._procedure.resume()
+        hook = self._step_hook()
+        if hook is not None:
+            hook.resume()
             self._update_controls()
         if self.run is not None and self.run.active:
             self.run.resume()
@@ -906,11 +915,14 @@ class MainWindow(QMainWindow):
             self._shown_state = phase
             self._update_controls()
         run = self.run
-        if phase in ("connecting", "preparing"):
-            return  # their label is set when they start (and by an Abort pressed in them)
-        if phase == "calibrating":
-            hook = self._procedure
+        if phase == "connecting":
+            return  # its label is set when it starts (and by an Abort pressed in it)
+        if phase in ("calibrating", "preparing"):
+            hook = self._step_hook()
             what = hook.what if hook is not None else "calibration"
+            if phase == "preparing" and hook is not None and not (hook.reason or hook.paused):
+                self.state_label.setText("  preparing the run (calibration, session file)…")
+                return
             state = "stopping" if hook is not None and hook.reason else (
                 "paused" if hook is not None and hook.paused else "calibrating"
             )  # fmt: skip
@@ -944,8 +956,9 @@ class MainWindow(QMainWindow):
         busy = phase in ("connecting", "calibrating", "preparing", "running", "paused", "aborting")
         stoppable = busy and phase != "aborting"
         self.act_start.setEnabled(connected and not busy)
-        paused = state == "paused" or (self._procedure is not None and self._procedure.paused)
-        self.act_pause.setEnabled(phase in ("running", "paused", "calibrating"))
+        hook = self._step_hook()
+        paused = state == "paused" or (hook is not None and hook.paused)
+        self.act_pause.setEnabled(phase in ("running", "paused", "calibrating", "preparing"))
         self.act_resume.setEnabled(paused)
         # Abort stops whatever goes on, and outside a run makes a connected instrument safe
         self.act_abort.setEnabled(stoppable or phase == "replaying" or connected)

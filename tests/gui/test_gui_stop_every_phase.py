@@ -289,3 +289,29 @@ def test_closing_the_window_while_a_run_is_prepared(qtbot, window):
     assert w.run is None
     assert not (w.session_dir.exists() and list(w.session_dir.glob("*.h5")))
     assert CalibrationStore().latest("reference", inst.name) is None
+
+
+def test_pause_while_a_run_is_prepared_then_abort(qtbot, window):
+    """Space during the preparation's reference holds it (no reading taken, the run does not
+    start); Abort then ends it as in any phase."""
+    w = window
+    connect_simulated(qtbot, w)
+    inst = w.link.instrument
+    w.plan_panel.select_builtin("paper@2")
+    w.start_run()
+    qtbot.waitUntil(lambda: inst.devices.lamp.is_on, timeout=10_000)
+    assert w.act_pause.isEnabled()
+    from PySide6.QtCore import Qt
+
+    qtbot.keyClick(w, Qt.Key.Key_Space)
+    prep = w._preparing
+    qtbot.waitUntil(lambda: prep.hook.engine.state == "paused", timeout=5_000)
+    w._update_progress()
+    assert w.state_label.text().strip() == "paused: the run's preparation"
+    assert w.act_pause.text() == "Resume"
+    qtbot.wait(500)
+    assert w.phase() == "preparing" and w.run is None  # held: the run did not start
+    t0 = press(qtbot, w, "abort")
+    wait_safe(qtbot, w, inst, t0)
+    stays_safe(qtbot, w, inst, 0, None)
+    assert w.run is None and "run not started" in w.state_label.text()
