@@ -17,6 +17,7 @@ from pathlib import Path
 import numpy as np
 
 from common import files
+from common.numbers import NumberError, to_float
 from estimation.errors import InputError
 from estimation.grid import GRID_TOL, MAX_GRID
 from estimation.profile import Profile
@@ -78,12 +79,11 @@ def _number(cell: str, path: Path, line: int, name: str) -> float:
     if text == "":
         raise InputError(f"{path}: line {line}: {name} is empty")
     try:
-        if not text.isascii():  # float() takes '１' (full-width) and other Unicode digits
-            raise ValueError(text)
-        value = float(text)
-    except ValueError:
+        # the one number grammar of the command line and the readers (common/numbers.py):
+        # ASCII only (float() takes '１' and other Unicode digits, and '1_0')
+        return to_float(text)
+    except NumberError:
         raise InputError(f"{path}: line {line}: {name} is not a number ({text!r})") from None
-    return value
 
 
 def read_profile(path: str | Path, periodic: bool | None = None) -> Profile:
@@ -167,11 +167,9 @@ def read_profile_comments(path: str | Path) -> dict[str, str]:
 
 
 def _is_number(text: str) -> bool:
-    if not text.isascii():
-        return False
     try:
-        float(text)
-    except ValueError:
+        to_float(text)
+    except NumberError:
         return False
     return True
 

@@ -53,9 +53,32 @@ warm_runs = 0  # how many times this process ran the warm-up (1 on a worker, wha
 
 def resolve_address(arg: str | None) -> str | None:
     """The scheduler to use: ``arg``, else ``$DASK_SCHEDULER_ADDRESS``; None (or ``local``)
-    means a local cluster."""
+    means a local cluster. A malformed address is an :class:`InputError` naming where it
+    came from."""
     address = arg if arg else os.environ.get(SCHEDULER_ENV, "").strip() or None
-    return None if address == LOCAL else address
+    if address is None or address == LOCAL:
+        return None
+    return check_address(address, "--scheduler" if arg else f"${SCHEDULER_ENV}")
+
+
+def check_address(address: str, where: str = "--scheduler") -> str:
+    """``address`` if it is ``local`` or a scheduler address dask can dial
+    (``tcp://host:8786``, ``host:8786``); else one InputError line."""
+    if address == LOCAL:
+        return address
+    from distributed.comm.addressing import parse_address, parse_host_port
+
+    try:
+        scheme, loc = parse_address(address, strict=False)
+        if scheme in ("tcp", "tls", "ws", "wss"):
+            host, port = parse_host_port(loc)
+            if not host or not 0 < int(port) < 65536:
+                raise ValueError("needs HOST:PORT")
+    except (ValueError, TypeError) as exc:
+        raise InputError(
+            f"{where} {address}: not a scheduler address ({exc}); give tcp://HOST:PORT or local"
+        ) from None
+    return address
 
 
 def warm_kernels(commands: bool = True) -> bool:
@@ -150,7 +173,7 @@ def open_client(
         return
     try:
         client = Client(address, timeout=timeout_s or CONNECT_TIMEOUT_S)
-    except (OSError, TimeoutError) as exc:
+    except (OSError, TimeoutError, ValueError, TypeError) as exc:
         raise InputError(f"--scheduler {address}: cannot connect ({exc})") from None
     try:
         client.register_plugin(WarmNumba(commands))

@@ -497,6 +497,15 @@ def _report(stop: StopDoc | None, state: str, out: Path, writer) -> int:
             file=sys.stderr,
         )
         return EXIT_LAMP_UNKNOWN
+    if stop.exit_status == "success" and state == "interrupted":
+        # the signal came after the last point: the plan is complete, but the command was
+        # interrupted, and an interrupted run is never reported as a success (issue 27)
+        print(
+            f"microbrdf: interrupted after the last point: all {stop.points} points measured, "
+            f"lamp off; {out} holds {n} points",
+            file=sys.stderr,
+        )
+        return EXIT_INTERRUPTED
     if stop.exit_status == "success":
         _say(f"done: {stop.points} points measured; {out} holds {n} points")
         return EXIT_OK

@@ -11,6 +11,8 @@ from __future__ import annotations
 import argparse
 from pathlib import Path
 
+from common.numbers import int_arg
+
 # estimate's options a batch does not pass on: it sets them itself or they write elsewhere
 _NOT_PASSED = {"--out", "--report", "--plot", "--save-to-session", "-h", "--help"}
 
@@ -43,7 +45,7 @@ def register(sub: argparse._SubParsersAction) -> None:
     add_scheduler_option(e)
     e.add_argument(
         "--workers",
-        type=int,
+        type=int_arg(1, 1024),
         default=None,
         help="worker processes of the local cluster (default: one per core)",
     )

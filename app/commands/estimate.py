@@ -8,6 +8,7 @@ from pathlib import Path
 
 import numpy as np
 
+from common.numbers import float_arg
 from estimation.csvio import read_brdf, write_profile
 from estimation.errors import InputError
 from estimation.estimator import EstimateOptions
@@ -70,7 +71,7 @@ def register(sub: argparse._SubParsersAction) -> None:
     p.add_argument(
         "--noise",
         nargs=2,
-        type=float,
+        type=float_arg(0.0),
         metavar=("REL", "ABS"),
         default=None,
         help="noise of the input: relative, and absolute in the input's units "

@@ -8,9 +8,16 @@ from concurrent.futures import ProcessPoolExecutor
 
 import numpy as np
 
+from common.numbers import float_arg, int_arg
 from estimation.errors import InputError
 from estimation.experiment import GeneratorSettings, section_job
 from estimation.grid import check_step
+
+#: the most sections a run takes (each a seed and a result in memory: ~1 kB; 6000 by default)
+MAX_SECTIONS = 10_000_000
+MAX_SEED = 2**128 - 1  # numpy's SeedSequence takes any integer >= 0; 128 bits is its entropy
+MAX_JOBS = 1024
+MAX_FACETS = 1000
 
 
 def register(sub: argparse._SubParsersAction) -> None:
@@ -23,13 +30,18 @@ def register(sub: argparse._SubParsersAction) -> None:
             "many are determined by their BRDF at all, by number of facets."
         ),
     )
-    p.add_argument("--sections", type=int, default=6000)
-    p.add_argument("--seed", type=int, default=0)
+    p.add_argument(
+        "--sections",
+        type=int_arg(1, MAX_SECTIONS),
+        default=6000,
+        help=f"random cross-sections (6000; at most {MAX_SECTIONS:,})",
+    )
+    p.add_argument("--seed", type=int_arg(0, MAX_SEED), default=0, help="seed (>= 0) (0)")
     p.add_argument("--step-deg", type=float, default=1.0)
     p.add_argument(
         "--noise",
         nargs=2,
-        type=float,
+        type=float_arg(0.0, 1.0),
         metavar=("REL", "ABS"),
         default=None,
         help="multiplicative noise and a floor as a fraction of max V",
@@ -40,7 +52,12 @@ def register(sub: argparse._SubParsersAction) -> None:
         help="drop what a two-arm goniometer cannot measure (|phi_i-phi_r|<6°, "
         "phi outside 5°-175°)",
     )
-    p.add_argument("--jobs", type=int, default=1, help="local processes (without --scheduler)")
+    p.add_argument(
+        "--jobs",
+        type=int_arg(1, MAX_JOBS),
+        default=1,
+        help="local processes (without --scheduler) (1)",
+    )
     p.add_argument(
         "--scheduler",
         metavar="ADDRESS",
@@ -50,12 +67,12 @@ def register(sub: argparse._SubParsersAction) -> None:
     )
     p.add_argument(
         "--time-budget",
-        type=float,
+        type=float_arg(0.0, 3600.0, lo_open=True),
         default=5.0,
         help="seconds the estimator may spend on one section (5)",
     )
-    p.add_argument("--min-facets", type=int, default=3)
-    p.add_argument("--max-facets", type=int, default=8)
+    p.add_argument("--min-facets", type=int_arg(2, MAX_FACETS), default=3)
+    p.add_argument("--max-facets", type=int_arg(2, MAX_FACETS), default=8)
     p.add_argument(
         "--off-grid-normals",
         action="store_true",
@@ -65,7 +82,14 @@ def register(sub: argparse._SubParsersAction) -> None:
 
 
 def run(args: argparse.Namespace) -> int:
-    check_step(args.step_deg)
+    try:
+        check_step(args.step_deg)
+    except InputError as exc:
+        raise InputError(f"--step-deg: {exc}") from None
+    if args.scheduler is not None:
+        from app.batch.cluster import check_address
+
+        check_address(args.scheduler, "--scheduler")  # before any work
     if args.sections < 1:
         raise InputError("--sections must be at least 1")
     if not 2 <= args.min_facets <= args.max_facets:

@@ -17,6 +17,7 @@ from app.documents import EstimateDoc
 from app.progress import ProgressConsumer
 from app.run.live_estimate import LiveEstimator
 from app.session.replay import SessionReplay
+from common.numbers import int_arg
 from estimation.errors import InputError
 
 
@@ -29,13 +30,39 @@ def register(sub: argparse._SubParsersAction) -> None:
     )
     p.add_argument("session", type=Path, help="session file (.h5)")
     p.add_argument(
-        "--rate", type=float, default=0.0, help="X times faster than recorded (0: at once)"
+        "--rate",
+        type=_rate,
+        default=0.0,
+        help=f"X times faster than recorded, {MIN_RATE:g} to {MAX_RATE:g} (0: at once)",
     )
-    p.add_argument("--estimate-every", type=int, default=2000, help="points between estimates")
+    p.add_argument(
+        "--estimate-every",
+        type=int_arg(1, 10**9),
+        default=2000,
+        help="points between estimates",
+    )
     p.add_argument("--no-estimate", action="store_true", help="no live estimator")
     p.add_argument("--json", action="store_true", help="print a JSON summary at the end")
     p.add_argument("--no-progress", action="store_true", help="no progress bar")
     p.set_defaults(func=run)
+
+
+#: --rate's range (beyond it a point's wait overflows the clock, or is no wait at all)
+MIN_RATE = 1e-3
+MAX_RATE = 1e6
+
+
+def _rate(text: str) -> float:
+    """--rate: 0 (at once) or a finite number in [MIN_RATE, MAX_RATE]."""
+    from common.numbers import NumberError, parse_float
+
+    try:
+        value = parse_float(text, 0.0, MAX_RATE)
+        if value != 0.0 and value < MIN_RATE:
+            raise NumberError(f"must be 0 (at once) or >= {MIN_RATE:g}, not {value:g}")
+    except NumberError as exc:
+        raise argparse.ArgumentTypeError(str(exc)) from None
+    return value
 
 
 def run(args: argparse.Namespace) -> int:
