@@ -45,7 +45,7 @@ from estimation.rough import (
     fit_rough,
     fit_scale_diffuse,
     initial_lengths,
-    row_weights,
+    sample_weights,
 )
 from estimation.slope_law import profile_slope_law
 
@@ -308,7 +308,7 @@ def _estimate(y, mask, top, step_deg, opts, budget) -> MeasuredEstimate:
     notes: list[str] = []
     extra: dict = {}
     paper = None
-    w = np.where(mask, row_weights(np.where(mask, y, 0.0), mask), 0.0)
+    w = sample_weights(np.where(mask, y, 0.0), mask, sigma)
     yz = np.where(mask, y, 0.0)
 
     def model_of(prof: Profile, fit_scale: bool):

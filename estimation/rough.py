@@ -20,8 +20,12 @@ incidence angles gives few grazing lines. Instead (docs/rough-regime.md):
 4. **The order chosen by the data**: every (process, ℓ, seed) candidate runs the fixed point;
    the one with the smallest misfit is kept.
 
-The misfit is the sum over incidence angles (grid rows φi) of ‖model − data‖² / ‖data‖², so
-every incidence counts alike, as in the acceptance metric (relative L2 per incidence).
+The misfit is noise-weighted over the whole slice, Σ (model − data)²/σ² over every measured
+sample (:func:`sample_weights`; exact data: σ = 1 % of the value, a relative misfit): the lobe,
+the wings and the floor count by what the data know of them. (It was the sum over incidences of
+‖model − data‖²/‖data‖², which the lobe's few bright samples decide: the wings and the floor were
+then what was left over — off-lobe rms of ln(model/data) 0.43–0.50 on a GGX and a two-scale
+slice against 0.13 and 0.06 now, docs/benchmarks.md.)
 
 All work is counted (estimation.budget): the same input gives the same output on any machine.
 Angles in degrees; the profile has unit width; ``scale`` is the factor between the data and
@@ -87,7 +91,7 @@ class RoughFit:
     scale: float  # data ≈ scale · quantity(profile) + diffuse · lambert
     diffuse: float  # Lambertian albedo of the non-facet part
     model: np.ndarray  # (G, G) model of the data, in the data's quantity
-    misfit: float  # Σ_rows ‖model − data‖² / ‖data‖²
+    misfit: float  # Σ w (model − data)², w = 1/σ² (sample_weights)
     process: tuple[str, float]
     seed: int
     iterations: int
@@ -303,12 +307,22 @@ def fit_scale_diffuse(A, lam, y, w, fit_diffuse: bool) -> tuple[float, float]:
     return (max(ay / aa, 0.0) if aa > 0 else 0.0), 0.0
 
 
-def row_weights(y: np.ndarray, mask: np.ndarray) -> np.ndarray:
-    """Per-sample weight 1/‖data of its row‖² (each incidence angle counts alike)."""
+#: exact data (no noise): each sample weighs as if it were known to this share of its value
+EXACT_RELATIVE_SIGMA = 0.01
+
+
+def sample_weights(y: np.ndarray, mask: np.ndarray, sigma: np.ndarray | None) -> np.ndarray:
+    """Per-sample weight 1/σ² of the noise-weighted misfit: σ the noise model's (absolute and
+    relative parts), or for exact data :data:`EXACT_RELATIVE_SIGMA` of the value; at least 1e-6
+    of the largest value (no sample is known better)."""
     y0 = np.where(mask, y, 0.0)
-    norm2 = np.sum(y0 * y0, axis=1)
-    w_row = np.where(norm2 > 0, 1.0 / np.maximum(norm2, 1e-300), 0.0)
-    return np.broadcast_to(w_row[:, None], y.shape)
+    top = float(np.max(np.abs(y0))) if y0.size else 0.0
+    if sigma is not None and np.any(np.where(mask, sigma, 0.0) > 0):
+        s = np.where(mask, sigma, 0.0)
+    else:
+        s = EXACT_RELATIVE_SIGMA * np.abs(y0)
+    s = np.maximum(s, max(1e-6 * top, 1e-300))
+    return np.where(mask, 1.0 / (s * s), 0.0)
 
 
 def fit_rough(
@@ -331,7 +345,7 @@ def fit_rough(
     sig = np.zeros_like(yz) if sigma_y is None else np.where(mask, sigma_y, 0.0)
     lam = np.where(mask, lambert_shape(quantity, PI, PR, step_deg), 0.0)
     K0 = np.where(mask, quantity_factor(quantity, PI, PR, step_deg, 1.0, n, 1.0), 1.0)
-    w = np.where(mask, row_weights(yz, mask), 0.0)
+    w = sample_weights(yz, mask, sigma_y)
     mbin = half_vector_index(g)
     mb = mbin[mask]
 
