@@ -67,6 +67,27 @@ def inplane_brdf(
     return f + diffuse_albedo / np.pi
 
 
+def mixture_inplane_brdf(components, phi_i_deg, phi_r_deg, n=None, diffuse_albedo: float = 0.0):
+    """The 3-D in-plane BRDF (1/sr) of an isotropic surface whose slope distribution is the
+    mixture Σ w_k P_k of microfacet laws ``components`` = [(model, α, w), ...] (Σ w = 1), with
+    its exact Smith shadowing: D and Λ are both linear in the slope density, so
+    D = Σ w_k D_k and Λ = Σ w_k Λ_k (Heitz 2014, eq. 72), G2 = 1/(1 + Λ(θi) + Λ(θo)); several
+    scales of roughness at once (a near-specular core on long wings)."""
+    pi = np.radians(np.asarray(phi_i_deg, dtype=float))
+    pr = np.radians(np.asarray(phi_r_deg, dtype=float))
+    ti, to = np.pi / 2 - pi, np.pi / 2 - pr
+    th, td = 0.5 * (pi + pr) - np.pi / 2, 0.5 * (pi - pr)
+    total = float(sum(w for _, _, w in components))
+    if not abs(total - 1.0) < 1e-9:
+        raise ValueError(f"mixture weights must add up to 1, got {total}")
+    D = sum(w * ndf(m, a, th) for m, a, w in components)
+    lam_i = sum(w * _lambda(m, a, ti) for m, a, w in components)
+    lam_o = sum(w * _lambda(m, a, to) for m, a, w in components)
+    G = 1.0 / (1.0 + lam_i + lam_o)
+    f = fresnel_reflectance(td, n) * D * G / (4.0 * np.cos(ti) * np.cos(to))
+    return f + diffuse_albedo / np.pi
+
+
 def lab_slice(
     model: str,
     alpha: float,
@@ -79,11 +100,14 @@ def lab_slice(
     seed: int = 0,
     max_zenith_deg: float = 85.0,
     min_separation_deg: float = 0.0,
+    diffuse_albedo: float | None = None,
 ):
     """Rows (θi, θo, f) of a lab-style in-plane measurement: light at the zenith angles
     ``incidences_deg`` (−x side), the detector every ``step_deg`` over signed zenith angles
     |θo| ≤ ``max_zenith_deg``, a Lambertian floor of ``diffuse_rel`` × the largest facet value,
     multiplicative noise ``noise_rel`` and additive ``noise_abs_rel`` × the largest value.
+    ``model`` "mixture": ``alpha`` is the components of :func:`mixture_inplane_brdf`;
+    ``diffuse_albedo`` (if given) is the floor's albedo itself, in place of ``diffuse_rel``.
     Returns three arrays (degrees, degrees, 1/sr)."""
     rng = np.random.default_rng(seed)
     k = int(np.floor(max_zenith_deg / step_deg))
@@ -91,9 +115,12 @@ def lab_slice(
     ti, to = np.meshgrid(np.asarray(incidences_deg, float), theta_o, indexing="ij")
     keep = np.abs((90 + ti) - (90 - to)) >= min_separation_deg
     ti, to = ti[keep], to[keep]
-    f = inplane_brdf(model, alpha, 90 + ti, 90 - to, n)
+    if model == "mixture":
+        f = mixture_inplane_brdf(alpha, 90 + ti, 90 - to, n)
+    else:
+        f = inplane_brdf(model, alpha, 90 + ti, 90 - to, n)
     top = float(np.max(f))
-    rho = diffuse_rel * top * np.pi
+    rho = diffuse_rel * top * np.pi if diffuse_albedo is None else float(diffuse_albedo)
     f = f + rho / np.pi
     if noise_rel or noise_abs_rel:
         f = f * (1 + noise_rel * rng.standard_normal(f.shape))
