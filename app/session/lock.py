@@ -61,6 +61,34 @@ def lock_holder(session: str | Path) -> str | None:
         os.close(fd)
 
 
+def clear_stale_lock(session: str | Path) -> bool:
+    """Remove ``session``'s lock file if nothing holds it (a writer killed with SIGKILL
+    cannot remove its own), so the lock file exists only while held; True if removed. Safe
+    against a writer taking it at the same moment: the file is removed while exclusively
+    locked, and :func:`common.pidlock.take` retries when the file it locked is gone. Best
+    effort (a read-only folder keeps it)."""
+    path = lock_path(session)
+    try:
+        fd = os.open(path, os.O_RDONLY | os.O_CLOEXEC)
+    except OSError:
+        return False
+    try:
+        fcntl.flock(fd, fcntl.LOCK_EX | fcntl.LOCK_NB)
+    except OSError:
+        os.close(fd)
+        return False  # held (or being probed): not stale
+    try:
+        if os.fstat(fd).st_ino != os.stat(path).st_ino:
+            return False
+        os.unlink(path)
+        log.info("%s: removed the lock file a stopped writer left", session)
+        return True
+    except OSError:
+        return False
+    finally:
+        os.close(fd)  # drops the lock
+
+
 class SessionLock:
     """An exclusive, non-blocking lock on one session file (see the module docstring). Use
     :meth:`acquire`; :meth:`release` is idempotent; usable as a context manager."""

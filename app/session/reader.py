@@ -25,7 +25,7 @@ from app.session.layout import (
     POINT_DTYPE,
     POINT_FIELDS,
 )
-from app.session.lock import lock_holder
+from app.session.lock import clear_stale_lock, lock_holder
 from app.session.superblock import read_superblock
 from common import files
 from estimation.errors import InputError
@@ -208,6 +208,7 @@ def read_session(path: str | Path) -> Session:
     """Read a whole session; a damaged file → InputError naming it (see recover_session)."""
     if Path(path).is_dir():
         raise InputError(f"{path}: is a directory, not a session file")
+    clear_stale_lock(path)  # one a killed writer left: the lock file exists only while held
     _check_not_truncated(Path(path))
     f = open_session_file(path)
     try:

@@ -11,10 +11,12 @@ from __future__ import annotations
 import errno
 import json
 import os
+import secrets
 import shutil
 import time
 from collections.abc import Mapping
 from datetime import UTC, datetime
+from glob import escape as glob_escape
 from pathlib import Path
 from typing import Any
 
@@ -47,6 +49,7 @@ from app.session.layout import (
 )
 from app.session.lock import SessionLock
 from app.session.reader import Session, read_session
+from common.atomic import describe, fsync_dir, fsync_file
 from estimation.errors import InputError
 
 _DEFAULT_LIMITS = Limits()
@@ -124,7 +127,15 @@ class SessionWriter:
         self.lock = lock
         self._completed = completed
         self._n = n_points
-        e = f["entry"]
+        self._bind()
+        self._closed = False
+        self.broken: BaseException | None = None
+        #: free bytes the disk must keep; below that, points are refused (OSError ENOSPC)
+        self.min_free_bytes = DEFAULT_MIN_FREE_BYTES
+
+    def _bind(self) -> None:
+        """The datasets the writer appends to, from the open file ``self.f``."""
+        e = self.f["entry"]
         self._data = {k: e["data"][k] for k in POINT_FIELDS}
         self._order = [k for k in POINT_FIELDS if k != "plan_index"] + ["plan_index"]
         self._log = {k: e["log"][k] for k in ("time", "level", "message")}
@@ -140,10 +151,6 @@ class SessionWriter:
         self._n_xz = self._est["x"].shape[0]
         self._dec = {k: e["adaptive"][k] for k in DECISION_FIELDS} if "adaptive" in e else None
         self._n_dec = 0 if self._dec is None else min(d.shape[0] for d in self._dec.values())
-        self._closed = False
-        self.broken: BaseException | None = None
-        #: free bytes the disk must keep; below that, points are refused (OSError ENOSPC)
-        self.min_free_bytes = DEFAULT_MIN_FREE_BYTES
 
     # ------------------------------------------------------------ construction
     @classmethod
@@ -191,18 +198,19 @@ class SessionWriter:
             sample["profile"] = Path(sample["profile"]).name
         calibration = dict(calibration or {})
         applied = [applied_record(calibration, "acquisition")] if "reference" in calibration else []
+        exists = f"{p}: session file exists (resume it or choose another name)"
+        if p.exists() and not overwrite:
+            raise InputError(exists)
+        # born complete (issue 27): the whole layout is written, closed and fsynced under a
+        # temporary name, and only then does SESSION.h5 appear, by a rename; a kill at any
+        # moment leaves either no session or one that every command opens
+        for stale in p.parent.glob(f".{glob_escape(p.name)}.*.creating"):
+            stale.unlink(missing_ok=True)  # a creator killed before the rename (we hold the lock)
+        tmp = p.with_name(f".{p.name}.{os.getpid()}-{secrets.token_hex(4)}.creating")
         try:
-            f = h5py.File(p, "w" if overwrite else "w-", libver=LIBVER)
-        except FileExistsError:
-            raise InputError(
-                f"{p}: session file exists (resume it or choose another name)"
-            ) from None
+            f = h5py.File(tmp, "w-", libver=LIBVER)
         except OSError as exc:
-            if p.exists() and not overwrite:
-                raise InputError(
-                    f"{p}: session file exists (resume it or choose another name)"
-                ) from None
-            raise InputError(f"{p}: cannot create session file ({exc})") from None
+            raise InputError(f"{p}: cannot create session file ({describe(exc)})") from None
         try:
             create_layout(
                 f,
@@ -222,11 +230,20 @@ class SessionWriter:
                 metadata=metadata,
                 adaptive=plan.adaptive is not None,
             )
-            f.flush()
-        except Exception:
             f.close()
+            fsync_file(tmp)
+            _publish(tmp, p, overwrite, exists)
+        except BaseException:
+            try:
+                f.close()
+            except Exception:  # noqa: BLE001 - closed already, or broken
+                pass
+            tmp.unlink(missing_ok=True)
             raise
-        return cls(f, p, set(), 0, lock)
+        f = h5py.File(p, "r+", libver=LIBVER)
+        w = cls(f, p, set(), 0, lock)
+        w.start_swmr()  # at once: a kill from here on leaves a file every reader opens
+        return w
 
     @classmethod
     def resume(
@@ -270,6 +287,24 @@ class SessionWriter:
         w._resumed_from = s
         return w
 
+    def _rewrite_header(self, config: str | None, metadata: str | None) -> None:
+        """New config and metadata datasets (no new objects in SWMR mode: the file is closed
+        and reopened for it, SWMR on again at once by the caller). A new session is made with
+        both already (app/run/service.py), so this is for other writers' callers."""
+        if self.f.swmr_mode:
+            self.f.close()
+            self.f = h5py.File(self.path, "r+", libver=LIBVER)
+        e = self.f["entry"]
+        if config is not None:
+            inst = e["instrument"]
+            del inst["config"]
+            inst.create_dataset("config", data=config).attrs["format"] = "toml"
+        if metadata is not None:
+            del e["metadata"]
+            e.create_dataset("metadata", data=metadata)
+            e["metadata"].attrs["format"] = "json"
+        self._bind()
+
     # ------------------------------------------------------------ state
     @property
     def completed(self) -> frozenset[int]:
@@ -307,19 +342,17 @@ class SessionWriter:
 
     def _on_start(self, doc: StartDoc) -> None:
         e = self.f["entry"]
-        if not self.f.swmr_mode:
-            if doc.config_toml and not doc.resumed:
-                inst = e["instrument"]
-                if not str(inst["config"].asstr()[()]):
-                    del inst["config"]
-                    inst.create_dataset("config", data=doc.config_toml).attrs["format"] = "toml"
-            if doc.metadata and not doc.resumed:
-                old = json.loads(e["metadata"].asstr()[()])
-                merged = {**dict(doc.metadata), **old}
-                del e["metadata"]
-                e.create_dataset("metadata", data=json.dumps(merged, default=str))
-                e["metadata"].attrs["format"] = "json"
-            self.start_swmr()
+        config = metadata = None  # what the start document adds to the header, if anything
+        if doc.config_toml and not doc.resumed and not str(e["instrument/config"].asstr()[()]):
+            config = doc.config_toml
+        if doc.metadata and not doc.resumed:
+            old = json.loads(e["metadata"].asstr()[()])
+            merged = {**dict(doc.metadata), **old}
+            if merged != old:
+                metadata = json.dumps(merged, default=str)
+        if config is not None or metadata is not None:
+            self._rewrite_header(config, metadata)
+        self.start_swmr()
         verb = "resumed" if doc.resumed or self._n else "started"
         self.write_log(
             doc.time,
@@ -503,6 +536,31 @@ class SessionWriter:
         finally:
             if self.lock is not None:
                 self.lock.release()
+
+
+def _publish(tmp: Path, final: Path, overwrite: bool, exists_message: str) -> None:
+    """Give the complete file ``tmp`` its name ``final`` in one step: a hard link (which, unlike
+    a rename, never replaces a file another process made meanwhile) or, with ``overwrite``, a
+    rename; then the folder is fsynced."""
+    try:
+        if overwrite:
+            os.replace(tmp, final)
+        else:
+            try:
+                os.link(tmp, final)
+            except FileExistsError:
+                raise InputError(exists_message) from None
+            except OSError as exc:
+                if exc.errno not in (errno.EPERM, errno.EOPNOTSUPP, errno.EXDEV, errno.EMLINK):
+                    raise
+                if final.exists():  # a file system without hard links
+                    raise InputError(exists_message) from None
+                os.replace(tmp, final)
+            else:
+                tmp.unlink()
+    except OSError as exc:
+        raise InputError(f"{final}: cannot create session file ({describe(exc)})") from None
+    fsync_dir(final.parent)
 
 
 def write_session(
