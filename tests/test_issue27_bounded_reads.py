@@ -263,3 +263,55 @@ def test_simulated_resume_whose_sample_profile_names_dev_zero(tmp_path):
         f["entry"].create_dataset("metadata", data=json.dumps(meta))
     r = run_cli(tmp_path, "acquire", "--resume", str(sess), "--yes", timeout=120)
     assert_refused(r, "/dev/zero", "not a regular file")
+
+
+# ------------------------------------------------------------------ properties (Hypothesis)
+from hypothesis import given  # noqa: E402
+from hypothesis import strategies as st  # noqa: E402
+
+
+@given(
+    st.text(alphabet=st.sampled_from("ab,\n\r\x0b\x0c\x1c\x1d\x1e\x85\u2028\u2029 "), max_size=60)
+)
+def test_the_line_count_is_what_splitlines_makes(text):
+    from common.files import count_lines
+
+    assert count_lines(text) == len(text.splitlines())
+
+
+_DTYPES = ["<f8", "<f4", "<i4", "|u1", "|b1", "<c16", "|O", "<U3", "|S2", "<M8[s]", "<m8[s]"]
+
+
+@given(
+    st.lists(st.integers(min_value=0, max_value=10**7), min_size=0, max_size=4),
+    st.sampled_from(_DTYPES),
+    st.integers(min_value=0, max_value=4096),
+)
+def test_a_npy_header_is_taken_only_when_it_is_small_real_and_whole(shape, descr, data_bytes):
+    import io
+
+    from common.errors import InputError
+    from common.npyfiles import check_npy_header
+
+    buf = io.BytesIO()
+    np.lib.format.write_array_header_1_0(
+        buf, {"descr": descr, "fortran_order": False, "shape": tuple(shape)}
+    )
+    buf.write(b"\0" * data_bytes)
+    size = buf.tell()
+    buf.seek(0)
+    dtype = np.dtype(descr)
+    count = int(np.prod(shape, dtype=object)) if shape else 1
+    fits = (
+        dtype.kind in "biuf"
+        and len(shape) == 2
+        and count <= 1000
+        and count * dtype.itemsize <= data_bytes
+    )
+    try:
+        got = check_npy_header(buf, "f.npy", ndims=(2,), max_elements=1000, available=size)
+    except InputError as exc:
+        assert not fits, (shape, descr, data_bytes, str(exc))
+        assert "\n" not in str(exc) and str(exc).startswith("f.npy: ")
+    else:
+        assert fits and got == (tuple(shape), dtype)

@@ -114,7 +114,8 @@ def run_estimate(task: EstimateTask) -> EstimateResult:
                 status = main(argv)
         except Exception as exc:  # noqa: BLE001 - one input's failure is reported, not fatal
             status = 1
-            out_err.write(f"\nmicrobrdf: {type(exc).__name__}: {exc}\n")
+            # named like every other failure: the input first (issue 27)
+            out_err.write(f"\nmicrobrdf: {src}: {type(exc).__name__}: {exc}\n")
         error = _last_line(out_err.getvalue()).replace(str(src), task.source)
         error = error.replace(str(out), f"{task.name}{suffix}")
         output = out.read_bytes() if status == 0 and out.exists() else None
