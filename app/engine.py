@@ -451,10 +451,28 @@ class RunEngine:
         except Exception as exc:  # the worker's own end switches it off (and reads it back)
             log.error("abort: lamp off failed: %s", exc)
         if moving or self._in_move:
+            self._stop_moves("abort")
+
+    #: how long a stop keeps halting a move the worker had already begun to command (s)
+    STOP_GUARD_S = 1.0
+
+    def _stop_moves(self, what: str) -> None:
+        """Halt the goniometer, and halt it again while the worker is still in a move: a move
+        it began to command as the stop came (the driver's move clears an earlier stop) is
+        halted within a few tens of ms, never carried to its end."""
+        deadline = time.monotonic() + self.STOP_GUARD_S
+        while True:
             try:
                 self.gonio.stop()
-            except Exception as exc:
-                log.error("abort: goniometer stop failed: %s", exc)
+            except Exception as exc:  # the stop itself must never raise into the caller
+                log.error("%s: goniometer stop failed: %s", what, exc)
+                return
+            with self._lock:
+                if not self._in_move or self._state in ("done", "aborted", "failed"):
+                    return
+            if time.monotonic() > deadline:
+                return
+            time.sleep(0.02)
 
     def lamp_up(self, intensity: float, timeout_s: float) -> Any:
         """Switch the lamp on and wait for it (plans and procedures): an abort given meanwhile
@@ -472,12 +490,18 @@ class RunEngine:
         """A goniometer move of this engine's worker (plans and procedures): an abort cuts
         it short (the engine then switches the lamp off and parks)."""
         with self._lock:
+            if self._abort_reason is not None:
+                raise _Abort(self._abort_reason)
             self._in_move = True
         try:
-            return self.gonio.move(targets, **kw)
+            out = self.gonio.move(targets, **kw)
         finally:
             with self._lock:
                 self._in_move = False
+        with self._lock:  # stopped while it moved: no reading at a place it was not sent to
+            if self._abort_reason is not None:
+                raise _Abort(self._abort_reason)
+        return out
 
     @property
     def abort_requested(self) -> str | None:
@@ -489,11 +513,17 @@ class RunEngine:
         exit status ``aborted``. Safe to call from any thread."""
         with self._lock:
             self._no_park = True
+            moving = self._in_move
         self.abort(reason)
         try:
             self.gonio.stop()
         except Exception as exc:  # the stop itself must never raise into the caller
             log.error("emergency stop: goniometer stop failed: %s", exc)
+        if moving or self._in_move:  # and a move begun as the stop came: halted too
+            threading.Thread(
+                target=self._stop_moves, args=("emergency stop",), name="estop-guard",
+                daemon=True,
+            ).start()  # fmt: skip
 
     def progress(self) -> Progress:
         """Done/total this run and the ETA (motion model, scaled by the pace so far)."""
@@ -867,6 +897,9 @@ class RunEngine:
         commanded = {"tilt": p.theta_deg, "light": p.phi_i_deg, "detector": p.phi_r_deg}
         # an axis the goniometer does not have is not measured: NaN, never the commanded angle
         meas = {k: float(measured[k]) if k in measured else math.nan for k in commanded}
+        with self._lock:  # an abort or emergency stop given during this point: not stored
+            if self._abort_reason is not None:
+                raise _Abort(self._abort_reason)
         with self._dispatch_lock:  # the number and the delivery in one step
             self._dispatch(self._point_doc(p, commanded, meas, reading, lamp))
         with self._lock:

@@ -258,6 +258,13 @@ class EmulatedServo:
         v_units = pv if pv > 0 else max(vlim, 1)
         v = v_units * VELOCITY_UNIT_DEG_S
         a = pa * ACCEL_UNIT_DEG_S2 if pa > 0 else math.inf
+        if abs(goal - start) < 1.0:
+            # within one count of the shaft (a halt's Goal := Present, rounded): nothing to
+            # move, as on a servo; a sub-count "move" would stay moving on the fast clock
+            # until someone polled its motion status
+            self._p0 = self._p1 = start
+            self._t0, self._dur = t, 0.0
+            return
         dist_deg = (goal - start) * DEG_PER_COUNT
         self._p0, self._p1, self._t0 = start, goal, t
         self._v, self._a = v, a

@@ -198,6 +198,7 @@ def _after_run_stop(qtbot, w, inst, action, t0):
         qtbot, w, inst, t0, phases=("aborting", "idle"),
         extra=lambda: eng.state in ("aborting", "aborted") and eng.abort_requested is not None,
     )  # fmt: skip
+    qtbot.wait(100)  # a point whose storing had begun before the press is stored by now
     measured = eng.progress().done
     qtbot.waitUntil(lambda: w.last_stop is not None, timeout=10_000)
     stop = w.last_stop
