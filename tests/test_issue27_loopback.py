@@ -28,13 +28,15 @@ def _env() -> dict[str, str]:
     return env
 
 
-def _listening(root: psutil.Process) -> set[tuple[str, int, int]]:
-    """(address, port, pid) of every socket ``root``'s process tree listens on."""
+def _listening(root: psutil.Process, skip=frozenset()) -> set[tuple[str, int, int]]:
+    """(address, port, pid) of every socket ``root``'s process tree listens on (but the
+    processes ``skip``: what the test harness started before)."""
     found: set[tuple[str, int, int]] = set()
     try:
         procs = [root, *root.children(recursive=True)]
     except psutil.NoSuchProcess:
         return found
+    procs = [p for p in procs if p.pid not in skip]
     for p in procs:
         try:
             conns = p.net_connections(kind="inet")
@@ -159,9 +161,16 @@ def test_local_cluster_dashboard_off_by_default_and_loopback_when_asked(dashboar
 
     from app.batch.cluster import open_client
 
+    me = psutil.Process()
+    before = frozenset(p.pid for p in me.children(recursive=True))  # e.g. tests/batch's cluster
+    mine = frozenset(c.laddr for c in me.net_connections(kind="inet") if c.laddr)
     with open_client(None, 1, commands=False, dashboard=dashboard) as client:
         http = client.scheduler_info()["services"]["dashboard"]  # the scheduler's HTTP port
-        found = _listening(psutil.Process())
+        found = {
+            (a, p, pid)
+            for a, p, pid in _listening(me, before)
+            if pid != me.pid or (a, p) not in {(x.ip, x.port) for x in mine}
+        }
         base = f"http://127.0.0.1:{http}"
         with urllib.request.urlopen(f"{base}/health", timeout=10) as r:
             assert r.status == 200

@@ -53,8 +53,10 @@ def start_scheduler(state: Path, timeout_s: float = 30.0) -> tuple[subprocess.Po
     info = state / "scheduler.json"
     info.unlink(missing_ok=True)
     proc = _spawn(
+        # its HTTP server (health, metrics) too on loopback: ":8787", dask's default, is
+        # every interface even with --no-dashboard (issue 27)
         ["scheduler", "--host", "127.0.0.1", "--port", "0", "--no-dashboard",
-         "--scheduler-file", str(info)],
+         "--dashboard-address", "127.0.0.1:0", "--scheduler-file", str(info)],
         state / "scheduler.log",
     )  # fmt: skip
     deadline = time.monotonic() + timeout_s
@@ -72,7 +74,7 @@ def start_scheduler(state: Path, timeout_s: float = 30.0) -> tuple[subprocess.Po
 def start_worker(address: str, state: Path, name: str, nanny: bool = True) -> subprocess.Popen:
     """One single-threaded worker process (``nanny=False``: no nanny restarts it if killed)."""
     args = ["worker", address, "--nthreads", "1", "--no-dashboard", "--name", name,
-            "--host", "127.0.0.1"]  # fmt: skip
+            "--host", "127.0.0.1", "--dashboard-address", "127.0.0.1:0"]  # fmt: skip
     if not nanny:
         args.append("--no-nanny")
     return _spawn(args, state / f"worker-{name}.log")
