@@ -324,6 +324,7 @@ def _estimate(y, mask, top, step_deg, opts, budget) -> MeasuredEstimate:
             c, rho = 1.0, rho0
         return c, rho, c * K * Vp + rho * lam
 
+    floor_check = None
     if regime == "paper":
         paper = _paper(v, step_deg, opts, auto_noise, rel, ab, K0, mask, budget)
         if paper.profile.n_facets > opts.max_facets:
@@ -373,12 +374,16 @@ def _estimate(y, mask, top, step_deg, opts, budget) -> MeasuredEstimate:
         alternative = (
             dense and faces_n <= 400 and int(np.sum(rough_pieces(d0[d0 > 0]))) <= opts.max_facets
         )
+        # a share of the work is kept for the floor's check (FLOOR_CHECK_SHARE) and, on a dense
+        # grid, half for the alternative
+        share = (0.5 if alternative else 1.0) - (FLOOR_CHECK_SHARE if opts.fit_diffuse else 0.0)
         ropts = RoughOptions(
-            max_facets=opts.max_facets,
-            fit_diffuse=opts.fit_diffuse,
-            work_share=0.5 if alternative else 1.0,
+            max_facets=opts.max_facets, fit_diffuse=opts.fit_diffuse, work_share=share
         )
         fit = fit_rough(y, step_deg, q, n, sigma, ropts, budget)
+        floor_check = None
+        if fit.diffuse > 0 and not (rel == 0 and ab == 0):
+            floor_check = _tails_alone(y, step_deg, q, n, sigma, fit, opts, share, budget)
         prof, scale, rho, model = fit.profile, fit.scale, fit.diffuse, fit.model
         misfit = fit.misfit
         chosen = "statistical"
@@ -484,6 +489,20 @@ def _estimate(y, mask, top, step_deg, opts, budget) -> MeasuredEstimate:
             f"floor {rho:.3g}): the input is not calibrated, or the surface is not single "
             "scattering mirror facets"
         )
+    if floor_check is not None:
+        floor_check["told_apart"] = bool(
+            chi is not None and floor_check["residual_rms_sigma"] ** 2 > FLOOR_CHI2_RATIO * chi**2
+        )
+    if regime == "rough" and floor_check is not None and not floor_check["told_apart"]:
+        extra["diffuse_albedo_bounds"] = [0.0, rho]
+        flags.append(
+            f"the floor is not determined: the facets' tails alone fit the slice almost as well "
+            f"(rms residual {floor_check['residual_rms_sigma']:.3g} σ against "
+            f"{chi:.3g} σ with the floor; scale {floor_check['scale']:.3g} against {scale:.3g}): "
+            f"the diffuse albedo lies between 0 and {rho:.3g}"
+        )
+    if floor_check is not None:
+        extra["floor_check"] = floor_check
     if q != "visible" and not (0.5 <= scale <= 2.0):
         flags.append(
             f"absolute scale {scale:.3g} fitted between the data and the unit-width profile's "
@@ -537,6 +556,37 @@ def _estimate(y, mask, top, step_deg, opts, budget) -> MeasuredEstimate:
     return MeasuredEstimate(
         prof, regime, q, model, scale, rho, (rel, ab), flags, extra, paper, notes
     )
+
+
+#: the share of the work budget kept for the floor's check (:func:`_tails_alone`)
+FLOOR_CHECK_SHARE = 0.1
+#: the floor is taken as told apart from the tails when, without it, the χ² is more than this
+#: many times the χ² with it. The model is not exact (the cross-section's isotropic extension of
+#: a slope mixture), so neither fit need be at the noise: measured, tails alone left 1.46× (two
+#: GGX scales, no floor: undetermined) and 1.23× (a core and a long glow), against 1.97× (a Beckmann
+#: metal with a floor of 0.043) and 4.3× (a GGX with a floor of 0.05): a margin, not a law
+FLOOR_CHI2_RATIO = 1.5
+
+
+def _tails_alone(y, step_deg, q, n, sigma, fit, opts, share, budget) -> dict:
+    """Can the facets' tails stand in for the fitted floor? The rough regime again with no
+    floor (the first fit's process and seed, no swap search, :data:`FLOOR_CHECK_SHARE` of the
+    work): its rms residual in σ over every measured sample and its scale. When its χ² is
+    within :data:`FLOOR_CHI2_RATIO` of the floor's, a long glow (GGX α 0.4 beside a core) and a
+    Lambertian floor are the same to the data, and the albedo is only bounded
+    (docs/rough-regime.md)."""
+    ropts = RoughOptions(
+        max_facets=opts.max_facets,
+        fit_diffuse=False,
+        processes=(fit.process,),
+        seeds=(fit.seed,),
+        swap_proposals=0,
+        work_share=share + FLOOR_CHECK_SHARE,
+    )
+    alt = fit_rough(y, step_deg, q, n, sigma, ropts, budget)
+    mask = np.isfinite(y)
+    z = (alt.model - np.where(mask, y, 0.0))[mask] / np.maximum(sigma[mask], 1e-300)
+    return {"residual_rms_sigma": float(np.sqrt(np.mean(z * z))), "scale": alt.scale}
 
 
 def _fmt(x) -> str:
