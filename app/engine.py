@@ -266,6 +266,7 @@ class RunEngine:
         self._t_end = math.nan  # the run's end: the elapsed time stops there
         self._in_move = False  # the worker waits in a goniometer move
         self._cut = False  # an abort cut the move in progress short (gonio.stop)
+        self._cut_thread: threading.Thread | None = None
         self._paused_s = 0.0  # time spent paused (not counted as elapsed)
         self._pause_t0 = math.nan  # when the present pause began
         self.stop_doc: StopDoc | None = None
@@ -441,9 +442,12 @@ class RunEngine:
                 moving = self._in_move
         if cut:  # nothing is waited for: the lamp off and the move cut short now, beside the
             # worker (whatever device call it is in); its end reads the lamp back and parks
-            threading.Thread(
+            # (after this thread: its stop must never meet the parking move)
+            t = threading.Thread(
                 target=self._cut_now, args=(moving,), name="abort-cut", daemon=True
-            ).start()
+            )
+            self._cut_thread = t
+            t.start()
 
     def _cut_now(self, moving: bool) -> None:
         try:
@@ -951,6 +955,9 @@ class RunEngine:
             self._safe_stop()
             return
         if park:
+            cutter = self._cut_thread
+            if cutter is not None and cutter is not threading.current_thread():
+                cutter.join(2.0 + self.STOP_GUARD_S)  # its stops are over before the parking
             try:
                 axes = self.gonio.axes
                 targets = {k: v for k, v in self._park_targets().items() if k in axes}
