@@ -266,7 +266,8 @@ class RunEngine:
         self._t_end = math.nan  # the run's end: the elapsed time stops there
         self._in_move = False  # the worker waits in a goniometer move
         self._cut = False  # an abort cut the move in progress short (gonio.stop)
-        self._cut_thread: threading.Thread | None = None
+        self._cut_idle = threading.Event()  # no abort cut in progress
+        self._cut_idle.set()
         self._paused_s = 0.0  # time spent paused (not counted as elapsed)
         self._pause_t0 = math.nan  # when the present pause began
         self.stop_doc: StopDoc | None = None
@@ -440,22 +441,25 @@ class RunEngine:
                 cut = not self._cut and not self._no_park
                 self._cut = self._cut or cut
                 moving = self._in_move
+                if cut:
+                    self._cut_idle.clear()
         if cut:  # nothing is waited for: the lamp off and the move cut short now, beside the
             # worker (whatever device call it is in); its end reads the lamp back and parks
             # (after this thread: its stop must never meet the parking move)
-            t = threading.Thread(
+            threading.Thread(
                 target=self._cut_now, args=(moving,), name="abort-cut", daemon=True
-            )
-            self._cut_thread = t
-            t.start()
+            ).start()
 
     def _cut_now(self, moving: bool) -> None:
         try:
-            self.lamp.off()
-        except Exception as exc:  # the worker's own end switches it off (and reads it back)
-            log.error("abort: lamp off failed: %s", exc)
-        if moving or self._in_move:
-            self._stop_moves("abort")
+            try:
+                self.lamp.off()
+            except Exception as exc:  # the worker's own end switches it off (reads it back)
+                log.error("abort: lamp off failed: %s", exc)
+            if moving or self._in_move:
+                self._stop_moves("abort")
+        finally:
+            self._cut_idle.set()
 
     #: how long a stop keeps halting a move the worker had already begun to command (s)
     STOP_GUARD_S = 1.0
@@ -580,6 +584,7 @@ class RunEngine:
                         self._log("paused")
                     finally:
                         self._lock.acquire()
+                    continue  # an abort or a resume given while the lock was free: not lost
                 self._wake.wait()
                 if not self._pause_requested and self._abort_reason is None:
                     self._lock.release()
@@ -652,7 +657,13 @@ class RunEngine:
         plans, calibration procedures and device commands)."""
         self._t_start = time.monotonic()
         try:
-            self._end(*self._guarded(self._body))
+            try:
+                result = self._guarded(self._body)
+            except Exception as exc:  # the end handling itself failed: still safe, still a stop
+                reason = self._unexpected(exc)
+                self._safe_stop()
+                result = ("failed", reason)
+            self._end(*result)
         finally:
             if self.owner is not None:
                 self.owner.release(self)
@@ -955,9 +966,8 @@ class RunEngine:
             self._safe_stop()
             return
         if park:
-            cutter = self._cut_thread
-            if cutter is not None and cutter is not threading.current_thread():
-                cutter.join(2.0 + self.STOP_GUARD_S)  # its stops are over before the parking
+            # the abort's cut (if any) is over before the parking: its stop never meets it
+            self._cut_idle.wait(2.0 + self.STOP_GUARD_S)
             try:
                 axes = self.gonio.axes
                 targets = {k: v for k, v in self._park_targets().items() if k in axes}

@@ -254,3 +254,28 @@ def test_start_twice_is_refused():
     eng.run(timeout=10)
     with pytest.raises(RuntimeError):
         eng.start()
+
+
+def test_an_abort_as_the_engine_pauses_is_never_lost():
+    """Pause, then Abort at once (while the engine is logging "paused"), many times: every run
+    ends aborted at once, the lamp off (an abort given while the pause's lock was free must
+    not be lost: the engine would stay 'aborting' for ever)."""
+    for k in range(40):
+        eng, gonio, lamp, _ = make()
+        rec = Recorder()
+        eng.subscribe(rec)
+
+        def pauser(doc, eng=eng, rec=rec, k=k):
+            if isinstance(doc, PointDoc) and len(rec.points()) == 1 + k % 3:
+                eng.pause()
+                if k % 2:
+                    threading.Thread(target=eng.abort).start()
+
+        eng.subscribe(pauser)
+        eng.start()
+        deadline = time.monotonic() + 5
+        while eng.state not in ("paused", "aborting", "aborted") and time.monotonic() < deadline:
+            time.sleep(0.0005)
+        eng.abort()
+        assert eng.wait(5) == "aborted", k
+        assert not lamp.is_on
