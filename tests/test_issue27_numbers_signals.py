@@ -8,7 +8,6 @@ the CSV reader; the real command line in subprocesses for the listed inputs and 
 from __future__ import annotations
 
 import math
-import os
 import signal
 import subprocess
 import sys
@@ -28,6 +27,7 @@ from common.numbers import (
     to_float,
     to_int,
 )
+from tests.cli_run import cli_env, run_cli
 
 ROOT = Path(__file__).resolve().parents[1]
 EXAMPLE = ROOT / "config" / "examples" / "v-groove.csv"
@@ -135,18 +135,11 @@ def test_the_command_line_and_the_csv_reader_accept_the_same_numbers(tmp_path, w
 
 
 # ------------------------------------------------------------------ the listed inputs
-def _env() -> dict[str, str]:
-    env = dict(os.environ)
-    env["PYTHONPATH"] = os.pathsep.join(p for p in (str(ROOT), env.get("PYTHONPATH")) if p)
-    env.pop("DASK_SCHEDULER_ADDRESS", None)
-    return env
+_env = cli_env
 
 
 def cli(cwd: Path, *argv: str, timeout: float = 120) -> subprocess.CompletedProcess:
-    return subprocess.run(
-        [sys.executable, "-m", "app", *argv],
-        cwd=cwd, env=_env(), capture_output=True, text=True, timeout=timeout,
-    )  # fmt: skip
+    return run_cli(cwd, *argv, timeout=timeout)
 
 
 BAD = {

@@ -18,21 +18,17 @@ from pathlib import Path
 
 import pytest
 
+from tests.cli_run import cli_env, run_cli
+
 ROOT = Path(__file__).resolve().parents[1]
 SAMPLE = ROOT / "tests" / "app" / "data" / "two-facets.csv"
 
 
-def _env() -> dict[str, str]:
-    env = dict(os.environ)
-    env["PYTHONPATH"] = os.pathsep.join(p for p in (str(ROOT), env.get("PYTHONPATH")) if p)
-    return env
+_env = cli_env
 
 
 def cli(cwd: Path, *argv: str, timeout: float = 180) -> subprocess.CompletedProcess:
-    return subprocess.run(
-        [sys.executable, "-m", "app", *argv],
-        cwd=cwd, env=_env(), capture_output=True, text=True, timeout=timeout,
-    )  # fmt: skip
+    return run_cli(cwd, *argv, timeout=timeout)
 
 
 def _kill_after_birth(tmp: Path, session: Path, delay_s: float) -> bool:
