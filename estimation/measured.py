@@ -209,7 +209,8 @@ def region_misfit(model, y, mask, sigma, floor_part, phi) -> dict:
     wings = usable & ~floor
     logr = np.log(np.where(usable, model, 1.0) / np.where(usable, y0, 1.0))
     off = mask & ~lobe
-    z2 = ((model - y0) / np.maximum(sigma, 1e-300)) ** 2
+    noisy = bool(np.any(sigma[mask] > 0))  # exact data have no σ to count residuals in
+    z2 = ((model - y0) / np.where(sigma > 0, sigma, 1.0)) ** 2 if noisy else np.zeros_like(y0)
 
     def log_rms(sel):
         return float(np.sqrt(np.mean(logr[sel] ** 2))) if sel.any() else None
@@ -219,7 +220,7 @@ def region_misfit(model, y, mask, sigma, floor_part, phi) -> dict:
     for i in np.flatnonzero(off.any(axis=1)):
         row = (np.arange(y.shape[0]) == i)[:, None]
         off_rows[f"{phi[i]:.10g}"] = log_rms(usable & row)
-        if (off & row).sum() >= 10 and np.sqrt(np.mean(z2[off & row])) > 3.0:
+        if noisy and (off & row).sum() >= 10 and np.sqrt(np.mean(z2[off & row])) > 3.0:
             missed.append(f"{phi[i]:.10g}")
     return {
         "lobe": {
@@ -234,7 +235,9 @@ def region_misfit(model, y, mask, sigma, floor_part, phi) -> dict:
             "above_log_threshold": int(usable.sum()),
             "log_rms": log_rms(usable),
             "log_rms_per_incidence": off_rows,
-            "residual_rms_sigma": float(np.sqrt(np.mean(z2[off]))) if off.any() else None,
+            "residual_rms_sigma": (
+                float(np.sqrt(np.mean(z2[off]))) if off.any() and noisy else None
+            ),
         },
         "incidences_not_followed": missed,
     }
@@ -465,7 +468,7 @@ def _estimate(y, mask, top, step_deg, opts, budget) -> MeasuredEstimate:
         )
     regions = region_misfit(model, yz, mask, sigma, rho * lam, phi)
     off = regions["off_lobe"]
-    if not exact and off["samples"] >= 20 and off["residual_rms_sigma"] > 3.0:
+    if not exact and off["samples"] >= 20 and (off["residual_rms_sigma"] or 0.0) > 3.0:
         flags.append(
             f"off the lobe the estimate misses the data: rms residual "
             f"{off['residual_rms_sigma']:.3g} σ over {off['samples']} samples, rms of "

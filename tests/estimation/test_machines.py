@@ -49,8 +49,10 @@ CORETYPES = [
     for name, need in (("Prescott", "sse3"), ("Sandybridge", "avx"), ("Haswell", "avx2"))
     if need in _FLAGS or (need == "sse3" and "pni" in _FLAGS)
 ]
+#: thread counts 1, 2 and 3 but the machine's own (the reference run has it)
+THREADS = sorted({1, 2, 3} - {os.cpu_count()})
 ENVIRONMENTS = {
-    **{f"numba-{k}": {"NUMBA_NUM_THREADS": str(k)} for k in (1, 2, 3)},
+    **{f"numba-{k}": {"NUMBA_NUM_THREADS": str(k)} for k in THREADS},
     **{f"blas-{c.lower()}": {"OPENBLAS_CORETYPE": c} for c in CORETYPES},
 }
 
