@@ -21,9 +21,10 @@ incidence angles gives few grazing lines. Instead (docs/rough-regime.md):
    the one with the smallest misfit is kept.
 
 The misfit is noise-weighted over the whole slice, Σ (model − data)²/σ² over every measured
-sample (:func:`sample_weights`; exact data: σ = 1 % of the value, a relative misfit): the lobe,
-the wings and the floor count by what the data know of them. (It was the sum over incidences of
-‖model − data‖²/‖data‖², which the lobe's few bright samples decide: the wings and the floor were
+sample (:func:`sample_weights`; exact data, with no noise to weigh by: each incidence's
+‖model − data‖²/‖data‖²): the lobe, the wings and the floor count by what the data know of
+them. (It was the sum over incidences of ‖model − data‖²/‖data‖² for noisy data too, which the
+lobe's few bright samples decide: the wings and the floor were
 then what was left over — off-lobe rms of ln(model/data) 0.43–0.50 on a GGX and a two-scale
 slice against 0.13 and 0.06 now, docs/benchmarks.md.)
 
@@ -307,21 +308,19 @@ def fit_scale_diffuse(A, lam, y, w, fit_diffuse: bool) -> tuple[float, float]:
     return (max(ay / aa, 0.0) if aa > 0 else 0.0), 0.0
 
 
-#: exact data (no noise): each sample weighs as if it were known to this share of its value
-EXACT_RELATIVE_SIGMA = 0.01
-
-
 def sample_weights(y: np.ndarray, mask: np.ndarray, sigma: np.ndarray | None) -> np.ndarray:
-    """Per-sample weight 1/σ² of the noise-weighted misfit: σ the noise model's (absolute and
-    relative parts), or for exact data :data:`EXACT_RELATIVE_SIGMA` of the value; at least 1e-6
-    of the largest value (no sample is known better)."""
+    """Per-sample weight of the misfit: 1/σ² with σ the noise model's (absolute and relative
+    parts, at least 1e-6 of the largest value). Exact data have no noise to weigh by: each
+    incidence then counts alike, 1/‖data of its row‖² (a relative 1 % in its place gave the
+    many exact zeros of a simulated grid σ = 1e-6 of the top, and the stylus profile's estimate
+    went from 6.0 % to 28 %)."""
     y0 = np.where(mask, y, 0.0)
+    if sigma is None or not np.any(np.where(mask, sigma, 0.0) > 0):
+        norm2 = np.sum(y0 * y0, axis=1)
+        w_row = np.where(norm2 > 0, 1.0 / np.maximum(norm2, 1e-300), 0.0)
+        return np.where(mask, w_row[:, None], 0.0)
     top = float(np.max(np.abs(y0))) if y0.size else 0.0
-    if sigma is not None and np.any(np.where(mask, sigma, 0.0) > 0):
-        s = np.where(mask, sigma, 0.0)
-    else:
-        s = EXACT_RELATIVE_SIGMA * np.abs(y0)
-    s = np.maximum(s, max(1e-6 * top, 1e-300))
+    s = np.maximum(np.where(mask, sigma, 0.0), max(1e-6 * top, 1e-300))
     return np.where(mask, 1.0 / (s * s), 0.0)
 
 
