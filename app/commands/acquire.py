@@ -426,21 +426,13 @@ def _report_adaptive(planner) -> None:
 def _prepare(inst, request):
     """The run service's preparation with SIGINT/SIGTERM turned into an abort of it (the
     calibration step running ends, lamp off; no other step, no run); None when interrupted."""
-    from app.run.procedure import ProcedureAborted, StepHook
+    from app.run.procedure import ProcedureAborted, StepHook, signals_abort
     from app.run.service import prepare_run
 
     hook = request.hook = StepHook("the run's preparation")
-
-    def on_signal(signum, _frame):
-        name = "Ctrl-C" if signum == signal.SIGINT else signal.Signals(signum).name
-        hook.abort(f"interrupted ({name})")
-
-    old = {}
-    if threading.current_thread() is threading.main_thread():
-        for s in (signal.SIGINT, signal.SIGTERM):
-            old[s] = signal.signal(s, on_signal)
     try:
-        return prepare_run(inst, request, say=_say)
+        with signals_abort(hook):
+            return prepare_run(inst, request, say=_say)
     except ProcedureAborted:
         print(
             f"microbrdf: {hook.reason} while the run was prepared: lamp off, no run started, "
@@ -448,9 +440,6 @@ def _prepare(inst, request):
             file=sys.stderr,
         )
         return None
-    finally:
-        for s, h in old.items():
-            signal.signal(s, h)
 
 
 def _run_engine(engine, progress: ProgressConsumer, start=None) -> str:

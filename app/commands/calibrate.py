@@ -172,26 +172,9 @@ def _check_acceptance(args: argparse.Namespace, inst: Any) -> None:
 def _interruptible(hook: Any):
     """Ctrl-C or SIGTERM abort the sequence (its step at the next device command: lamp off,
     arms parked; no further step)."""
-    import signal
-    import threading
-    from contextlib import contextmanager
+    from app.run.procedure import signals_abort
 
-    @contextmanager
-    def handlers():
-        def on_signal(signum, _frame) -> None:
-            hook.abort(f"interrupted ({signal.Signals(signum).name})")
-
-        old = {}
-        if threading.current_thread() is threading.main_thread():
-            for sig in (signal.SIGINT, signal.SIGTERM):
-                old[sig] = signal.signal(sig, on_signal)
-        try:
-            yield
-        finally:
-            for sig, h in old.items():
-                signal.signal(sig, h)
-
-    return handlers()
+    return signals_abort(hook)
 
 
 def run(args: argparse.Namespace) -> int:

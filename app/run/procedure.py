@@ -25,6 +25,7 @@ as one during a step. While it is active it is the instrument's
 
 from __future__ import annotations
 
+import contextlib
 import logging
 import threading
 from collections.abc import Callable, Iterator
@@ -277,3 +278,26 @@ def run_procedure(
 
 class ProcedureAborted(RuntimeError):
     """A calibration step stopped by an abort (lamp off, arms parked)."""
+
+
+@contextlib.contextmanager
+def signals_abort(hook):
+    """Within the block, Ctrl-C or SIGTERM abort ``hook``'s sequence (its step at the next
+    device command: lamp off; no further step) instead of raising; the old handlers back after.
+    Only the main thread can take signals: elsewhere nothing changes."""
+    import signal
+    import threading
+
+    def on_signal(signum, _frame) -> None:
+        name = "Ctrl-C" if signum == signal.SIGINT else signal.Signals(signum).name
+        hook.abort(f"interrupted ({name})")
+
+    old = {}
+    if threading.current_thread() is threading.main_thread():
+        for sig in (signal.SIGINT, signal.SIGTERM):
+            old[sig] = signal.signal(sig, on_signal)
+    try:
+        yield
+    finally:
+        for sig, h in old.items():
+            signal.signal(sig, h)
