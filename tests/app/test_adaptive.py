@@ -220,24 +220,29 @@ def test_acquire_adaptive_end_to_end_resume_after_kill_and_replay(data_dir, tmp_
                             stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL)  # fmt: skip
     from app.session.reader import SessionTail
 
-    deadline = time.monotonic() + 120
+    # An outer guard only: on one CPU with a cold numba cache, two processes compiling side by
+    # side take minutes before the first point (CI saw none within 120 s).
+    deadline = time.monotonic() + 900
     n = 0
     try:
         while time.monotonic() < deadline and proc.poll() is None:
             try:
                 with SessionTail(cut) as tail:
-                    n = len(tail.poll())
+                    n = max(n, len(tail.poll()))
             except Exception:
-                n = 0
+                pass  # the file is not yet there, or mid-write: read it again
             if n >= 380:  # past the survey, inside a later batch
                 break
             time.sleep(0.02)
+        ended = proc.poll()
     finally:
         proc.send_signal(signal.SIGKILL)
         proc.wait(10)
+    how = "ended" if ended is not None else "timed out"
+    assert n >= 380, f"the run to kill had {n} points when it {how}"
     before = _decisions(cut)
-    r2 = _cli(data_dir, "acquire", "--resume", str(cut), "--no-progress")
-    out, err = first.communicate(timeout=240)
+    r2 = _cli(data_dir, "acquire", "--resume", str(cut), "--no-progress", timeout=900)
+    out, err = first.communicate(timeout=900)
     assert first.returncode == 0, err
     assert "adaptive: stop: every plane done" in out
     s = read_session(whole)
