@@ -145,3 +145,32 @@ class StopDoc:
 
 
 Document = StartDoc | PointDoc | EstimateDoc | DecisionDoc | LogDoc | StopDoc
+
+
+class DocumentRouter:
+    """Base of every document consumer (Bluesky's ``DocumentRouter``): calling it with a
+    document calls the method named for its kind — :meth:`start`, :meth:`point`,
+    :meth:`estimate`, :meth:`decision`, :meth:`log`, :meth:`stop` — which do nothing unless a
+    subclass overrides them. A consumer subscribes the instance itself (it is a callable).
+    """
+
+    def __call__(self, doc: Document) -> None:
+        getattr(self, doc.kind)(doc)
+
+    def start(self, doc: StartDoc) -> None:
+        """The run begins (the plan, the configuration, how many points are to be measured)."""
+
+    def point(self, doc: PointDoc) -> None:
+        """One measured point."""
+
+    def estimate(self, doc: EstimateDoc) -> None:
+        """A live estimate."""
+
+    def decision(self, doc: DecisionDoc) -> None:
+        """An adaptive plan's batch, announced before it is measured."""
+
+    def log(self, doc: LogDoc) -> None:
+        """A line for the operator."""
+
+    def stop(self, doc: StopDoc) -> None:
+        """The run ended."""
