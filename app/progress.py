@@ -13,11 +13,20 @@ from collections.abc import Callable
 from rich.console import Console
 from rich.progress import BarColumn, MofNCompleteColumn, Progress, TextColumn, TimeElapsedColumn
 
-from app.documents import DecisionDoc, Document, EstimateDoc, LogDoc, PointDoc, StartDoc, StopDoc
+from app.documents import (
+    DecisionDoc,
+    Document,
+    DocumentRouter,
+    EstimateDoc,
+    LogDoc,
+    PointDoc,
+    StartDoc,
+    StopDoc,
+)
 from app.plans.check import format_duration
 
 
-class ProgressConsumer:
+class ProgressConsumer(DocumentRouter):
     """``eta``: a function giving the remaining seconds (the engine's motion-model ETA); None:
     from the pace so far. ``enabled`` False: no bar, only the printed lines."""
 
@@ -73,60 +82,65 @@ class ProgressConsumer:
 
     def __call__(self, doc: Document) -> None:
         with self._lock:
-            if isinstance(doc, StartDoc):
-                self.total = doc.to_do
-                self.done = 0
-                self._t0 = time.monotonic()
-                if self._progress is not None:
-                    self._progress.update(self._task, total=doc.to_do, completed=0)
-                if doc.resumed:
-                    self.note(f"resuming: {doc.to_do} of {doc.planned} points still to measure")
-            elif isinstance(doc, PointDoc):
-                self.done += 1
-                now = time.monotonic()
-                if self._progress is not None and (
-                    now - self._last_eta > 0.2 or self.done == self.total
-                ):
-                    self._last_eta = now
-                    self._progress.update(
-                        self._task, completed=self.done, eta=format_duration(self._eta_s())
-                    )
-                elif self._progress is not None:
-                    self._progress.update(self._task, completed=self.done)
-            elif isinstance(doc, LogDoc) and doc.level in ("warning", "error"):
-                self.note(f"{doc.level}: {doc.message}")
-            elif isinstance(doc, EstimateDoc):
-                self.estimates += 1
-                rms = (
-                    ""
-                    if doc.residual_rms != doc.residual_rms
-                    else f", residual rms {doc.residual_rms:.3g}"
-                )
-                self.note(
-                    f"live estimate after {doc.point_count} points (theta {doc.theta_deg:g}): "
-                    f"{max(len(doc.x) - 1, 0)} facets{rms}"
-                )
-            elif isinstance(doc, DecisionDoc):
-                self.decisions += 1
-                n = sum(1 for r in doc.rows if r.index >= 0)
-                kinds: dict[str, int] = {}
-                for r in doc.rows:
-                    if r.index >= 0:
-                        key = r.reason.split(":")[0].split(" h=")[0].split(" (")[0]
-                        kinds[key] = kinds.get(key, 0) + 1
-                what = ", ".join(f"{v} {k}" for k, v in kinds.items())
-                unc = doc.uncertainty
-                line = f"adaptive batch {doc.batch}: {n} points" + (f" ({what})" if what else "")
-                if unc == unc:
-                    line += f"; worst vertex uncertainty {100 * unc:.2f} % of the width"
-                if doc.projected_s == doc.projected_s and not doc.stop_reason:
-                    line += f"; projected to stop in {format_duration(doc.projected_s)}"
-                self.note(line)
-                for r in doc.rows:
-                    if r.index < 0:
-                        self.note(f"adaptive: {r.reason}")
-                if self._progress is not None and n:
-                    self.total = max(self.total, self.done + n)
-                    self._progress.update(self._task, total=self.total)
-            elif isinstance(doc, StopDoc) and self._progress is not None:
-                self._progress.update(self._task, completed=self.done, eta="0 s")
+            super().__call__(doc)
+
+    def start(self, doc: StartDoc) -> None:
+        self.total = doc.to_do
+        self.done = 0
+        self._t0 = time.monotonic()
+        if self._progress is not None:
+            self._progress.update(self._task, total=doc.to_do, completed=0)
+        if doc.resumed:
+            self.note(f"resuming: {doc.to_do} of {doc.planned} points still to measure")
+
+    def point(self, doc: PointDoc) -> None:
+        self.done += 1
+        now = time.monotonic()
+        if self._progress is not None and (now - self._last_eta > 0.2 or self.done == self.total):
+            self._last_eta = now
+            self._progress.update(
+                self._task, completed=self.done, eta=format_duration(self._eta_s())
+            )
+        elif self._progress is not None:
+            self._progress.update(self._task, completed=self.done)
+
+    def log(self, doc: LogDoc) -> None:
+        if doc.level in ("warning", "error"):
+            self.note(f"{doc.level}: {doc.message}")
+
+    def estimate(self, doc: EstimateDoc) -> None:
+        self.estimates += 1
+        rms = (
+            "" if doc.residual_rms != doc.residual_rms else f", residual rms {doc.residual_rms:.3g}"
+        )
+        self.note(
+            f"live estimate after {doc.point_count} points (theta {doc.theta_deg:g}): "
+            f"{max(len(doc.x) - 1, 0)} facets{rms}"
+        )
+
+    def decision(self, doc: DecisionDoc) -> None:
+        self.decisions += 1
+        n = sum(1 for r in doc.rows if r.index >= 0)
+        kinds: dict[str, int] = {}
+        for r in doc.rows:
+            if r.index >= 0:
+                key = r.reason.split(":")[0].split(" h=")[0].split(" (")[0]
+                kinds[key] = kinds.get(key, 0) + 1
+        what = ", ".join(f"{v} {k}" for k, v in kinds.items())
+        unc = doc.uncertainty
+        line = f"adaptive batch {doc.batch}: {n} points" + (f" ({what})" if what else "")
+        if unc == unc:
+            line += f"; worst vertex uncertainty {100 * unc:.2f} % of the width"
+        if doc.projected_s == doc.projected_s and not doc.stop_reason:
+            line += f"; projected to stop in {format_duration(doc.projected_s)}"
+        self.note(line)
+        for r in doc.rows:
+            if r.index < 0:
+                self.note(f"adaptive: {r.reason}")
+        if self._progress is not None and n:
+            self.total = max(self.total, self.done + n)
+            self._progress.update(self._task, total=self.total)
+
+    def stop(self, doc: StopDoc) -> None:
+        if self._progress is not None:
+            self._progress.update(self._task, completed=self.done, eta="0 s")
