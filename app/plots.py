@@ -56,13 +56,27 @@ def plot_forward(path: str | Path, profile: Profile, phi, grid, quantity: str) -
     plt.close(fig)
 
 
-def plot_estimate(path, profile: Profile, occluders, phi, V_in, V_est) -> None:
-    """The estimated profile with its occluders, and the input vs the estimate's V."""
+def _facets_title(in_profile: int, seen: int | None) -> str:
+    """The estimate's facet count as the console says it: seen by the light, then joining."""
+    if seen is None or seen == in_profile:
+        return f"estimated cross-section ({in_profile} facets)"
+    return f"estimated cross-section ({seen} facets + {in_profile - seen} joining)"
+
+
+def plot_estimate(
+    path, profile: Profile, occluders, phi, V_in, V_est, n_facets: int | None = None, note: str = ""
+) -> None:
+    """The estimated profile with its occluders, and the input vs the estimate's V.
+    ``n_facets``: the facets seen by the light, as the console counts them (the rest of the
+    profile's facets are joining ones; default: all the profile's); ``note``: a line over
+    the figure (e.g. that the session is partial)."""
     fig, ax = plt.subplots(1, 3, figsize=(15, 4.6))
+    if note:
+        fig.suptitle(note, color="firebrick", fontsize=10)
     _profile(
         ax[0],
         profile,
-        f"estimated cross-section ({profile.n_facets} facets)",
+        _facets_title(profile.n_facets, n_facets),
         occluders=occluders - [0, 0] if len(occluders) else None,
     )
     # draw facet normals

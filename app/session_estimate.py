@@ -12,6 +12,7 @@ from __future__ import annotations
 import argparse
 import json
 import math
+import sys
 from collections.abc import Callable
 from pathlib import Path
 
@@ -51,6 +52,60 @@ def session_grids(s: Session) -> tuple[float, dict[float, np.ndarray]]:
     return float(step), grid.grids()
 
 
+#: |V| below this everywhere is no light at the detector (V is per unit width, of order 0.1–1
+#: where a facet is seen; a dark-subtracted zero reads ~1e-10)
+NO_SIGNAL_V = 1e-6
+
+
+def session_state(s: Session) -> dict:
+    """What a session holds against what it planned: exit status, points measured, reachable
+    points planned, and whether the estimate is of a partial session."""
+    planned = s.planned
+    reachable = int(np.sum(planned["reachable"])) if "reachable" in planned else s.planned_count
+    measured = int(len(s.completed))
+    adaptive = s.decisions is not None
+    status = s.exit_status or "running"
+    partial = status != "success" or (not adaptive and measured < reachable)
+    return {
+        "exit_status": status,
+        "exit_reason": s.exit_reason,
+        "plan": s.plan_name,
+        "adaptive": adaptive,
+        "points_measured": measured,
+        "reachable_planned": reachable,
+        "partial": bool(partial),
+    }
+
+
+def partial_note(s: Session) -> str:
+    """One line saying the session is partial (empty when it is complete)."""
+    st = session_state(s)
+    if not st["partial"]:
+        return ""
+    how = {"running": "still being written, or its writer was killed"}.get(
+        st["exit_status"],
+        st["exit_status"] + (f": {st['exit_reason']}" if st["exit_reason"] else ""),
+    )
+    n, m = st["points_measured"], st["reachable_planned"]
+    of = (
+        f"{n} points measured by an adaptive plan"
+        if st["adaptive"]
+        else f"{n} of {m} reachable points measured ({100 * n / max(m, 1):.1f} %)"
+    )
+    return f"partial session ({how}): {of}; the estimate is of those points alone"
+
+
+def check_signal(path: Path, grid: np.ndarray) -> None:
+    """InputError when no measured point saw light (|V| below :data:`NO_SIGNAL_V`): a
+    cross-section fitted to that would be one of the noise."""
+    v = np.abs(grid[np.isfinite(grid)])
+    if v.size and float(v.max()) < NO_SIGNAL_V:
+        raise InputError(
+            f"{path}: no light reached the detector at any of the {v.size} measured points "
+            f"(max |V| {float(v.max()):.2g} < {NO_SIGNAL_V:g}): nothing to estimate"
+        )
+
+
 def session_table(path: Path, step: float, grids: dict[float, np.ndarray]) -> BrdfTable:
     """The session's per-plane V grids as one table (measured samples only)."""
     phi = grid_angles(step)
@@ -82,6 +137,10 @@ def run_session(
             "cross-section; write a 3-D structure instead (--out STRUCTURE.ply or .stl)"
         )
     theta, grid = next(iter(grids.items()))
+    partial = partial_note(s)
+    if partial:
+        print(f"warning: {path}: {partial}", file=sys.stderr)
+    check_signal(path, grid)
     noise_abs = noise_rel = None
     if getattr(args, "noise", None) is not None:
         noise_rel, noise_abs = args.noise
@@ -114,14 +173,26 @@ def run_session(
         "theta_deg": theta,
         "points": int(np.isfinite(grid).sum()),
     }
+    report["session"] = session_state(s)
+    if partial:
+        report.setdefault("flags", []).append(partial)
     if getattr(args, "report", None):
         args.report.write_text(json.dumps(report, indent=2) + "\n", encoding="utf-8")
     if getattr(args, "plot", None):
         from app.plots import plot_estimate
 
-        plot_estimate(args.plot, prof, est.occluders_abs, grid_angles(step), grid, est.V_model)
+        plot_estimate(
+            args.plot, prof, est.occluders_abs, grid_angles(step), grid, est.V_model,
+            n_facets=len(est.faces), note=partial,
+        )  # fmt: skip
     print(
-        f"{len(est.faces)} facets, {len(est.occluders_abs)} occluders, "
+        f"{len(est.faces)} facets"
+        + (
+            f" + {prof.n_facets - len(est.faces)} joining"
+            if prof.n_facets != len(est.faces)
+            else ""
+        )
+        + f", {len(est.occluders_abs)} occluders, "
         f"residual max {report['residual_max']:.3g} rms {report['residual_rms']:.3g} "
         f"(V per unit width, {int(np.isfinite(grid).sum())} points, theta {theta:g})"
     )
