@@ -28,6 +28,7 @@ from typing import Any
 
 from app.plans.check import AxisMotion, Limits, MotionParams
 from common import files
+from common.tomlfile import TOML_MAX_BYTES, dump_toml, read_toml, toml_value  # noqa: F401
 from drivers.detector import DetectorConfig
 from drivers.goniometer import GoniometerConfig
 from drivers.light_source import LampConfig
@@ -244,7 +245,7 @@ def parse_config(text: str, source: str = "<config>") -> InstrumentConfig:
 
 
 #: the most a TOML config may hold (issue 27: bounded reads); ours are a few KiB
-CONFIG_MAX_BYTES = 1 * files.MiB
+CONFIG_MAX_BYTES = TOML_MAX_BYTES
 
 
 def read_config_text(path: str | Path) -> str:
@@ -263,72 +264,6 @@ def load_config(path: str | Path) -> InstrumentConfig:
     except (OSError, UnicodeDecodeError) as exc:
         raise InputError(f"{p}: cannot read config file ({exc})") from None
     return parse_config(text, str(p))
-
-
-def read_toml(path: str | Path) -> dict[str, Any]:
-    """A TOML file as a dict (InputError naming the file on failure)."""
-    p = Path(path)
-    try:
-        return tomllib.loads(read_config_text(p))
-    except FileNotFoundError:
-        raise InputError(f"{p}: config file not found") from None
-    except (OSError, UnicodeDecodeError, tomllib.TOMLDecodeError) as exc:
-        raise InputError(f"{p}: cannot read config file ({exc})") from None
-
-
-# ------------------------------------------------------------------------------- writing
-def _toml_value(v: Any) -> str:
-    if isinstance(v, bool):
-        return "true" if v else "false"
-    if isinstance(v, int):
-        return str(v)
-    if isinstance(v, float):
-        if math.isnan(v):
-            return "nan"
-        if math.isinf(v):
-            return "inf" if v > 0 else "-inf"
-        return repr(v)
-    if isinstance(v, str):
-        esc = v.replace("\\", "\\\\").replace('"', '\\"').replace("\n", "\\n")
-        return f'"{esc}"'
-    if isinstance(v, list | tuple):
-        return "[" + ", ".join(_toml_value(x) for x in v) + "]"
-    if isinstance(v, Mapping):
-        return "{ " + ", ".join(f"{_key(k)} = {_toml_value(x)}" for k, x in v.items()) + " }"
-    raise TypeError(f"cannot write {type(v).__name__} to TOML")
-
-
-def _key(k: str) -> str:
-    return k if k.replace("_", "").replace("-", "").isalnum() else _toml_value(str(k))
-
-
-def dump_toml(d: Mapping[str, Any], header: str = "") -> str:
-    """Write nested tables of scalars and lists as TOML (enough for instrument configs):
-    a table whose values are all tables becomes ``[a.b]`` sections; other tables inline."""
-    lines: list[str] = [f"# {h}" if h else "#" for h in header.splitlines()] if header else []
-
-    def section(path: list[str], t: Mapping[str, Any]) -> None:
-        top = not path
-        scalars = {k: v for k, v in t.items() if not _is_section(v, top)}
-        subs = {k: v for k, v in t.items() if _is_section(v, top)}
-        if path and (scalars or not subs):
-            lines.append("")
-            lines.append("[" + ".".join(_key(p) for p in path) + "]")
-        for k, v in scalars.items():
-            if v is None:
-                continue
-            lines.append(f"{_key(k)} = {_toml_value(v)}")
-        for k, v in subs.items():
-            section([*path, k], v)
-
-    section([], d)
-    return "\n".join(lines).lstrip("\n") + "\n"
-
-
-def _is_section(v: Any, top: bool) -> bool:
-    if not isinstance(v, Mapping):
-        return False
-    return top or any(isinstance(x, Mapping) for x in v.values()) or len(v) > 3
 
 
 # ------------------------------------------------------------------------------- comparing
@@ -362,4 +297,4 @@ _UNSET = object()
 
 
 def _shown(v: Any) -> str:
-    return "unset" if v is _UNSET else _toml_value(v)
+    return "unset" if v is _UNSET else toml_value(v)

@@ -11,7 +11,7 @@
   the operator on hardware) and, when the goniometer has them, the servo diagnostics
   (:class:`drivers.base.ServoDiagnostics`, or None).
 
-The simulated instrument (:class:`drivers.sim.instrument.SimulatedInstrument`) is built only where
+The simulated instrument (:class:`app.run.sim_backend.SimulatedInstrument`) is built only where
 the command line or the GUI builds an instrument; nothing here imports the simulator.
 """
 

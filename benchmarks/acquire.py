@@ -31,7 +31,7 @@ from app.documents import LogDoc, PointDoc  # noqa: E402
 from app.plans import resolve_plan  # noqa: E402
 from app.plans.check import coords, move_costs  # noqa: E402
 from app.session import SessionWriter  # noqa: E402
-from drivers.sim.instrument import SimulatedInstrument  # noqa: E402
+from app.run.sim_backend import SimulatedInstrument  # noqa: E402
 
 
 def main() -> None:

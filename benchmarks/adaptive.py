@@ -108,7 +108,7 @@ def run_instrument(prof, seed: int, tmp: Path, k: int):
     from app.session import read_session
     from app.session_estimate import session_grids
     from calibration.records import CalibrationStore
-    from drivers.sim.instrument import SimulatedInstrument
+    from app.run.sim_backend import SimulatedInstrument
 
     store = CalibrationStore(tmp / "cal")
     path = tmp / f"s{k}.h5"

@@ -36,6 +36,7 @@ def register(sub: argparse._SubParsersAction) -> None:
 
 
 def run(args: argparse.Namespace) -> int:
+    from app.config import config_from_dict
     from drivers.sim.serve import serve
 
-    return serve(args)
+    return serve(args, validate=config_from_dict)

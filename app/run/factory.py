@@ -35,7 +35,7 @@ def build_instrument(
     tables, optional) and the simulator's options (``speed``, ``noise_rel``,
     ``zero_error_deg``, ``acceptance_deg``, ``seed``)."""
     if backend == "simulated":
-        from drivers.sim.instrument import SimulatedInstrument
+        from app.run.sim_backend import SimulatedInstrument
         from drivers.sim.serve import DEFAULT_SAMPLE, load_sample
 
         base = None

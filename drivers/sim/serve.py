@@ -29,14 +29,14 @@ import signal
 import sys
 import tempfile
 import threading
-from collections.abc import Mapping
+from collections.abc import Callable, Mapping
 from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
 
 import numpy as np
 
-from app.config import config_from_dict, dump_toml, read_toml
+from common.tomlfile import dump_toml, read_toml
 from drivers.goniometer import COUNTS_PER_DEG, MID_COUNTS
 from drivers.sim.clock import SimClock
 from drivers.sim.dynamixel_bus import DynamixelBusEmulator
@@ -369,8 +369,12 @@ def _atomic_write(path: Path, text: str) -> None:
     os.replace(tmp, path)
 
 
-def serve(args: argparse.Namespace) -> int:
-    """``microbrdf sim serve``: start the devices, announce them, run until SIGINT/SIGTERM."""
+def serve(
+    args: argparse.Namespace, validate: Callable[[dict[str, Any], str], object] | None = None
+) -> int:
+    """``microbrdf sim serve``: start the devices, announce them, run until SIGINT/SIGTERM.
+    ``validate(config, source)``: the application's check of the generated config (raises
+    InputError); the devices know no application config."""
     profile, name = load_sample(args.sample)
     base = simulator_base(getattr(args, "base_config", None), speed=args.speed)
     if getattr(args, "acceptance_deg", None):
@@ -403,7 +407,8 @@ def serve(args: argparse.Namespace) -> int:
             # virtual time: a wall-clock settle in the client would not move the devices' clock
             cfg.setdefault("run", {})["settle_s"] = 0.0
         cfg["instrument"] = {"name": "sim-serve"}
-        config_from_dict(cfg, str(cfg_path))  # the generated config must be valid
+        if validate is not None:  # the generated config must be valid
+            validate(cfg, str(cfg_path))
         _atomic_write(
             cfg_path,
             dump_toml(

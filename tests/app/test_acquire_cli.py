@@ -35,7 +35,7 @@ def calibrated_store(tmp_path_factory):
     acceptance (what a first run measures and saves), so real-speed runs start at once."""
     from app.calibration_use import calibrate_simulated
     from calibration.records import CalibrationStore
-    from drivers.sim.instrument import SimulatedInstrument
+    from app.run.sim_backend import SimulatedInstrument
 
     root = tmp_path_factory.mktemp("data")
     store = CalibrationStore(root / "calibrations")

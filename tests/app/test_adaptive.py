@@ -172,7 +172,7 @@ def test_undecidable_sample_is_reported_with_what_would_decide_it():
 def data_dir(tmp_path_factory):
     from app.calibration_use import calibrate_simulated
     from calibration.records import CalibrationStore
-    from drivers.sim.instrument import SimulatedInstrument
+    from app.run.sim_backend import SimulatedInstrument
 
     root = tmp_path_factory.mktemp("adaptive-data")
     store = CalibrationStore(root / "calibrations")

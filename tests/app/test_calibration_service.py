@@ -9,7 +9,7 @@ import pytest
 from app.run.calibrations import MemoryStore, calibrate, valid, zero_in_config
 from app.run.procedure import ProcedureAborted, StepHook
 from calibration.records import CalibrationRecord
-from drivers.sim.instrument import SimulatedInstrument
+from app.run.sim_backend import SimulatedInstrument
 
 
 @pytest.fixture

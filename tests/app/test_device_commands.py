@@ -18,7 +18,7 @@ from app.run.commands import DeviceCommands, SafeResult
 from app.run.procedure import run_procedure
 from calibration import procedures as P
 from drivers.errors import DeviceError
-from drivers.sim.instrument import SimulatedInstrument
+from app.run.sim_backend import SimulatedInstrument
 
 
 @pytest.fixture(scope="module")

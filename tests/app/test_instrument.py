@@ -7,7 +7,7 @@ import threading
 
 import pytest
 
-from drivers.sim.instrument import SimulatedInstrument
+from app.run.sim_backend import SimulatedInstrument
 from drivers.sim.virtual_sample import LambertianStandard, MirrorSample
 
 

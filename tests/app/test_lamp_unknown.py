@@ -13,7 +13,7 @@ from app.plans import resolve_plan
 from app.run.service import RunRequest, prepare_run
 from app.session import read_session
 from calibration.records import CalibrationStore
-from drivers.sim.instrument import SimulatedInstrument
+from app.run.sim_backend import SimulatedInstrument
 
 
 def _run(tmp_path, outage_after: int | None):

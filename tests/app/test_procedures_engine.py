@@ -12,7 +12,7 @@ from app.documents import LogDoc, StartDoc, StopDoc
 from app.run.procedure import SEQUENCE, ProcedureAborted, ProcedureEngine, run_procedure
 from calibration import procedures as P
 from drivers.errors import DeviceError
-from drivers.sim.instrument import SimulatedInstrument
+from app.run.sim_backend import SimulatedInstrument
 
 
 @pytest.fixture(scope="module")

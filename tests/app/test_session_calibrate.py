@@ -20,7 +20,7 @@ from app.plans import paper_plan
 from app.session import SessionWriter, read_session
 from app.session.calibrate import _doc
 from calibration.records import CalibrationStore
-from drivers.sim.instrument import SimulatedInstrument
+from app.run.sim_backend import SimulatedInstrument
 from estimation.csvio import read_profile
 
 STEP = 10.0

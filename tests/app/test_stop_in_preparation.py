@@ -24,7 +24,7 @@ from app.run.service import RunRequest, prepare_run
 from app.session import read_session
 from calibration import procedures as P
 from calibration.records import CalibrationStore
-from drivers.sim.instrument import SimulatedInstrument
+from app.run.sim_backend import SimulatedInstrument
 
 ROOT = Path(__file__).resolve().parents[2]
 

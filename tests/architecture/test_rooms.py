@@ -61,22 +61,33 @@ def test_production_code_imports_the_simulator_only_where_the_instrument_is_buil
     out = _python(
         "import sys, json, pkgutil, importlib\n"
         "import app.instrument, app.engine, app.run.service, app.run.commands\n"
-        "import app.calibration_use, calibration.procedures, app.gui.controller\n"
-        "import app.cli, app.gui.main_window, app.gui.app, app.commands\n"
-        "for m in pkgutil.iter_modules(app.commands.__path__):\n"
-        "    importlib.import_module('app.commands.' + m.name)\n"
+        "import app.calibration_use, calibration.procedures\n"
+        "import app.cli, app.gui, app.commands\n"
+        "for pkg in (app.commands, app.gui):\n"
+        "    for m in pkgutil.iter_modules(pkg.__path__):\n"
+        "        importlib.import_module(pkg.__name__ + '.' + m.name)\n"
         "print(json.dumps(sorted(m for m in sys.modules if m.startswith('drivers.sim'))))"
     )
     assert json.loads(out) == []
 
 
 def test_the_simulator_lives_in_drivers_sim():
-    """Issue 14: no simulator module in app/ (the simulated instrument and ``sim serve``'s
-    devices are drivers/sim/instrument.py and drivers/sim/serve.py)."""
+    """Issue 14: the emulated devices are drivers/sim (``sim serve``'s in drivers/sim/serve.py);
+    issue 24: the simulated instrument built on them is the factory's backend,
+    app/run/sim_backend.py, so drivers/sim imports nothing from app/ (no package cycle)."""
     assert not (ROOT / "app" / "sim_instrument.py").exists()
     assert not (ROOT / "app" / "simserve.py").exists()
-    assert (ROOT / "drivers" / "sim" / "instrument.py").exists()
+    assert not (ROOT / "drivers" / "sim" / "instrument.py").exists()
     assert (ROOT / "drivers" / "sim" / "serve.py").exists()
+    assert (ROOT / "app" / "run" / "sim_backend.py").exists()
+    out = _python(
+        "import sys, json, pkgutil, importlib\n"
+        "import drivers.sim\n"
+        "for m in pkgutil.iter_modules(drivers.sim.__path__):\n"
+        "    importlib.import_module('drivers.sim.' + m.name)\n"
+        "print(json.dumps(sorted(m for m in sys.modules if m == 'app' or m.startswith('app.'))))"
+    )
+    assert json.loads(out.splitlines()[-1]) == []
 
 
 def test_a_hardware_instrument_from_the_gui_does_not_import_the_simulator():

@@ -6,7 +6,7 @@ from pathlib import Path
 
 from app.plans import resolve_plan
 from app.run.service import RunRequest, prepare_run
-from drivers.sim.instrument import SimulatedInstrument
+from app.run.sim_backend import SimulatedInstrument
 
 
 def record_session(path: Path, plan_spec: str = "paper@10", every: int = 0) -> Path:

@@ -1,5 +1,5 @@
-"""The simulated instrument: the emulators started in this process, reached through the SAME
-real drivers as hardware (:class:`app.instrument.Instrument`).
+"""The simulated backend of :func:`app.run.factory.build_instrument`: the emulators started in
+this process, reached through the SAME real drivers as hardware (:class:`app.instrument.Instrument`).
 
 :class:`SimulatedInstrument` starts the emulators (:class:`drivers.sim.serve.SimDevices`: Dynamixel
 bus on a pty, Modbus lamp on 127.0.0.1, SCPI meter on a pty), writes their ports into a config
@@ -7,13 +7,12 @@ and builds the real drivers from it. Only what is in the beam (the simulator's s
 :class:`drivers.sim.sample_changer.SimSampleChanger`), the settle clock and the detector's
 acceptance differ; the drivers cannot tell. ``zero_error_deg`` puts a deliberate true zero error
 on the arms (the true angle is the configured one plus the error) for a mirror-zero calibration
-to find. Only the places that build an instrument (``acquire``, ``calibrate``, the GUI) import
-it, and only when the simulated instrument is chosen.
+to find.
 
-It lives with the emulators (``drivers/sim/``, the simulator's room) although it builds on the
-application's :class:`app.instrument.Instrument` and config: the simulator depends on the
-application here, never the other way round (nothing in ``app/`` imports ``drivers/sim/`` at
-import time; tests/architecture/test_rooms.py).
+It is an application object (an :class:`~app.instrument.Instrument` built from the application's
+config) on top of the emulated devices, so it lives in ``app/`` and ``drivers/sim/`` imports
+nothing from ``app/``. Only the factory imports it (import-linter: ``.importlinter``), and only
+when the simulated backend is chosen.
 """
 
 from __future__ import annotations
@@ -23,11 +22,12 @@ from collections.abc import Callable, Mapping
 from pathlib import Path
 from typing import Any
 
-from app.config import config_from_dict, dump_toml
+from app.config import config_from_dict
 from app.instrument import Instrument
 from drivers.base import SampleChanger
 from drivers.sim.sample_changer import SimSampleChanger
 from drivers.sim.virtual_sample import ProfileSample, VirtualSample
+from common.tomlfile import dump_toml
 from estimation.profile import Profile
 
 
