@@ -1,21 +1,29 @@
-"""The run engine: executes a plan on the devices in a worker thread and publishes documents.
+"""The run engine: runs a plan on the devices in a worker thread and publishes documents.
+
+The engine knows no plan. A plan is a generator of messages (:mod:`app.plans.messages`): open
+the run, announce a route, lamp up, move, settle, measure a point, call a procedure step,
+publish decisions, estimates and log lines, close. The engine carries out each message and
+sends its result back into the generator (docs/plans.md). The raster
+(:mod:`app.plans.raster`), the adaptive plan, the calibration procedures
+(:mod:`app.run.procedure`) and the manual device commands (:mod:`app.run.commands`) are plans
+of these messages, so pause, resume, Abort and EMERGENCY STOP act alike in all of them.
 
 States: ``idle`` → ``running`` ⇄ ``paused`` → (``aborting``) → ``done`` | ``aborted`` |
 ``failed``. An abort or an emergency stop given before :meth:`RunEngine.start` (a run still being
 prepared) is kept: the run then ends at its first checkpoint, before the lamp is switched on.
 
-Per point: move (``Goniometer.move`` returns the measured angles), settle (``settle_s``), read
-(``Detector.read(n_average)``), dark subtraction (``dark_a``), lamp check, publish. Pause, resume
-and abort act at point boundaries; an abort does not wait for the device call in progress:
-it switches the lamp off at once beside the worker and cuts a move, a settle wait, a lamp
-warm-up or a pause short, then the worker's end reads the lamp back off and parks. Abort switches
-the lamp off and parks the arms; any device error is a *safe stop*: lamp off, motion halted
-(``Goniometer.stop``), no parking, and the stop document carries the one-line reason.
+A point (:class:`~app.plans.messages.Measure`): move (``Goniometer.move`` returns the measured
+angles), settle (``settle_s``), read (``Detector.read(n_average)``), dark subtraction
+(``dark_a``), lamp check, publish. Pause, resume and abort act between any two messages once the
+run is open; an abort does not wait for the device call in progress: it switches the lamp off
+at once beside the worker and cuts a move, a settle wait, a lamp warm-up or a pause short, then
+the worker's end reads the lamp back off and parks. Abort switches the lamp off and parks the
+arms; any device error is a *safe stop*: lamp off, motion halted (``Goniometer.stop``), no
+parking, and the stop document carries the one-line reason.
 
 An emergency stop halts motion at once; the move it cuts short ends the run as ``aborted``
 (lamp off, no parking), not as a fault. One end-of-run handler (:meth:`RunEngine._guarded`,
-:meth:`RunEngine._end`) serves plans, calibration procedures (:mod:`app.run.procedure`) and
-manual device commands (:mod:`app.run.commands`), which override only :meth:`RunEngine._body`.
+:meth:`RunEngine._end`) serves every plan.
 
 Devices: an engine given the instrument's :class:`DeviceOwner` holds the devices from its start
 to its stop document, so runs, calibration steps and device commands take them in turn (a
@@ -54,16 +62,27 @@ from app.documents import (
     StartDoc,
     StopDoc,
 )
-from app.plans.check import (
-    Limits,
-    MotionParams,
-    check_plan,
-    coords,
-    move_costs,
-    point_targets,
+from app.plans.check import Limits, MotionParams, model_remaining, point_targets
+from app.plans.messages import (
+    Axes,
+    Call,
+    Checkpoint,
+    Close,
+    Decide,
+    Elapsed,
+    Estimate,
+    LampUp,
+    Log,
+    Measure,
+    Move,
+    Msg,
+    Open,
+    PlanGenerator,
+    Positions,
+    Route,
+    Settle,
 )
 from app.plans.model import Plan, PlanPoint
-from app.plans.ordering import order_points
 from drivers.base import Detector, Goniometer, LightSource, check_lamp
 from drivers.errors import DeviceError
 
@@ -138,6 +157,14 @@ class _Abort(Exception):
     pass
 
 
+class _StepError(Exception):
+    """The own error of a :class:`~app.plans.messages.Call` step (``exc``)."""
+
+    def __init__(self, exc: BaseException) -> None:
+        self.exc = exc
+        super().__init__(str(exc))
+
+
 class DevicesBusy(RuntimeError):
     """A run, a calibration step or a device command refused because another engine owns the
     instrument's devices; ``str()`` is one line naming both."""
@@ -209,6 +236,55 @@ class DeviceOwner:
             return self._cond.wait_for(lambda: self._engine is None, timeout_s)
 
 
+#: Device commands of a :class:`~app.plans.messages.Call` step that pass the checkpoint first.
+_CHECKED = {"move", "read", "on", "wait_ready", "configure"}
+
+
+class _Checked:
+    """A device whose commands pass the engine's checkpoint (pause holds, abort raises); the
+    goniometer's moves and the lamp's warm-up are the engine's (an abort cuts them short)."""
+
+    def __init__(self, device: Any, engine: RunEngine) -> None:
+        self._device = device
+        self._engine = engine
+
+    def __getattr__(self, name: str) -> Any:
+        attr = getattr(self._device, name)
+        if name not in _CHECKED:
+            return attr
+
+        def checked(*args: Any, **kw: Any) -> Any:
+            self._engine._checkpoint()
+            if name == "move" and self._device is self._engine.gonio:
+                return self._engine.move(*args, **kw)  # an abort cuts it short
+            if name == "wait_ready" and self._device is self._engine.lamp:
+                return self._engine.wait_lamp(*args, **kw)  # an abort ends the warm-up
+            out = attr(*args, **kw)
+            if name == "on":
+                self._engine._checkpoint()  # an abort while it was switched on: off again
+            return out
+
+        return checked
+
+
+class CheckedDevices:
+    """The devices as a :class:`~app.plans.messages.Call` step sees them: ``gonio``, ``lamp``
+    and ``detector`` whose moves, reads, lamp on, warm-up waits and detector configuration
+    pass the engine's checkpoint first, and ``sleep(seconds)``, the engine's settle wait
+    (cut short by an abort)."""
+
+    def __init__(self, engine: RunEngine) -> None:
+        self._engine = engine
+        self.gonio = _Checked(engine.gonio, engine)
+        self.lamp = _Checked(engine.lamp, engine)
+        self.detector = _Checked(engine.detector, engine)
+
+    def sleep(self, seconds: float) -> None:
+        """Wait ``seconds`` (s) at a checkpoint."""
+        self._engine._checkpoint()
+        self._engine._settle(seconds)
+
+
 class _CriticalSubscriberError(Exception):
     def __init__(self, name: str, exc: BaseException) -> None:
         self.name = name
@@ -224,28 +300,45 @@ class RunEngine:
         goniometer: Goniometer,
         lamp: LightSource,
         detector: Detector,
-        plan: Plan,
+        plan: Plan | PlanGenerator,
         settings: RunSettings | None = None,
         point_transform: Callable[[PointDoc], PointDoc] | None = None,
-        planner: Any = None,
         owner: DeviceOwner | None = None,
+        *,
+        what: str | None = None,
     ) -> None:
-        """``point_transform`` maps each point document before anyone sees it (calibration adds
-        the BRDF and V there), so the session and every consumer get the same values.
-        ``planner``: an :class:`app.plans.adaptive.AdaptivePlanner` for an adaptive plan — the
-        engine then measures the batches it chooses (each in motion order, announced by a
-        decision document before it is measured) until it stops. ``owner``: the instrument's
+        """``plan``: the plan to run, a generator of :mod:`app.plans.messages` (the engine
+        interprets each message and sends its result back; see :meth:`_run_plan`), or a
+        :class:`~app.plans.model.Plan` (points only), which runs as
+        :func:`app.plans.raster.raster_plan` with these settings. ``point_transform`` maps
+        each point document before anyone sees it (calibration adds the BRDF and V there), so
+        the session and every consumer get the same values. ``owner``: the instrument's
         :class:`DeviceOwner`, held from :meth:`start` to the end (None: devices nobody else
-        drives, as in tests of the engine alone)."""
-        self.planner = planner
+        drives, as in tests of the engine alone). ``what``: what :meth:`describe` says
+        (default: "the run of plan NAME")."""
         self.gonio = goniometer
         self.owner = owner
         self.point_transform = point_transform
         self._no_park = False
         self.lamp = lamp
         self.detector = detector
-        self.plan = plan
         self.settings = settings or RunSettings()
+        if isinstance(plan, Plan):
+            from app.plans.raster import raster_plan
+
+            self.plan: Plan | None = plan
+            self._plan_gen: PlanGenerator = raster_plan(plan, self.settings)
+        else:
+            self.plan = None
+            self._plan_gen = plan
+        self._what = what
+        self._plan_name = plan.name if isinstance(plan, Plan) else ""
+        #: what the plan returned (None until it ended normally)
+        self.result: Any = None
+        #: the exception a :class:`~app.plans.messages.Call` step raised that is neither a
+        #: device error nor an abort (bad input, a bug of the step); None otherwise
+        self.error: BaseException | None = None
+        self.devices = CheckedDevices(self)
         self.uid = uuid.uuid4().hex
         self._state: State = "idle"
         self._lock = threading.RLock()  # state
@@ -261,7 +354,9 @@ class RunEngine:
         self._thread: threading.Thread | None = None
         self._route: list[PlanPoint] = []
         self._remaining_model: np.ndarray = np.zeros(1)
+        self._projected: Callable[[], int] | None = None
         self._done = 0
+        self._opened = False  # the start document is out: every message passes a checkpoint
         self._t_start = math.nan
         self._t_end = math.nan  # the run's end: the elapsed time stops there
         self._in_move = False  # the worker waits in a goniometer move
@@ -277,9 +372,6 @@ class RunEngine:
         self._stopped = False  # the stop document is out: nothing more is published
         self._writer_failed = False  # a critical subscriber failed: no before-stop hooks
         self._before_stop: list[Callable[[], object]] = []
-        self._model_done_s = 0.0  # model seconds of the points measured (adaptive time budget)
-        if planner is not None:
-            self.subscribe(self._planner_sink)
 
     # ---------------------------------------------------------------- subscribers
     def subscribe(self, callback: Subscriber, *, critical: bool = False) -> int:
@@ -339,7 +431,9 @@ class RunEngine:
         self._seq += 1
         return s
 
-    def _dispatch(self, doc: Document) -> None:
+    def _dispatch(self, doc: Document) -> Document:
+        """Deliver ``doc`` (a point document after the point transform) to every subscriber,
+        critical ones first; returns the document delivered."""
         if self.point_transform is not None and isinstance(doc, PointDoc):
             doc = self.point_transform(doc)
         with self._dispatch_lock:
@@ -360,6 +454,7 @@ class RunEngine:
                         failures.append(msg)
             for msg in failures:
                 self._log(msg + " (further errors of it are not logged here)", "warning")
+        return doc
 
     def _log(self, message: str, level: str = "info") -> None:
         """Log to Python logging and the stream; a critical subscriber failing here stops the
@@ -387,7 +482,9 @@ class RunEngine:
 
     def describe(self) -> str:
         """What this engine runs, for messages ("the run of plan paper@2")."""
-        return f"the run of plan {self.plan.name}"
+        if self._what is not None:
+            return self._what
+        return f"the run of plan {self._plan_name}"
 
     def start(self) -> None:
         """Start the run in a worker thread (after taking the devices: :class:`DevicesBusy`
@@ -438,25 +535,26 @@ class RunEngine:
                 self._abort_reason = reason
                 self._state = "aborting"
                 self._wake.notify_all()
-                cut = not self._cut and not self._no_park
-                self._cut = self._cut or cut
+                cut = not self._cut
+                self._cut = True
                 moving = self._in_move
+                halt = not self._no_park  # an emergency stop halts the motion itself
                 if cut:
                     self._cut_idle.clear()
         if cut:  # nothing is waited for: the lamp off and the move cut short now, beside the
-            # worker (whatever device call it is in); its end reads the lamp back and parks
-            # (after this thread: its stop must never meet the parking move)
+            # worker (whatever device call or computation it is in); its end reads the lamp
+            # back and parks (after this thread: its stop must never meet the parking move)
             threading.Thread(
-                target=self._cut_now, args=(moving,), name="abort-cut", daemon=True
+                target=self._cut_now, args=(moving, halt), name="abort-cut", daemon=True
             ).start()
 
-    def _cut_now(self, moving: bool) -> None:
+    def _cut_now(self, moving: bool, halt: bool = True) -> None:
         try:
             try:
                 self.lamp.off()
             except Exception as exc:  # the worker's own end switches it off (reads it back)
                 log.error("abort: lamp off failed: %s", exc)
-            if moving or self._in_move:
+            if halt and (moving or self._in_move):
                 self._stop_moves("abort")
         finally:
             self._cut_idle.set()
@@ -517,8 +615,9 @@ class RunEngine:
         return self._abort_reason
 
     def emergency_stop(self, reason: str = "emergency stop") -> None:
-        """Halt motion now (torque stays on), then end the run without parking: lamp off,
-        exit status ``aborted``. Safe to call from any thread."""
+        """Halt motion now (torque stays on) and switch the lamp off at once (beside the
+        worker, whatever it is doing), then end the run without parking: lamp off (read
+        back), exit status ``aborted``. Safe to call from any thread."""
         with self._lock:
             self._no_park = True
             moving = self._in_move
@@ -550,11 +649,12 @@ class RunEngine:
             pace = 1.0
             if done >= 5 and planned_so_far > 0:
                 pace = min(max(elapsed / planned_so_far, 0.2), 5.0)
-            if self.planner is not None:  # the batches to come: projected by the planner
-                more = self.planner.projected_points() - (total - done)
+            if self._projected is not None:  # what the plan projects beyond its route
+                projected = self._projected()
+                more = projected - (total - done)
                 per = planned_so_far / done if done else self.settings.motion.per_point_s
                 remaining += max(more, 0) * per
-                total = done + max(self.planner.projected_points(), total - done)
+                total = done + max(projected, total - done)
             return Progress(self._state, done, total, elapsed, remaining * pace)
 
     @property
@@ -608,49 +708,9 @@ class RunEngine:
         with self._lock:
             self._wake.wait_for(lambda: self._abort_reason is not None, timeout=seconds)
 
-    def _plan_route(self) -> tuple[list[PlanPoint], int]:
-        s = self.settings
-        limits = s.limits
-        if "tilt" not in self.gonio.axes:
-            limits = replace(limits, axes={**dict(limits.axes), "tilt": (90.0, 90.0)})
-        check = check_plan(self.plan, limits)
-        skip = set(s.skip)
-        todo = [p for p in check.reachable if p.index not in skip]
-        if s.order is not None:
-            by_index = {p.index: p for p in todo}
-            route = [by_index[i] for i in dict.fromkeys(s.order) if i in by_index]
-        else:
-            try:
-                start = self.gonio.positions()
-            except Exception:  # a position read failure shows up again at the first move
-                start = None
-            route = list(order_points(todo, s.motion, limits, start=start).points)
-        if check.unreachable:
-            first = "; ".join(
-                f"#{p.index} ({p.theta_deg:g}, {p.phi_i_deg:g}, {p.phi_r_deg:g}): {r}"
-                for p, r in check.unreachable[:3]
-            )
-            more = len(check.unreachable) - 3
-            self._log(
-                f"{len(check.unreachable)} unreachable points not measured: {first}"
-                + (f"; and {more} more (see /entry/plan/reason)" if more > 0 else ""),
-                "warning",
-            )
-        return route, len(check.reachable) - len(todo)
-
     def _model_remaining(self, route: list[PlanPoint]) -> np.ndarray:
         """Model seconds left before point k (k = 0..n)."""
-        n = len(route)
-        c = coords(route)
-        per = np.full(
-            n,
-            self.settings.motion.per_point_s
-            - self.settings.motion.settle_s
-            + self.settings.settle_s,
-        )
-        if n > 1:
-            per[1:] += move_costs(c[:-1], c[1:], self.settings.motion)
-        return np.concatenate([np.cumsum(per[::-1])[::-1], [0.0]])
+        return model_remaining(route, self.settings.motion, self.settings.settle_s)
 
     def _worker(self) -> None:
         """The engine's thread: :meth:`_body`, then :meth:`_end` (the one end-of-run handler of
@@ -669,17 +729,12 @@ class RunEngine:
                 self.owner.release(self)
 
     def _body(self) -> None:
-        """A plan: its route (:meth:`_run_route`: start document, lamp on and ready, every
-        point) or an adaptive plan's batches (:meth:`_run_adaptive`), then lamp off and park
-        (subclasses run a procedure or a device command instead)."""
-        if self.planner is not None:
-            self._run_adaptive()
-        else:
-            self._run_route()
+        """The plan (:meth:`_run_plan`); a critical subscriber's failure after its last
+        message still fails the run."""
+        self._run_plan()
         with self._lock:
             if self._fatal is not None:
                 raise self._fatal
-        self._finish_devices(park=self.settings.park_on_success)
 
     def _guarded(self, body: Callable[[], object]) -> tuple[str, str]:
         """Run ``body`` and leave the instrument safe whatever happens: an abort finishes the
@@ -688,13 +743,16 @@ class RunEngine:
         try:
             body()
         except _Abort as exc:
-            self._on_abort()
             self._finish_devices(park=not self._no_park)
             return "aborted", str(exc)
         except _CriticalSubscriberError as exc:
             self._writer_failed = True
             self._safe_stop()
             return "failed", self._critical_reason(exc)
+        except _StepError as exc:  # a step's own error (bad input): a safe stop, its reason
+            log.info("%s failed: %s", self.describe(), exc.exc)
+            self._safe_stop()
+            return "failed", one_line(exc.exc)
         except DeviceError as exc:
             with self._lock:
                 emergency = self._no_park and self._abort_reason is not None
@@ -706,7 +764,6 @@ class RunEngine:
                 return "aborted", str(self._abort_reason)
             if cut:  # an abort cut the call short: lamp off (read back), then park
                 log.info("abort ended %s", one_line(exc))
-                self._on_abort()
                 self._finish_devices(park=True)
                 return "aborted", str(self._abort_reason)
             self._safe_stop()
@@ -716,9 +773,6 @@ class RunEngine:
             self._safe_stop()
             return "failed", reason
         return "success", ""
-
-    def _on_abort(self) -> None:
-        """Called when an abort ends :meth:`_body` (a procedure drops its partial result)."""
 
     def _critical_reason(self, exc: _CriticalSubscriberError) -> str:
         return f"session writer failed ({exc.name}: {one_line(exc.exc)})"
@@ -760,144 +814,120 @@ class RunEngine:
             self._state = {"success": "done", "aborted": "aborted"}.get(stop.exit_status, "failed")
             self._wake.notify_all()
 
-    def _run_route(self) -> None:
-        """A plan's points: the route planned once, measured in order."""
+    # ---------------------------------------------------------------- the plan's messages
+    def _run_plan(self) -> None:
+        """Iterate the plan: each message carried out (:meth:`_handle`) and its result sent
+        back. From the start document on, every message passes the checkpoint first (a pause
+        holds there, an abort ends the plan there); long messages are cut short by an abort
+        (see :meth:`abort`). The generator is closed whatever happens (its ``finally`` runs)."""
+        gen = self._plan_gen
+        reply: Any = None
+        try:
+            while True:
+                if self._opened:
+                    self._checkpoint()
+                try:
+                    msg = gen.send(reply)
+                except StopIteration as end:
+                    self.result = end.value
+                    return
+                reply = self._handle(msg)
+        finally:
+            gen.close()
+
+    def _handle(self, msg: Msg) -> Any:
+        """Carry out one message (see :mod:`app.plans.messages` for each one's meaning)."""
         s = self.settings
-        route, skipped = self._plan_route()
-        with self._lock:
-            self._route = route
-            self._remaining_model = self._model_remaining(route)
-        with self._dispatch_lock:  # the number and the delivery in one step
-            self._dispatch(self._start_doc(route))
-        self._checkpoint()  # an abort given while the run was prepared ends it here
-        if route:
-            lamp = self.lamp_up(s.lamp_intensity, s.lamp_timeout_s)
-            self._check_lamp(lamp, "after warm-up")
-            self._log(
-                f"lamp ready, output {lamp.output:.3f}; {len(route)} points to measure"
-                + (f", {skipped} already done" if skipped else "")
-            )
-        for p in route:
+        if isinstance(msg, Measure):
+            return self._measure(msg.point)
+        if isinstance(msg, Checkpoint):
             self._checkpoint()
-            self._measure(p)
-
-    # ---------------------------------------------------------------- adaptive plans
-    def _planner_sink(self, doc: Document) -> None:
-        """The planner sees every measured point's V (after the session stored it)."""
-        if isinstance(doc, PointDoc):
-            self.planner.observe(
-                doc.plan_index, doc.visible if doc.status == STATUS_OK else math.nan
-            )
-
-    def _elapsed_instrument_s(self) -> float:
-        """Instrument time of this run so far (s): the motion model of the points measured,
-        or the wall clock when the instrument runs on it and that is longer."""
-        wall = time.monotonic() - self._t_start if self.settings.sleep is None else 0.0
-        return max(self._model_done_s, wall)
-
-    def _run_adaptive(self) -> None:
-        """Batches from the planner until it stops: each announced (a decision document the
-        session stores first), ordered for motion, measured; the planner's estimates published."""
-        s = self.settings
-        pl = self.planner
-        limits = s.limits
-        if "tilt" not in self.gonio.axes:
-            limits = replace(limits, axes={**dict(limits.axes), "tilt": (90.0, 90.0)})
-        with self._dispatch_lock:
-            self._dispatch(self._start_doc([]))
-        self._checkpoint()
-        lamp = self.lamp_up(s.lamp_intensity, s.lamp_timeout_s)
-        self._check_lamp(lamp, "after warm-up")
-        done_before = len(pl.values)
-        self._log(
-            f"lamp ready, output {lamp.output:.3f}; adaptive plan '{self.plan.name}': "
-            f"{pl.reachable_count} reachable candidates"
-            + (f", {done_before} already measured" if done_before else "")
-        )
-        while True:
-            self._checkpoint()
-            todo = pl.pending()
-            if not todo:
-                rows = pl.next_batch(self._elapsed_instrument_s())
-                for theta, est in pl.take_estimates():
-                    self._publish_planner_estimate(theta, est)
-                if rows:
-                    self._publish_decisions(rows)
-                todo = pl.pending()
-                if not todo:
-                    if pl.stopped:
-                        return
-                    raise RuntimeError("the adaptive planner chose no point and did not stop")
-            try:
-                start = self.gonio.positions()
-            except Exception:
-                start = None
-            route = list(order_points(todo, s.motion, limits, start=start).points)
+            return None
+        if isinstance(msg, Log):
+            self._log(msg.message, msg.level)
+            return None
+        if isinstance(msg, Move):
+            return self.move(msg.targets, timeout_s=msg.timeout_s)
+        if isinstance(msg, Settle):
+            self._settle(msg.seconds)
+            return None
+        if isinstance(msg, LampUp):
+            return self.lamp_up(msg.intensity, msg.timeout_s)
+        if isinstance(msg, Call):
+            return self._call(msg.fn)
+        if isinstance(msg, Close):
             with self._lock:
-                self._route = self._route[: self._done] + route
-                self._remaining_model = np.concatenate(
-                    [np.full(self._done, 0.0), self._model_remaining(route)]
-                )
-                self._remaining_model[: self._done] = self._remaining_model[self._done]
-            per = self._model_remaining(route)
-            for k, p in enumerate(route):
-                self._checkpoint()
-                self._measure(p)
-                self._model_done_s += float(per[k] - per[k + 1])
-
-    def _publish_decisions(self, rows: list) -> None:
-        pl = self.planner
-        worst = [st.uncertainty for st in pl.status.values() if math.isfinite(st.uncertainty)]
-        per = self.settings.motion.per_point_s + 0.3
-        with self._dispatch_lock:
-            doc = DecisionDoc(
-                self.uid,
-                self._next_seq(),
-                self.settings.clock(),
-                int(rows[0].batch),
-                tuple(rows),
-                max(worst) if worst else math.nan,
-                pl.projected_points() * per,
-                pl.stop_reason,
+                if self._fatal is not None:
+                    raise self._fatal
+            self._finish_devices(park=s.park_on_success if msg.park is None else msg.park)
+            return None
+        if isinstance(msg, Route):
+            self._set_route(list(msg.points), msg.projected)
+            return None
+        if isinstance(msg, Open):
+            with self._dispatch_lock:  # the number and the delivery in one step
+                self._dispatch(
+                    StartDoc(
+                        self.uid, self._next_seq(), s.clock(), msg.plan_name, msg.plan_toml,
+                        s.config_toml, dict(s.metadata), planned=int(msg.planned),
+                        to_do=int(msg.to_do), resumed=bool(msg.resumed),
+                    )
+                )  # fmt: skip
+            self._plan_name = msg.plan_name
+            self._opened = True
+            return None
+        if isinstance(msg, Decide):
+            with self._dispatch_lock:
+                self._dispatch(
+                    DecisionDoc(
+                        self.uid, self._next_seq(), s.clock(), int(msg.batch), tuple(msg.rows),
+                        msg.uncertainty, msg.projected_s, msg.stop_reason,
+                    )
+                )  # fmt: skip
+            return None
+        if isinstance(msg, Estimate):
+            return self.publish_estimate(
+                msg.point_count, msg.theta_deg, msg.x, msg.z, msg.residual_rms
             )
-            self._dispatch(doc)
-        n = sum(1 for r in rows if r.is_point)
-        kinds: dict[str, int] = {}
-        for r in rows:
-            if r.is_point:
-                key = r.reason.split(":")[0].split(" h=")[0].split(" (")[0]
-                kinds[key] = kinds.get(key, 0) + 1
-        what = ", ".join(f"{v} {k}" for k, v in kinds.items())
-        if n:
-            self._log(f"adaptive batch {rows[0].batch}: {n} points ({what})")
+        if isinstance(msg, Axes):
+            return tuple(self.gonio.axes)
+        if isinstance(msg, Positions):
+            try:
+                return self.gonio.positions()
+            except Exception:  # a position read failure shows up again at the first move
+                return None
+        if isinstance(msg, Elapsed):
+            return time.monotonic() - self._t_start
+        raise TypeError(f"the plan yielded {msg!r}, not a message of app.plans.messages")
 
-    def _publish_planner_estimate(self, theta: float, est: Any) -> None:
-        if est is None or getattr(est, "profile", None) is None:
-            return
-        prof = est.profile.normalised()
-        self.publish_estimate(len(self.planner.values), theta, prof.x, prof.z, est.residual_rms)
+    def _set_route(self, route: list[PlanPoint], projected: Callable[[], int] | None) -> None:
+        """The points still to measure are ``route`` (the ones measured stay counted)."""
+        with self._lock:
+            done = self._done
+            self._route = self._route[:done] + route
+            self._remaining_model = np.concatenate(
+                [np.full(done, 0.0), self._model_remaining(route)]
+            )
+            self._remaining_model[:done] = self._remaining_model[done]
+            self._projected = projected
 
-    def _start_doc(self, route: list[PlanPoint]) -> StartDoc:
-        s = self.settings
-        return StartDoc(
-            self.uid,
-            self._next_seq(),
-            s.clock(),
-            self.plan.name,
-            self.plan.to_toml(),
-            s.config_toml,
-            dict(s.metadata),
-            planned=len(self.plan),
-            to_do=len(route) if self.planner is None else self.planner.projected_points(),
-            resumed=bool(s.skip) or (self.planner is not None and bool(self.planner.values)),
-        )
+    def _call(self, fn: Callable[[Any], Any]) -> Any:
+        """A :class:`~app.plans.messages.Call` step: ``fn(self.devices)``; an exception that is
+        neither an abort nor a device error is the step's own (kept in :attr:`error`)."""
+        try:
+            return fn(self.devices)
+        except (_Abort, _CriticalSubscriberError, DeviceError):
+            raise
+        except Exception as exc:
+            self.error = exc
+            raise _StepError(exc) from exc
 
     def _check_lamp(self, st, when: str) -> None:
         if when == "after warm-up" and st.on and not st.ready and not st.fault:
             when = f"after warm-up ({self.settings.lamp_timeout_s:g} s)"
         check_lamp(st, when)
 
-    def _measure(self, p: PlanPoint) -> None:
+    def _measure(self, p: PlanPoint) -> Document:
         s = self.settings
         axes = tuple(self.gonio.axes)
         targets = {k: v for k, v in point_targets(p).items() if k in axes}
@@ -916,9 +946,10 @@ class RunEngine:
             if self._abort_reason is not None:
                 raise _Abort(self._abort_reason)
         with self._dispatch_lock:  # the number and the delivery in one step
-            self._dispatch(self._point_doc(p, commanded, meas, reading, lamp))
+            doc = self._dispatch(self._point_doc(p, commanded, meas, reading, lamp))
         with self._lock:
             self._done += 1
+        return doc
 
     def _point_doc(self, p: PlanPoint, commanded, meas, reading, lamp) -> PointDoc:
         s = self.settings

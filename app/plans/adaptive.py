@@ -62,12 +62,50 @@ from __future__ import annotations
 import math
 from collections.abc import Callable, Iterable, Sequence
 from dataclasses import dataclass, field
+from typing import TYPE_CHECKING
 
 import numpy as np
 
-from app.plans.check import Limits, MotionParams, check_plan, coords, move_costs
+from app.plans.check import (
+    Limits,
+    MotionParams,
+    check_plan,
+    coords,
+    model_remaining,
+    move_costs,
+)
+from app.plans.messages import (
+    Axes,
+    Checkpoint,
+    Close,
+    Decide,
+    Elapsed,
+    Estimate,
+    Log,
+    Measure,
+    Open,
+    PlanGenerator,
+    Positions,
+    Route,
+)
 from app.plans.model import AdaptiveSettings, Plan, PlanPoint
-from estimation import linalg
+from estimation.adaptive_design import (
+    EDGE_SIGMA,
+    REL_GUESS,
+    edge_differs,
+    greedy_uncertainty_points,
+    join_chi2,
+    model_kinks,
+    survey_noise_floor,
+)
+from estimation.adaptive_design import jacobian as _jacobian
+from estimation.adaptive_design import same_profile as _same
+from estimation.adaptive_design import vertex_covariance as _vertex_covariance
+from estimation.adaptive_design import vertex_difference as _vertex_difference
+from estimation.adaptive_design import vertex_stds as _vertex_stds
+
+if TYPE_CHECKING:
+    from app.engine import RunSettings
 
 #: The decision table's row layout (also /entry/adaptive in a session file).
 DECISION_DTYPE = np.dtype(
@@ -82,12 +120,9 @@ DECISION_DTYPE = np.dtype(
     ]
 )
 
-#: Relative noise of one V sample assumed before the estimator has measured it (1 %).
-REL_GUESS = 0.01
-#: Bisect an interval whose two ends differ by more than this many sigma of their noise ...
-EDGE_SIGMA = 3.0
-#: ... and by more than this fraction of the bin's d(h).
-EDGE_FRACTION = 0.01
+# REL_GUESS (relative noise of one V sample before the estimator has measured it), EDGE_SIGMA
+# and EDGE_FRACTION (when two neighbours along a bin bracket a shadow edge) are
+# estimation.adaptive_design's.
 #: A bin holds a facet when its largest V is above this many sigma of the noise floor and this
 #: fraction of the plane's largest V.
 HOT_SIGMA = 5.0
@@ -418,13 +453,7 @@ class AdaptivePlanner:
     def _floor(self, pl: _Plane) -> float:
         """The absolute noise of one sample: the calibration's, or from the survey's zeros."""
         vals = np.array([self.values.get(pl.bins[m][-1], math.nan) for m in pl.bins])
-        vals = vals[np.isfinite(vals)]
-        if vals.size == 0:
-            return self.noise_floor
-        top = float(np.max(np.abs(vals)))
-        low = np.abs(vals[np.abs(vals) < 0.02 * top])
-        data = 1.4826 * float(np.median(low)) if low.size >= 8 else 0.0
-        return max(self.noise_floor, data)
+        return survey_noise_floor(vals[np.isfinite(vals)], self.noise_floor)
 
     def _bin_values(self, pl: _Plane, m: int) -> tuple[list[int], np.ndarray]:
         idx = [k for k in pl.bins[m] if k in self.values and math.isfinite(self.values[k])]
@@ -480,8 +509,7 @@ class AdaptivePlanner:
                 na, nb = pos[a], pos[b]
                 if nb - na <= 1:
                     continue
-                sig = floor + REL_GUESS * max(abs(va), abs(vb))
-                if abs(va - vb) > max(EDGE_SIGMA * sig, EDGE_FRACTION * d):
+                if edge_differs(va, vb, floor, d):
                     k = order[(na + nb) // 2]
                     if k in self._decided:
                         continue
@@ -739,9 +767,7 @@ class AdaptivePlanner:
             sg = np.array([sigma[i, j] for i, j in ij])
             if float(mv.max()) <= HOT_SIGMA * float(sg.min()):
                 continue
-            d2 = np.abs(mv[:-2] - 2 * mv[1:-1] + mv[2:])
-            kinks = np.nonzero(d2 > EDGE_SIGMA * sg[1:-1])[0] + 1
-            for n in kinks:
+            for n in model_kinks(mv, sg):
                 todo = [order[q] for q in (n - 1, n, n + 1) if order[q] in idx_left]
                 todo = [k for k in todo if k not in seen]
                 if not todo:
@@ -834,7 +860,7 @@ class AdaptivePlanner:
         left, rows, seen, pmax = [], [], set(), 0.0
         for a in alts:
             Va = visible_measure(a, self.step)
-            D2 = ((Va - Vb) / sigma) ** 2
+            D2 = join_chi2(Va, Vb, sigma)
             P = float(D2[ci, cj].sum())
             M = float(D2[ci, cj][meas].sum())
             if P < CHI2_DECIDE:
@@ -924,41 +950,25 @@ class AdaptivePlanner:
         if idx.size == 0 or cov is None:
             return []
         J = _jacobian(prof, self.step)[:, ii, jj].T  # (n, P)
-        sig2 = sigma[ii, jj] ** 2
-        C = cov.copy()
-        here = self.last_position
         xyz = coords([self.points[int(k)] for k in idx])
         per = self.motion.per_point_s
-        taken = np.zeros(idx.size, bool)
-        rows = []
+
+        def seconds_to(c: int | None) -> np.ndarray:
+            here = self.last_position if c is None else self.points[int(idx[c])]
+            if here is None:
+                return np.full(idx.size, per)
+            a = np.array([[here.theta_deg, here.phi_i_deg, here.phi_r_deg]])
+            return per + move_costs(np.repeat(a, len(xyz), 0), xyz, self.motion)
+
+        picks = greedy_uncertainty_points(
+            J, sigma[ii, jj] ** 2, cov, A, prof.width, self.settings.target,
+            self.settings.batch_points, seconds_to,
+        )  # fmt: skip
         w = prof.width
-        for _ in range(self.settings.batch_points):
-            vs = _vertex_stds(C, A)
-            k = int(np.argmax(vs))
-            if vs[k] / w <= self.settings.target:
-                break
-            # order-fixed products (estimation.linalg): the points chosen are the same on every
-            # machine
-            U = linalg.matmul(A[k], C)  # (2, P)
-            num = np.sum(linalg.matmul(J, U.T) ** 2, axis=1)  # ||A_k C J_c||^2
-            den = sig2 + np.sum(linalg.matmul(J, C) * J, axis=1)
-            gain = num / den
-            if here is not None:
-                a = np.array([[here.theta_deg, here.phi_i_deg, here.phi_r_deg]])
-                t = per + move_costs(np.repeat(a, len(xyz), 0), xyz, self.motion)
-            else:
-                t = np.full(idx.size, per)
-            score = np.where(taken, -1.0, gain / np.maximum(t, 1e-3))
-            c = int(np.argmax(score))
-            if score[c] <= 1e-12 * vs[k] ** 2 or gain[c] <= 1e-6 * vs[k] ** 2:
-                break
-            taken[c] = True
-            Jc = J[c]
-            CJ = linalg.matmul(C, Jc)
-            C = C - np.outer(CJ, CJ) / (sig2[c] + linalg.dot(Jc, CJ))
-            reason = f"vertex uncertainty: vertex {k} at {100 * vs[k] / w:.2f} % of the width{tag}"
+        rows = []
+        for c, k, vk in picks:
+            reason = f"vertex uncertainty: vertex {k} at {100 * vk / w:.2f} % of the width{tag}"
             rows.append(self._row(batch, int(idx[c]), reason, pl.theta))
-            here = self.points[int(idx[c])]
         return rows
 
     # ------------------------------------------------------------------ the report
@@ -1007,100 +1017,6 @@ class AdaptivePlanner:
         }
 
 
-# ---------------------------------------------------------------------- linearised uncertainty
-def _same(a, b, tol: float = 1e-9) -> bool:
-    return a.x.shape == b.x.shape and bool(
-        np.allclose(a.x - a.x[0], b.x - b.x[0], atol=tol * b.width)
-        and np.allclose(a.z - a.z[0], b.z - b.z[0], atol=tol * b.width)
-    )
-
-
-def _vertex_difference(a, b) -> float:
-    """The largest distance between corresponding vertices of two profiles, both started at
-    (0, 0), as a fraction of ``b``'s width; inf for another vertex count."""
-    if a.x.shape != b.x.shape:
-        return math.inf
-    pa = np.stack([a.x - a.x[0], a.z - a.z[0]], 1)
-    pb = np.stack([b.x - b.x[0], b.z - b.z[0]], 1)
-    return float(np.abs(pa - pb).max()) / float(b.width)
-
-
-def _params(prof) -> tuple[np.ndarray, np.ndarray]:
-    dx, dz = np.diff(prof.x), np.diff(prof.z)
-    return np.hypot(dx, dz), np.arctan2(dx, -dz)  # lengths, normal angles (rad)
-
-
-def _from_params(L: np.ndarray, a: np.ndarray):
-    from estimation.profile import Profile
-
-    w = np.stack([L * np.sin(a), -L * np.cos(a)], 1)
-    v = np.vstack([[0.0, 0.0], np.cumsum(w, 0)])
-    return Profile(v[:, 0], v[:, 1])
-
-
-def _jacobian(prof, step: float) -> np.ndarray:
-    """dV/dparam on the whole grid, (P, G, G): the facets' lengths then their normals
-    (one-sided differences small enough to keep every normal inside its bin)."""
-    from estimation.errors import InputError
-    from estimation.forward import visible_measure
-
-    L, a = _params(prof)
-    base = visible_measure(_from_params(L, a), step)
-    n = L.size
-    out = np.empty((2 * n,) + base.shape)
-    dl = 1e-4 * float(L.sum())
-    da = math.radians(0.01 * step)
-    for k in range(n):
-        L2 = L.copy()
-        L2[k] += dl
-        out[k] = (visible_measure(_from_params(L2, a), step) - base) / dl
-        for sign in (1.0, -1.0):  # a normal at the edge of the range: the other side
-            a2 = a.copy()
-            a2[k] += sign * da
-            try:
-                out[n + k] = (visible_measure(_from_params(L, a2), step) - base) / (sign * da)
-                break
-            except InputError:  # the turned facet no longer goes left to right
-                out[n + k] = 0.0
-    return out
-
-
-def _vertex_covariance(prof, V: np.ndarray, sigma: np.ndarray, step: float):
-    """(covariance of the parameters, per-vertex 2×P Jacobians) from the measured cells of V;
-    the normals also known to their half-vector bin (a uniform prior of width s/2)."""
-    L, a = _params(prof)
-    n = L.size
-    J = _jacobian(prof, step)
-    mask = np.isfinite(V)
-    Jm = J[:, mask] / sigma[mask]  # (P, m)
-    F = linalg.gram(Jm.T)
-    prior = math.radians(step / 2.0) / math.sqrt(12.0)
-    F[n:, n:] += np.eye(n) / prior**2
-    F += np.eye(2 * n) / float(L.sum()) ** 2  # every length known within the width
-    C = linalg.inv_spd(F)
-    # vertex k = sum_{l<k} L_l e(a_l): d/dL_l = e(a_l), d/da_l = L_l (cos a_l, sin a_l)
-    e = np.stack([np.sin(a), -np.cos(a)], 1)
-    de = np.stack([L * np.cos(a), L * np.sin(a)], 1)
-    A = np.zeros((n + 1, 2, 2 * n))
-    for k in range(1, n + 1):
-        A[k, :, :k] = e[:k].T
-        A[k, :, n : n + k] = de[:k].T
-    return C, A
-
-
-def _vertex_stds(C: np.ndarray | None, A: np.ndarray) -> np.ndarray:
-    """Per vertex: the standard uncertainty along its worst direction (length unit)."""
-    if C is None:
-        return np.zeros(0)
-    K, _, P = A.shape
-    AC = linalg.matmul(A.reshape(-1, P), C).reshape(K, 2, P)
-    a = np.sum(AC[:, 0] * A[:, 0], axis=1)
-    b = np.sum(AC[:, 0] * A[:, 1], axis=1)
-    d = np.sum(AC[:, 1] * A[:, 1], axis=1)
-    top = 0.5 * (a + d) + np.hypot(0.5 * (a - d), b)  # the 2 × 2 covariance's larger eigenvalue
-    return np.sqrt(np.maximum(top, 0.0))
-
-
 def run_virtual(
     planner: AdaptivePlanner,
     measure: Callable[[PlanPoint], float],
@@ -1123,3 +1039,85 @@ def run_virtual(
         for p in todo:
             planner.observe(p.index, measure(p))
             route.append(p)
+
+
+# ---------------------------------------------------------------------- the plan the engine runs
+def adaptive_run(planner: AdaptivePlanner, settings: RunSettings) -> PlanGenerator:
+    """The adaptive plan as the run engine runs it (:mod:`app.plans.messages`): the start
+    document, the lamp on and ready, then batches from ``planner`` until it stops — each
+    announced (a decision document the session stores first), ordered for motion from where
+    the arms are, measured, every measured V given to the planner (what ``Measure`` returns),
+    the planner's estimates published — then the lamp off and the arms parked. The time budget
+    reads the instrument time: the motion model of the points measured, or the wall clock when
+    the instrument runs on it and that is longer. Returns the points measured."""
+    from app.documents import STATUS_OK
+    from app.plans.ordering import order_points
+    from app.plans.raster import arm_limits, lamp_ready
+
+    s, pl, plan = settings, planner, planner.plan
+    axes = yield Axes()
+    limits = arm_limits(s.limits, tuple(axes))
+    resumed = bool(s.skip) or bool(pl.values)
+    yield Open(plan.name, plan.to_toml(), len(plan), pl.projected_points(), resumed)
+    yield Checkpoint()
+    lamp = yield from lamp_ready(s)
+    done_before = len(pl.values)
+    yield Log(
+        f"lamp ready, output {lamp.output:.3f}; adaptive plan '{plan.name}': "
+        f"{pl.reachable_count} reachable candidates"
+        + (f", {done_before} already measured" if done_before else "")
+    )
+    model_done_s = 0.0  # model seconds of the points measured
+    measured = 0
+    while True:
+        yield Checkpoint()
+        todo = pl.pending()
+        if not todo:
+            wall = yield Elapsed()
+            rows = pl.next_batch(max(model_done_s, wall if s.sleep is None else 0.0))
+            for theta, est in pl.take_estimates():
+                if est is None or getattr(est, "profile", None) is None:
+                    continue
+                prof = est.profile.normalised()
+                yield Estimate(len(pl.values), theta, prof.x, prof.z, est.residual_rms)
+            if rows:
+                yield from _announce(pl, rows, s)
+            todo = pl.pending()
+            if not todo:
+                if pl.stopped:
+                    break
+                raise RuntimeError("the adaptive planner chose no point and did not stop")
+        start = yield Positions()
+        route = list(order_points(todo, s.motion, limits, start=start).points)
+        yield Route(route, projected=pl.projected_points)
+        per = model_remaining(route, s.motion, s.settle_s)
+        for k, p in enumerate(route):
+            yield Checkpoint()
+            doc = yield Measure(p)
+            pl.observe(doc.plan_index, doc.visible if doc.status == STATUS_OK else math.nan)
+            measured += 1
+            model_done_s += float(per[k] - per[k + 1])
+    yield Close()
+    return measured
+
+
+def _announce(pl: AdaptivePlanner, rows: list[Decision], s: RunSettings) -> PlanGenerator:
+    """A batch's decision document and its log line."""
+    worst = [st.uncertainty for st in pl.status.values() if math.isfinite(st.uncertainty)]
+    per = s.motion.per_point_s + 0.3
+    yield Decide(
+        int(rows[0].batch),
+        tuple(rows),
+        max(worst) if worst else math.nan,
+        pl.projected_points() * per,
+        pl.stop_reason,
+    )
+    n = sum(1 for r in rows if r.is_point)
+    kinds: dict[str, int] = {}
+    for r in rows:
+        if r.is_point:
+            key = r.reason.split(":")[0].split(" h=")[0].split(" (")[0]
+            kinds[key] = kinds.get(key, 0) + 1
+    what = ", ".join(f"{v} {k}" for k, v in kinds.items())
+    if n:
+        yield Log(f"adaptive batch {rows[0].batch}: {n} points ({what})")

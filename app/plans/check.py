@@ -183,6 +183,20 @@ def route_time(
     return t, {a: float(d[:, j].sum()) for j, a in enumerate(AXES)}
 
 
+def model_remaining(
+    route: Sequence[PlanPoint], motion: MotionParams, settle_s: float
+) -> np.ndarray:
+    """Model seconds left before point k of ``route`` (k = 0..n; the last is 0): per point the
+    motion model's ``per_point_s`` with its settle replaced by the run's ``settle_s`` (s), and
+    the move to it from the point before."""
+    n = len(route)
+    c = coords(route)
+    per = np.full(n, motion.per_point_s - motion.settle_s + settle_s)
+    if n > 1:
+        per[1:] += move_costs(c[:-1], c[1:], motion)
+    return np.concatenate([np.cumsum(per[::-1])[::-1], [0.0]])
+
+
 def format_duration(seconds: float) -> str:
     """``1 h 02 min``, ``3 min 05 s`` or ``12.3 s``."""
     s = float(seconds)

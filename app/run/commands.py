@@ -29,6 +29,7 @@ from dataclasses import dataclass
 from typing import Any
 
 from app.engine import LAMP_UNKNOWN, DevicesBusy, RunEngine, one_line
+from app.plans.messages import Call, Open, PlanGenerator
 from app.plans.model import points_plan
 from common.errors import InputError
 from drivers.base import LampStatus
@@ -89,9 +90,9 @@ class CommandEngine(RunEngine):
         take_wait_s: float = 5.0,
     ) -> None:
         super().__init__(
-            instrument.gonio, instrument.lamp, instrument.detector,
-            points_plan(f"command {name}", []), instrument.run_settings(),
-            owner=instrument.owner if exclusive else None,
+            instrument.gonio, instrument.lamp, instrument.detector, self._plan(name),
+            instrument.run_settings(), owner=instrument.owner if exclusive else None,
+            what=f"the command {name}",
         )  # fmt: skip
         self.instrument = instrument
         self.name = name
@@ -102,24 +103,24 @@ class CommandEngine(RunEngine):
         self.result: Any = None
         self.error: BaseException | None = None
 
-    def describe(self) -> str:
-        return f"the command {self.name}"
-
     def say(self, message: str, level: str | None = None) -> None:
         """A log line of this command (its documents and Python logging)."""
         self._log(message, level or self.log_level)
 
-    def _body(self) -> None:
-        with self._dispatch_lock:
-            self._dispatch(self._start_doc([]))
+    def _plan(self, name: str) -> PlanGenerator:
+        """The command as a plan: the start document (plan ``command NAME``), then the command
+        as one :class:`~app.plans.messages.Call` step, given this engine (no lamp off, no
+        parking after it: a lamp switched on stays on); returns the command's result."""
+        title = f"command {name}"
+        yield Open(title, points_plan(title, []).to_toml())
+        return (yield Call(self._call_fn))
+
+    def _call_fn(self, _devices: Any) -> Any:
         try:
-            self.result = self.fn(self)
-        except Exception as exc:
+            return self.fn(self)
+        except Exception as exc:  # kept for execute(), whatever kind of error it is
             self.error = exc
             raise
-
-    def _unexpected(self, exc: Exception) -> str:
-        return one_line(exc)
 
     def _safe_stop(self) -> None:
         if self.actuates:

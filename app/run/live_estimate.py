@@ -32,7 +32,7 @@ from dataclasses import dataclass, field
 
 import numpy as np
 
-from app.documents import Document, PointDoc, StartDoc, StopDoc
+from app.documents import DocumentRouter, PointDoc, StartDoc, StopDoc
 from app.plans.loader import parse_plan
 from app.run.vgrid import VGrid
 from estimation.errors import InputError
@@ -76,7 +76,7 @@ class _Request:
     final: bool = False
 
 
-class LiveEstimator:
+class LiveEstimator(DocumentRouter):
     """See the module docstring. ``step_deg`` None: taken from the start document's plan.
     ``min_points``: V samples a plane needs before it is estimated."""
 
@@ -151,18 +151,8 @@ class LiveEstimator:
         self._count += len(points)
 
     # ------------------------------------------------------------------ the stream
-    def __call__(self, doc: Document) -> None:
-        if isinstance(doc, StartDoc):
-            self._on_start(doc)
-        elif isinstance(doc, PointDoc):
-            self._on_point(doc)
-        elif isinstance(doc, StopDoc):
-            with self._lock:
-                self._stopped = True
-                self._pending = None
-                self._cv.notify_all()
-
-    def _on_start(self, doc: StartDoc) -> None:
+    def start(self, doc: StartDoc) -> None:
+        """A new stream: the step from the plan when none was given."""
         if self.grid is None and self.step_deg is None:
             try:
                 step = parse_plan(doc.plan_toml, "plan").step_deg
@@ -173,12 +163,20 @@ class LiveEstimator:
             self._stopped = False
             self._stream = doc.uid
 
-    def _on_point(self, doc: PointDoc) -> None:
+    def point(self, doc: PointDoc) -> None:
+        """A point's V on the grid; every ``every`` points an estimate is asked for."""
         self._count += 1
         if self.grid is not None:
             self.grid.add(doc.theta_deg, doc.phi_i_deg, doc.phi_r_deg, doc.visible, doc.status)
         if self._count % self.every == 0:
             self.request()
+
+    def stop(self, doc: StopDoc) -> None:
+        """The stream ended: nothing more is published (the waiting snapshot is dropped)."""
+        with self._lock:
+            self._stopped = True
+            self._pending = None
+            self._cv.notify_all()
 
     def _snapshot(self) -> dict[float, np.ndarray]:
         return self.grid.grids() if self.grid is not None else {}

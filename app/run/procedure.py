@@ -1,13 +1,14 @@
 """Calibration procedures run by the engine: documents, pause, abort, safe stop and lamp off
 apply to them as to a measurement.
 
-:class:`ProcedureEngine` is a :class:`app.engine.RunEngine` whose worker runs one procedure of
-:mod:`calibration.procedures` (``fn(instrument) -> CalibrationRecord``) instead of a plan. The
-procedure sees the instrument through :class:`_EngineInstrument`: every device command (a move, a
-detector read, switching the lamp on, waiting for it) first passes the engine's checkpoint, so a
-pause holds the procedure there, an abort ends it (lamp off, arms parked, exit status
-``aborted``), and a device error is a safe stop (lamp off, motion halted, ``failed``). Its settle
-waits are the engine's (cut short by an abort). The stream carries a start document (plan
+A procedure of :mod:`calibration.procedures` (``fn(instrument) -> CalibrationRecord``) runs as a
+plan, :func:`procedure_plan`, on the one :class:`app.engine.RunEngine` (:class:`ProcedureEngine`
+only builds it): the procedure is one :class:`app.plans.messages.Call` step and sees the
+instrument through :class:`_EngineInstrument`, whose every device command (a move, a detector
+read, switching the lamp on, waiting for it) first passes the engine's checkpoint, so a pause
+holds the procedure there, an abort ends it (lamp off, arms parked, exit status ``aborted``), and
+a device error is a safe stop (lamp off, motion halted, ``failed``). Its settle waits are the
+engine's (cut short by an abort). The stream carries a start document (plan
 ``calibration <kind>``), log documents (the engine's and the procedure's) and a stop document;
 :attr:`ProcedureEngine.record` is the result (None unless the procedure finished).
 
@@ -32,7 +33,8 @@ from collections.abc import Callable, Iterator
 from contextlib import contextmanager
 from typing import Any
 
-from app.engine import RunEngine, RunSettings, _CriticalSubscriberError, one_line
+from app.engine import CheckedDevices, RunEngine, RunSettings
+from app.plans.messages import Call, Checkpoint, Close, Log, Open, PlanGenerator
 from app.plans.model import points_plan
 from drivers.errors import DeviceError
 
@@ -41,52 +43,44 @@ log = logging.getLogger(__name__)
 #: The order of a full calibration (record kinds).
 SEQUENCE = ("dark", "mirror_zero", "reference")
 
-#: Device commands that pass the engine's checkpoint first.
-_CHECKED = {"move", "read", "on", "wait_ready", "configure"}
-
-
-class _Checked:
-    """A device whose commands pass the engine's checkpoint (pause holds, abort raises)."""
-
-    def __init__(self, device: Any, engine: ProcedureEngine) -> None:
-        self._device = device
-        self._engine = engine
-
-    def __getattr__(self, name: str) -> Any:
-        attr = getattr(self._device, name)
-        if name not in _CHECKED:
-            return attr
-
-        def checked(*args: Any, **kw: Any) -> Any:
-            self._engine._checkpoint()
-            if name == "move" and self._device is self._engine.gonio:
-                return self._engine.move(*args, **kw)  # an abort cuts it short
-            if name == "wait_ready" and self._device is self._engine.lamp:
-                return self._engine.wait_lamp(*args, **kw)  # an abort ends the warm-up
-            out = attr(*args, **kw)
-            if name == "on":
-                self._engine._checkpoint()  # an abort while it was switched on: off again
-            return out
-
-        return checked
-
 
 class _EngineInstrument:
-    """The instrument as a procedure run by the engine sees it."""
+    """The instrument as a procedure run by the engine sees it: its name, sample changer and
+    acceptance, and the engine's checked devices (:class:`app.engine.CheckedDevices`)."""
 
-    def __init__(self, instrument: Any, engine: ProcedureEngine) -> None:
+    def __init__(self, instrument: Any, devices: CheckedDevices) -> None:
         self.name = instrument.name
         self.sample_changer = instrument.sample_changer
         self.acceptance_deg = instrument.acceptance_deg
-        self.gonio = _Checked(instrument.gonio, engine)
-        self.lamp = _Checked(instrument.lamp, engine)
-        self.detector = _Checked(instrument.detector, engine)
-        self.sleep = engine._settle_for_procedure
+        self.gonio = devices.gonio
+        self.lamp = devices.lamp
+        self.detector = devices.detector
+        self.sleep = devices.sleep
+
+
+def procedure_plan(
+    instrument: Any, kind: str, fn: Callable[[Any], Any], park: bool | None = None
+) -> PlanGenerator:
+    """One calibration procedure ``fn(instrument) -> CalibrationRecord`` as a plan: the start
+    document (plan ``calibration KIND``), a log line, the procedure as one
+    :class:`~app.plans.messages.Call` step (every device command it gives passes the engine's
+    checkpoint), a checkpoint (an abort during its last command), a log line, the lamp off
+    and the arms parked (``park``: None = the settings'). Returns the record."""
+    name = f"calibration {kind}"
+    yield Open(name, points_plan(name, []).to_toml())
+    yield Log(f"calibration {kind}: started")
+    record = yield Call(lambda devices: fn(_EngineInstrument(instrument, devices)))
+    yield Checkpoint()
+    yield Log(f"calibration {kind}: done")
+    yield Close(park)
+    return record
 
 
 class ProcedureEngine(RunEngine):
-    """Run ``fn(instrument)`` (a calibration procedure) on the engine's thread; see the module
-    docstring. ``kind``: the record kind, named in the stream."""
+    """A run engine that runs :func:`procedure_plan` of ``fn`` (a calibration procedure) on
+    ``instrument``; see the module docstring. ``kind``: the record kind, named in the stream.
+    :attr:`record` is what the procedure returned (None unless it finished); :attr:`error`
+    its bad-input error (``run_procedure`` raises it)."""
 
     def __init__(
         self,
@@ -98,43 +92,16 @@ class ProcedureEngine(RunEngine):
         s = settings or instrument.run_settings()
         super().__init__(
             instrument.gonio, instrument.lamp, instrument.detector,
-            points_plan(f"calibration {kind}", []), s, owner=instrument.owner,
+            procedure_plan(instrument, kind, fn), s, owner=instrument.owner,
+            what=f"calibration {kind}",
         )  # fmt: skip
         self.kind = kind
         self.fn = fn
-        self.view = _EngineInstrument(instrument, self)
-        self.record: Any = None
 
-    def describe(self) -> str:
-        return f"calibration {self.kind}"
-
-    def _settle_for_procedure(self, seconds: float) -> None:
-        self._checkpoint()
-        self._settle(seconds)
-
-    def _body(self) -> None:
-        """The procedure (the engine's :meth:`~app.engine.RunEngine._worker` ends it)."""
-        with self._dispatch_lock:
-            self._dispatch(self._start_doc([]))
-        self._log(f"calibration {self.kind}: started")
-        self.record = self.fn(self.view)
-        self._checkpoint()  # an abort during the procedure's last device command
-        self._log(f"calibration {self.kind}: done")
-        self._finish_devices(park=self.settings.park_on_success)
-
-    def _on_abort(self) -> None:
-        self.record = None
-
-    def _critical_reason(self, exc: _CriticalSubscriberError) -> str:
-        return f"{exc.name}: {one_line(exc.exc)}"
-
-    def _unexpected(self, exc: Exception) -> str:
-        """Bad input or a bug: kept in :attr:`error` (``run_procedure`` raises it)."""
-        log.info("calibration %s failed: %s", self.kind, exc)
-        self.error = exc
-        return one_line(exc)
-
-    error: BaseException | None = None
+    @property
+    def record(self) -> Any:
+        """The procedure's record (None unless it finished)."""
+        return self.result
 
 
 class StepHook:

@@ -84,6 +84,8 @@ class Run:
     owns_live: bool = True
     hook: Any = None
     owner: Any = None
+    #: the adaptive plan's :class:`app.plans.adaptive.AdaptivePlanner` (None: a raster)
+    planner: Any = None
 
     def stopped_while_prepared(self) -> bool:
         """An abort or emergency stop came while the run was prepared: it is given to the
@@ -287,13 +289,18 @@ def prepare_run(
         if request.settings_hook is not None:
             settings = request.settings_hook(settings)
         converter = PointConverter(records["reference"], step, ior)
-        planner = None
-        if plan.adaptive is not None:
+        planner, to_run = None, plan
+        if plan.adaptive is not None:  # the planner's batches, as a plan the engine runs
+            from app.plans.adaptive import adaptive_run
+
             planner = make_planner(plan, settings, records, converter, request.resume)
+            to_run = adaptive_run(planner, settings)
         engine = CalibratedRunEngine(
-            instrument.gonio, instrument.lamp, instrument.detector, plan, settings,
-            converter=converter, planner=planner, owner=instrument.owner,
+            instrument.gonio, instrument.lamp, instrument.detector, to_run, settings,
+            converter=converter, owner=instrument.owner,
+            what=f"the run of plan {plan.name}",
         )  # fmt: skip
+        engine.planner = planner  # type: ignore[attr-defined]  # benchmarks/adaptive.py reads it
         engine.subscribe(writer, critical=True)
         every = request.estimate_every
         if every is None:
@@ -315,6 +322,6 @@ def prepare_run(
         owner.end_activity(hook)
         writer.close()
         raise
-    run = Run(engine, writer, records, live, path, plan, owns, hook, owner)
+    run = Run(engine, writer, records, live, path, plan, owns, hook, owner, planner)
     run.stopped_while_prepared()  # a stop during the session's creation: kept by the engine
     return run
