@@ -111,32 +111,79 @@ def plot_estimate(
     plt.close(fig)
 
 
-def plot_estimate_slices(path, profile: Profile, phi, y, model, quantity: str, flags=()) -> None:
+def plot_estimate_slices(
+    path, profile: Profile, phi, y, model, quantity: str, flags=(), report: dict | None = None
+) -> None:
+    """:func:`slices_figure` written to ``path``."""
+    fig = slices_figure(profile, phi, y, model, quantity, flags, report)
+    fig.savefig(path, dpi=110)
+    plt.close(fig)
+
+
+def slices_figure(
+    profile: Profile, phi, y, model, quantity: str, flags=(), report: dict | None = None
+):
     """For a lab's sparse slice (a handful of incidence angles): a stretch of the estimated
-    profile (heights exaggerated so they show), and data against the estimate along each
-    incidence's sweep, on a log scale (the floor and the lobe both show)."""
+    profile (heights exaggerated so they show), then one panel per incidence with the data
+    (dots) against the estimate (line) on a log scale, the lobe (≥ 1 % of the row's maximum)
+    shaded, and that incidence's figures from the report (``report["regions"]``): the lobe's
+    relative L2 and the rms of ln(model/data) off the lobe, in red where the model does not
+    follow the data beyond their noise."""
     phi = np.asarray(phi)
     rows = np.flatnonzero(np.isfinite(y).any(axis=1))
-    fig, (a0, a1) = plt.subplots(1, 2, figsize=(14, 5.2), gridspec_kw={"width_ratios": [1, 1.5]})
+    regions = (report or {}).get("regions", {})
+    lobe_per = (report or {}).get("lobe_relative_l2", {}).get("per_incidence", {})
+    off_per = regions.get("off_lobe", {}).get("log_rms_per_incidence", {})
+    missed = set(regions.get("incidences_not_followed", []))
+    units = {"visible": "V", "brdf": "f (1/rad)", "brdf3d": "f (1/sr)"}[quantity]
+    ncol = 4
+    nrow = 1 + int(np.ceil(rows.size / ncol))
+    fig = plt.figure(figsize=(4.0 * ncol, 3.0 * nrow))
+    gs = fig.add_gridspec(nrow, ncol)
+    a0 = fig.add_subplot(gs[0, :2])
     k = min(profile.n_facets, 200)
     a0.plot(profile.x[: k + 1], profile.z[: k + 1], "-", lw=1.0)
     a0.set_xlabel("x (unit width)")
-    a0.set_ylabel("z")
+    a0.set_ylabel("z (unit width)")
     a0.set_title(f"first {k} of {profile.n_facets} facets (z not to scale)")
-    colours = plt.cm.viridis(np.linspace(0, 0.9, rows.size))
-    for c, i in zip(colours, rows, strict=True):
+    a_text = fig.add_subplot(gs[0, 2:])
+    a_text.axis("off")
+    lines = [f"{rows.size} incidences; data (dots), estimate (line), lobe shaded"]
+    lobe = regions.get("lobe", {})
+    if lobe.get("relative_l2_mean") is not None:
+        lines.append(
+            f"lobe relative L2: mean {lobe['relative_l2_mean']:.1%}, "
+            f"worst {lobe['relative_l2_worst']:.1%}"
+        )
+    for name in ("wings", "floor", "off_lobe"):
+        r = regions.get(name, {})
+        if r.get("log_rms") is not None:
+            lines.append(f"{name.replace('_', '-')}: rms ln(model/data) {r['log_rms']:.3f}")
+    lines += [f"flag: {f[:90]}" for f in flags]
+    a_text.text(0.0, 1.0, "\n".join(lines), va="top", fontsize=8, family="monospace", wrap=True)
+    for n, i in enumerate(rows):
+        ax = fig.add_subplot(gs[1 + n // ncol, n % ncol])
         sel = np.isfinite(y[i])
-        a1.semilogy(phi[sel], y[i, sel], ".", ms=3, color=c)
-        a1.semilogy(phi[sel], np.maximum(model[i, sel], 1e-300), "-", lw=1, color=c,
-                    label=f"phi_i {phi[i]:.4g}°")  # fmt: skip
-    units = {"visible": "V", "brdf": "f (1/rad)", "brdf3d": "f (1/sr)"}[quantity]
-    a1.set_xlabel("phi_r (deg)")
-    a1.set_ylabel(units)
-    title = "data (dots) and estimate (lines) per incidence"
-    if flags:
-        title += "\n" + "; ".join(f[:70] for f in flags)
-    a1.set_title(title, fontsize=9 if flags else 11)
-    a1.legend(fontsize=7, ncol=2, loc="upper left", bbox_to_anchor=(1.01, 1.0))
+        yi, mi, x = y[i, sel], model[i, sel], phi[sel]
+        top = float(np.max(yi)) if yi.size else 0.0
+        if top > 0:
+            inlobe = yi >= 0.01 * top
+            if inlobe.any():
+                ax.axvspan(x[inlobe].min(), x[inlobe].max(), color="0.9", lw=0)
+        ax.semilogy(x, np.where(yi > 0, yi, np.nan), ".", ms=2.5, color="0.25", label="data")
+        ax.semilogy(x, np.where(mi > 0, mi, np.nan), "-", lw=1.1, color="tab:red",
+                    label="estimate")  # fmt: skip
+        key = f"{phi[i]:.10g}"
+        parts = [f"phi_i {phi[i]:.4g}°"]
+        if key in lobe_per:
+            parts.append(f"lobe {lobe_per[key]:.1%}")
+        if off_per.get(key) is not None:
+            parts.append(f"off ln-rms {off_per[key]:.2f}")
+        ax.set_title(", ".join(parts), fontsize=8, color="firebrick" if key in missed else "k")
+        ax.set_xlabel("phi_r (deg)", fontsize=8)
+        ax.set_ylabel(units, fontsize=8)
+        ax.tick_params(labelsize=7)
+        if n == 0:
+            ax.legend(fontsize=7, loc="lower center")
     fig.tight_layout()
-    fig.savefig(path, dpi=110)
-    plt.close(fig)
+    return fig

@@ -199,7 +199,7 @@ def _run(args: argparse.Namespace) -> int:
         try:
             if sparse:
                 plot_estimate_slices(
-                    args.plot, prof, phi, grid, est.model, args.quantity, est.flags
+                    args.plot, prof, phi, grid, est.model, args.quantity, est.flags, report
                 )
             else:
                 plot_estimate(args.plot, prof, occ, phi, grid, est.model)
@@ -268,25 +268,32 @@ def _as_visible(table, quantity: str, ior_text):
 
 
 def run_structure(args: argparse.Namespace, table) -> int:
-    """Several planes → per-plane cross-sections → the assembled 3-D structure (paper §3.6)."""
-    from estimation.assembly import PlaneOptions, assemble, estimate_planes, reproduction
+    """Several planes → per-plane cross-sections → the 3-D structure (paper §3.6).
+
+    Every plane goes through the measured-data estimator of `estimate` on one plane
+    (estimation.measured.estimate_measured: regime, noise, floor, scale, flags, the work budget
+    and --max-facets), each plane with the whole --time-budget, as alone. Planes in the paper
+    regime are registered on their occluders and lofted; when any plane is rough (a statistical
+    realisation) the structure is a height field realising the planes' slope statistics
+    (estimation.rough3d), written also as a Gwyddion Simple Field height map beside --out
+    (STRUCTURE.gsf). docs/assembly.md."""
+    from estimation.assembly import (
+        PlaneOptions,
+        assemble,
+        estimate_planes,
+        realise_planes,
+        reproduction_measured,
+    )
 
     if table.planes.size < 2:
         raise InputError(
             f"{args.brdf}: one plane (theta = {table.planes[0]:g}) cannot give a 3-D structure; "
             "write a profile CSV instead"
         )
-    table = _as_visible(table, args.quantity, args.ior)
-    opts = PlaneOptions(
-        estimate=EstimateOptions(
-            refine=False if args.no_refine else None,
-            time_budget_s=args.time_budget,
-            guard_s=args.wall_guard,
-        )
-    )
+    mo = _structure_measured_options(args)
     try:
-        planes = estimate_planes(table, opts)
-        structure = assemble(planes)
+        planes = estimate_planes(table, PlaneOptions(measured=mo))
+        structure = realise_planes(planes) if planes.rough else assemble(planes)
     except InputError as exc:
         raise InputError(f"{args.brdf}: {exc}") from None
     try:
@@ -298,17 +305,42 @@ def run_structure(args: argparse.Namespace, table) -> int:
         raise InputError(f"{args.out}: cannot write ({exc.strerror})") from None
     if getattr(args, "save_to_session", False):
         store_structure(args.brdf, structure)
-    checks = reproduction(structure, planes)
+    height_map = None
     report = {
         "planes": planes.report(),
         "structure": structure.report(),
-        "reproduction": checks,
-        "input": {"file": str(args.brdf), "quantity": args.quantity, "step_deg": table.step_deg},
+        "input": {"file": str(args.brdf), "quantity": mo.quantity, "step_deg": table.step_deg},
     }
+    if getattr(structure, "kind", "") == "height_field":
+        final = getattr(args, "final_outputs", {}).get("out", Path(args.out))
+        height_map = Path(final).with_suffix(".gsf")
+        report["height_map"] = str(height_map)
+    else:
+        report["reproduction"] = reproduction_measured(structure, planes)
     if args.report:
-        args.report.write_text(json.dumps(report, indent=2, default=float) + "\n", "utf-8")
+        _write_report(args.report, report)
+    if height_map is not None:
+        _write_height_map(args, height_map, structure)
     verdict = planes.theta_test.message if planes.theta_test is not None else ""
-    print(f"{table.planes.size} planes, {len(structure.sections)} sections assembled; {verdict}")
+    regimes = ", ".join(
+        f"{t:g}: {m.regime} ({m.profile.n_facets} facets)"
+        for t, m in zip(planes.thetas, planes.measured, strict=True)
+    )
+    kind = (
+        f"a {structure.z.shape[1]}×{structure.z.shape[0]} height field realising their slope "
+        f"statistics (height map {height_map})"
+        if height_map is not None
+        else f"{len(structure.sections)} sections assembled"
+    )
+    print(f"{table.planes.size} planes ({regimes}), {kind}; {verdict}")
+    for t, m in zip(planes.thetas, planes.measured, strict=True):
+        for flag in m.flags:
+            print(f"warning: plane theta={t:g}: {flag}")
+        if planes.shared:
+            break
+    for note in getattr(structure, "notes", []):
+        if "differs by" in note:
+            print(f"warning: {note}")
     return 0
 
 
@@ -332,3 +364,43 @@ def store_structure(path, structure) -> None:
                 g.create_dataset(key, data=value)
     except OSError as exc:
         raise InputError(f"{path}: cannot store the structure ({exc})") from None
+
+
+def _structure_measured_options(args: argparse.Namespace) -> MeasuredOptions:
+    """The one-plane path's estimator options from the command's arguments (the same checks)."""
+    noise = None
+    if getattr(args, "noise", None) is not None:
+        noise_rel, noise_abs = args.noise
+        if not (noise_rel >= 0 and noise_abs >= 0):
+            raise InputError("--noise: REL and ABS must be >= 0")
+        noise = (noise_rel, noise_abs)
+    budget = getattr(args, "time_budget", 20.0)
+    guard = getattr(args, "wall_guard", None)
+    if not (0 < budget <= 3600):
+        raise InputError(f"--time-budget: {budget:g} s is outside (0, 3600]")
+    if guard is not None and not (0 < guard <= 86400):
+        raise InputError(f"--wall-guard: {guard:g} s is outside (0, 86400]")
+    max_facets = getattr(args, "max_facets", 2000)
+    if not (1 <= max_facets <= 100_000):
+        raise InputError(f"--max-facets: must be between 1 and 100000, got {max_facets}")
+    return MeasuredOptions(
+        quantity=getattr(args, "quantity", "visible"),
+        ior=_index(getattr(args, "ior", None)),
+        noise=noise,
+        regime=getattr(args, "regime", "auto"),
+        max_facets=max_facets,
+        time_budget_s=budget,
+        guard_s=guard,
+        refine=False if getattr(args, "no_refine", False) else None,
+        fit_diffuse=getattr(args, "diffuse", "auto") == "auto",
+    )
+
+
+def _write_height_map(args: argparse.Namespace, path: Path, structure) -> None:
+    """The height field as a Gwyddion Simple Field beside --out, written atomically (refused
+    when it would overwrite the input)."""
+    from common.atomic import write_atomic
+
+    if path.resolve() == Path(args.brdf).resolve():
+        raise InputError(f"{path}: the height map would overwrite the input; rename --out")
+    write_atomic(path, structure.gsf_bytes(), inputs=[args.brdf])
