@@ -98,6 +98,9 @@
       <group type="NXdata" name="profile" minOccurs="0">
         <doc>the sample's cross-section, embedded from its profile file</doc>
         <attribute name="file_name"><doc>the profile file's name (no folder)</doc></attribute>
+        <attribute name="periodic" optional="true"><doc>1: one period of a periodic profile
+        (the file declared it), 0: a finite profile; absent in files written before it was
+        stored</doc></attribute>
         <field name="x" type="NX_FLOAT" units="NX_DIMENSIONLESS"/>
         <field name="z" type="NX_FLOAT" units="NX_DIMENSIONLESS"/>
       </group>

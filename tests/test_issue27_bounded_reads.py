@@ -261,8 +261,12 @@ def test_simulated_resume_whose_sample_profile_names_dev_zero(tmp_path):
         meta["sample_profile"] = "/dev/zero"
         del f["entry/metadata"]
         f["entry"].create_dataset("metadata", data=json.dumps(meta))
-    r = run_cli(tmp_path, "acquire", "--resume", str(sess), "--yes", timeout=120)
-    assert_refused(r, "/dev/zero", "not a regular file")
+    # a path in the session is data (issue 27 §6): the resume measures the embedded profile
+    # and never opens the file the metadata names
+    code, _o, err, rss = run_cli(tmp_path, "acquire", "--resume", str(sess), "--yes", timeout=120)
+    assert code == 0, err
+    assert "/dev/zero" not in err and "Traceback" not in err
+    assert rss < MEMORY_LIMIT
 
 
 # ------------------------------------------------------------------ properties (Hypothesis)

@@ -164,11 +164,16 @@ def _step(plan: Plan) -> float:
     return float(s) if s is not None and math.isfinite(s) else math.nan
 
 
-def _simulated(args: argparse.Namespace, step: float, meta: dict[str, Any] | None = None):
+def _simulated(
+    args: argparse.Namespace, step: float, meta: dict[str, Any] | None = None, session=None
+):
     from app.run.factory import build_instrument
+    from app.session.sample import resume_sample
 
     m = meta or {}
-    sample_path = args.sample or (Path(m["sample_profile"]) if m.get("sample_profile") else None)
+    # a resume measures the sample the session stores, never a path it names (issue 27 §6)
+    stored = resume_sample(session, args.resume, args.sample) if session is not None else None
+    sample_path = args.sample if stored is None else None
     acceptance = step if math.isfinite(step) else 1.0
     zero = m.get("zero_error_deg")
     if args.zero_error is not None:
@@ -185,6 +190,9 @@ def _simulated(args: argparse.Namespace, step: float, meta: dict[str, Any] | Non
         acceptance_deg=acceptance,
         seed=args.seed if args.seed is not None else m.get("seed"),
     )
+    if stored is not None:
+        inst.set_sample(stored.profile)
+        inst.sample_name, inst.sample_path = stored.name, None
     return inst, inst.sample_name, inst.session_metadata()
 
 
@@ -345,7 +353,7 @@ def _run(args: argparse.Namespace, lock) -> int:
         meta = dict(session.metadata)
         out = Path(args.resume)
         if meta.get("simulated") and args.config is None:
-            inst, _, meta = _simulated(args, step, meta)
+            inst, _, meta = _simulated(args, step, meta, session)
         else:
             if args.config is None:
                 _confirm_stored_config(session.config_toml, args.resume, args.yes)

@@ -286,6 +286,8 @@ def _sample_group(
     if profile is not None:
         g = _group(smp, "profile", "NXdata", signal="z", axes=["x"], x_indices=0)
         g.attrs["file_name"] = str(profile.get("file_name", ""))
+        if profile.get("periodic") is not None:  # None: a copied file that did not say
+            g.attrs["periodic"] = np.int8(bool(profile["periodic"]))
         g.attrs["description"] = "the sample's cross-section as read from its profile file"
         _ds(g, "x", np.asarray(profile["x"], dtype=float), "1",
             long_name="x (the profile file's length unit)")  # fmt: skip

@@ -47,7 +47,8 @@ def _text(v) -> str:
 
 
 def _required(el: ET.Element) -> bool:
-    return el.get("minOccurs", "1") != "0"
+    """Required unless ``minOccurs="0"`` (groups, fields) or ``optional="true"`` (attributes)."""
+    return el.get("minOccurs", "1") != "0" and el.get("optional", "false") != "true"
 
 
 def _check_type(ds: h5py.Dataset, nx_type: str) -> str | None:

@@ -316,7 +316,11 @@ def _read_sample(g: h5py.Group, s: Session) -> dict[str, Any]:
         if isinstance(v, h5py.Group):
             if k == "profile" and "x" in v and "z" in v:
                 name = _text(v.attrs.get("file_name", ""))
-                s.sample_profile = {"x": v["x"][()], "z": v["z"][()], "file_name": name}
+                periodic = v.attrs.get("periodic")  # absent before it was stored: unknown
+                s.sample_profile = {
+                    "x": v["x"][()], "z": v["z"][()], "file_name": name,
+                    "periodic": None if periodic is None else bool(periodic),
+                }  # fmt: skip
                 out["profile"] = name
             continue
         if k == "profile_file_name":  # the profile's data could not be embedded, only its name

@@ -65,8 +65,8 @@ def iso_time(t: float | None = None) -> str:
 
 
 def profile_record(path: str | Path) -> dict[str, Any] | None:
-    """The profile file at ``path`` as data to embed ({"x", "z", "file_name"}); None when it
-    cannot be read (the session then names the file only)."""
+    """The profile file at ``path`` as data to embed ({"x", "z", "periodic", "file_name"});
+    None when it cannot be read (the session then names the file only)."""
     from estimation.csvio import read_profile
 
     try:
@@ -74,7 +74,7 @@ def profile_record(path: str | Path) -> dict[str, Any] | None:
     except (InputError, OSError):
         return None
     return {"x": np.asarray(prof.x, float), "z": np.asarray(prof.z, float),
-            "file_name": Path(path).name}  # fmt: skip
+            "periodic": bool(prof.periodic), "file_name": Path(path).name}  # fmt: skip
 
 
 def applied_record(
@@ -572,7 +572,8 @@ def write_session(
     p = path if hasattr(path, "write") else Path(path)
     sample, profile = dict(s.sample), s.sample_profile
     if profile is None and isinstance(sample.get("profile"), str) and sample["profile"]:
-        profile = profile_record(sample["profile"])  # a format-1 session named its path
+        # a format-1 session named its profile's path: a path in a file is data, never opened
+        # (issue 27 §6); its name is kept (/entry/sample/profile_file_name)
         sample["profile"] = Path(sample["profile"]).name
     with h5py.File(p, "w", libver=LIBVER) as f:
         planned = s.planned or {k: np.empty(0) for k in ("index", "theta", "phi_i", "phi_r")}
