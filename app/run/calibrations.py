@@ -15,9 +15,11 @@ applies one rule:
   else the latest stored, whenever one exists — unless its corrected zero offsets are the ones
   the instrument's config has now (the operator put them in: applying it again would count the
   error twice);
-- every step is a procedure run by the engine (:func:`app.run.procedure.run_procedure`) under
-  the caller's :class:`app.run.procedure.StepHook`, so Abort and EMERGENCY STOP end it and
-  start no further step; the detector is put back to its config's range after each step;
+- the steps are one plan (:func:`app.run.procedure.procedure_step` each, the record saved
+  before the next begins) that the one run engine runs, under the caller's
+  :class:`app.run.procedure.StepHook`, so Abort and EMERGENCY STOP end the step running and
+  the plan with it, between two steps as well as in one; the detector is put back to its
+  config's range after each step;
 - every record measured is saved; the acceptance is recorded in it (``acceptance_deg``);
 - one log line says what was reused and what was measured.
 """
@@ -30,7 +32,10 @@ from collections.abc import Callable, Iterable, Mapping
 from dataclasses import dataclass, field
 from functools import partial
 from pathlib import Path
-from typing import Any
+from typing import TYPE_CHECKING, Any
+
+if TYPE_CHECKING:
+    from app.plans.messages import PlanGenerator
 
 log = logging.getLogger(__name__)
 
@@ -147,7 +152,13 @@ def calibrate(
     sequence; ``on_record(kind, record, path)``: after each record measured and saved;
     ``unattended``: missing needed records may be measured (default: the instrument is
     simulated)."""
-    from app.run.procedure import StepHook, run_procedure
+    from app.run.procedure import (
+        ProcedureEngine,
+        StepHook,
+        open_calibration,
+        procedure_step,
+        run_engine,
+    )
     from calibration import procedures as P
     from calibration.records import CalibrationStore
 
@@ -204,7 +215,9 @@ def calibrate(
         )  # fmt: skip
     common = {"prompt": params.get("prompt"), "acceptance_deg": params.get("acceptance_deg")}
     notes: dict[str, str] = {}
-    for kind in steps:
+
+    def procedure(kind: str) -> Callable[[Any], Any]:
+        """The step's procedure, with the records measured or reused so far."""
         if kind == "dark":
             fn = P.run_dark
         elif kind == "mirror_zero":
@@ -231,18 +244,40 @@ def calibrate(
                 prompt=params.get("prompt"),
             )  # fmt: skip
 
-        def step(i: Any, fn: Any = fn) -> Any:
+        def step(i: Any) -> Any:
             rec = fn(i)
             i.detector.configure()  # the procedures range automatically: back to the config's
             return rec
 
-        rec = run_procedure(instrument, kind, step, hook=hook)
-        path = store.save(rec)
-        out.records[kind] = rec
-        out.measured.append(kind)
-        out.paths[kind] = path
-        if on_record is not None:
-            on_record(kind, rec, path)
+        return step
+
+    failed: list[BaseException] = []  # saving a record or the caller's callback failed
+
+    def sequence(begin_step: Callable[[str], None]) -> PlanGenerator:
+        """The steps as one plan: each procedure, its record saved (and given to
+        ``on_record``) before the next begins."""
+        yield from open_calibration(steps)
+        for kind in steps:
+            if hook.reason is not None:  # a stop the instrument's halt only marked
+                return
+            begin_step(kind)
+            rec = yield from procedure_step(instrument, kind, procedure(kind))
+            try:
+                path = store.save(rec)
+                out.records[kind] = rec
+                out.measured.append(kind)
+                out.paths[kind] = path
+                if on_record is not None:
+                    on_record(kind, rec, path)
+            except Exception as exc:  # raised by calibrate() once the devices are safe
+                failed.append(exc)
+                return
+
+    if steps:
+        hook.check(f"calibration {steps[0]}")
+        run_engine(ProcedureEngine(instrument, steps[0], sequence=sequence), hook=hook)
+        if failed:
+            raise failed[0]
     out.line = _line(out, notes, acceptance)
     if out.measured:
         out.line += f"; saved in {store.root}"

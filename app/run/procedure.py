@@ -17,11 +17,12 @@ dark → mirror zero → reference (corrected by that zero).
 
 :class:`StepHook` is the abort / emergency-stop hook of a *sequence* of steps (a run's
 preparation: the automatic dark and reference before its first point; ``calibrate all``; a GUI
-step): each step is an engine; the hook forwards an abort or an emergency stop to the step
-running, and refuses to start the next one, so a press between two steps is honoured as well
-as one during a step. While it is active it is the instrument's
-:attr:`app.engine.DeviceOwner.activity`, so the instrument's own lamp off and halt
-(:mod:`app.run.commands`, the GUI's EMERGENCY STOP) end it too.
+step): the hook forwards an abort or an emergency stop to the engine running (the calibration
+service runs a sequence as one plan on one engine; :func:`run_procedure` one step), and refuses
+to start another, so a press between two steps is honoured as well as one during a step. While
+it is active it is the instrument's :attr:`app.engine.DeviceOwner.activity`, so the
+instrument's own lamp off and halt (:mod:`app.run.commands`, the GUI's EMERGENCY STOP) end it
+too.
 """
 
 from __future__ import annotations
@@ -29,7 +30,7 @@ from __future__ import annotations
 import contextlib
 import logging
 import threading
-from collections.abc import Callable, Iterator
+from collections.abc import Callable, Iterable, Iterator
 from contextlib import contextmanager
 from typing import Any
 
@@ -58,16 +59,20 @@ class _EngineInstrument:
         self.sleep = devices.sleep
 
 
-def procedure_plan(
+def open_calibration(kinds: Iterable[str]) -> PlanGenerator:
+    """The start document of a calibration (plan ``calibration dark, reference``)."""
+    name = "calibration " + ", ".join(kinds)
+    yield Open(name, points_plan(name, []).to_toml())
+
+
+def procedure_step(
     instrument: Any, kind: str, fn: Callable[[Any], Any], park: bool | None = None
 ) -> PlanGenerator:
-    """One calibration procedure ``fn(instrument) -> CalibrationRecord`` as a plan: the start
-    document (plan ``calibration KIND``), a log line, the procedure as one
-    :class:`~app.plans.messages.Call` step (every device command it gives passes the engine's
-    checkpoint), a checkpoint (an abort during its last command), a log line, the lamp off
-    and the arms parked (``park``: None = the settings'). Returns the record."""
-    name = f"calibration {kind}"
-    yield Open(name, points_plan(name, []).to_toml())
+    """One calibration procedure ``fn(instrument) -> CalibrationRecord`` as plan messages: a
+    log line, the procedure as one :class:`~app.plans.messages.Call` step (every device command
+    it gives passes the engine's checkpoint), a checkpoint (an abort during its last command),
+    a log line, the lamp off and the arms parked (``park``: None = the settings'). Returns the
+    record."""
     yield Log(f"calibration {kind}: started")
     record = yield Call(lambda devices: fn(_EngineInstrument(instrument, devices)))
     yield Checkpoint()
@@ -76,27 +81,51 @@ def procedure_plan(
     return record
 
 
+def procedure_plan(
+    instrument: Any, kind: str, fn: Callable[[Any], Any], park: bool | None = None
+) -> PlanGenerator:
+    """One calibration procedure as a plan: the start document (plan ``calibration KIND``),
+    then :func:`procedure_step`. Returns the record."""
+    yield from open_calibration([kind])
+    return (yield from procedure_step(instrument, kind, fn, park))
+
+
 class ProcedureEngine(RunEngine):
     """A run engine that runs :func:`procedure_plan` of ``fn`` (a calibration procedure) on
-    ``instrument``; see the module docstring. ``kind``: the record kind, named in the stream.
-    :attr:`record` is what the procedure returned (None unless it finished); :attr:`error`
-    its bad-input error (``run_procedure`` raises it)."""
+    ``instrument``, or the plan ``sequence(step)`` of several procedures (the calibration
+    service's: :func:`app.run.calibrations.calibrate`), which calls ``step(kind)`` as each
+    begins; see the module docstring. ``kind``: the record kind of the step running, named in
+    the stream. :attr:`record` is what the plan returned (None unless it finished);
+    :attr:`error` a step's bad-input error (``run_procedure`` raises it)."""
 
     def __init__(
         self,
         instrument: Any,
         kind: str,
-        fn: Callable[[Any], Any],
+        fn: Callable[[Any], Any] | None = None,
         settings: RunSettings | None = None,
+        *,
+        sequence: Callable[[Callable[[str], None]], PlanGenerator] | None = None,
     ) -> None:
         s = settings or instrument.run_settings()
+        if sequence is not None:
+            plan = sequence(self._begin_step)
+        elif fn is not None:
+            plan = procedure_plan(instrument, kind, fn)
+        else:
+            raise ValueError("a procedure engine needs a procedure or a sequence")
         super().__init__(
-            instrument.gonio, instrument.lamp, instrument.detector,
-            procedure_plan(instrument, kind, fn), s, owner=instrument.owner,
-            what=f"calibration {kind}",
+            instrument.gonio, instrument.lamp, instrument.detector, plan, s,
+            owner=instrument.owner,
         )  # fmt: skip
         self.kind = kind
         self.fn = fn
+
+    def _begin_step(self, kind: str) -> None:
+        self.kind = kind
+
+    def describe(self) -> str:
+        return f"calibration {self.kind}"
 
     @property
     def record(self) -> Any:
@@ -218,7 +247,17 @@ def run_procedure(
     sequence this step belongs to (a stopped sequence starts no step)."""
     if hook is not None:
         hook.check(f"calibration {kind}")
-    eng = ProcedureEngine(instrument, kind, fn)
+    return run_engine(ProcedureEngine(instrument, kind, fn), subscribers, on_engine, hook)
+
+
+def run_engine(
+    eng: ProcedureEngine,
+    subscribers: tuple[Callable[[Any], object], ...] = (),
+    on_engine: Callable[[ProcedureEngine], object] | None = None,
+    hook: StepHook | None = None,
+) -> Any:
+    """Run a procedure engine (one procedure, or a sequence) under ``hook`` and wait; what
+    its plan returned, or the error of :func:`run_procedure` (named for the step running)."""
     for cb in subscribers:
         eng.subscribe(cb)
     if on_engine is not None:
@@ -231,6 +270,7 @@ def run_procedure(
         if hook is not None:
             hook.detach(eng)
     stop = eng.stop_doc
+    kind = eng.kind
     if stop is not None and stop.exit_status == "success":
         if hook is not None and hook.reason is not None:  # stopped as the step ended
             raise ProcedureAborted(f"calibration {kind} {hook.reason}")
