@@ -407,7 +407,7 @@ def _run(args: argparse.Namespace, lock) -> int:
         finally:
             run_.close()
         stop = run_.engine.stop_doc
-        planner = run_.engine.planner
+        planner = run_.planner
     finally:
         inst.close()
     if planner is not None:
