@@ -1,7 +1,9 @@
-"""Check a session file against its NeXus application definition (``docs/NXmicrobrdf.nxdl.xml``)
-and the NeXus rules for NXdata, without network access:
+"""Check a session file against its NeXus application definition (``NXmicrobrdf.nxdl.xml``,
+package data of :mod:`app.session`, read with :mod:`importlib.resources` so that it is found in
+an installed wheel too; ``docs/NXmicrobrdf.nxdl.xml`` is its documented copy, kept identical by
+a test) and the NeXus rules for NXdata, without network access:
 
-    python -m app.session.nxcheck SESSION.h5 [--nxdl docs/NXmicrobrdf.nxdl.xml]
+    python -m app.session.nxcheck SESSION.h5 [--nxdl OTHER.nxdl.xml]
 
 prints one line per problem and exits 1 if there are any (0: the file conforms). What it checks,
 from the NXDL: every required group (``minOccurs`` not 0) exists with its ``NX_class``; every
@@ -20,12 +22,15 @@ import argparse
 import sys
 import xml.etree.ElementTree as ET
 from datetime import datetime
+from importlib.resources import files
+from importlib.resources.abc import Traversable
 from pathlib import Path
 
 import h5py
 import numpy as np
 
-NXDL = Path(__file__).resolve().parents[2] / "docs" / "NXmicrobrdf.nxdl.xml"
+#: the application definition shipped with the package (a Path in a plain install)
+NXDL: Traversable = files("app.session") / "NXmicrobrdf.nxdl.xml"
 _NS = {"nx": "http://definition.nexusformat.org/nxdl/3.1"}
 
 #: unit strings accepted for each NXDL units category (what this program writes, and SI kin)
@@ -161,9 +166,10 @@ def check_nxdata(g: h5py.Group, where: str, out: list[str]) -> None:
             out.append(f"{where}: {a} of shape {g[a].shape} does not match @{key}")
 
 
-def check_file(path: str | Path, nxdl: str | Path = NXDL) -> list[str]:
+def check_file(path: str | Path, nxdl: str | Path | Traversable = NXDL) -> list[str]:
     """Problems of ``path`` against the application definition ``nxdl`` ([] if it conforms)."""
-    root = ET.parse(nxdl).getroot()
+    with (Path(nxdl) if isinstance(nxdl, str) else nxdl).open("rb") as fh:
+        root = ET.parse(fh).getroot()
     name = root.get("name")
     out: list[str] = []
     with h5py.File(path, "r") as f:
@@ -195,7 +201,7 @@ def check_file(path: str | Path, nxdl: str | Path = NXDL) -> list[str]:
 def main(argv: list[str] | None = None) -> int:
     p = argparse.ArgumentParser(prog="python -m app.session.nxcheck", description=__doc__)
     p.add_argument("session", type=Path)
-    p.add_argument("--nxdl", type=Path, default=NXDL)
+    p.add_argument("--nxdl", type=Path, default=NXDL, help="default: the packaged definition")
     args = p.parse_args(argv)
     problems = check_file(args.session, args.nxdl)
     for line in problems:

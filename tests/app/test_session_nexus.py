@@ -98,7 +98,7 @@ def test_checker_catches_what_breaks_the_definition(fresh, tmp_path):
     r = subprocess.run([sys.executable, "-m", "app.session.nxcheck", str(bad)], cwd=ROOT,
                        capture_output=True, text=True, timeout=60)  # fmt: skip
     assert r.returncode == 1 and "no units attribute" in r.stdout
-    assert NXDL.exists()
+    assert NXDL.is_file()
 
 
 def test_silx_opens_it_and_its_default_plot_is_the_v_map(fresh):
