@@ -47,7 +47,9 @@ from estimation.estimator import Estimate, EstimateOptions, estimate_profile
 from estimation.faces import estimate_noise, half_vector_lines
 from estimation.forward import visible_measure
 from estimation.grid import GRID_TOL, check_step
+from estimation.measured import MeasuredEstimate, MeasuredOptions, estimate_measured, sample_noise
 from estimation.profile import Profile
+from estimation.quantities import lambert_shape, quantity_factor, rms_slope
 from estimation.structure3d import PlaneSection, Structure3D
 
 #: Relative noise floor for exact data in the "unchanged with theta" test (float rounding).
@@ -59,6 +61,10 @@ class PlaneOptions:
     """Knobs of :func:`estimate_planes`."""
 
     estimate: EstimateOptions | None = None  # passed to estimate_profile for every plane
+    #: when given, every plane goes through estimation.measured.estimate_measured with these
+    #: options instead (the pipeline of `estimate` on one plane: regime, noise, floor, scale,
+    #: flags, work budget — each plane gets the whole budget, as alone)
+    measured: MeasuredOptions | None = None
     significance: float = 0.01  # p-value below which the BRDF "changes with theta"
     estimate_every_plane: bool = False  # estimate each plane even when the BRDF is unchanged
     require_same_grid: bool = True  # every plane must have attempted the same (phi_i, phi_r)
@@ -105,6 +111,17 @@ class PlaneEstimates:
     shared: bool = False  # one cross-section stands for all planes
     notes: list[str] = field(default_factory=list)
     timings: dict[str, float] = field(default_factory=dict)
+    #: the measured-data estimates (PlaneOptions.measured), one per plane; None otherwise
+    measured: list[MeasuredEstimate] | None = None
+    #: the registration tolerance the estimates imply (length unit), when they set one
+    tolerance: float | None = None
+    #: the options of the measured-data estimates (their quantity and index of refraction)
+    measured_options: MeasuredOptions | None = None
+
+    @property
+    def rough(self) -> bool:
+        """Is any plane's estimate a statistical realisation (the rough regime)?"""
+        return bool(self.measured) and any(m.regime == "rough" for m in self.measured)
 
     @classmethod
     def from_estimates(
@@ -138,15 +155,22 @@ class PlaneEstimates:
         return self.estimates[k]
 
     def report(self) -> dict:
+        if self.measured is not None:
+            rows = [
+                {"theta_deg": float(t), **_measured_report(m)}
+                for t, m in zip(self.thetas, self.measured, strict=True)
+            ]
+        else:
+            rows = [
+                {"theta_deg": float(t), **_short_report(e)}
+                for t, e in zip(self.thetas, self.estimates, strict=True)
+            ]
         return {
             "step_deg": self.step_deg,
             "planes_deg": self.thetas.tolist(),
             "shared_cross_section": self.shared,
             "theta_test": self.theta_test.report(),
-            "planes": [
-                {"theta_deg": float(t), **_short_report(e)}
-                for t, e in zip(self.thetas, self.estimates, strict=True)
-            ],
+            "planes": rows,
             "notes": list(self.notes),
             "timings": work.timings_report(self.timings, sum(self.timings.values())),
         }
@@ -160,6 +184,19 @@ def _short_report(e: Estimate) -> dict:
         "occluding_vertices": int(len(e.occluders_abs)),
         "noise_estimate": {"abs": e.noise[0], "rel": e.noise[1]},
     }
+
+
+#: keys of a plane's measured-data report left out of the multi-plane report (bulk arrays)
+_BULK = ("profile", "vertex_std", "timings")
+
+
+def _measured_report(m: MeasuredEstimate) -> dict:
+    """A plane's figures: everything `estimate` on that plane alone reports but the profile's
+    coordinates, the vertex uncertainties and the machine-dependent timings."""
+    rep = {k: v for k, v in m.report().items() if k not in _BULK}
+    rep["facets_found"] = int(m.profile.n_facets)
+    rep.setdefault("rms_slope", float(rms_slope(m.profile)))
+    return rep
 
 
 def _list(th) -> str:
@@ -307,6 +344,8 @@ def estimate_planes(table: BrdfTable, options: PlaneOptions | None = None) -> Pl
     """Estimate the cross-section of every plane theta of ``table`` and test whether the BRDF
     changes with theta. See the module docstring."""
     opts = options or PlaneOptions()
+    if opts.measured is not None:
+        return _estimate_planes_measured(table, opts)
     t0 = time.perf_counter()
     th, grids = plane_grids(table, opts.require_same_grid)
     step = float(table.step_deg)
@@ -335,6 +374,120 @@ def estimate_planes(table: BrdfTable, options: PlaneOptions | None = None) -> Pl
     return PlaneEstimates(step, th, estimates, grids, test, shared, notes, timings)
 
 
+#: the memory the multi-plane path may use (bytes): its size checks refuse more before allocating
+MEMORY_CAP = 1 << 30
+
+
+def check_planes_memory(n_planes: int, g: int, what: str = "") -> None:
+    """Refuse K planes of (G, G) grids whose working copies (about 12 arrays of K·G² float64:
+    the grids, their masks, the theta test's terms) would pass :data:`MEMORY_CAP`."""
+    need = 12 * 8 * n_planes * g * g
+    if need > MEMORY_CAP:
+        raise InputError(
+            f"{what}{n_planes} planes of a {g}×{g} grid need about {need / 2**30:.1f} GiB "
+            f"(cap {MEMORY_CAP / 2**30:g} GiB): give fewer planes or a coarser grid step"
+        )
+
+
+def _estimate_planes_measured(table: BrdfTable, opts: PlaneOptions) -> PlaneEstimates:
+    """Every plane through estimation.measured.estimate_measured (see PlaneOptions.measured)."""
+    mo = opts.measured
+    src = f"{table.source}: " if table.source else ""
+    try:
+        g = check_step(table.step_deg)
+    except InputError as exc:
+        raise InputError(f"{src}{exc}") from None
+    check_planes_memory(int(np.unique(np.asarray(table.theta, float)).size), g, src)
+    t0 = time.perf_counter()
+    th, grids = plane_grids(table, opts.require_same_grid)
+    step = float(table.step_deg)
+    noises = []
+    for y in grids:
+        mask = np.isfinite(y)
+        rel, ab = mo.noise if mo.noise is not None else sample_noise(np.where(mask, y, 0.0), mask)
+        noises.append((float(ab), float(rel)))
+    test = compare_planes(grids, noises, opts.significance, th)
+    timings = {"theta_test": time.perf_counter() - t0}
+    notes = [test.message]
+
+    def one(y, label):
+        try:
+            return estimate_measured(y, step, mo)
+        except InputError as exc:
+            raise InputError(f"{src}plane theta={label}: {exc}") from None
+
+    t1 = time.perf_counter()
+    shared = bool(test.unchanged) and not opts.estimate_every_plane
+    if shared:
+        m = one(_pooled(grids, noises), "all (pooled)")
+        ms = [m] * len(th)
+        notes.append(f"one cross-section estimated from the mean of the {len(th)} planes")
+    else:
+        ms = [one(y, f"{t:g}") for t, y in zip(th, grids, strict=True)]
+    timings["estimates"] = time.perf_counter() - t1
+    cache: dict[int, tuple[Estimate, float | None]] = {}
+    for m in ms:
+        if id(m) not in cache:
+            cache[id(m)] = _as_estimate(m)
+    ests = [cache[id(m)][0] for m in ms]
+    tols = [t for _, t in cache.values() if t is not None]
+    for t, m in zip(th, ms, strict=True):
+        for flag in m.flags:
+            notes.append(f"plane theta={t:g}: {flag}")
+        if shared:
+            break
+    return PlaneEstimates(
+        step, th, ests, grids, test, shared, notes, timings, ms, max(tols) if tols else None, mo
+    )
+
+
+def _as_estimate(m: MeasuredEstimate) -> tuple[Estimate, float | None]:
+    """The registration's view of a measured-data estimate: its output profile, and in the
+    paper regime the occluders (and vertex uncertainties) carried into that profile's frame
+    (translated to its first vertex; for a BRDF input scaled to unit width), with the
+    registration tolerance they imply. A rough-regime estimate has no occluders."""
+    prof = m.profile
+    e = m.paper
+    if m.regime == "paper" and e is not None and e.profile is not None:
+        raw = e.profile
+        f = prof.width / raw.width if raw.width > 0 else 1.0
+        shift = np.array([raw.x[0], raw.z[0]])
+        occ = (np.asarray(e.occluders_abs, float).reshape(-1, 2) - shift) * f
+        vstd = e.vertex_std
+        if vstd is not None and len(vstd) == prof.x.size:
+            vstd = np.asarray(vstd, float) * f
+        else:
+            vstd = None
+        scale = max(raw.width, float(np.ptp(raw.z)))
+        tol = _tolerance([e], scale) * f
+        return replace(e, profile=prof, occluders_abs=occ, vertex_std=vstd), tol
+    rel, ab = m.noise
+    r = m.report()
+    est = section_estimate(
+        prof,
+        (float(ab), float(rel)),
+        float(r.get("residual_max", float("nan"))),
+        float(r.get("residual_rms", float("nan"))),
+        list(m.notes),
+    )
+    return est, None
+
+
+def section_estimate(
+    profile: Profile,
+    noise: tuple[float, float] = (0.0, 0.0),
+    residual_max: float = float("nan"),
+    residual_rms: float = float("nan"),
+    notes: list[str] | None = None,
+) -> Estimate:
+    """An Estimate that holds only a cross-section (no faces, no occluders): what the assembly
+    knows of a rough-regime plane, or of a section made elsewhere. ``noise``: (abs, rel)."""
+    return Estimate(
+        profile, [], (), np.zeros((0, 2)), 0, 0, False, 0, residual_max, residual_rms, None,
+        noise, 0, 0, False, None, {}, list(notes or []),
+    )  # fmt: skip
+
+
 def _pooled(grids: np.ndarray, noises) -> np.ndarray:
     """Noise-weighted mean of the planes (NaN where no plane measured)."""
     finite = np.isfinite(grids)
@@ -361,19 +514,37 @@ class Match:
     ambiguous: bool  # another offset (beyond tol) matches as many points
 
 
-def match_points(A, B, tol: float) -> Match:
-    """Robust rigid-offset matching of two small point sets (K, 2).
+#: at most this many (A, B) pairs: every pair is a hypothesis (the exhaustive search); more
+#: and the k-d tree search (:func:`_match_kdtree`) runs, O((n + m) log m)
+SMALL_PAIRS = 4096
+#: hypotheses the k-d tree search scores (the best descriptor matches)
+KD_HYPOTHESES = 64
 
-    Every pair (i, j) is a hypothesis d = B[j] − A[i]; each is scored by MSAC
-    (Σ_i min(dist_i², tol²), dist_i the distance from A[i] + d to its nearest B). The best
-    hypothesis (ties: the smaller |d|) is refined twice: one-to-one assignment of A to B
-    (Hungarian) within tol, then
-    d = mean(B[j] − A[i]) over the assigned pairs (least squares).
+
+def match_points(A, B, tol: float, method: str = "auto") -> Match:
+    """Robust rigid-offset matching of two point sets (K, 2): ``A[i] + offset ≈ B[j]``.
+
+    ``method``: ``"all-pairs"`` — every pair (i, j) is a hypothesis d = B[j] − A[i], each scored
+    by MSAC (Σ_i min(dist_i², tol²), dist_i the distance from A[i] + d to its nearest B); the
+    best (ties: the smaller |d|) is refined twice by a one-to-one assignment within tol
+    (Hungarian) and d = mean(B[j] − A[i]) over the assigned pairs (least squares). O(n²m) time,
+    O(nm) memory: for small sets. ``"kdtree"`` — the same score and refinement, but the
+    hypotheses are the :data:`KD_HYPOTHESES` best matches of translation-invariant descriptors
+    (each point's offsets to its two nearest neighbours in its own set) and distances come from
+    a k-d tree (scipy.spatial.cKDTree, single-threaded), the one-to-one assignment greedy by
+    distance (the Hungarian one when no two points compete): O((n + m) log m) time, O(n + m)
+    memory. ``"auto"`` (default): all pairs up to :data:`SMALL_PAIRS` pairs, else the k-d tree.
     """
     A = np.asarray(A, float).reshape(-1, 2)
     B = np.asarray(B, float).reshape(-1, 2)
     if len(A) == 0 or len(B) == 0:
         return Match(np.zeros(2), [], float("nan"), False)
+    if method == "auto":
+        method = "all-pairs" if len(A) * len(B) <= SMALL_PAIRS else "kdtree"
+    if method == "kdtree":
+        return _match_kdtree(A, B, float(tol))
+    if method != "all-pairs":
+        raise InputError(f"unknown matching method {method!r} (auto, all-pairs, kdtree)")
     hyp = (B[None, :, :] - A[:, None, :]).reshape(-1, 2)  # (n·m, 2)
     scores = np.empty(len(hyp))
     inl = np.empty(len(hyp), dtype=np.int64)
@@ -410,9 +581,98 @@ def match_points(A, B, tol: float) -> Match:
     return Match(offset, pairs, rms, ambiguous)
 
 
+def _descriptors(P: np.ndarray, tree) -> np.ndarray:
+    """Each point's offsets to its two nearest other points (4 numbers, translation-invariant);
+    zeros where the set has fewer points."""
+    k = min(3, len(P))
+    _, idx = tree.query(P, k=k)
+    idx = np.asarray(idx).reshape(len(P), k)
+    out = np.zeros((len(P), 4))
+    for c in range(1, k):
+        out[:, 2 * (c - 1) : 2 * c] = P[idx[:, c]] - P
+    return out
+
+
+def _one_to_one(A, B, tree_b, offset, tol) -> list[tuple[int, int]]:
+    """Pairs (i, j) with |A[i] + offset − B[j]| ≤ tol, each B used once: A's nearest B, the
+    closer A winning a contested B (ties: the lower index)."""
+    dist, j = tree_b.query(A + offset, k=1, distance_upper_bound=tol * (1 + 1e-12))
+    ok = np.isfinite(dist) & (dist <= tol)
+    i = np.flatnonzero(ok)
+    j, dist = j[ok], dist[ok]
+    order = np.lexsort((i, dist))  # by distance, then index
+    used: set[int] = set()
+    pairs = []
+    for k in order:
+        jj = int(j[k])
+        if jj not in used:
+            used.add(jj)
+            pairs.append((int(i[k]), jj))
+    return sorted(pairs)
+
+
+def _match_kdtree(A: np.ndarray, B: np.ndarray, tol: float) -> Match:
+    from scipy.spatial import cKDTree
+
+    ta, tb = cKDTree(A), cKDTree(B)
+    da, db = _descriptors(A, ta), _descriptors(B, tb)
+    dd, jb = cKDTree(db).query(da, k=1)
+    order = np.lexsort((np.arange(len(A)), dd))[:KD_HYPOTHESES]
+    hyp = B[jb[order]] - A[order]
+    scores = np.empty(len(hyp))
+    inl = np.empty(len(hyp), dtype=np.int64)
+    for h, d in enumerate(hyp):
+        dist, _ = tb.query(A + d, k=1)
+        scores[h] = float(np.sum(np.minimum(dist, tol) ** 2))
+        inl[h] = int(np.count_nonzero(dist <= tol))
+    best = scores.min()
+    near = np.flatnonzero(scores <= best + 1e-12 * max(tol, 1e-300) ** 2 * len(A))
+    offset = hyp[int(near[np.argmin(np.hypot(hyp[near, 0], hyp[near, 1]))])].copy()
+    pairs: list[tuple[int, int]] = []
+    for _ in range(3):
+        pairs = _one_to_one(A, B, tb, offset, tol)
+        if not pairs:
+            break
+        ii = np.array([p[0] for p in pairs])
+        jj = np.array([p[1] for p in pairs])
+        offset = np.mean(B[jj] - A[ii], axis=0)
+    if pairs:
+        ii = np.array([p[0] for p in pairs])
+        jj = np.array([p[1] for p in pairs])
+        rms = float(np.sqrt(np.mean(np.sum((A[ii] + offset - B[jj]) ** 2, axis=1))))
+    else:
+        rms = float("nan")
+    far = np.hypot(*(hyp - offset).T) > 2 * tol
+    ambiguous = bool(pairs) and bool(np.any(far & (inl >= len(pairs))))
+    return Match(offset, pairs, rms, ambiguous)
+
+
+#: more points than this and :func:`dedupe` clusters with a k-d tree
+DEDUPE_SMALL = 512
+
+
 def dedupe(points, tol: float) -> np.ndarray:
-    """Merge points closer than tol (greedy clusters, mean position)."""
+    """Merge points closer than tol (greedy clusters in input order, mean position). Up to
+    :data:`DEDUPE_SMALL` points each is compared with every cluster's mean; more, and each point
+    joins the cluster of the first earlier point within tol (a k-d tree; O(n log n))."""
     P = np.asarray(points, float).reshape(-1, 2)
+    if len(P) > DEDUPE_SMALL:
+        from scipy.spatial import cKDTree
+
+        label = np.full(len(P), -1, np.int64)
+        tree = cKDTree(P)
+        n_clusters = 0
+        for i in range(len(P)):
+            if label[i] >= 0:
+                continue
+            near = np.asarray(tree.query_ball_point(P[i], tol), np.int64)
+            near = near[label[near] < 0]
+            label[near] = n_clusters
+            n_clusters += 1
+        cnt = np.bincount(label, minlength=n_clusters).astype(float)
+        return np.stack(
+            [np.bincount(label, P[:, c], n_clusters) / cnt for c in range(2)], axis=1
+        ).reshape(-1, 2)
     out: list[list[np.ndarray]] = []
     for p in P:
         for c in out:
@@ -439,6 +699,22 @@ class _Landmarks:
         if new:
             self.pos = np.vstack([self.pos, pts[new] + offset])
             self.members += [[(plane, i)] for i in new]
+
+    def flat(self) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
+        """(landmark, plane, point index) of every member, and each landmark's member count."""
+        lm = np.array([j for j, mem in enumerate(self.members) for _ in mem], np.int64)
+        pl = np.array([p for mem in self.members for p, _ in mem], np.int64)
+        ix = np.array([i for mem in self.members for _, i in mem], np.int64)
+        return lm, pl, ix, np.bincount(lm, minlength=len(self.members))
+
+    def residuals(self, k: int, pts: np.ndarray, offset: np.ndarray) -> np.ndarray:
+        """Distances of plane k's members of shared landmarks from them."""
+        lm, pl, ix, cnt = self.flat()
+        sel = (pl == k) & (cnt[lm] > 1) if lm.size else np.zeros(0, bool)
+        if not sel.any():
+            return np.zeros(0)
+        d = pts[ix[sel]] + offset - self.pos[lm[sel]]
+        return np.hypot(d[:, 0], d[:, 1])
 
 
 def _tolerance(ests: list[Estimate], scale: float) -> float:
@@ -507,6 +783,8 @@ def assemble(
         return _finish(secs, base, x_grid, notes)
 
     scale = max(max(e.profile.width, float(np.ptp(e.profile.z))) for e in ests)
+    if tol is None and planes.tolerance is not None:
+        tol = min(planes.tolerance, 0.05 * scale)
     tol = _tolerance(ests, scale) if tol is None else float(tol)
     if not (np.isfinite(tol) and tol > 0):
         raise InputError(f"the matching tolerance must be positive, got {tol!r}")
@@ -559,14 +837,8 @@ def assemble(
     for k in range(K):
         use_v = method[k] == "vertices"
         lm, pts = (lm_vert, verts[k]) if use_v else (lm_occ, occ[k])
-        d = [
-            float(np.hypot(*(pts[i] + offsets[k] - lm.pos[j])))
-            for j, mem in enumerate(lm.members)
-            if len(mem) > 1
-            for (p, i) in mem
-            if p == k
-        ]
-        res = float(np.sqrt(np.mean(np.square(d)))) if d else float("nan")
+        d = lm.residuals(k, pts, offsets[k]) if len(pts) else np.zeros(0)
+        res = float(np.sqrt(np.mean(np.square(d)))) if d.size else float("nan")
         p = ests[k].profile.translated(*offsets[k])
         secs.append(
             PlaneSection(
@@ -585,24 +857,35 @@ def assemble(
 
 def _refine(offsets, ref, method, occ, lm_occ, verts, lm_vert, iterations: int = 10) -> None:
     """Joint least squares of offsets and common points with the matches fixed (alternating:
-    each common point the mean of its members, each offset the mean of its residual vectors)."""
+    each common point the mean of its members, each offset the mean of its residual vectors).
+    Flat arrays: O(members) a round."""
+    sets = []
+    for lm, pts in ((lm_occ, occ), (lm_vert, verts)):
+        L, P, I, cnt = lm.flat()
+        if L.size == 0:
+            sets.append(None)
+            continue
+        base = np.concatenate([[0], np.cumsum([len(p) for p in pts])])
+        allp = np.concatenate([np.asarray(p, float).reshape(-1, 2) for p in pts])
+        sets.append((lm, L, P, allp[base[P] + I], cnt))
     for _ in range(iterations):
-        for lm, pts in ((lm_occ, occ), (lm_vert, verts)):
-            for j, mem in enumerate(lm.members):
-                lm.pos[j] = np.mean([pts[p][i] + offsets[p] for p, i in mem], axis=0)
+        for s in sets:
+            if s is None:
+                continue
+            lm, L, P, X, cnt = s
+            moved = X + offsets[P]
+            n = len(lm.members)
+            lm.pos = np.stack([np.bincount(L, moved[:, c], n) / cnt for c in range(2)], axis=1)
         for k in range(len(offsets)):
             if k == ref or method[k] in ("none", "reference"):
                 continue
-            lm, pts = (lm_vert, verts) if method[k] == "vertices" else (lm_occ, occ)
-            diffs = [
-                lm.pos[j] - pts[k][i]
-                for j, mem in enumerate(lm.members)
-                if len(mem) > 1
-                for (p, i) in mem
-                if p == k
-            ]
-            if diffs:
-                offsets[k] = np.mean(diffs, axis=0)
+            s = sets[1] if method[k] == "vertices" else sets[0]
+            if s is None:
+                continue
+            lm, L, P, X, cnt = s
+            sel = (P == k) & (cnt[L] > 1)
+            if sel.any():
+                offsets[k] = np.mean(lm.pos[L[sel]] - X[sel], axis=0)
 
 
 def _finish(secs, base, x_grid, notes) -> Structure3D:
@@ -660,3 +943,86 @@ def reproduction(structure: Structure3D, planes: PlaneEstimates) -> list[dict]:
 
 def _plain(p: Profile) -> Profile:
     return Profile(p.x, p.z)
+
+
+def reproduction_measured(structure: Structure3D, planes: PlaneEstimates) -> list[dict]:
+    """:func:`reproduction` for measured-data estimates in any quantity: each placed section's
+    and lofted section's model (the plane estimate's scale and floor, its quantity's map from V,
+    estimation.quantities) against the plane's input, over its measured samples, in the input's
+    units; ``relative`` = max |Δ| / max input. V input: the same as :func:`reproduction`."""
+    mo = planes.measured_options
+    if planes.measured is None or mo is None or mo.quantity == "visible":
+        return reproduction(structure, planes)
+    from estimation.grid import grid_angles
+    from estimation.slope_law import profile_slope_law
+
+    step = planes.step_deg
+    phi = grid_angles(step)
+    PI, PR = np.meshgrid(phi, phi, indexing="ij")
+    q = mo.quantity
+    lam = lambert_shape(q, PI, PR, step)
+    out = []
+    for k, s in enumerate(structure.sections):
+        i = int(np.argmin(np.abs(planes.thetas - s.theta_deg)))
+        y, m = planes.grids[i], planes.measured[i]
+        mask = np.isfinite(y)
+        top = float(np.max(np.abs(y[mask])))
+        row = {"theta_deg": s.theta_deg}
+        for name, prof in (("section", s.profile), ("loft", structure.loft_profile(k))):
+            p = _plain(prof)
+            law = profile_slope_law(p) if q == "brdf3d" else None
+            K = quantity_factor(q, PI, PR, step, p.width, mo.ior, law=law)
+            model = m.scale * K * visible_measure(p, step) + m.diffuse_albedo * lam
+            r = (model - y)[mask]
+            row[f"{name}_max"] = float(np.max(np.abs(r)))
+            row[f"{name}_rms"] = float(np.sqrt(np.mean(r**2)))
+        row["relative"] = row["section_max"] / top
+        row["loft_relative"] = row["loft_max"] / top
+        out.append(row)
+    return out
+
+
+def realise_planes(
+    planes: PlaneEstimates,
+    *,
+    nodes: int | None = None,
+    corr: float | None = None,
+    seed: int = 0,
+    iterations: int | None = None,
+):
+    """The 3-D structure of rough planes: a height field that realises the planes' estimated
+    slope statistics (estimation.rough3d.realise; docs/assembly.md §7), not a loft of their
+    unrelated random sections. Returns a structure3d.HeightFieldStructure."""
+    from estimation import rough3d
+    from estimation.structure3d import HeightFieldStructure
+
+    th = np.asarray(planes.thetas, float)
+    profiles = [e.profile for e in planes.estimates]
+    if any(p is None for p in profiles):
+        raise InputError("a plane's estimate has no cross-section")
+    r = rough3d.realise(
+        th,
+        profiles,
+        rough3d.DEFAULT_NODES if nodes is None else nodes,
+        rough3d.DEFAULT_CORR if corr is None else corr,
+        seed,
+        rough3d.DEFAULT_ITERATIONS if iterations is None else iterations,
+    )
+    regimes = [m.regime for m in planes.measured] if planes.measured else []
+    notes = [
+        "the planes' estimates are statistical realisations (rough regime"
+        + (f" in {sum(x == 'rough' for x in regimes)} of {len(regimes)} planes" if regimes else "")
+        + "): the structure is a height field with their slope statistics, not a loft of their "
+        "sections",
+        "lateral scale: unit width (the BRDF fixes slopes, not lengths); the correlation length "
+        f"({r.corr_nodes:g} nodes) is a choice, not an estimate",
+    ]
+    worst = max(r.planes, key=lambda x: abs(x["rms_slope_error"]))
+    if abs(worst["rms_slope_error"]) > 0.1:
+        notes.append(
+            f"plane theta={worst['theta_deg']:g}: the realised rms slope "
+            f"{worst['realised_rms_slope']:.4g} differs by {worst['rms_slope_error']:+.1%} from "
+            f"the estimate's {worst['asked_rms_slope']:.4g} (the planes' statistics are not one "
+            "surface's of this kind)"
+        )
+    return HeightFieldStructure(r.z, r.dx, r.dy, th, r.report(), notes)

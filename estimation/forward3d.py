@@ -33,6 +33,7 @@ import numpy as np
 from estimation.errors import InputError
 from estimation.fresnel import fresnel_reflectance
 from estimation.grid import check_step, grid_angles, half_vector_bin
+from estimation.heightmap import MAGIC as GSF_MAGIC
 
 #: Relative tolerance for a uniform coordinate grid (x, y arrays of an .npz height field).
 UNIFORM_TOL = 1e-6
@@ -143,8 +144,10 @@ def _uniform_step(name: str, coords, n: int, path: Path) -> float:
 
 def load_heightfield(path: str | Path, spacing: float | None = None) -> HeightField:
     """Read a height field: ``.npy`` (a 2-D array z[j, i], rows along y, spacing ``spacing``,
-    default 1) or ``.npz`` with array ``z`` (or a single array) and optional 1-D uniform ``x``
-    (along columns) and ``y`` (along rows). Raises :class:`InputError` naming the file."""
+    default 1), ``.npz`` with array ``z`` (or a single array) and optional 1-D uniform ``x``
+    (along columns) and ``y`` (along rows), or a Gwyddion Simple Field ``.gsf`` (spacing
+    XReal/XRes, YReal/YRes; :func:`_load_gsf`). Recognised by content, not name. Raises
+    :class:`InputError` naming the file."""
     from common import files
     from common.npyfiles import NPY_MAGIC, ZIP_MAGIC, check_npy_header, check_npz
 
@@ -154,6 +157,7 @@ def load_heightfield(path: str | Path, spacing: float | None = None) -> HeightFi
     if path.is_dir():
         raise InputError(f"{path}: is a directory, not a file")
     x = y = None
+    gsf = False
     # bounded (issue 27): a regular file of at most MAX_FILE_BYTES whose headers claim at most
     # MAX_NODES numbers an array, checked before numpy allocates anything
     try:
@@ -164,14 +168,19 @@ def load_heightfield(path: str | Path, spacing: float | None = None) -> HeightFi
         size = os.fstat(fh.fileno()).st_size
         magic = fh.read(len(NPY_MAGIC))
         fh.seek(0)
-        if magic.startswith(NPY_MAGIC):
+        if GSF_MAGIC.startswith(magic[: len(GSF_MAGIC)]) and magic:
+            gsf = True
+        elif magic.startswith(NPY_MAGIC):
             check_npy_header(fh, str(path), ndims=(2,), max_elements=MAX_NODES, available=size)
         elif magic.startswith(ZIP_MAGIC):
             check_npz(path, max_elements=MAX_NODES, max_member_bytes=MAX_FILE_BYTES)
         else:
             raise InputError(
-                f"{path}: not a readable .npy/.npz array file (no NumPy or zip signature)"
+                f"{path}: not a readable height field (no NumPy, zip or Gwyddion Simple Field "
+                "signature)"
             )
+    if gsf:
+        return _load_gsf(path, spacing)
     try:
         data = np.load(path, allow_pickle=False)
         if isinstance(data, np.lib.npyio.NpzFile):
@@ -207,6 +216,31 @@ def load_heightfield(path: str | Path, spacing: float | None = None) -> HeightFi
                 )
     try:
         return HeightField(hf.z, dx, dy)
+    except InputError as exc:
+        raise InputError(f"{path}: {exc}") from None
+
+
+def _load_gsf(path: Path, spacing: float | None) -> HeightField:
+    """A Gwyddion Simple Field height map (estimation.heightmap; bounded: its header's sizes are
+    checked against MAX_NODES before the data are read). Node spacing XReal/XRes, YReal/YRes;
+    lateral and height units must be one unit (slopes are their ratio)."""
+    from estimation.heightmap import read_gsf
+
+    g = read_gsf(path, max_pixels=MAX_NODES, max_bytes=MAX_FILE_BYTES)
+    if g.xy_unit and g.z_unit and g.xy_unit != g.z_unit:
+        raise InputError(
+            f"{path}: lateral unit {g.xy_unit!r} and height unit {g.z_unit!r} differ: give both "
+            "in one unit (slopes are their ratio; e.g. Gwyddion: Data Process → Basic "
+            "Operations → Dimensions and Units)"
+        )
+    if spacing is not None:
+        for name, h in (("x", g.dx), ("y", g.dy)):
+            if abs(h - spacing) > UNIFORM_TOL * h:
+                raise InputError(
+                    f"{path}: --spacing {spacing:g} disagrees with the file's {name} step {h:g}"
+                )
+    try:
+        return HeightField(g.z.astype(float), g.dx, g.dy)
     except InputError as exc:
         raise InputError(f"{path}: {exc}") from None
 

@@ -466,3 +466,94 @@ def write_stl(
         out.append("  endfacet")
     out.append(f"endsolid {name}")
     Path(path).write_text("\n".join(out) + "\n", encoding="ascii")
+
+
+# ---------------------------------------------------------------------------------------------
+# A height-field structure (rough planes: estimation.rough3d)
+
+
+@dataclass
+class HeightFieldStructure:
+    """A 3-D structure that is a height field ``z[j, i]`` at (i·dx, j·dy) (rows along y; the
+    split and orientation of :func:`height_field_mesh`), with how it was made
+    (``realisation``: estimation.rough3d.Realisation.report) and notes. Length unit: the
+    sections' (unit width for a BRDF input). Files: PLY/STL of its triangles, a Gwyddion Simple
+    Field height map (:meth:`to_gsf`), arrays for a session."""
+
+    z: np.ndarray
+    dx: float
+    dy: float
+    thetas_deg: np.ndarray
+    realisation: dict = field(default_factory=dict)
+    notes: list[str] = field(default_factory=list)
+
+    kind = "height_field"
+
+    @property
+    def mesh(self) -> TriMesh:
+        ny, nx = self.z.shape
+        return height_field_mesh(self.z, np.arange(nx) * self.dx, np.arange(ny) * self.dy)
+
+    def _comments(self) -> list[str]:
+        return [
+            "microbrdf 3-D structure: a height field realising the slope statistics of planes "
+            "theta (deg) " + " ".join(f"{t:g}" for t in self.thetas_deg),
+            f"{self.z.shape[1]} x {self.z.shape[0]} nodes, dx {self.dx:.17g}, dy {self.dy:.17g}; "
+            "vertex j*nx+i is node (i, j)",
+        ]
+
+    def to_ply(self, path: str | Path) -> None:
+        self.mesh.to_ply(path, self._comments())
+
+    def to_stl(self, path: str | Path, binary: bool = True) -> None:
+        self.mesh.to_stl(path, binary=binary, name="microbrdf_heightfield")
+
+    def gsf_bytes(self, width: float | None = None, unit: str = "") -> bytes:
+        """The height map as a Gwyddion Simple Field (estimation.heightmap). ``width``: the
+        physical width of the field in ``unit`` (x, y and z are scaled together, so slopes
+        stay); default the structure's own unit width, with no unit name."""
+        from estimation.heightmap import gsf_bytes
+
+        f = 1.0 if width is None else float(width) / (self.dx * (self.z.shape[1] - 1))
+        if not (np.isfinite(f) and f > 0):
+            raise InputError(f"the height map's width must be positive, got {width!r}")
+        note = (
+            "unit width: the BRDF fixes slopes, not lengths (scale x, y, z together)"
+            if width is None
+            else f"scaled to a width of {width:g} {unit}".strip()
+        )
+        return gsf_bytes(
+            self.z * f,
+            self.dx * f,
+            self.dy * f,
+            xy_unit=unit,
+            z_unit=unit,
+            title="microbrdf estimate: slope statistics of planes theta "
+            + " ".join(f"{t:g}" for t in self.thetas_deg),
+            extra={"microbrdf_scale": note},
+        )
+
+    def to_gsf(self, path: str | Path, width: float | None = None, unit: str = "") -> None:
+        Path(path).write_bytes(self.gsf_bytes(width, unit))
+
+    def to_arrays(self) -> dict[str, np.ndarray]:
+        return {
+            "format_version": np.array(ARRAYS_VERSION, dtype=np.int64),
+            "kind": np.array(self.kind.encode(), dtype="S16"),
+            "theta_deg": np.asarray(self.thetas_deg, float),
+            "z": np.asarray(self.z, float),
+            "dx": np.array(self.dx),
+            "dy": np.array(self.dy),
+            "notes": np.array([n.encode("utf-8") for n in self.notes], dtype=object).astype("S")
+            if self.notes
+            else np.zeros(0, dtype="S1"),
+        }
+
+    def report(self) -> dict:
+        ny, nx = self.z.shape
+        return {
+            "kind": self.kind,
+            "mesh": {"vertices": nx * ny, "triangles": 2 * (nx - 1) * (ny - 1)},
+            "realisation": self.realisation,
+            "notes": list(self.notes),
+        }

@@ -11,7 +11,6 @@ import numpy as np
 from common.numbers import float_arg
 from estimation.csvio import read_brdf, write_profile
 from estimation.errors import InputError
-from estimation.estimator import EstimateOptions
 from estimation.fresnel import parse_index
 from estimation.grid import grid_angles
 from estimation.measured import REGIMES, MeasuredOptions, estimate_measured

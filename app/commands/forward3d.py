@@ -33,7 +33,12 @@ def register(sub: argparse._SubParsersAction) -> None:
             "phi = s, 2s, ... < 180 (docs/forward3d.md). One CSV block per theta."
         ),
     )
-    p.add_argument("heightfield", type=Path, help="height field: .npy (2-D) or .npz (z[, x, y])")
+    p.add_argument(
+        "heightfield",
+        type=Path,
+        help="height field: .npy (2-D), .npz (z[, x, y]) or a Gwyddion Simple Field .gsf height "
+        "map (an AFM's or profilometer's, or estimate's; spacing from its XReal/XRes)",
+    )
     p.add_argument(
         "--theta-deg", type=float, nargs="+", required=True, help="plane tilts theta (degrees)"
     )
@@ -43,7 +48,8 @@ def register(sub: argparse._SubParsersAction) -> None:
         "--spacing",
         type=float,
         default=None,
-        help="grid spacing of the height field (length unit; default 1, or the .npz's x/y)",
+        help="grid spacing of the height field (length unit; default 1, or the .npz's x/y, "
+        "or the .gsf's XReal/XRes)",
     )
     p.add_argument(
         "--quantity",
