@@ -31,7 +31,12 @@ from typing import Any
 
 import numpy as np
 
+from common import files
+from common.atomic import write_atomic
 from estimation.errors import InputError
+
+#: the most a calibration record file may hold (issue 27: bounded reads); ours are a few KiB
+RECORD_MAX_BYTES = 16 * files.MiB
 
 KINDS = ("dark", "reference", "mirror_zero", "detector_range")
 FORMAT_VERSION = 1
@@ -277,17 +282,16 @@ class CalibrationStore:
         while path.exists():
             path = d / f"{base}-{k}.json"
             k += 1
-        tmp = path.with_suffix(".json.tmp")
-        tmp.write_text(rec.to_json(), encoding="utf-8")
-        os.replace(tmp, path)
+        write_atomic(path, rec.to_json())  # temporary file, fsync, rename
         return path
 
     @staticmethod
     def load(path: str | Path) -> CalibrationRecord:
-        """Read one record file; InputError naming the file if it is damaged."""
+        """Read one record file: a regular file of at most :data:`RECORD_MAX_BYTES`, read
+        before it is parsed; InputError naming the file if it is not one or is damaged."""
         p = Path(path)
         try:
-            text = p.read_text(encoding="utf-8")
+            text = files.read_text(p, RECORD_MAX_BYTES, "calibration record (JSON)")
         except (OSError, UnicodeDecodeError) as exc:
             raise InputError(f"{p}: cannot read calibration record ({exc})") from None
         return CalibrationRecord.from_json(text, where=str(p))

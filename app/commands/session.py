@@ -19,6 +19,7 @@ import argparse
 import math
 from pathlib import Path
 
+from calibration.records import RECORD_MAX_BYTES as _RECORD_MAX_BYTES
 from common import files
 from estimation.errors import InputError
 
@@ -67,8 +68,8 @@ def _pick_reference(store, instrument: str, step: float):
     return refs[-1]
 
 
-#: the most a calibration record file may hold (issue 27: bounded reads); ours are a few KiB
-RECORD_MAX_BYTES = 16 * files.MiB
+#: the most a calibration record file may hold (issue 27: bounded reads; the store's limit)
+RECORD_MAX_BYTES = _RECORD_MAX_BYTES
 
 
 def load_record(path: Path):

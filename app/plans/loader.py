@@ -46,6 +46,7 @@ from app.plans.model import (
     adaptive_plan,
     paper_plan,
 )
+from common.tomlfile import read_toml_text
 from estimation.errors import InputError
 
 _PAPER = re.compile(r"^paper(?:@(?P<step>[0-9.]+))?$")
@@ -68,10 +69,11 @@ def resolve_plan(spec: str) -> Plan:
 
 
 def load_plan(path: str | Path) -> Plan:
-    """Read and validate a plan TOML file."""
+    """Read and validate a plan TOML file: a regular file of at most 1 MiB
+    (:data:`common.tomlfile.TOML_MAX_BYTES`), read before it is parsed (issue 27)."""
     path = Path(path)
     try:
-        text = path.read_text(encoding="utf-8")
+        text = read_toml_text(path, "plan file (TOML)")
     except FileNotFoundError:
         raise InputError(f"{path}: plan file not found") from None
     except IsADirectoryError:

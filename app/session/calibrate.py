@@ -8,14 +8,15 @@ bit for bit the values it would have had if the reference had been there during 
 records used replace ``/entry/calibration/{reference,dark}``, and ``/entry/calibration_applied``
 gains an entry (when, program version, where the records came from, which records). A dark
 record other than the session's own also sets the per-point ``dark`` column to its current (the
-values replaced are kept in that entry). The file is rewritten into a copy in the current format
-and replaced atomically, so an old (format 1) session comes out in the current format.
+values replaced are kept in that entry). The file is rewritten into a temporary copy in the
+current format, fsynced and renamed over the session under its lock
+(:func:`app.session.inplace.replace_session`): an old (format 1) session comes out in the current
+format, and a failure leaves the session as it was.
 """
 
 from __future__ import annotations
 
 import math
-import os
 import time
 from dataclasses import dataclass, replace
 from pathlib import Path
@@ -25,6 +26,8 @@ import numpy as np
 
 from app.calibration_use import PointConverter, dark_current
 from app.documents import PointDoc
+from app.session.inplace import replace_session
+from app.session.lock import SessionLock
 from app.session.reader import Session, read_session
 from app.session.writer import applied_record, write_session
 from calibration.convert import reference_constants
@@ -85,6 +88,18 @@ def calibrate_session(
     """Compute BRDF and V of every stored point of ``path`` with ``reference`` (and ``dark``:
     None keeps the session's own dark) and record it; returns a :class:`CalibrateReport`."""
     p = Path(path)
+    with SessionLock.acquire(p) as lock:  # before it is read: no run writes it meanwhile
+        return _calibrate(p, lock, reference, dark, source, ior)
+
+
+def _calibrate(
+    p: Path,
+    lock: SessionLock,
+    reference: CalibrationRecord,
+    dark: CalibrationRecord | None,
+    source: str,
+    ior: Any,
+) -> CalibrateReport:
     s = read_session(p)
     if not s.closed:
         raise InputError(
@@ -134,13 +149,9 @@ def calibrate_session(
         calibration_applied=[*s.calibration_applied, entry],
         log=[*s.log, (time.time(), "info", msg)],
     )
-    tmp = p.with_name(p.name + ".calibrate-tmp")
-    try:
-        write_session(s2, tmp)
-        os.replace(tmp, p)
-    except OSError as exc:
-        tmp.unlink(missing_ok=True)
-        raise InputError(f"{p}: cannot rewrite the session ({exc.strerror or exc})") from None
+    # a temporary copy beside it, fsynced and renamed over it, under the session's lock: a
+    # failure (a full disk, a kill) leaves the session as it was
+    replace_session(p, lambda image: write_session(s2, image), lock=lock)
     return CalibrateReport(
         str(p), len(points), int(np.isfinite(points["V"]).sum()), reference.created,
         str(calibration.get("dark", {}).get("attrs", {}).get("created", "")), recalibrated,
