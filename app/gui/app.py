@@ -153,14 +153,14 @@ def _screenshot_mode(
             if win.link is not None:
                 win.start_run()
                 state["phase"] = "run"
-            elif not win._connecting:
+            elif not win.instrument_ctl.connecting:
                 fail(
                     "screenshot: the simulated instrument did not connect: "
                     + (win.messages[-1][2] if win.messages else "?")
                 )
                 return
         elif ph == "run":
-            if win._starting:
+            if win.run_ctl.preparing is not None:
                 pass
             elif win.run is None:
                 fail(

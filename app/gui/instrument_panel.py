@@ -1,8 +1,9 @@
 """The Instrument panel: connect (simulated or a config file), live state, torque and lamp.
 
-The panel only shows and asks: the main window connects, polls (in a worker thread, when no run
-owns the devices) and sends the commands through :class:`app.gui.controller.InstrumentLink`.
-During a run the values come from the point documents (measured angles, lamp output, reading).
+The panel only shows and asks: :class:`app.gui.instrument_controller.InstrumentController`
+connects, asks for the status (one engine status command, at a low rate while idle, or on
+demand: Refresh) and sends the commands through :class:`app.gui.link.InstrumentLink`. During a
+run the values come from the run's point documents (:meth:`InstrumentPanel.show_point`).
 """
 
 from __future__ import annotations
@@ -35,6 +36,7 @@ class InstrumentPanel(QWidget):
     disconnect_requested = Signal()
     torque_requested = Signal(bool)
     lamp_requested = Signal(bool)
+    refresh_requested = Signal()
 
     def __init__(self, parent: QWidget | None = None) -> None:
         super().__init__(parent)
@@ -94,7 +96,10 @@ class InstrumentPanel(QWidget):
         self.torque_off.clicked.connect(lambda: self.torque_requested.emit(False))
         self.lamp_on.clicked.connect(lambda: self.lamp_requested.emit(True))
         self.lamp_off.clicked.connect(lambda: self.lamp_requested.emit(False))
-        for b in (self.torque_on, self.torque_off, self.lamp_on, self.lamp_off):
+        self.refresh = QPushButton("Refresh status")
+        self.refresh.setToolTip("read the devices now (one status command run by the engine)")
+        self.refresh.clicked.connect(self.refresh_requested)
+        for b in (self.torque_on, self.torque_off, self.lamp_on, self.lamp_off, self.refresh):
             h.addWidget(b)
 
         lay = QVBoxLayout(self)
@@ -116,7 +121,7 @@ class InstrumentPanel(QWidget):
     def set_connected(self, connected: bool, name: str = "", busy: bool = False) -> None:
         self.connect_btn.setEnabled(not connected)
         self.disconnect_btn.setEnabled(connected and not busy)
-        for b in (self.torque_on, self.torque_off, self.lamp_on, self.lamp_off):
+        for b in (self.torque_on, self.torque_off, self.lamp_on, self.lamp_off, self.refresh):
             b.setEnabled(connected and not busy)
         self.conn_state.setText(f"connected: {name}" if connected else "not connected")
         if not connected:
@@ -144,6 +149,21 @@ class InstrumentPanel(QWidget):
         elif "reading_error" in st:
             self._error(self.detector_label, st["reading_error"])
         self.updated.setText(time.strftime("%H:%M:%S", time.localtime(st.get("time"))))
+
+    def show_point(self, doc: Any) -> None:
+        """A run's point document (:class:`app.documents.PointDoc`): the measured angles, the
+        lamp output and the net reading, without a device call."""
+        import time
+
+        for key, lab in self.axis_labels.items():
+            v = doc.measured.get(key)
+            lab.setText(f"{v:.2f} deg" if v is not None else "—")
+        self.lamp_label.setStyleSheet("")
+        self.lamp_label.setText(f"on (run), output {doc.lamp_output:.3f}")
+        self.detector_label.setStyleSheet("")
+        self.detector_label.setText(f"{doc.net_a:.4g} A net (point {doc.plan_index})")
+        stamp = time.strftime("%H:%M:%S", time.localtime(doc.time))
+        self.updated.setText(f"{stamp} (from the run's documents)")
 
     def show_lamp(self, on: bool, ready: bool, output: float, interlock: bool, fault: bool) -> None:
         text = ("on" if on else "off") + (", ready" if ready else "") + f", output {output:.3f}"

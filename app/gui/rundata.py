@@ -86,10 +86,15 @@ class PlaneGrid:
 
 @dataclass
 class RunData:
-    """Points in arrival order on per-plane grids of step ``step_deg`` (degrees)."""
+    """Points in arrival order on per-plane grids of step ``step_deg`` (degrees).
+
+    ``reachable``: the points to measure (the start document's ``to_do``: the plan's points
+    within the limits), the one total the run bar, the views and a replay show; ``planned``:
+    all the plan's points (0: not known)."""
 
     step_deg: float
     thetas_deg: tuple[float, ...] = ()
+    reachable: int = 0
     planned: int = 0
     calibrated: bool = False
     rows: list[tuple] = field(default_factory=list)
@@ -185,7 +190,7 @@ class RunData:
     # ------------------------------------------------------------ views
     def upto(self, n: int) -> RunData:
         """The data as it was after the first ``n`` points (estimates made by then included)."""
-        out = RunData(self.step_deg, self.thetas_deg, self.planned)
+        out = RunData(self.step_deg, self.thetas_deg, self.reachable, self.planned)
         for r in self.rows[: max(0, int(n))]:
             out._put(r)
         out.calibrated = self.calibrated
@@ -213,7 +218,7 @@ def from_session(session) -> RunData:
     # not every planned one
     reach = (getattr(session, "planned", None) or {}).get("reachable")
     total = int(np.asarray(reach).sum()) if reach is not None else session.planned_count
-    data = RunData(step, tuple(session.thetas_deg), total)
+    data = RunData(step, tuple(session.thetas_deg), total, int(session.planned_count or 0))
     data.add_session_points(session.points)
     for e in session.estimates:
         data.estimates.append(StoredEstimate(e.point_count, e.theta_deg, e.x, e.z, e.residual_rms))

@@ -59,6 +59,10 @@ def colour(k: int) -> tuple[int, int, int]:
 #: The smallest V range a V plot shows (V per unit width of a unit-width sample is 0.01–1): pure
 #: noise then looks flat, as it is, instead of being auto-scaled into something like data.
 MIN_V_RANGE = 1e-3
+#: V's unit in the views: a calibrated session's V is per unit width of the sample (f gives
+#: only V/W, docs/conventions.md §5); before a calibration it is relative (net current / lamp)
+V_UNIT = "V (per unit width)"
+LENGTH_UNIT = "(unit width)"
 
 
 def _plain_axes(w: pg.PlotWidget) -> None:
@@ -107,12 +111,15 @@ def _v_range(w: pg.PlotWidget, values: np.ndarray, top: float) -> None:
 class HeatMap(pg.PlotWidget):
     """A grid over (phi_i, phi_r) as an image with a colour bar; NaN cells stay blank."""
 
-    def __init__(self, title: str, cmap: str = "viridis", symmetric: bool = False) -> None:
+    def __init__(
+        self, title: str, cmap: str = "viridis", symmetric: bool = False, unit: str = V_UNIT
+    ) -> None:
         super().__init__()
         self.setTitle(title, size="10pt")
-        # phi_r across, phi_i up: the plan's "lower" side (phi_i < phi_r) is the lower triangle
-        self.setLabel("bottom", "phi_r (deg)")
-        self.setLabel("left", "phi_i (deg)")
+        # phi_i across, phi_r up, as the command line's figures (app/plots.py): a plan's
+        # "lower" side (phi_i < phi_r) is the upper-left triangle
+        self.setLabel("bottom", "phi_i (deg)")
+        self.setLabel("left", "phi_r (deg)")
         _plain_axes(self)
         # not aspect-locked: in a narrow cell (the adaptive panel beside the views) a locked map
         # kept its width and padded the height to φ from −300° to 480°, the data a thin diagonal
@@ -132,6 +139,13 @@ class HeatMap(pg.PlotWidget):
         item.layout.addItem(item.titleLabel, 0, 0, 1, 6)
         self.setMinimumSize(240, 200)
         self._shape: tuple[int, int] | None = None
+        self.set_unit(unit)
+
+    def set_unit(self, unit: str) -> None:
+        """The colour bar's label: the quantity and its unit."""
+        if getattr(self, "_unit", None) != unit:
+            self._unit = unit
+            self.bar.axis.setLabel(unit)
 
     def set_grid(self, phi: np.ndarray, grid: np.ndarray | None) -> None:
         if grid is None or not np.isfinite(grid).any():
@@ -145,8 +159,8 @@ class HeatMap(pg.PlotWidget):
             lo, hi = -m, m
         if hi <= lo:
             hi = lo + (abs(lo) or 1.0) * 1e-6
-        # grid[i, j] is (phi_i, phi_r); the image is indexed [x, y] = [phi_r, phi_i]
-        self.image.setImage(np.asarray(grid, dtype=float).T, autoLevels=False, levels=(lo, hi))
+        # grid[i, j] is (phi_i, phi_r); the image is indexed [x, y] = [phi_i, phi_r]
+        self.image.setImage(np.asarray(grid, dtype=float), autoLevels=False, levels=(lo, hi))
         self.bar.setLevels((lo, hi))
         if self._shape != grid.shape:
             self._shape = grid.shape
@@ -189,15 +203,17 @@ class LiveViews(QWidget):
         top.addWidget(self.summary, 1)
 
         self.heat = HeatMap("V", "viridis")
-        self.slice = _plot("half-vector slice", "phi_i (deg)", "V")
-        self.dh = _plot("d(h) = max V along h", "h (deg)", "d(h)")
-        self.dm = _plot("shadowed length d(h) - V", "phi_i (deg)", "d_m")
-        self.inter = _plot("grazing-line intersections", "x", "z")
+        self.slice = _plot("half-vector slice", "phi_i (deg)", V_UNIT)
+        self.dh = _plot("d(h) = max V along h", "h (deg)", f"d(h) {LENGTH_UNIT}")
+        self.dm = _plot("shadowed length d(h) - V", "phi_i (deg)", f"d_m {LENGTH_UNIT}")
+        self.inter = _plot("grazing-line intersections", f"x {LENGTH_UNIT}", f"z {LENGTH_UNIT}")
         self.inter.setAspectLocked(True)
-        self.profile = _plot("cross-section", "x", "z")
+        self.profile = _plot("cross-section", f"x {LENGTH_UNIT}", f"z {LENGTH_UNIT}")
         self.profile.setAspectLocked(True)
         # a diverging map for the signed residual, centred on 0
-        self.resid = HeatMap("residual V_model - V", "CET-D1", symmetric=True)
+        self.resid = HeatMap(
+            "residual V_model - V", "CET-D1", symmetric=True, unit="V_model - V (per unit width)"
+        )
 
         # the V heat map spans both rows and the wide first column; the six other views share
         # three columns; the estimate's text below
@@ -365,11 +381,13 @@ class LiveViews(QWidget):
             return
         if self.quantity.currentIndex() == 1:
             _title(self.heat, f"net current (A), theta {g.theta_deg:g} deg")
+            self.heat.set_unit("net current (A)")
             self.heat.set_grid(g.phi, g.signal)
         else:
             calibrated = self.data is not None and self.data.calibrated
             kind = "V" if calibrated else "V (no calibration yet: see net current)"
             _title(self.heat, f"{kind}, theta {g.theta_deg:g} deg")
+            self.heat.set_unit(V_UNIT if calibrated else "V (relative, uncalibrated)")
             self.heat.set_grid(g.phi, g.V)
 
     def _draw_slice(self, g: PlaneGrid | None, est) -> None:
@@ -544,9 +562,8 @@ class LiveViews(QWidget):
             self.info.setText("")
             return
         n = len(self.data) if self.data is not None else 0
-        planned = f" of {self.data.planned}" if self.data is not None and self.data.planned else ""
         self.summary.setText(
-            f"{n}{planned} points; plane {g.theta_deg:g} deg: {g.count} on the "
+            f"{n}{_of_total(self.data)} points; plane {g.theta_deg:g} deg: {g.count} on the "
             f"{g.step_deg:g} deg grid"
         )
         if res is None:
@@ -569,6 +586,14 @@ class LiveViews(QWidget):
             + ("; refined by least squares" if e.refined else "")
             + "".join(f"<br><i>{_esc(n)}</i>" for n in e.notes[:2])
         )
+
+
+def _of_total(data: RunData | None) -> str:
+    """The one total, named: " of 561 reachable (595 planned)"."""
+    if data is None or not data.reachable:
+        return ""
+    planned = f" ({data.planned} planned)" if data.planned > data.reachable else ""
+    return f" of {data.reachable} reachable{planned}"
 
 
 def _esc(s: str) -> str:

@@ -49,5 +49,5 @@ def window(qtbot, tmp_path, settings, messages, monkeypatch):
 
 def connect_simulated(qtbot, w: MainWindow) -> None:
     w.connect_instrument(True, "")
-    qtbot.waitUntil(lambda: w.link is not None or not w._connecting, timeout=10_000)
+    qtbot.waitUntil(lambda: w.link is not None or not w.instrument_ctl.connecting, timeout=10_000)
     assert w.link is not None, w.messages

@@ -61,7 +61,7 @@ def test_sigterm_closes_the_session_aborted(tmp_path):
 
 def test_recent_files_are_absolute(qtbot, window, monkeypatch, tmp_path):
     monkeypatch.chdir(tmp_path)
-    window._add_recent("relative.h5")
+    window.replay_ctl.add_recent("relative.h5")
     assert window.recent_files()[0] == str(tmp_path / "relative.h5")
 
 
@@ -91,7 +91,7 @@ def test_elapsed_time_stops_with_the_run(qtbot, window):
     e1 = w.run.progress().elapsed_s
     qtbot.wait(400)
     assert w.run.progress().elapsed_s == e1
-    w._update_progress()
+    w.update_status()
     assert "done" in w.state_label.text()
     # after the run: the Session tab describes the session, the Calibration tab lists the dark
     # and the reference measured (and saved) before it
@@ -180,7 +180,7 @@ def test_estimate_text_while_estimating_and_stored(qtbot, window):
     assert "stored estimate after 100 points" in text
 
 
-def test_heat_map_puts_the_lower_side_in_the_lower_triangle(qtbot, window):
+def test_heat_map_is_the_command_lines_way_round(qtbot, window):
     from app.gui.rundata import RunData
 
     views = window.views
@@ -190,5 +190,8 @@ def test_heat_map_puts_the_lower_side_in_the_lower_triangle(qtbot, window):
     views.redraw(force=True)
     img = views.heat.image.image  # indexed [x, y]
     x, y = np.argwhere(np.isfinite(img))[0]
-    assert x > y  # below the diagonal
-    assert views.heat.getAxis("bottom").labelText == "phi_r (deg)"
+    # phi_i across, phi_r up, as the command line's figures (app/plots.py): the cell of
+    # (20, 150) is above the diagonal, in the upper-left triangle
+    assert x < y
+    assert views.heat.getAxis("bottom").labelText == "phi_i (deg)"
+    assert views.heat.getAxis("left").labelText == "phi_r (deg)"

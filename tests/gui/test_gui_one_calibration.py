@@ -13,9 +13,9 @@ from app.cli import main
 from app.gui.main_window import MainWindow
 from app.plans import resolve_plan
 from app.run.service import RunRequest, prepare_run
+from app.run.sim_backend import SimulatedInstrument
 from app.session import read_session
 from calibration.records import CalibrationStore
-from app.run.sim_backend import SimulatedInstrument
 
 ZERO = {"light": 0.0, "detector": 1.0}
 COMMON = ["--simulated", "--noise", "0", "--zero-error", "0", "1.0", "--acceptance-deg", "2"]

@@ -21,8 +21,8 @@ def test_the_run_bar_during_a_calibration_step(qtbot, window, messages):
     assert not w.calibration_panel.buttons["reference"].isEnabled()
     qtbot.keyClick(w, Qt.Key.Key_F5)  # Start: disabled, and the window refuses it too
     w.start_run()
-    assert w.run is None and w._preparing is None
-    w._update_progress()
+    assert w.run is None and w.run_ctl.preparing is None
+    w.update_status()
     assert w.state_label.text().strip() == "calibrating: calibration dark"
     qtbot.waitUntil(lambda: "done" in w.calibration_panel.results["dark"].text(), timeout=10_000)
     qtbot.waitUntil(w.act_start.isEnabled, timeout=2_000)
@@ -38,10 +38,11 @@ def test_a_replay_after_a_run_shows_the_replay(qtbot, window, tmp_path):
     w.plan_panel.select_builtin("paper@5")
     w.start_run()
     qtbot.waitUntil(lambda: w.run is not None and w.points_seen >= 30, timeout=20_000)
-    live_total = w.data.planned
+    live_total = w.data.reachable
+    assert w.data.planned == 595
     w.abort_run()
     qtbot.waitUntil(lambda: w.last_stop is not None and w.run_closed, timeout=30_000)
-    w._update_progress()
+    w.update_status()
     assert w.state_label.text().strip().startswith("aborted: ")
     n_run = w.last_stop.points
     w.open_session(w.last_session_path)
@@ -49,6 +50,9 @@ def test_a_replay_after_a_run_shows_the_replay(qtbot, window, tmp_path):
     n = len(w.source)
     assert n == n_run
     qtbot.wait(200)  # a few ticks of the run bar
-    assert w.state_label.text().strip() == f"replay: {n} of {n} points"
+    assert w.state_label.text().strip() == f"replay: {n} of {n} stored points"
     assert "done" not in w.state_label.text() and "aborted" not in w.state_label.text()
-    assert live_total == w.source.planned == 561  # one total, live and replay
+    assert live_total == w.source.reachable == 561  # one total, live and replay
+    assert w.source.planned == 595  # and the plan's own count, named as such
+    w.views.redraw(force=True)
+    assert "of 561 reachable (595 planned)" in w.views.summary.text()

@@ -33,7 +33,8 @@ def test_open_and_replay(qtbot, window, messages, session_file):
     assert len(w.source) == n
     assert w.timeline_bar.isVisibleTo(w) and w.timeline.maximum() == n
     assert str(session_file) in w.recent_files()
-    assert "plan: paper (136 points planned, step 10 deg" in w.session_text.toPlainText()
+    text = w.session_text.toPlainText()
+    assert "plan: paper (136 points planned, " in text and "reachable, step 10 deg" in text
     # at the end of the timeline: every point, and an estimate of the whole data arrives
     assert w.views.current_grid().count == n
     qtbot.waitUntil(lambda: 90.0 in w.views.results, timeout=20_000)
@@ -115,8 +116,8 @@ def test_follow_session_being_written(qtbot, window, messages, tmp_path):
     """A session open while its run is still writing it grows in the window (SessionTail)."""
     from app.engine import RunEngine
     from app.plans import resolve_plan
+    from app.run.sim_backend import SimulatedInstrument
     from app.session import SessionWriter
-    from drivers.sim.instrument import SimulatedInstrument
 
     w = window
     path = tmp_path / "live.h5"
@@ -134,7 +135,9 @@ def test_follow_session_being_written(qtbot, window, messages, tmp_path):
         engine.pause()
         qtbot.waitUntil(lambda: engine.state == "paused", timeout=5_000)
         w.open_session(path)
-        qtbot.waitUntil(lambda: w.mode == "replay" and w.tail is not None, timeout=10_000)
+        qtbot.waitUntil(
+            lambda: w.mode == "replay" and w.replay_ctl.tail is not None, timeout=10_000
+        )
         first = len(w.source)
         assert first >= 20
         engine.resume()
@@ -173,7 +176,9 @@ def test_follow_adaptive_session_updates_the_decisions(qtbot, window, messages, 
     try:
         say("batch 1 12")
         w.open_session(path)
-        qtbot.waitUntil(lambda: w.mode == "replay" and w.tail is not None, timeout=10_000)
+        qtbot.waitUntil(
+            lambda: w.mode == "replay" and w.replay_ctl.tail is not None, timeout=10_000
+        )
         qtbot.waitUntil(lambda: panel.isVisible() and panel.points_decided == 12, timeout=5_000)
         assert panel.tree.topLevelItemCount() == 1
         say("batch 2 5")

@@ -138,7 +138,7 @@ def test_stop_during_a_calibration_step(qtbot, window, action):
     # the run bar is not stale during the step: Abort on, Start off
     assert w.phase() == "calibrating"
     assert w.act_abort.isEnabled() and not w.act_start.isEnabled()
-    w._update_progress()
+    w.update_status()
     assert "calibrating: calibration reference" in w.state_label.text()
     qtbot.waitUntil(lambda: inst.devices.lamp.is_on, timeout=10_000)
     t0 = press(qtbot, w, action)
@@ -165,7 +165,7 @@ def test_stop_while_a_run_is_prepared(qtbot, window, action):
     assert w.phase() == "preparing"
     assert w.act_abort.isEnabled() and not w.act_start.isEnabled()
     qtbot.waitUntil(lambda: inst.devices.lamp.is_on, timeout=10_000)  # the reference's lamp
-    prep = w._preparing
+    prep = w.run_ctl.preparing
     assert prep is not None and prep.hook.engine is not None
     t0 = press(qtbot, w, action)
     still = None
@@ -210,7 +210,7 @@ def _after_run_stop(qtbot, w, inst, action, t0):
     still = positions(inst) if action == "estop" else None
     stays_safe(qtbot, w, inst, n, still)
     assert w.run.state() == "aborted"
-    w._update_progress()
+    w.update_status()
     assert w.state_label.text().strip().startswith(f"aborted: {n}/"), w.state_label.text()
     qtbot.waitUntil(lambda: w.run_closed, timeout=10_000)
     s = read_session(w.last_session_path)
@@ -251,7 +251,7 @@ def test_stop_while_replaying(qtbot, window, action, recorded):
     w = window
     connect_simulated(qtbot, w)
     inst = w.link.instrument
-    w._lamp(True)
+    w.instrument_ctl.lamp(True)
     qtbot.waitUntil(lambda: inst.devices.lamp.is_on and w.last_command is not None, timeout=10_000)
     w.open_session(recorded)
     qtbot.waitUntil(lambda: w.mode == "replay" and w.source is not None, timeout=10_000)
@@ -259,7 +259,7 @@ def test_stop_while_replaying(qtbot, window, action, recorded):
     w.play_btn.setChecked(True)
     qtbot.waitUntil(lambda: 0 < w.timeline.value() < w.timeline.maximum(), timeout=5_000)
     assert w.phase() == "replaying"
-    w._update_progress()
+    w.update_status()
     assert w.state_label.text().strip().startswith("replaying:")  # not the last run's state
     t0 = press(qtbot, w, action)
     halted = ("Abort", "Emergency stop")
@@ -269,7 +269,7 @@ def test_stop_while_replaying(qtbot, window, action, recorded):
     qtbot.wait(600)
     assert w.timeline.value() == at  # the replay does not go on
     assert lamp_off(inst)
-    w._update_progress()
+    w.update_status()
     assert "aborted" in w.state_label.text()
 
 
@@ -305,9 +305,9 @@ def test_pause_while_a_run_is_prepared_then_abort(qtbot, window):
     from PySide6.QtCore import Qt
 
     qtbot.keyClick(w, Qt.Key.Key_Space)
-    prep = w._preparing
+    prep = w.run_ctl.preparing
     qtbot.waitUntil(lambda: prep.hook.engine.state == "paused", timeout=5_000)
-    w._update_progress()
+    w.update_status()
     assert w.state_label.text().strip() == "paused: the run's preparation"
     assert w.act_pause.text() == "Resume"
     qtbot.wait(500)

@@ -8,9 +8,9 @@
 - :class:`DocumentBridge` is the engine subscriber: it is called on the engine's thread and
   re-emits each document as a Qt signal, which Qt queues into the GUI thread.
 - :class:`LiveBridge` does the same for the live estimator's results.
-- :class:`RunController` prepares a run with the run service (:func:`app.run.service.prepare_run`,
-  the same as ``microbrdf acquire``), subscribes the bridge, and offers start, pause, resume,
-  abort and emergency stop.
+- :class:`LiveRun` is one run prepared with the run service (:func:`app.run.service.prepare_run`,
+  the same as ``microbrdf acquire``): it subscribes the bridge and offers start, pause, resume,
+  abort and emergency stop. :class:`app.gui.run_controller.RunController` drives it.
 """
 
 from __future__ import annotations
@@ -105,7 +105,7 @@ class LiveBridge(QObject):
         self.result.emit(res)
 
 
-class RunController(QObject):
+class LiveRun(QObject):
     """One run at a time on an :class:`InstrumentLink`; ``live``: the window's live estimator
     (reused run after run, so its process stays warm)."""
 
