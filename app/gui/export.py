@@ -19,7 +19,6 @@ import numpy as np
 from PySide6.QtCore import QBuffer, QIODevice
 from PySide6.QtWidgets import QWidget
 
-from app.documents import STATUS_OK
 from app.gui.rundata import RunData
 from common.atomic import Outputs, write_atomic
 from estimation.csvio import write_profile
@@ -115,7 +114,3 @@ def export_figures(folder: str | Path, widgets: Mapping[str, QWidget]) -> list[P
         for p, w in zip(paths, widgets.values(), strict=True):
             out.write_bytes(p, png_bytes(w), "export")
     return paths
-
-
-def status_ok(status: int) -> bool:
-    return int(status) == STATUS_OK
