@@ -262,3 +262,34 @@ def test_a_stop_in_every_kind_of_message_ends_the_plan_within_one_second(
             assert abs(now["light"] - far["light"]) > 1.0
         if stop_kind == "emergency_stop":
             assert not docs.said("arms parked")
+
+
+def test_the_engine_knows_no_plan():
+    """app/engine.py names no plan: no planner, no adaptive branch, no raster loop (outside
+    its docstrings); the raster is reached only as the default plan of a Plan given as data."""
+    import ast
+
+    src = (ROOT / "app" / "engine.py").read_text()
+    tree = ast.parse(src)
+    docstrings = set()
+    for node in ast.walk(tree):
+        if isinstance(node, (ast.Module, ast.ClassDef, ast.FunctionDef)):
+            doc = ast.get_docstring(node, clean=False)
+            if doc is not None:
+                docstrings.add(doc)
+    words: list[str] = []
+    for node in ast.walk(tree):
+        if isinstance(node, ast.Name):
+            words.append(node.id)
+        elif isinstance(node, ast.Attribute):
+            words.append(node.attr)
+        elif isinstance(node, (ast.FunctionDef, ast.ClassDef)):
+            words.append(node.name)
+        elif isinstance(node, ast.arg):
+            words.append(node.arg)
+        elif isinstance(node, ast.Constant) and isinstance(node.value, str):
+            if node.value not in docstrings:
+                words.append(node.value)
+    text = " ".join(words).lower()
+    for word in ("planner", "adaptive", "_run_route", "calibration", "procedure"):
+        assert word not in text, word
