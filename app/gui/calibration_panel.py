@@ -72,6 +72,9 @@ class CalibrationPanel(QWidget):
         self.table.horizontalHeader().setStretchLastSection(True)
         self.detail = QPlainTextEdit(readOnly=True)
         self.detail.setMaximumHeight(120)
+        self.detail.setPlaceholderText("Pick a record in the table: all its values.")
+        self._records: list[Any] = []
+        self.table.currentCellChanged.connect(lambda row, *_: self._show_detail(row))
         lay = QVBoxLayout(self)
         lay.addWidget(self.state)
         lay.addWidget(box)
@@ -96,10 +99,17 @@ class CalibrationPanel(QWidget):
         self.results[kind].setText(f'<span style="color:#c00000">failed: {text}</span>')
 
     def show_records(self, records: list[Any]) -> None:
-        recs = sorted(records, key=lambda r: r.created, reverse=True)
+        recs = self._records = sorted(records, key=lambda r: r.created, reverse=True)
         self.table.setRowCount(len(recs))
         for i, r in enumerate(recs):
             vals = "; ".join(r.summary()[:3])
             for j, text in enumerate((r.kind, r.created, r.instrument, vals)):
                 self.table.setItem(i, j, QTableWidgetItem(str(text)))
         self.table.resizeColumnsToContents()
+
+    def _show_detail(self, row: int) -> None:
+        if 0 <= row < len(self._records):
+            r = self._records[row]
+            self.detail.setPlainText(
+                "\n".join([f"{r.kind} of {r.instrument}, {r.created}", *r.summary()])
+            )

@@ -66,7 +66,10 @@ class RunBar(QToolBar):
         if self.state_label.text() != text:
             self.state_label.setText(text)
 
-    def show_progress(self, done: int, total: int) -> None:
+    def show_progress(self, done: int, total: int, what: str = "points to measure") -> None:
+        fmt = f"%v / %m {what}"
+        if self.progress.format() != fmt:
+            self.progress.setFormat(fmt)
         self.progress.setMaximum(max(total, 1))
         self.progress.setValue(done)
 
@@ -147,7 +150,10 @@ class RunBarController(QObject):
             self.update_controls()
         self.bar.show_state(self.status_text())
         live = self.run.run
-        if live is not None and live.engine is not None and not self.replay.active:
+        if self.replay.active and self.replay.source is not None:  # the replay's, not a run's
+            self.bar.show_progress(self.replay.timeline.value(), len(self.replay.source),
+                                   "stored points")  # fmt: skip
+        elif live is not None and live.engine is not None:
             p = live.progress()
             self.bar.show_progress(p.done, p.total)
 

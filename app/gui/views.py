@@ -131,7 +131,8 @@ class HeatMap(pg.PlotWidget):
         cm = pg.colormap.get(cmap)
         self.bar = pg.ColorBarItem(values=(0, 1), colorMap=cm, interactive=False, width=12)
         self.bar.setImageItem(self.image, insert_in=self.getPlotItem())
-        self.bar.axis.setWidth(54)  # room for tick labels like -0.005 (45 cut them)
+        self.bar.axis.setWidth(72)  # tick labels like -0.005 (45 cut them) and the unit
+        self.bar.axis.enableAutoSIPrefix(False)  # ticks in the unit the label names
         # the title spans the whole row: in the view's column alone its width was the view's
         # minimum, and in a narrow map the colour bar's labels went past the widget's edge
         item = self.getPlotItem()

@@ -37,8 +37,9 @@ class ViewsRouter(DocumentRouter):
             super().__call__(doc)
 
     def start(self, doc: StartDoc) -> None:
-        self.ctl.data.reachable = doc.to_do
-        self.ctl.data.planned = doc.planned
+        if not self.ctl.adaptive:  # an adaptive run's "to do" is its first batches
+            self.ctl.data.reachable = doc.to_do
+            self.ctl.data.planned = doc.planned
 
     def point(self, doc: PointDoc) -> None:
         self.ctl.data.add_doc(doc)
@@ -69,6 +70,7 @@ class ViewsController(QObject):
         self.mode = "none"  # none | live | replay
         self.whole = False  # a replay shows all its points
         self.live_key: object = None  # the key of the running run's estimates (its uid)
+        self.adaptive = False  # the live run's plan is adaptive (its total: the candidates)
         self.generation = 0
         self._estimated_at: dict[int, int] = {}
         self._last_estimate_t = 0.0
@@ -102,8 +104,10 @@ class ViewsController(QObject):
         """A run begins: empty grids for ``plan``, its estimates (``key``: the run's uid)."""
         self.mode = "live"
         self.live_key = key
-        self._reset(RunData(plan.step_deg, plan.thetas_deg, 0, len(plan)))
-        self.show_adaptive(plan, limits=limits)
+        self.adaptive = getattr(plan, "adaptive", None) is not None
+        reachable = len(check_plan(plan, limits or Limits()).reachable)
+        self._reset(RunData(plan.step_deg, plan.thetas_deg, reachable, len(plan)))
+        self.show_adaptive(plan, reachable=reachable)
 
     def show_replay(self, data: RunData, whole: bool) -> None:
         """A session as it was after some of its points (``whole``: all of them)."""

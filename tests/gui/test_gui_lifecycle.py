@@ -87,7 +87,9 @@ def test_elapsed_time_stops_with_the_run(qtbot, window):
     connect_simulated(qtbot, w)
     w.plan_panel.select_builtin("paper@10")
     w.start_run()
-    qtbot.waitUntil(lambda: w.last_stop is not None and w.run_closed, timeout=30_000)
+    # the stop document follows the final estimate, made in the estimator's process (spawned
+    # with the window, its first estimate compiles): on two loaded CPUs that took over 30 s
+    qtbot.waitUntil(lambda: w.last_stop is not None and w.run_closed, timeout=90_000)
     e1 = w.run.progress().elapsed_s
     qtbot.wait(400)
     assert w.run.progress().elapsed_s == e1

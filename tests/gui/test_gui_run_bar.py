@@ -52,6 +52,9 @@ def test_a_replay_after_a_run_shows_the_replay(qtbot, window, tmp_path):
     qtbot.wait(200)  # a few ticks of the run bar
     assert w.state_label.text().strip() == f"replay: {n} of {n} stored points"
     assert "done" not in w.state_label.text() and "aborted" not in w.state_label.text()
+    # the progress bar is the replay's too, not the last run's
+    assert w.progress.format() == "%v / %m stored points"
+    assert (w.progress.value(), w.progress.maximum()) == (n, n)
     assert live_total == w.source.reachable == 561  # one total, live and replay
     assert w.source.planned == 595  # and the plan's own count, named as such
     w.views.redraw(force=True)
