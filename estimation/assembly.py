@@ -65,6 +65,9 @@ class PlaneOptions:
     #: options instead (the pipeline of `estimate` on one plane: regime, noise, floor, scale,
     #: flags, work budget — each plane gets the whole budget, as alone)
     measured: MeasuredOptions | None = None
+    #: processes that estimate planes side by side (measured path only; 1: in this process).
+    #: Each plane's estimate is the same whatever the number (it counts its own work).
+    jobs: int = 1
     significance: float = 0.01  # p-value below which the BRDF "changes with theta"
     estimate_every_plane: bool = False  # estimate each plane even when the BRDF is unchanged
     require_same_grid: bool = True  # every plane must have attempted the same (phi_i, phi_r)
@@ -422,6 +425,8 @@ def _estimate_planes_measured(table: BrdfTable, opts: PlaneOptions) -> PlaneEsti
         m = one(_pooled(grids, noises), "all (pooled)")
         ms = [m] * len(th)
         notes.append(f"one cross-section estimated from the mean of the {len(th)} planes")
+    elif opts.jobs > 1 and len(th) > 1:
+        ms = _estimate_in_processes(th, grids, step, mo, min(int(opts.jobs), len(th)), src)
     else:
         ms = [one(y, f"{t:g}") for t, y in zip(th, grids, strict=True)]
     timings["estimates"] = time.perf_counter() - t1
@@ -439,6 +444,31 @@ def _estimate_planes_measured(table: BrdfTable, opts: PlaneOptions) -> PlaneEsti
     return PlaneEstimates(
         step, th, ests, grids, test, shared, notes, timings, ms, max(tols) if tols else None, mo
     )
+
+
+#: the most processes :func:`estimate_planes` starts (each holds ~0.3 GiB at a 1° grid: two
+#: and the parent stay within MEMORY_CAP)
+MAX_JOBS = 2
+
+
+def _estimate_in_processes(th, grids, step, mo, jobs, src) -> list[MeasuredEstimate]:
+    """The planes' estimates in ``jobs`` fresh processes (spawned, one BLAS thread), collected
+    in plane order; a plane's InputError names it."""
+    import multiprocessing as mp
+    from concurrent.futures import ProcessPoolExecutor
+
+    from common.blas import pin_blas
+
+    jobs = max(1, min(int(jobs), MAX_JOBS))
+    with ProcessPoolExecutor(jobs, mp_context=mp.get_context("spawn"), initializer=pin_blas) as ex:
+        futures = [ex.submit(estimate_measured, y, step, mo) for y in grids]
+        out = []
+        for t, f in zip(th, futures, strict=True):
+            try:
+                out.append(f.result())
+            except InputError as exc:
+                raise InputError(f"{src}plane theta={t:g}: {exc}") from None
+    return out
 
 
 def _as_estimate(m: MeasuredEstimate) -> tuple[Estimate, float | None]:

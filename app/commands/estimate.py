@@ -76,6 +76,21 @@ def register(sub: argparse._SubParsersAction) -> None:
         help="noise of the input: relative, and absolute in the input's units "
         "(default: estimated from the data)",
     )
+    p.add_argument(
+        "--aperture-deg",
+        type=float_arg(0.0, 20.0),
+        default=0.0,
+        metavar="DEG",
+        help="the instrument's detector aperture (full width, deg) the data were measured "
+        "through: the model is seen through it before it meets the data (0: none)",
+    )
+    p.add_argument(
+        "--divergence-deg",
+        type=float_arg(0.0, 20.0),
+        default=0.0,
+        metavar="DEG",
+        help="the instrument's source divergence (standard deviation, deg), likewise (0)",
+    )
     p.add_argument("--no-refine", action="store_true", help="stop at the paper's estimate")
     p.add_argument(
         "--save-to-session",
@@ -162,6 +177,7 @@ def _run(args: argparse.Namespace) -> int:
         guard_s=args.wall_guard,
         refine=False if args.no_refine else None,
         fit_diffuse=args.diffuse == "auto",
+        response=_response(args),
     )
     try:
         est = estimate_measured(grid, step, opts)
@@ -224,6 +240,14 @@ def _run(args: argparse.Namespace) -> int:
     return 0
 
 
+def _response(args: argparse.Namespace):
+    """The instrument's angular response of --aperture-deg / --divergence-deg (None: none)."""
+    from estimation.response import Response
+
+    a, d = getattr(args, "aperture_deg", 0.0), getattr(args, "divergence_deg", 0.0)
+    return Response(aperture_deg=a, divergence_deg=d) if (a or d) else None
+
+
 def _index(text):
     try:
         return parse_index(text)
@@ -271,7 +295,8 @@ def run_structure(args: argparse.Namespace, table) -> int:
 
     Every plane goes through the measured-data estimator of `estimate` on one plane
     (estimation.measured.estimate_measured: regime, noise, floor, scale, flags, the work budget
-    and --max-facets), each plane with the whole --time-budget, as alone. Planes in the paper
+    and --max-facets), each plane with the whole --time-budget, as alone (up to two planes side
+    by side in worker processes: the same estimates, sooner). Planes in the paper
     regime are registered on their occluders and lofted; when any plane is rough (a statistical
     realisation) the structure is a height field realising the planes' slope statistics
     (estimation.rough3d), written also as a Gwyddion Simple Field height map beside --out
@@ -289,9 +314,12 @@ def run_structure(args: argparse.Namespace, table) -> int:
             f"{args.brdf}: one plane (theta = {table.planes[0]:g}) cannot give a 3-D structure; "
             "write a profile CSV instead"
         )
+    import os
+
     mo = _structure_measured_options(args)
     try:
-        planes = estimate_planes(table, PlaneOptions(measured=mo))
+        jobs = min(table.planes.size, os.cpu_count() or 1)
+        planes = estimate_planes(table, PlaneOptions(measured=mo, jobs=jobs))
         structure = realise_planes(planes) if planes.rough else assemble(planes)
     except InputError as exc:
         raise InputError(f"{args.brdf}: {exc}") from None
@@ -392,6 +420,7 @@ def _structure_measured_options(args: argparse.Namespace) -> MeasuredOptions:
         guard_s=guard,
         refine=False if getattr(args, "no_refine", False) else None,
         fit_diffuse=getattr(args, "diffuse", "auto") == "auto",
+        response=_response(args),
     )
 
 
