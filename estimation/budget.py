@@ -49,6 +49,9 @@ FIT_CELL_UNITS = 0.05
 #: masked quantity, the scale and floor fit, the misfit: ~0.02 µs a cell measured on a 255²
 #: and 359² grid of ~1900 facets, benchmarks/measured.py)
 MISFIT_CELL_UNITS = 0.02
+#: The instrument's angular response (estimation.response.apply_response), per grid cell and
+#: kernel tap: ~0.003–0.005 µs measured on a 361² grid with 11 taps
+RESPONSE_TAP_UNITS = 0.004
 
 
 def forward_cost(n_facets: int, n_directions: int, evaluations: int = 1) -> float:

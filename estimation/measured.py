@@ -40,6 +40,7 @@ from estimation.quantities import (
     quantity_factor,
     rms_slope,
 )
+from estimation.response import Response, apply_response, response_weights
 from estimation.rough import (
     RoughOptions,
     fit_rough,
@@ -66,6 +67,9 @@ class MeasuredOptions:
     guard_s: float | None = None
     refine: bool | None = None
     fit_diffuse: bool = True
+    #: the instrument's angular response the data were measured through (None: none known;
+    #: estimation.response): the model is seen through it before it meets the data
+    response: Response | None = None
 
 
 @dataclass
@@ -313,6 +317,8 @@ def _estimate(y, mask, top, step_deg, opts, budget) -> MeasuredEstimate:
     paper = None
     w = sample_weights(np.where(mask, y, 0.0), mask, sigma)
     yz = np.where(mask, y, 0.0)
+    resp = opts.response if opts.response is not None and not opts.response.identity else None
+    kernel = tuple(response_weights(resp, step_deg)) if resp is not None else (1.0,)
 
     def model_of(prof: Profile, fit_scale: bool):
         Vp = visible_measure(prof, step_deg)
@@ -320,12 +326,13 @@ def _estimate(y, mask, top, step_deg, opts, budget) -> MeasuredEstimate:
         if law is not None and not law.s[0] > 0:
             return None
         K = quantity_factor(q, PI, PR, step_deg, prof.width, n, law=law)
-        A = np.where(mask, K * Vp, 0.0)
+        KV = K * Vp if resp is None else apply_response(K * Vp, kernel)
+        A = np.where(mask, KV, 0.0)
         if fit_scale:
             c, rho = fit_scale_diffuse(A[mask], lam[mask], yz[mask], w[mask], opts.fit_diffuse)
         else:
             c, rho = 1.0, rho0
-        return c, rho, c * K * Vp + rho * lam
+        return c, rho, (c * K * Vp if resp is None else c * KV) + rho * lam
 
     floor_check = None
     if regime == "paper":
@@ -381,7 +388,10 @@ def _estimate(y, mask, top, step_deg, opts, budget) -> MeasuredEstimate:
         # grid, half for the alternative
         share = (0.5 if alternative else 1.0) - (FLOOR_CHECK_SHARE if opts.fit_diffuse else 0.0)
         ropts = RoughOptions(
-            max_facets=opts.max_facets, fit_diffuse=opts.fit_diffuse, work_share=share
+            max_facets=opts.max_facets,
+            fit_diffuse=opts.fit_diffuse,
+            work_share=share,
+            response=kernel,
         )
         fit = fit_rough(y, step_deg, q, n, sigma, ropts, budget)
         floor_check = None
@@ -506,6 +516,13 @@ def _estimate(y, mask, top, step_deg, opts, budget) -> MeasuredEstimate:
         )
     if floor_check is not None:
         extra["floor_check"] = floor_check
+    if resp is not None:
+        extra["instrument_response"] = {**resp.as_dict(), "grid_cells": len(kernel)}
+        if regime == "paper":
+            notes.append(
+                "the paper regime's join is made on the data as measured; the instrument's "
+                "response enters only the model the report compares with them"
+            )
     if q != "visible" and not (0.5 <= scale <= 2.0):
         flags.append(
             f"absolute scale {scale:.3g} fitted between the data and the unit-width profile's "
@@ -585,11 +602,18 @@ def _tails_alone(y, step_deg, q, n, sigma, fit, opts, share, budget) -> dict:
         seeds=(fit.seed,),
         swap_proposals=0,
         work_share=share + FLOOR_CHECK_SHARE,
+        response=ropts_response(opts, step_deg),
     )
     alt = fit_rough(y, step_deg, q, n, sigma, ropts, budget)
     mask = np.isfinite(y)
     z = (alt.model - np.where(mask, y, 0.0))[mask] / np.maximum(sigma[mask], 1e-300)
     return {"residual_rms_sigma": float(np.sqrt(np.mean(z * z))), "scale": alt.scale}
+
+
+def ropts_response(opts: MeasuredOptions, step_deg: float) -> tuple[float, ...]:
+    """The rough regime's response weights for these options ((1.0,): none)."""
+    r = opts.response
+    return (1.0,) if r is None or r.identity else tuple(response_weights(r, step_deg))
 
 
 def _fmt(x) -> str:

@@ -48,6 +48,7 @@ from estimation.errors import InputError
 from estimation.forward import grid_directions, visible_measure
 from estimation.profile import Profile
 from estimation.quantities import lambert_shape, quantity_factor
+from estimation.response import apply_response
 from estimation.slope_law import profile_slope_law
 
 #: Damping of the fixed point: each bin's length is multiplied by (data/model)^RATE_EXP.
@@ -82,6 +83,9 @@ class RoughOptions:
     #: the share of the estimate's work budget this regime may use (the rest is kept for an
     #: alternative the caller tries after it)
     work_share: float = 1.0
+    #: the instrument's angular response on the grid (estimation.response.response_weights):
+    #: the model is convolved with it along φr before it meets the data; (1.0,) = none
+    response: tuple[float, ...] = (1.0,)
 
 
 @dataclass
@@ -276,13 +280,17 @@ def _bin_slopes(g: int, step_deg: float) -> tuple[np.ndarray, np.ndarray]:
     return p, half_vector_index(g)
 
 
-def _model(prof: Profile, step_deg, K0, quantity, mask, lam, yz, w, fit_diffuse: bool):
+def _model(
+    prof: Profile, step_deg, K0, quantity, mask, lam, yz, w, fit_diffuse: bool, response=(1.0,)
+):
     """The profile's exact quantity on the measured cells with the scale and the floor fitted:
-    (misfit, scale, albedo, model, K·V). ``K0`` is the quantity factor for unit width (σ = 1)."""
+    (misfit, scale, albedo, model, K·V). ``K0`` is the quantity factor for unit width (σ = 1);
+    ``response``: the instrument's angular response the facets' part is seen through
+    (estimation.response; the Lambertian floor is smooth and passes unchanged)."""
     Vp = visible_measure(prof, step_deg)
     work.charge(work.MISFIT_CELL_UNITS * Vp.size)
     K = K0 * out_of_plane_gain(prof, quantity, K0.shape[0], step_deg)
-    A = np.where(mask, K * Vp, 0.0)
+    A = np.where(mask, apply_response(K * Vp, response), 0.0)
     c, rho = fit_scale_diffuse(A[mask], lam[mask], yz[mask], w[mask], fit_diffuse)
     model = c * A + rho * lam
     return float(np.sum(w * (model - yz) ** 2)), c, rho, model, A
@@ -406,7 +414,7 @@ def fit_rough(
                 its += 1
                 prof = structure_profile(st, L)
                 misfit, c, rho, model, A = _model(
-                    prof, step_deg, K0, quantity, mask, lam, yz, w, opts.fit_diffuse
+                    prof, step_deg, K0, quantity, mask, lam, yz, w, opts.fit_diffuse, opts.response
                 )
                 if cand is None or misfit < cand[0]:
                     cand = (misfit, prof, c, rho, model, its, st, L[st.bins] * st.share)
@@ -459,7 +467,8 @@ def _swap_search(fit, yz, mask, w, lam, K0, quantity, step_deg, opts, budget) ->
     rng = np.random.default_rng(12345)
     order = np.arange(L.size)
     # a swap moves no slope, so the slope law (and the quantity factor) stays
-    K0m = (K0 * out_of_plane_gain(fit.profile, quantity, K0.shape[0], step_deg))[mask]
+    Kf = K0 * out_of_plane_gain(fit.profile, quantity, K0.shape[0], step_deg)
+    K0m = Kf[mask]
     lamm, ym, wm = lam[mask], yz[mask], w[mask]
 
     def profile_of(o):
@@ -467,9 +476,11 @@ def _swap_search(fit, yz, mask, w, lam, K0, quantity, step_deg, opts, budget) ->
         return facets_profile(s2, L[o])
 
     def misfit_of(prof):
-        Vm = visible_measure(prof, step_deg)[mask]
+        if len(opts.response) > 1:  # the response spreads a cell into its neighbours
+            A = apply_response(Kf * visible_measure(prof, step_deg), opts.response)[mask]
+        else:
+            A = K0m * visible_measure(prof, step_deg)[mask]
         work.charge(work.MISFIT_CELL_UNITS * mask.size)
-        A = K0m * Vm
         c, rho = fit_scale_diffuse(A, lamm, ym, wm, opts.fit_diffuse)
         return float(np.sum(wm * (c * A + rho * lamm - ym) ** 2))
 
@@ -491,7 +502,7 @@ def _swap_search(fit, yz, mask, w, lam, K0, quantity, step_deg, opts, budget) ->
             accepted += 1
     if accepted:
         m, c, rho, model, _ = _model(
-            best_prof, step_deg, K0, quantity, mask, lam, yz, w, opts.fit_diffuse
+            best_prof, step_deg, K0, quantity, mask, lam, yz, w, opts.fit_diffuse, opts.response
         )
         fit.misfit, fit.profile, fit.scale, fit.diffuse, fit.model = m, best_prof, c, rho, model
         fit.structure = _Structure(
@@ -511,7 +522,10 @@ def _prune_below_noise(fit, yz, mask, w, lam, K0, sig, observed, quantity, step_
     prof = facets_profile(st, L)
     Vp = visible_measure(prof, step_deg)
     K = K0 * out_of_plane_gain(prof, quantity, g, step_deg)
-    A = np.where(mask, fit.scale * K * Vp, 0.0)
+    if len(opts.response) > 1:
+        A = np.where(mask, fit.scale * apply_response(K * Vp, opts.response), 0.0)
+    else:
+        A = np.where(mask, fit.scale * K * Vp, 0.0)
     mb = half_vector_index(g)
     snr = np.zeros(2 * g + 2)
     np.maximum.at(snr, mb[mask], A[mask] / np.maximum(sig[mask], 1e-300))
@@ -523,7 +537,7 @@ def _prune_below_noise(fit, yz, mask, w, lam, K0, sig, observed, quantity, step_
     L2 = np.where(weak[st.bins], 1e-9 * L.max(), L)
     prof2 = facets_profile(st, L2)
     misfit, c, rho, model, _ = _model(
-        prof2, step_deg, K0, quantity, mask, lam, yz, w, opts.fit_diffuse
+        prof2, step_deg, K0, quantity, mask, lam, yz, w, opts.fit_diffuse, opts.response
     )
     if misfit <= 1.01 * fit.misfit:
         fit.profile, fit.scale, fit.diffuse, fit.model, fit.misfit = prof2, c, rho, model, misfit
@@ -629,7 +643,7 @@ def _polish(fit, yz, mask, w, lam, K0, quantity, step_deg, opts, budget) -> None
     if prof is not fit.profile:
         # the full forward model of the chosen profile, not the per-pair sums
         misfit, c, rho, model, _ = _model(
-            prof, step_deg, K0, quantity, mask, lam, yz, w, opts.fit_diffuse
+            prof, step_deg, K0, quantity, mask, lam, yz, w, opts.fit_diffuse, opts.response
         )
         if misfit < fit.misfit:
             fit.profile, fit.scale, fit.diffuse, fit.model, fit.misfit = prof, c, rho, model, misfit
