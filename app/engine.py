@@ -817,20 +817,22 @@ class RunEngine:
     # ---------------------------------------------------------------- the plan's messages
     def _run_plan(self) -> None:
         """Iterate the plan: each message carried out (:meth:`_handle`) and its result sent
-        back. From the start document on, every message passes the checkpoint first (a pause
-        holds there, an abort ends the plan there); long messages are cut short by an abort
-        (see :meth:`abort`). The generator is closed whatever happens (its ``finally`` runs)."""
+        back. From the start document on, every message passes the checkpoint before it is
+        carried out (a pause holds there, an abort ends the plan there), and the plan has had
+        the result of the one before (its bookkeeping is never cut off); long messages are cut
+        short by an abort (see :meth:`abort`). The generator is closed whatever happens (its
+        ``finally`` runs)."""
         gen = self._plan_gen
         reply: Any = None
         try:
             while True:
-                if self._opened:
-                    self._checkpoint()
                 try:
                     msg = gen.send(reply)
                 except StopIteration as end:
                     self.result = end.value
                     return
+                if self._opened:
+                    self._checkpoint()
                 reply = self._handle(msg)
         finally:
             gen.close()

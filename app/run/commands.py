@@ -1,8 +1,9 @@
 """Manual device commands run by the engine: a status poll, lamp on/off, torque on/off, halt.
 
 The GUI's Instrument panel (and anything else that is not a plan) reaches the devices only
-through :class:`DeviceCommands`. Each command is a short :class:`CommandEngine`, a
-:class:`app.engine.RunEngine` whose worker runs one command instead of a plan, so that it
+through :class:`DeviceCommands`. Each command is a short :class:`CommandEngine`, the
+:class:`app.engine.RunEngine` running a plan of one :class:`app.plans.messages.Call` step (the
+command), so that it
 
 - takes the instrument's :class:`app.engine.DeviceOwner`: a command waits for another command,
   and is refused with one line (:class:`app.engine.DevicesBusy`) while a run or a calibration

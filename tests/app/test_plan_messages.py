@@ -293,3 +293,36 @@ def test_the_engine_knows_no_plan():
     text = " ".join(words).lower()
     for word in ("planner", "adaptive", "_run_route", "calibration", "procedure"):
         assert word not in text, word
+
+
+def test_a_runs_preparation_is_one_plan_on_one_engine(tmp_path):
+    """The automatic dark and reference before a run are one calibration plan run by one
+    engine (the devices never change hands between the two steps), then the run's engine."""
+    from app.plans import resolve_plan
+    from app.run.service import RunRequest, prepare_run
+    from calibration.records import CalibrationStore
+
+    with _instrument(tmp_path) as inst:
+        seen: list = []
+        done = threading.Event()
+
+        def watch() -> None:
+            while not done.is_set():
+                eng = inst.owner.engine
+                if eng is not None and (not seen or seen[-1] is not eng):
+                    seen.append(eng)
+                time.sleep(0.0005)
+
+        t = threading.Thread(target=watch, daemon=True)
+        t.start()
+        request = RunRequest(
+            resolve_plan("paper@10"), tmp_path / "s.h5", calibration="measure", estimate_every=0
+        )
+        run = prepare_run(inst, request, store=CalibrationStore(tmp_path / "cal"))
+        done.set()
+        t.join(5)
+        run.close()
+        assert len(seen) == 1, [e.describe() for e in seen]
+        assert seen[0].describe() == "calibration reference"  # the step it ended with
+        assert seen[0].stop_doc.exit_status == "success"
+        assert set(run.records) == {"dark", "reference"} and run.records["reference"] is not None
