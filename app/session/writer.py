@@ -26,7 +26,7 @@ import numpy as np
 from app import __version__
 from app.documents import (
     DecisionDoc,
-    Document,
+    DocumentRouter,
     EstimateDoc,
     LogDoc,
     PointDoc,
@@ -109,7 +109,7 @@ def planned_table(plan: Plan, limits: Limits | None) -> dict[str, np.ndarray]:
     }
 
 
-class SessionWriter:
+class SessionWriter(DocumentRouter):
     """Appends a run's documents to a session file. Make one with :meth:`create` or
     :meth:`resume`; subscribe it with ``engine.subscribe(writer, critical=True)``."""
 
@@ -326,21 +326,23 @@ class SessionWriter:
             self.f.swmr_mode = True
 
     # ------------------------------------------------------------ documents
-    def __call__(self, doc: Document) -> None:
-        if isinstance(doc, PointDoc):
-            self.write_point(doc)
-        elif isinstance(doc, LogDoc):
-            self.write_log(doc.time, doc.message, doc.level)
-        elif isinstance(doc, EstimateDoc):
-            self.write_estimate(doc)
-        elif isinstance(doc, DecisionDoc):
-            self.write_decisions(doc)
-        elif isinstance(doc, StartDoc):
-            self._on_start(doc)
-        elif isinstance(doc, StopDoc):
-            self.finish(doc.exit_status, doc.reason, doc.time)
+    # a DocumentRouter: calling the writer with a document calls the method of its kind
+    def point(self, doc: PointDoc) -> None:
+        self.write_point(doc)
 
-    def _on_start(self, doc: StartDoc) -> None:
+    def log(self, doc: LogDoc) -> None:
+        self.write_log(doc.time, doc.message, doc.level)
+
+    def estimate(self, doc: EstimateDoc) -> None:
+        self.write_estimate(doc)
+
+    def decision(self, doc: DecisionDoc) -> None:
+        self.write_decisions(doc)
+
+    def stop(self, doc: StopDoc) -> None:
+        self.finish(doc.exit_status, doc.reason, doc.time)
+
+    def start(self, doc: StartDoc) -> None:
         e = self.f["entry"]
         config = metadata = None  # what the start document adds to the header, if anything
         if doc.config_toml and not doc.resumed and not str(e["instrument/config"].asstr()[()]):
