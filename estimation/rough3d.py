@@ -19,8 +19,9 @@ Their shapes s/σ_k are pooled (each plane weighs alike) and fitted by the Gauss
 of estimation.slope_law (P2(s) = Σ_j w_j N(s; 0, a_j), Σ_j w_j a_j² = 1), which is the
 directional law of the isotropic surface P22 = Σ_j w_j N2(·; a_j). The directional variances
 σ_k² fix a gradient covariance C (2×2): σ²(ψ) = dᵀCd = c0 + c1 cos 2ψ + c2 sin 2ψ, fitted by
-least squares with a ridge toward isotropy (c1, c2 → 0; three planes 10° apart barely tell
-them apart) and its eigenvalues kept ≥ 0.05 of their mean.
+weighted least squares (each σ_k² known to ±20 %) with a prior that keeps the anisotropy
+moderate (planes 10° apart barely tell c0 from c1: their estimates' scatter would otherwise
+become grooves), eigenvalues ≥ 0.25 of their mean.
 
 **The synthesis** (deterministic, seed fixed): a Gaussian random field f(Ax) (white noise of
 ``numpy.random.default_rng(seed)`` filtered by a Gaussian spectrum, correlation length ``corr``
@@ -62,10 +63,13 @@ MAX_NODES_SIDE = 2048
 #: default correlation length of the synthesis (nodes) and rounds of the slope mapping
 DEFAULT_CORR = 6.0
 DEFAULT_ITERATIONS = 12
-#: ridge toward isotropy of the directional variance fit (relative to the mean variance)
-ANISOTROPY_RIDGE = 0.01
+#: relative accuracy of a plane's estimated rms slope (the rough regime: within ~10 %,
+#: docs/rough-regime.md §7): its σ² is known to twice that
+SLOPE_ACCURACY = 0.1
+#: prior spread of the anisotropy (c1, c2) of the directional variance, relative to its mean
+ANISOTROPY_PRIOR = 0.25
 #: smallest eigenvalue of the gradient covariance kept, relative to their mean
-MIN_EIGEN = 0.05
+MIN_EIGEN = 0.25
 #: the realisation's steepest slope magnitude, in units of the sections' steepest (normalised)
 TAIL_CAP = 1.5
 
@@ -117,19 +121,24 @@ def pooled_law(profiles: list[Profile]) -> tuple[SlopeLaw, np.ndarray]:
 
 
 def gradient_covariance(psi_deg, sigma) -> np.ndarray:
-    """C (2×2) with dᵀCd ≈ σ_k² along d(ψ_k): c0 + c1 cos 2ψ + c2 sin 2ψ by ridge least squares
-    (ridge :data:`ANISOTROPY_RIDGE` × mean σ² on c1, c2), eigenvalues ≥ :data:`MIN_EIGEN` × mean."""
+    """C (2×2) with dᵀCd ≈ σ_k² along d(ψ_k): σ²(ψ) = c0 + c1 cos 2ψ + c2 sin 2ψ by weighted
+    least squares — each plane's σ_k² known to 2·:data:`SLOPE_ACCURACY` of the mean σ² (the rough
+    regime's rms slopes are good to ~10 %) — with a prior (c1, c2) ~ N(0, (:data:`ANISOTROPY_PRIOR`
+    × mean σ²)²), so that planes a few degrees apart, which barely tell c0 from c1, do not make
+    an extreme anisotropy out of their estimates' scatter; eigenvalues ≥ :data:`MIN_EIGEN` × their
+    mean (an axis ratio of at most 2)."""
     psi = np.radians(np.asarray(psi_deg, float))
     v = np.asarray(sigma, float) ** 2
     mean = float(np.mean(v))
-    lam = np.sqrt(ANISOTROPY_RIDGE) * np.sqrt(psi.size)
-    A = np.column_stack([np.ones_like(psi), np.cos(2 * psi), np.sin(2 * psi)])
+    wk = np.full(v.size, 1.0 / (2.0 * SLOPE_ACCURACY * mean))
+    A = np.column_stack([np.ones_like(psi), np.cos(2 * psi), np.sin(2 * psi)]) * wk[:, None]
+    lam = 1.0 / (ANISOTROPY_PRIOR * mean)
     A = np.vstack([A, [[0.0, lam, 0.0], [0.0, 0.0, lam]]])
-    b = np.concatenate([v, [0.0, 0.0]])
+    b = np.concatenate([v * wk, [0.0, 0.0]])
     c, _ = linalg.lstsq(A, b)
     C = np.array([[c[0] + c[1], c[2]], [c[2], c[0] - c[1]]])
     ev, vec = linalg.eigh(C)
-    ev = np.maximum(ev, MIN_EIGEN * max(mean, 1e-300))
+    ev = np.maximum(ev, MIN_EIGEN * max(float(np.mean(ev)), 1e-6 * mean, 1e-300))
     return _from_eig(ev, vec)
 
 

@@ -122,10 +122,16 @@ def test_height_field_directional_slopes_match_what_was_asked():
     profiles = [heavy_profile(rng, s) for s in sig]
     r = realise(thetas, profiles, n=192, seed=1)
     for row, s in zip(r.planes, sig, strict=True):
+        psi = np.radians(row["azimuth_deg"])
+        d = np.array([np.cos(psi), np.sin(psi)])
+        fitted = float(np.sqrt(d @ r.covariance @ d))
         got = slope_stats(directional_slopes(r.z, r.dx, r.dy, row["azimuth_deg"]))
         assert got["rms"] == pytest.approx(row["realised_rms_slope"])
-        # the ridge toward isotropy leaves a few per cent; the law's shape: heavy tails kept
-        assert abs(got["rms"] / s - 1) < 0.06, (row, s)
+        # the synthesis realises the fitted covariance …
+        assert abs(got["rms"] / fitted - 1) < 0.03, (row, fitted)
+        # … which the prior toward moderate anisotropy keeps within 12 % of the ask (axis ratio
+        # 1.4 asked); the law's shape: heavy tails kept
+        assert abs(got["rms"] / s - 1) < 0.12, (row, s)
         assert got["kurtosis"] > 5.0 and row["asked_kurtosis"] > 5.0
     # isotropic input → isotropic field: rms within 6 % in any direction (the split between
     # directions of a heavy-tailed 128² field fluctuates by a few per cent)
@@ -152,9 +158,14 @@ def test_gradient_covariance_recovers_an_exact_quadratic_form():
     d = np.stack([np.cos(np.radians(psi)), np.sin(np.radians(psi))], 1)
     sig = np.sqrt(np.einsum("ki,ij,kj->k", d, C0, d))
     C = gradient_covariance(psi, sig)
-    # the ridge pulls toward isotropy by a bounded amount
-    assert np.allclose(C, C0, atol=0.15 * np.trace(C0) / 2)
-    assert np.trace(C) == pytest.approx(np.trace(C0), rel=0.02)
+    # the prior pulls toward isotropy by a bounded amount; the mean variance is kept
+    assert np.allclose(C, C0, atol=0.25 * np.trace(C0) / 2)
+    assert np.trace(C) == pytest.approx(np.trace(C0), rel=0.05)
+    # planes 10° apart whose estimates scatter by ±15 %: a moderate anisotropy, not grooves
+    C = gradient_covariance([-10.0, 0.0, 10.0], [0.1274, 0.1185, 0.0934])
+    ev = np.linalg.eigvalsh(C)
+    assert ev.max() / ev.min() < 2.0
+    assert np.sqrt(np.trace(C) / 2) == pytest.approx(0.1139, rel=0.02)
 
 
 def test_rotated_field_of_a_plane_is_exact():
