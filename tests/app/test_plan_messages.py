@@ -326,3 +326,82 @@ def test_a_runs_preparation_is_one_plan_on_one_engine(tmp_path):
         assert seen[0].describe() == "calibration reference"  # the step it ended with
         assert seen[0].stop_doc.exit_status == "success"
         assert set(run.records) == {"dark", "reference"} and run.records["reference"] is not None
+
+
+def _wait(cond, timeout: float = 30.0) -> bool:
+    deadline = time.monotonic() + timeout
+    while not cond() and time.monotonic() < deadline:
+        time.sleep(0.002)
+    return cond()
+
+
+def test_pause_resume_and_abort_of_an_adaptive_run(tmp_path):
+    """The adaptive plan on the one engine (the run service's pipeline, the session written):
+    a pause holds between two points, resume goes on, Abort ends it with the lamp off; the
+    planner has seen exactly the points the session stored."""
+    from app.plans.model import AdaptiveSettings, adaptive_plan
+    from app.run.service import RunRequest, prepare_run
+    from app.session import read_session
+    from calibration.records import CalibrationStore
+
+    plan = adaptive_plan(2.0, settings=AdaptiveSettings(max_points=80))
+    out = tmp_path / "a.h5"
+    with _instrument(tmp_path) as inst:
+        run = prepare_run(
+            inst, RunRequest(plan, out, calibration="measure", estimate_every=0),
+            store=CalibrationStore(tmp_path / "cal"),
+        )  # fmt: skip
+        assert run.planner is not None
+        docs = Docs()
+        run.subscribe(docs)
+        eng = run.engine
+        run.start()
+        assert _wait(lambda: len(docs.of(PointDoc)) >= 10)
+        eng.pause()
+        assert _wait(lambda: eng.state == "paused")
+        n = len(docs.of(PointDoc))
+        time.sleep(0.5)
+        assert len(docs.of(PointDoc)) == n and inst.devices.lamp.is_on  # held, lamp on
+        eng.resume()
+        assert _wait(lambda: len(docs.of(PointDoc)) >= n + 5)
+        t0 = time.monotonic()
+        eng.abort("operator pressed Abort")
+        assert _wait(lambda: inst.devices.lamp.is_on is False, 5.0)
+        assert time.monotonic() - t0 < 1.0
+        assert run.wait(20) == "aborted"
+        run.close()
+        assert len(docs.of(DecisionDoc)) >= 1
+        s = read_session(out)
+        assert s.exit_status == "aborted" and len(s.points) == len(docs.of(PointDoc))
+        assert sorted(run.planner.values) == sorted(int(i) for i in s.points["plan_index"])
+
+
+def test_pause_and_resume_of_a_calibration_sequence(tmp_path):
+    """A pause given to the calibration sequence's hook holds its step at the next device
+    command; resume finishes it (the records made as without the pause)."""
+    from app.run.calibrations import MemoryStore, calibrate
+    from app.run.procedure import StepHook
+
+    with _instrument(tmp_path) as inst:
+        hook = StepHook()
+        result: dict = {}
+
+        def work() -> None:
+            result["cal"] = calibrate(
+                inst, measure=("dark", "reference"), store=MemoryStore(), hook=hook
+            )
+
+        t = threading.Thread(target=work)
+        t.start()
+        assert _wait(lambda: hook.engine is not None and hook.engine.state == "running")
+        eng = hook.engine
+        hook.pause()
+        assert _wait(lambda: eng.state == "paused")
+        time.sleep(0.3)
+        assert eng.state == "paused" and t.is_alive()
+        hook.resume()
+        t.join(60)
+        assert not t.is_alive()
+        cal = result["cal"]
+        assert cal.measured == ["dark", "reference"] and eng.stop_doc.exit_status == "success"
+        assert inst.devices.lamp.is_on is False
