@@ -10,8 +10,8 @@ Exit status: 0 success, 2 bad input (one line on stderr naming the file and the 
 
 from __future__ import annotations
 
-import os
-import signal
+import _signal  # builtin (no file to find): the handler below goes in before any other import
+import os  # os and sys: imported by the interpreter's start-up already
 import sys
 
 
@@ -35,13 +35,16 @@ def _is_entry_point() -> bool:
 
 
 _ENTRY = _is_entry_point()
-# first of all, before the imports below (numpy, scipy, numba take a second or more)
-if _ENTRY and signal.getsignal(signal.SIGINT) is signal.default_int_handler:
-    signal.signal(signal.SIGINT, _interrupted)
+# first of all, before the imports below (numpy, scipy, numba take a second or more); in place
+# of Python's default or of app/__main__.py's own early handler (the same, earlier still)
+_held = _signal.getsignal(_signal.SIGINT)
+if _ENTRY and (_held is _signal.default_int_handler or getattr(_held, "microbrdf_early", False)):
+    _signal.signal(_signal.SIGINT, _interrupted)
 
 import argparse  # noqa: E402
 import importlib  # noqa: E402
 import pkgutil  # noqa: E402
+import signal  # noqa: E402
 from collections.abc import Sequence  # noqa: E402
 
 from app import __version__  # noqa: E402
