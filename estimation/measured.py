@@ -528,6 +528,13 @@ def _estimate(y, mask, top, step_deg, opts, budget) -> MeasuredEstimate:
             f"absolute scale {scale:.3g} fitted between the data and the unit-width profile's "
             f"{q}: the input is not calibrated in {UNITS[q]} (or the surface is not the model's)"
         )
+    elif q != "visible" and abs(scale - 1.0) > SCALE_EXPLAIN:
+        why = scale_reasons(y, mask, phi, floor_check, resp is not None, q)
+        extra["scale_explanation"] = why
+        flags.append(
+            f"scale {scale:.3g} where a calibrated input with the right index gives 1: "
+            + "; ".join(why)
+        )
     if budget.guard_fired:
         flags.append(
             f"the wall-clock guard ({budget.guard_seconds:g} s) stopped the estimate "
@@ -608,6 +615,50 @@ def _tails_alone(y, step_deg, q, n, sigma, fit, opts, share, budget) -> dict:
     mask = np.isfinite(y)
     z = (alt.model - np.where(mask, y, 0.0))[mask] / np.maximum(sigma[mask], 1e-300)
     return {"residual_rms_sigma": float(np.sqrt(np.mean(z * z))), "scale": alt.scale}
+
+
+#: a fitted scale further than this from 1 (a BRDF input) is explained in the report and flagged
+SCALE_EXPLAIN = 0.1
+#: a row's top sample this many times both its measured neighbours is a peak the grid does not
+#: resolve
+UNRESOLVED_RATIO = 3.0
+
+
+def unresolved_peaks(y: np.ndarray, mask: np.ndarray, phi: np.ndarray) -> dict[str, float]:
+    """Incidence rows (φi, deg → ratio) whose largest sample is more than
+    :data:`UNRESOLVED_RATIO` times both its measured neighbours along φr: a peak narrower than
+    the grid step, which no facet model on this grid can follow in height and width."""
+    out: dict[str, float] = {}
+    y0 = np.where(mask, y, np.nan)
+    for i in np.flatnonzero(mask.any(axis=1)):
+        j = int(np.nanargmax(y0[i]))
+        top = float(y0[i, j])
+        if not top > 0 or j == 0 or j == y0.shape[1] - 1:
+            continue
+        nb = [float(y0[i, k]) for k in (j - 1, j + 1) if np.isfinite(y0[i, k])]
+        if len(nb) == 2 and max(nb) > 0 and top > UNRESOLVED_RATIO * max(nb):
+            out[f"{phi[i]:.10g}"] = top / max(nb)
+    return out
+
+
+def scale_reasons(y, mask, phi, floor_check, response_given: bool, q: str) -> list[str]:
+    """Why a fitted scale is not 1, each reason one clause (most specific first)."""
+    why = []
+    peaks = unresolved_peaks(y, mask, phi)
+    if peaks:
+        k, r = max(peaks.items(), key=lambda kv: kv[1])
+        why.append(
+            f"{len(peaks)} incidence(s) have a peak narrower than the grid step (at φi = {k}° "
+            f"the top sample is {r:.3g}× its neighbours): unresolved"
+            + ("" if response_given else "; --aperture-deg/--divergence-deg give the response")
+        )
+    if floor_check is not None and not floor_check.get("told_apart", True):
+        why.append(
+            "the floor and the facets' tails trade light here "
+            f"(scale {floor_check['scale']:.3g} with the tails alone)"
+        )
+    why.append(f"or the input is not calibrated in {UNITS[q]}")
+    return why
 
 
 def ropts_response(opts: MeasuredOptions, step_deg: float) -> tuple[float, ...]:

@@ -97,3 +97,24 @@ def test_a_slice_measured_through_an_aperture_gives_back_the_surface():
     assert "instrument_response" not in rep0
     assert abs(est0.scale - 1.0) > 0.10  # the blur taken for the surface's
     assert rep0["rough"]["rms_slope"] > 1.15 * truth
+
+
+def test_a_scale_far_from_one_is_explained():
+    """A peak narrower than the grid step is named as the reason a scale is off; the floor's
+    trade with the tails when the floor check could not tell them apart; calibration always."""
+    from estimation.measured import scale_reasons, unresolved_peaks
+
+    phi = np.arange(1.0, 180.0, 1.0)
+    y = np.full((phi.size, phi.size), np.nan)
+    y[30] = 1.0 + np.exp(-0.5 * ((phi - 150.0) / 3.0) ** 2)  # resolved: neighbours close
+    y[60, 40:100] = 1.0
+    y[60, 70] = 10.0  # the top sample 10× both neighbours
+    mask = np.isfinite(y)
+    peaks = unresolved_peaks(y, mask, phi)
+    assert list(peaks) == [f"{phi[60]:.10g}"] and peaks[f"{phi[60]:.10g}"] == pytest.approx(10)
+    why = scale_reasons(y, mask, phi, {"told_apart": False, "scale": 0.9}, False, "brdf3d")
+    assert len(why) == 3
+    assert "unresolved" in why[0] and "--aperture-deg" in why[0]
+    assert "scale 0.9 with the tails alone" in why[1] and "not calibrated in 1/sr" in why[2]
+    only = scale_reasons(np.where(mask, 1.0, np.nan), mask, phi, None, True, "brdf3d")
+    assert only == ["or the input is not calibrated in 1/sr"]
