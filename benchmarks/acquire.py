@@ -30,8 +30,8 @@ from app.calibration_use import CalibratedRunEngine, PointConverter, calibrate_s
 from app.documents import LogDoc, PointDoc  # noqa: E402
 from app.plans import resolve_plan  # noqa: E402
 from app.plans.check import coords, move_costs  # noqa: E402
-from app.session import SessionWriter  # noqa: E402
 from app.run.sim_backend import SimulatedInstrument  # noqa: E402
+from app.session import SessionWriter  # noqa: E402
 
 
 def main() -> None:

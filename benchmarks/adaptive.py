@@ -105,10 +105,10 @@ def run_instrument(prof, seed: int, tmp: Path, k: int):
     """One adaptive run on the simulated instrument; (final profile, planner, route, seconds)."""
     from app.run.estimate_job import estimate_plane
     from app.run.service import RunRequest, prepare_run
+    from app.run.sim_backend import SimulatedInstrument
     from app.session import read_session
     from app.session_estimate import session_grids
     from calibration.records import CalibrationStore
-    from app.run.sim_backend import SimulatedInstrument
 
     store = CalibrationStore(tmp / "cal")
     path = tmp / f"s{k}.h5"

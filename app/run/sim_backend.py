@@ -1,5 +1,6 @@
 """The simulated backend of :func:`app.run.factory.build_instrument`: the emulators started in
-this process, reached through the SAME real drivers as hardware (:class:`app.instrument.Instrument`).
+this process, reached through the SAME real drivers as hardware
+(:class:`app.instrument.Instrument`).
 
 :class:`SimulatedInstrument` starts the emulators (:class:`drivers.sim.serve.SimDevices`: Dynamixel
 bus on a pty, Modbus lamp on 127.0.0.1, SCPI meter on a pty), writes their ports into a config
@@ -24,10 +25,10 @@ from typing import Any
 
 from app.config import config_from_dict
 from app.instrument import Instrument
+from common.tomlfile import dump_toml
 from drivers.base import SampleChanger
 from drivers.sim.sample_changer import SimSampleChanger
 from drivers.sim.virtual_sample import ProfileSample, VirtualSample
-from common.tomlfile import dump_toml
 from estimation.profile import Profile
 
 

@@ -34,8 +34,8 @@ def calibrated_store(tmp_path_factory):
     """A calibration store holding a dark and a reference of the simulated instrument at 10 deg
     acceptance (what a first run measures and saves), so real-speed runs start at once."""
     from app.calibration_use import calibrate_simulated
-    from calibration.records import CalibrationStore
     from app.run.sim_backend import SimulatedInstrument
+    from calibration.records import CalibrationStore
 
     root = tmp_path_factory.mktemp("data")
     store = CalibrationStore(root / "calibrations")

@@ -171,8 +171,8 @@ def test_undecidable_sample_is_reported_with_what_would_decide_it():
 @pytest.fixture(scope="module")
 def data_dir(tmp_path_factory):
     from app.calibration_use import calibrate_simulated
-    from calibration.records import CalibrationStore
     from app.run.sim_backend import SimulatedInstrument
+    from calibration.records import CalibrationStore
 
     root = tmp_path_factory.mktemp("adaptive-data")
     store = CalibrationStore(root / "calibrations")

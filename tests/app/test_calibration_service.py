@@ -8,8 +8,8 @@ import pytest
 
 from app.run.calibrations import MemoryStore, calibrate, valid, zero_in_config
 from app.run.procedure import ProcedureAborted, StepHook
-from calibration.records import CalibrationRecord
 from app.run.sim_backend import SimulatedInstrument
+from calibration.records import CalibrationRecord
 
 
 @pytest.fixture

@@ -16,9 +16,9 @@ from app.engine import LAMP_UNKNOWN, DevicesBusy
 from app.plans import resolve_plan
 from app.run.commands import DeviceCommands, SafeResult
 from app.run.procedure import run_procedure
+from app.run.sim_backend import SimulatedInstrument
 from calibration import procedures as P
 from drivers.errors import DeviceError
-from app.run.sim_backend import SimulatedInstrument
 
 
 @pytest.fixture(scope="module")

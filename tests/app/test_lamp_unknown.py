@@ -11,9 +11,9 @@ from app.documents import PointDoc
 from app.engine import LAMP_UNKNOWN
 from app.plans import resolve_plan
 from app.run.service import RunRequest, prepare_run
+from app.run.sim_backend import SimulatedInstrument
 from app.session import read_session
 from calibration.records import CalibrationStore
-from app.run.sim_backend import SimulatedInstrument
 
 
 def _run(tmp_path, outage_after: int | None):

@@ -10,9 +10,9 @@ import pytest
 
 from app.documents import LogDoc, StartDoc, StopDoc
 from app.run.procedure import SEQUENCE, ProcedureAborted, ProcedureEngine, run_procedure
+from app.run.sim_backend import SimulatedInstrument
 from calibration import procedures as P
 from drivers.errors import DeviceError
-from app.run.sim_backend import SimulatedInstrument
 
 
 @pytest.fixture(scope="module")

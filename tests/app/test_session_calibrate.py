@@ -17,10 +17,10 @@ from app.commands.info import summary
 from app.documents import PointDoc
 from app.engine import RunEngine
 from app.plans import paper_plan
+from app.run.sim_backend import SimulatedInstrument
 from app.session import SessionWriter, read_session
 from app.session.calibrate import _doc
 from calibration.records import CalibrationStore
-from app.run.sim_backend import SimulatedInstrument
 from estimation.csvio import read_profile
 
 STEP = 10.0

@@ -21,10 +21,10 @@ from app.plans import resolve_plan
 from app.run.commands import DeviceCommands
 from app.run.procedure import ProcedureAborted, StepHook, run_procedure
 from app.run.service import RunRequest, prepare_run
+from app.run.sim_backend import SimulatedInstrument
 from app.session import read_session
 from calibration import procedures as P
 from calibration.records import CalibrationStore
-from app.run.sim_backend import SimulatedInstrument
 
 ROOT = Path(__file__).resolve().parents[2]
 
