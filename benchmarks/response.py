@@ -14,7 +14,6 @@ from __future__ import annotations
 
 import math
 import sys
-import tempfile
 import time
 from pathlib import Path
 
@@ -23,10 +22,9 @@ import numpy as np
 ROOT = Path(__file__).resolve().parents[1]
 sys.path.insert(0, str(ROOT))
 
-from estimation.csvio import read_brdf  # noqa: E402
 from estimation.fresnel import parse_index  # noqa: E402
 from estimation.measured import MeasuredOptions, estimate_measured  # noqa: E402
-from estimation.microfacet import lab_slice  # noqa: E402
+from estimation.microfacet import lab_slice, slice_grid  # noqa: E402
 from estimation.response import Response, apply_response, response_weights  # noqa: E402
 
 CASES = [
@@ -44,13 +42,7 @@ def main() -> None:
           f"{'lobe worst':>10} {'albedo':>7} {'CPU s':>6}")  # fmt: skip
     for name, comps, truth in CASES:
         ti, to, f = lab_slice("mixture", comps, step, inc, n=n)
-        with tempfile.TemporaryDirectory() as d:
-            path = Path(d) / "s.csv"
-            with open(path, "w") as fh:
-                fh.write("theta_i_deg,theta_o_deg,value\n")
-                rows = zip(ti, to, f, strict=True)
-                fh.writelines(f"{a:.10g},{b:.10g},{v:.12g}\n" for a, b, v in rows)
-            g0 = read_brdf(path).to_grid()
+        g0 = slice_grid(ti, to, f, step)
         measured = np.isfinite(g0)
         seen = apply_response(np.where(measured, g0, 0.0), response_weights(resp, step))
         noisy = seen * (1 + 0.01 * np.random.default_rng(7).standard_normal(seen.shape))

@@ -126,3 +126,15 @@ def lab_slice(
         f = f * (1 + noise_rel * rng.standard_normal(f.shape))
         f = f + noise_abs_rel * top * rng.standard_normal(f.shape)
     return ti, to, f
+
+
+def slice_grid(theta_i, theta_o, values, step_deg: float) -> np.ndarray:
+    """A lab slice (signed zenith angles θi, θo in degrees, as :func:`lab_slice` gives them) on
+    the estimator's (φi, φr) grid, NaN where not measured: φi = 90 + θi, φr = 90 − θo
+    (docs/conventions.md §3), as ``estimate`` reads a CSV of theta_i_deg,theta_o_deg,value."""
+    from estimation.csvio import BrdfTable
+
+    ti, to = np.asarray(theta_i, dtype=float), np.asarray(theta_o, dtype=float)
+    table = BrdfTable(90.0 + ti, 90.0 - to, np.asarray(values, dtype=float),
+                      np.full(ti.size, 90.0), float(step_deg), "<lab slice>")  # fmt: skip
+    return table.to_grid()

@@ -6,16 +6,13 @@ surface come back; without, the instrument's blur is taken for roughness."""
 from __future__ import annotations
 
 import math
-import os
-import tempfile
 
 import numpy as np
 import pytest
 
-from estimation.csvio import read_brdf
 from estimation.fresnel import parse_index
 from estimation.measured import MeasuredOptions, estimate_measured
-from estimation.microfacet import lab_slice
+from estimation.microfacet import lab_slice, slice_grid
 from estimation.response import Response, apply_response, response_weights
 
 
@@ -70,13 +67,7 @@ def test_a_slice_measured_through_an_aperture_gives_back_the_surface():
     step, n = 0.5, parse_index("1.2+7.3j")
     inc = np.round(np.linspace(10.0, 70.0, 7) / step) * step
     ti, to, f = lab_slice("mixture", [("beckmann", 0.012, 1.0)], step, inc, n=n)
-    with tempfile.TemporaryDirectory() as d:
-        path = os.path.join(d, "s.csv")
-        with open(path, "w") as fh:
-            fh.write("theta_i_deg,theta_o_deg,value\n")
-            rows = zip(ti, to, f, strict=True)
-            fh.writelines(f"{a:.10g},{b:.10g},{v:.12g}\n" for a, b, v in rows)
-        g0 = read_brdf(path).to_grid()
+    g0 = slice_grid(ti, to, f, step)
     measured = np.isfinite(g0)
     resp = Response(2.0, 0.3)
     seen = apply_response(np.where(measured, g0, 0.0), response_weights(resp, step))
