@@ -10,7 +10,7 @@ Run: .venv/bin/python benchmarks/assembly.py [--repeat 5] [--write DIR]
 
 Issue 26 (rough surfaces; docs/benchmarks.md "3-D structures of rough surfaces"):
 
-    .venv/bin/python benchmarks/assembly.py --rough [--work DIR] [--scaling 3 9 19]
+    .venv/bin/python benchmarks/assembly.py --rough [--work DIR] [--scaling 3 9 19] [--loft 3 9 19]
 
 * ``--rough``: a non-Gaussian rough height field (256 × 256, rms slope 0.12, slope kurtosis ≈ 10:
   a Gaussian random field times a lognormal envelope, synthesised here and nowhere else), its
@@ -21,9 +21,9 @@ Issue 26 (rough surfaces; docs/benchmarks.md "3-D structures of rough surfaces")
   BRDF recomputed from the structure's height map (S.gsf, turned by ψ, forward3d) against the
   input slice (relative L2 per incidence on the lobe, one scale: estimation.measured.lobe_misfit).
 * ``--scaling K ...``: K planes of analytic GGX slices (rough sections; ``--time-budget 5`` a
-  plane) through the same command: wall, CPU and peak RSS per K and the fitted growth law; and
-  the registration + loft (``assemble``) of K planes of 2000-facet sections (the vertex
-  fallback, k-d tree): time and peak traced memory.
+  plane) through the same command: wall, CPU and peak RSS per K and the fitted growth law.
+* ``--loft K ...``: the registration + loft (``assemble``) of K planes of 2000-facet sections
+  (the vertex fallback, k-d tree): time and peak traced memory.
 """
 
 from __future__ import annotations
@@ -359,10 +359,6 @@ def _ggx_planes(path: Path, thetas) -> None:
 
 
 def rough_scaling(work: Path, counts) -> None:
-    import tracemalloc
-
-    from estimation.assembly import section_estimate
-
     work.mkdir(parents=True, exist_ok=True)
     print("\n## Rough planes: time and memory against the number of planes (issue 26)")
     ks, walls, cpus, rss = [], [], [], []
@@ -388,6 +384,13 @@ def rough_scaling(work: Path, counts) -> None:
         print(
             f"growth: CPU ≈ {a:.1f} s + {b:.1f} s × K; peak RSS ≈ {ma:.0f} MiB + {mb:.1f} MiB × K"
         )
+
+
+def loft_scaling(counts) -> None:
+    import tracemalloc
+
+    from estimation.assembly import section_estimate
+
     print("\n## Registration + loft of K planes of 2000-facet sections (vertex fallback, k-d tree)")
     rng = np.random.default_rng(4)
     x = np.cumsum(rng.uniform(0.5, 1.5, 2001)) * 1e-3
@@ -406,7 +409,10 @@ def rough_scaling(work: Path, counts) -> None:
         dt = time.perf_counter() - t0
         peak = tracemalloc.get_traced_memory()[1] / 2**20
         tracemalloc.stop()
-        ok = max(np.abs(x.offset - (shifts[0] - shifts[i])).max() for i, x in enumerate(s.sections))
+        ref = next(i for i, x in enumerate(s.sections) if x.method == "reference")
+        ok = max(
+            np.abs(x.offset - (shifts[ref] - shifts[i])).max() for i, x in enumerate(s.sections)
+        )
         print(
             f"{k:2d} planes: {dt:.2f} s, peak traced memory {peak:.0f} MiB, mesh "
             f"{len(s.mesh.vertices)} vertices; offsets within {ok:.1e}"
@@ -423,14 +429,17 @@ def main() -> None:
     ap.add_argument("--repeat", type=int, default=5)
     ap.add_argument("--write", type=Path, default=None, help="write the PLY/STL of the example")
     ap.add_argument("--rough", action="store_true", help="the rough-surface case (issue 26)")
-    ap.add_argument("--scaling", type=int, nargs="*", default=None, help="plane counts")
+    ap.add_argument("--scaling", type=int, nargs="*", default=None, help="plane counts (CLI)")
+    ap.add_argument("--loft", type=int, nargs="*", default=None, help="plane counts (assemble)")
     ap.add_argument("--work", type=Path, default=Path("/tmp/microbrdf-assembly"))
     args = ap.parse_args()
-    if args.rough or args.scaling:
+    if args.rough or args.scaling or args.loft:
         if args.rough:
             rough_case(args.work)
         if args.scaling:
             rough_scaling(args.work, args.scaling)
+        if args.loft:
+            loft_scaling(args.loft)
         return
     paper_test(args.repeat, section(), 0.0, args.write)
     paper_test(args.repeat, section(ALPHA5, LENGTH5), 0.0, args.write)

@@ -720,8 +720,10 @@ class _Landmarks:
     def __init__(self) -> None:
         self.pos = np.zeros((0, 2))
         self.members: list[list[tuple[int, int]]] = []  # (plane, point index)
+        self._flat = None
 
     def add(self, plane: int, pts: np.ndarray, offset: np.ndarray, pairs) -> None:
+        self._flat = None
         matched = {i for i, _ in pairs}
         for i, j in pairs:
             self.members[j].append((plane, i))
@@ -732,6 +734,11 @@ class _Landmarks:
 
     def flat(self) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
         """(landmark, plane, point index) of every member, and each landmark's member count."""
+        if self._flat is None:
+            self._flat = self._make_flat()
+        return self._flat
+
+    def _make_flat(self):
         lm = np.array([j for j, mem in enumerate(self.members) for _ in mem], np.int64)
         pl = np.array([p for mem in self.members for p, _ in mem], np.int64)
         ix = np.array([i for mem in self.members for _, i in mem], np.int64)
