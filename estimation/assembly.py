@@ -925,7 +925,26 @@ def _refine(offsets, ref, method, occ, lm_occ, verts, lm_vert, iterations: int =
                 offsets[k] = np.mean(lm.pos[L[sel]] - X[sel], axis=0)
 
 
+#: bytes the loft and its PLY text take per (plane × grid point): vertices, two triangles, their
+#: corner and cross-product arrays (~400) and the ASCII lines of one vertex and two faces (~450)
+LOFT_BYTES_PER_POINT = 850
+
+
+def check_loft_memory(secs) -> None:
+    """Refuse a loft whose mesh and PLY text would pass :data:`MEMORY_CAP` (its grid is at most
+    the union of every section's vertices), before anything is allocated."""
+    n = sum(int(s.profile.x.size) for s in secs) + 2
+    need = LOFT_BYTES_PER_POINT * len(secs) * n
+    if need > MEMORY_CAP:
+        raise InputError(
+            f"the loft of {len(secs)} sections on up to {n:,} grid points would need about "
+            f"{need / 2**30:.1f} GiB (cap {MEMORY_CAP / 2**30:g} GiB): give fewer planes or a "
+            "smaller --max-facets"
+        )
+
+
 def _finish(secs, base, x_grid, notes) -> Structure3D:
+    check_loft_memory(secs)
     if base is not None:
         if not np.isfinite(base):
             raise InputError(f"base must be a finite height, got {base!r}")

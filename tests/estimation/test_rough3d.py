@@ -104,6 +104,18 @@ def test_too_many_planes_are_refused_before_allocation():
     check_planes_memory(20, 179)  # 20 planes at 1°: fine
 
 
+def test_a_loft_too_large_is_refused_before_it_is_built():
+    from estimation.assembly import check_loft_memory
+    from estimation.structure3d import PlaneSection
+
+    big = Profile(np.arange(100_001.0), np.zeros(100_001))  # --max-facets 100000
+    secs = [PlaneSection(float(t), big) for t in (60, 80, 100, 120)]
+    one_line(
+        r"the loft of 4 sections .* GiB \(cap 1 GiB\): give fewer planes", check_loft_memory, secs
+    )
+    check_loft_memory([PlaneSection(float(t), big) for t in range(10, 170, 8)][:1])
+
+
 # --- the height field of the planes' slope statistics -----------------------------------------
 
 
