@@ -2,7 +2,7 @@
 uncertainty against the target, and the projected time to the stop.
 
 Fed by the engine's :class:`app.documents.DecisionDoc` documents, which the window's
-:class:`app.gui.controller.DocumentBridge` delivers in the GUI thread (a queued Qt signal): a
+:class:`app.gui.link.DocumentBridge` delivers in the GUI thread (a queued Qt signal): a
 batch is a handful of documents a minute, so :meth:`AdaptivePanel.add_doc` updates the widgets
 at once (a few labels and one tree item; nothing blocks). A replayed session's decision table
 (``/entry/adaptive``) goes through :meth:`AdaptivePanel.show_table`.

@@ -2,8 +2,9 @@
 
 Each step is the calibration service's (:mod:`app.run.calibrations`, as ``microbrdf calibrate``
 and a run's preparation: the stored dark and mirror zero reused), run by the engine
-(:mod:`app.run.procedure`: documents, pause, abort, safe stop). The main window runs each step
-in a worker thread and hands the result (a
+(:mod:`app.run.procedure`: documents, pause, abort, safe stop).
+:class:`app.gui.calibration_controller.CalibrationController` runs each step in a worker thread
+and hands the result (a
 :class:`calibration.records.CalibrationRecord`) to :meth:`CalibrationPanel.show_record`. The
 table lists the stored records of the connected instrument, newest first, with their dates.
 """

@@ -131,7 +131,7 @@ class HeatMap(pg.PlotWidget):
         cm = pg.colormap.get(cmap)
         self.bar = pg.ColorBarItem(values=(0, 1), colorMap=cm, interactive=False, width=12)
         self.bar.setImageItem(self.image, insert_in=self.getPlotItem())
-        self.bar.axis.setWidth(72)  # tick labels like -0.005 (45 cut them) and the unit
+        self.bar.axis.setWidth(64)  # tick labels like -0.005 (45 cut them) and the unit
         self.bar.axis.enableAutoSIPrefix(False)  # ticks in the unit the label names
         # the title spans the whole row: in the view's column alone its width was the view's
         # minimum, and in a narrow map the colour bar's labels went past the widget's edge
@@ -205,9 +205,23 @@ class LiveViews(QWidget):
 
         self.heat = HeatMap("V", "viridis")
         self.slice = _plot("half-vector slice", "phi_i (deg)", V_UNIT)
-        self.dh = _plot("d(h) = max V along h", "h (deg)", f"d(h) {LENGTH_UNIT}")
-        self.dm = _plot("shadowed length d(h) - V", "phi_i (deg)", f"d_m {LENGTH_UNIT}")
-        self.inter = _plot("grazing-line intersections", f"x {LENGTH_UNIT}", f"z {LENGTH_UNIT}")
+        self.dh = _plot(
+            "d(h) = max V along h" + _key(("d(h)", colour(0)), ("main faces", colour(3))),
+            "h (deg)",
+            f"d(h) {LENGTH_UNIT}",
+        )
+        self.dm = _plot(
+            "shadowed length d(h) - V"
+            + '<br><span style="font-size:7pt">one colour a main face</span>',
+            "phi_i (deg)",
+            f"d_m {LENGTH_UNIT}",
+        )
+        self.inter = _plot(
+            "grazing-line intersections"
+            + '<br><span style="font-size:7pt">dots: intersections, x: occluders</span>',
+            f"x {LENGTH_UNIT}",
+            f"z {LENGTH_UNIT}",
+        )
         self.inter.setAspectLocked(True)
         self.profile = _plot("cross-section", f"x {LENGTH_UNIT}", f"z {LENGTH_UNIT}")
         self.profile.setAspectLocked(True)
