@@ -264,6 +264,8 @@ class MainWindow(QMainWindow):
     def _instrument_changed(self) -> None:
         if self.calibration_ctl.link is not self.link:
             self.calibration_ctl.set_link(self.link)
+        if self.link is None and not self.run_ctl.active:  # disconnected: its last run is past
+            self.run_ctl.run = None
 
     def _controls(self, connected: bool, busy: bool) -> None:
         self.instrument_panel.set_connected(connected, self.link.name if self.link else "", busy)

@@ -95,3 +95,31 @@ def test_emergency_stop_during_a_run_goes_through_the_engine(qtbot, window, mess
     assert not w.link.instrument.devices.lamp.is_on
     qtbot.waitUntil(w.act_start.isEnabled, timeout=5_000)
     assert not [m for m in messages if m[0] == "error"], messages.texts()
+
+
+def test_during_a_run_the_status_comes_from_its_documents(qtbot, window, messages):
+    """No status command while a run holds the devices, even with the Instrument tab shown: the
+    panel shows the run's point documents (issue 24: no engine and thread built a second)."""
+    w = window
+    connect_simulated(qtbot, w)
+    docs: list = []
+    w.link.commands.subscribers.append(docs.append)
+    w.plan_panel.select_builtin("paper@2")
+    w.start_run()
+    qtbot.waitUntil(lambda: w.run is not None and w.points_seen >= 5, timeout=15_000)
+    w.tabs.setCurrentIndex(0)  # the Instrument tab: status every 3 s when idle
+    panel = w.instrument_panel
+    qtbot.waitUntil(lambda: "(from the run's documents)" in panel.updated.text(), timeout=5_000)
+    n = w.points_seen
+    qtbot.wait(3500)
+    assert w.points_seen > n and w.run.state() == "running"
+    assert not [d for d in docs if isinstance(d, StartDoc) and d.plan_name == "command status"]
+    assert panel.axis_labels["light"].text().endswith("deg")
+    w.abort_run()
+    qtbot.waitUntil(lambda: w.run_closed, timeout=30_000)
+    # idle again: the devices are read by one status command (after the run, then at the rate)
+    qtbot.waitUntil(
+        lambda: any(isinstance(d, StartDoc) and d.plan_name == "command status" for d in docs),
+        timeout=10_000,
+    )
+    assert not [m for m in messages if m[0] == "error"], messages.texts()
