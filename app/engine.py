@@ -45,8 +45,8 @@ import re
 import threading
 import time
 import uuid
-from collections.abc import Callable, Iterable, Mapping, Sequence
-from dataclasses import dataclass, field, replace
+from collections.abc import Callable, Iterable, Mapping
+from dataclasses import dataclass, replace
 from typing import Any, Literal
 
 import numpy as np
@@ -62,7 +62,7 @@ from app.documents import (
     StartDoc,
     StopDoc,
 )
-from app.plans.check import Limits, MotionParams, model_remaining, point_targets
+from app.plans.check import model_remaining, point_targets
 from app.plans.messages import (
     Axes,
     Call,
@@ -83,6 +83,7 @@ from app.plans.messages import (
     Settle,
 )
 from app.plans.model import Plan, PlanPoint
+from app.plans.settings import RunSettings
 from drivers.base import Detector, Goniometer, LightSource, check_lamp
 from drivers.errors import DeviceError
 
@@ -93,38 +94,6 @@ LAMP_UNKNOWN = "lamp state unknown (could not switch it off)"
 
 State = Literal["idle", "running", "paused", "aborting", "done", "aborted", "failed"]
 Subscriber = Callable[[Document], Any]
-
-
-@dataclass(frozen=True)
-class RunSettings:
-    """How to run a plan.
-
-    ``settle_s``: wait after each move (s); ``n_average``: detector samples per point;
-    ``dark_a``: dark current subtracted (A); ``lamp_intensity``: lamp set point (fraction);
-    ``lamp_timeout_s``: warm-up limit (s); ``move_timeout_s``: per-move limit (s, None: driver's);
-    ``park``: axis → degrees to park the arms at on abort/finish (None: 20/160 deg, mirrored on
-    the upper side); ``skip``: plan indices already measured (resume); ``order``: plan indices
-    in visiting order (None: :func:`app.plans.ordering.order_points`); ``sleep``: how to wait
-    ``settle_s`` (None: an interruptible wall-clock wait; a simulated clock's ``advance`` for
-    emulators); ``clock``: time stamps (epoch s).
-    """
-
-    settle_s: float = 0.2
-    n_average: int = 1
-    dark_a: float = 0.0
-    lamp_intensity: float = 1.0
-    lamp_timeout_s: float = 120.0
-    move_timeout_s: float | None = None
-    park: Mapping[str, float] | None = None
-    park_on_success: bool = True
-    skip: frozenset[int] = frozenset()
-    order: Sequence[int] | None = None
-    limits: Limits = field(default_factory=Limits)
-    motion: MotionParams = field(default_factory=MotionParams)
-    config_toml: str = ""
-    metadata: Mapping[str, Any] = field(default_factory=dict)
-    sleep: Callable[[float], None] | None = None
-    clock: Callable[[], float] = time.time
 
 
 @dataclass(frozen=True)

@@ -105,7 +105,7 @@ from estimation.adaptive_design import vertex_difference as _vertex_difference
 from estimation.adaptive_design import vertex_stds as _vertex_stds
 
 if TYPE_CHECKING:
-    from app.engine import RunSettings
+    from app.plans.settings import RunSettings
 
 #: The decision table's row layout (also /entry/adaptive in a session file).
 DECISION_DTYPE = np.dtype(

@@ -30,7 +30,7 @@ from app.plans.ordering import order_points
 from drivers.base import check_lamp
 
 if TYPE_CHECKING:
-    from app.engine import RunSettings
+    from app.plans.settings import RunSettings
 
 
 def arm_limits(limits: Limits, axes: tuple[str, ...]) -> Limits:
