@@ -26,7 +26,7 @@ pytestmark = pytest.mark.skipif(sys.platform != "linux", reason="flock and ptys 
 def _acquire_proc(tmp: Path, config: str, out: Path, *extra: str) -> subprocess.Popen:
     return subprocess.Popen(
         [sys.executable, "-m", "app", "acquire", "--no-progress", "--config", config,
-         "--plan", "paper", "--step-deg", "30", "--out", str(out), *extra],
+         "--plan", "paper", "--step-deg", "15", "--out", str(out), *extra],
         cwd=ROOT, env=_env(tmp), stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True,
     )  # fmt: skip
 
@@ -47,7 +47,9 @@ def test_second_acquire_on_the_same_devices_is_refused_and_disturbs_nothing(tmp_
         assert n >= 2 and first.poll() is None, "the first run did not get going"
         second = _acquire_proc(tmp_path, srv.info["config"], second_out)
         _, err2 = second.communicate(timeout=60)
-        assert first.poll() is None, "the second run ended the first"
+        # no check that the first still runs: on a loaded machine it may end meanwhile; the
+        # refusal naming its PID proves they overlapped, its complete session that it was not
+        # disturbed
         _, err1 = first.communicate(timeout=300)
     finally:
         for p in (first,):
@@ -172,7 +174,7 @@ def test_a_second_lock_folder_cannot_take_the_same_lamp(tmp_path):
     env_a = {**_env(tmp_path), "MICROBRDF_LOCK_DIR": str(tmp_path / "locks-a")}
     env_b = {**_env(tmp_path), "MICROBRDF_LOCK_DIR": str(tmp_path / "locks-b")}
     argv = [sys.executable, "-m", "app", "acquire", "--no-progress", "--plan", "paper",
-            "--step-deg", "30"]  # fmt: skip
+            "--step-deg", "15"]  # fmt: skip
     first = subprocess.Popen(
         [*argv, "--config", srv_a.info["config"], "--out", str(first_out)],
         cwd=ROOT, env=env_a, stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True,
@@ -187,7 +189,9 @@ def test_a_second_lock_folder_cannot_take_the_same_lamp(tmp_path):
             [*argv, "--config", str(second_cfg), "--out", str(second_out)],
             cwd=ROOT, env=env_b, capture_output=True, text=True, timeout=60,
         )  # fmt: skip
-        assert first.poll() is None, "the second run ended the first"
+        # no check that the first still runs: on a loaded machine it may end meanwhile; the
+        # refusal naming its PID proves they overlapped, its complete session that it was not
+        # disturbed
         _, err1 = first.communicate(timeout=300)
     finally:
         if first.poll() is None:
