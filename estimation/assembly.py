@@ -66,7 +66,9 @@ class PlaneOptions:
     #: flags, work budget — each plane gets the whole budget, as alone)
     measured: MeasuredOptions | None = None
     #: processes that estimate planes side by side (measured path only; 1: in this process).
-    #: Each plane's estimate is the same whatever the number (it counts its own work).
+    #: Each plane's estimate is the same whatever the number (it counts its own work). They are
+    #: spawned: a script that asks for more than one needs the ``if __name__ == "__main__":``
+    #: guard of the multiprocessing documentation.
     jobs: int = 1
     significance: float = 0.01  # p-value below which the BRDF "changes with theta"
     estimate_every_plane: bool = False  # estimate each plane even when the BRDF is unchanged
