@@ -13,6 +13,7 @@ from __future__ import annotations
 
 import logging
 import os
+import weakref
 from collections.abc import Callable
 from pathlib import Path
 from typing import Any
@@ -41,7 +42,9 @@ class RunEvents(DocumentRouter):
     """The run controller's own view of the stream: points counted, the stop handled."""
 
     def __init__(self, ctl: RunController) -> None:
-        self.ctl = ctl
+        # a weak reference: no cycle, so the controller is freed by reference counting in the
+        # thread that drops it (the GUI's), never by the cyclic collector in another thread
+        self.ctl = weakref.proxy(ctl)
 
     def point(self, doc: PointDoc) -> None:
         self.ctl.points_seen += 1

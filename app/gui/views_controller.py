@@ -12,6 +12,7 @@ from __future__ import annotations
 
 import math
 import time
+import weakref
 from typing import Any
 
 from PySide6.QtCore import QObject, Qt
@@ -30,7 +31,9 @@ class ViewsRouter(DocumentRouter):
     """A live run's documents into the data shown (stored only; drawn at the next tick)."""
 
     def __init__(self, ctl: ViewsController) -> None:
-        self.ctl = ctl
+        # a weak reference: no cycle, so the controller is freed by reference counting in the
+        # thread that drops it (the GUI's), never by the cyclic collector in another thread
+        self.ctl = weakref.proxy(ctl)
 
     def __call__(self, doc: Any) -> None:
         if self.ctl.mode == "live" and self.ctl.data is not None:

@@ -4,6 +4,7 @@ and the real run service, session files and estimator."""
 
 from __future__ import annotations
 
+import gc
 import threading
 import time
 
@@ -24,6 +25,20 @@ from app.plans import Limits, resolve_plan
 from app.run.live_estimate import LiveEstimator
 from estimation.estimator import EstimateOptions
 from tests.gui.sessions import record_session
+
+
+@pytest.fixture(autouse=True)
+def _garbage_collected_here():
+    """These controllers have no window, so no GuiThreadCollector (app/gui/gui_gc.py): the
+    automatic collector is off while a test runs and the garbage is collected in this, the GUI
+    thread, at its end. Otherwise a later engine or estimator thread could free Qt objects made
+    here (the deadlock docs/gui.md describes), and a later test hang."""
+    gc.disable()
+    try:
+        yield
+    finally:
+        gc.collect()
+        gc.enable()
 
 
 @pytest.fixture
