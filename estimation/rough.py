@@ -53,6 +53,8 @@ from estimation.slope_law import profile_slope_law
 
 #: Damping of the fixed point: each bin's length is multiplied by (data/model)^RATE_EXP.
 RATE_EXP = 0.8
+#: Start the observed bins beyond the supported core on the tails' law (extrapolated_tails)
+TAILS_INTO_NOISE = True
 #: Ridge of the per-facet polish, relative to the bin's column norms (a trust region).
 POLISH_RIDGE = 0.1
 
@@ -137,7 +139,11 @@ def initial_lengths(
 
 
 def extrapolated_tails(
-    d: np.ndarray, observed: np.ndarray, step_deg: float, max_zenith: float = 80.0
+    d: np.ndarray,
+    observed: np.ndarray,
+    step_deg: float,
+    max_zenith: float = 80.0,
+    fill: np.ndarray | None = None,
 ) -> np.ndarray:
     """Lengths for the half-vector bins the data do not hold (beyond the observed range, up to
     ``max_zenith`` degrees from the vertical): the steep facets that a few incidence angles never
@@ -179,7 +185,10 @@ def extrapolated_tails(
     edge = 1e-3 * d.max()
     cut_lo = float(np.max(d[lo : lo + 4])) > edge
     cut_hi = float(np.max(d[max(hi - 3, 0) : hi + 1])) > edge
-    ext = ((cut_lo & (m < lo)) | (cut_hi & (m > hi))) & (np.abs(np.degrees(th)) <= max_zenith)
+    ext = (cut_lo & (m < lo)) | (cut_hi & (m > hi))
+    if fill is not None:
+        ext = ext | fill
+    ext = ext & (np.abs(np.degrees(th)) <= max_zenith)
     val = np.exp(law(np.tan(th[ext]))) / np.cos(th[ext]) ** 3
     val[val < 1e-4 * d.max()] = 0.0
     out[ext] = val
@@ -388,7 +397,17 @@ def fit_rough(
         seed_len = np.zeros_like(dd)
         seed_len[hm] = 1e-6 * dd.max()
         out = np.where(supported, np.maximum(dd, seed_len), 0.0)
-        tails = extrapolated_tails(dd, hm, step_deg)
+        fill = None
+        core = np.flatnonzero(supported & (dd > 0))
+        if TAILS_INTO_NOISE and core.size:
+            # observed bins beyond the supported core, each below the noise alone, start on the
+            # tails' law too: the fixed point then keeps what the data want of them, jointly
+            # with the floor, instead of the floor taking all their light
+            m = np.arange(dd.size)
+            held = np.zeros(dd.size, bool)
+            held[hm] = True
+            fill = held & ~supported & ((m < core.min()) | (m > core.max()))
+        tails = extrapolated_tails(dd, hm, step_deg, fill=fill)
         return np.where(tails > 0, tails, out)
 
     # two starts: the floor's first guess taken out first (a narrow lobe on a diffuse floor),
