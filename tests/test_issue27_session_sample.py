@@ -151,3 +151,20 @@ def test_an_unrecorded_periodicity_is_told_from_the_ends_or_refused():
     with pytest.raises(InputError, match="stores no sample profile"):
         resume_sample(_S(None), "s.h5", None)
     assert resume_sample(_S(None), "s.h5", SAMPLE) is None  # the operator's file
+
+
+def test_a_session_that_did_not_record_periodicity_takes_the_operators_same_sample(tmp_path, full):
+    """A format-2 session written before @periodic was stored, of a profile whose ends are at
+    one height (either could be meant): refused alone, resumed with the operator's --sample
+    when its x and z are the stored ones."""
+    cut = _cut(full, tmp_path / "cut.h5")
+    with h5py.File(cut, "r+") as f:
+        del f["entry/sample/profile"].attrs["periodic"]
+    r = _resume(cut)
+    assert r.returncode == 2 and "whether it is periodic" in r.stderr, r.stderr
+    assert len(r.stderr.strip().splitlines()) == 1
+    r = _resume(cut, "--sample", str(OTHER))
+    assert r.returncode == 2 and "not the sample" in r.stderr, r.stderr
+    r = _resume(cut, "--sample", str(SAMPLE))
+    assert r.returncode == 0, r.stderr
+    assert read_session(cut).exit_status == "success"

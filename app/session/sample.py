@@ -42,16 +42,20 @@ def _unit_width(prof: Profile, where: str) -> Profile:
     return Profile(prof.x / w, prof.z / w, prof.periodic)
 
 
-def stored_sample(session: Any, where: str | Path) -> StoredSample | None:
+def stored_sample(
+    session: Any, where: str | Path, periodic_if_unknown: bool | None = None
+) -> StoredSample | None:
     """The sample ``session`` embeds (a :class:`app.session.Session`), or None when it embeds
     none. ``InputError`` when the embedded data do not make a profile or its periodicity is
-    unknown."""
+    unknown (and ``periodic_if_unknown`` None: nobody said)."""
     rec = getattr(session, "sample_profile", None)
     if not rec:
         return None
     x = np.asarray(rec.get("x"), dtype=float)
     z = np.asarray(rec.get("z"), dtype=float)
     periodic = rec.get("periodic")
+    if periodic is None:
+        periodic = periodic_if_unknown
     if x.ndim != 1 or x.shape != z.shape or x.size < 2:
         raise InputError(f"{where}: the stored sample profile is not a list of (x, z) vertices")
     if periodic is None:
@@ -79,8 +83,8 @@ def resume_sample(
     profile or embeds that same one. Otherwise the stored sample. Refused (``InputError``, one
     line): a session that embeds none and no ``--sample``; a ``--sample`` other than the
     stored one."""
-    stored = stored_sample(session, where)
     if operator_sample is None:
+        stored = stored_sample(session, where)
         if stored is None:
             raise InputError(
                 f"{where}: a simulated resume measures the sample the session stores, and this "
@@ -88,11 +92,13 @@ def resume_sample(
                 "opened); give the sample with --sample PROFILE.csv"
             )
         return stored
-    if stored is None:
-        return None  # the operator's explicit choice
     from estimation.csvio import read_profile
 
     given = _unit_width(read_profile(operator_sample), str(operator_sample))
+    # a periodicity the session did not record is the operator's file's (its x, z must match)
+    stored = stored_sample(session, where, periodic_if_unknown=given.periodic)
+    if stored is None:
+        return None  # the operator's explicit choice
     same = (
         given.periodic == stored.profile.periodic
         and given.x.shape == stored.profile.x.shape
