@@ -67,9 +67,11 @@ def test_open_and_replay(qtbot, window, messages, session_file):
     # stored estimates made after k points are not shown at k
     assert all(e.point_count <= k for e in w.data.estimates)
     assert [e.point_count for e in w.data.estimates] == [40]
+    # the live estimator's budget counts work, not seconds: on two CPUs shared with the rest of
+    # the suite (and other work) this estimate took over 20 s of wall time
     qtbot.waitUntil(
         lambda: 90.0 in w.views.results and w.views.results[90.0].point_count == k,
-        timeout=20_000,
+        timeout=60_000,
     )
     w.views.redraw(force=True)
     assert int(np.isfinite(w.views.heat.image.image).sum()) == k
