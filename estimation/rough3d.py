@@ -58,7 +58,7 @@ from estimation.profile import Profile
 from estimation.slope_law import SlopeLaw, profile_slope_law
 
 #: default nodes per side of the realisation, and the most accepted
-DEFAULT_NODES = 256
+DEFAULT_NODES = 512
 MAX_NODES_SIDE = 2048
 #: default correlation length of the synthesis (nodes) and rounds of the slope mapping
 DEFAULT_CORR = 6.0

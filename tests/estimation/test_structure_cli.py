@@ -42,9 +42,9 @@ def test_rough_planes_give_a_height_field_ply_and_gsf(tmp_path, capsys):
         assert row["asked_rms_slope"] == p["rough"]["rms_slope"]
         assert abs(row["rms_slope_error"]) < 0.1
     g = read_gsf(tmp_path / "S.gsf")
-    assert g.z.shape == (256, 256) and report["height_map"].endswith("S.gsf")
+    assert g.z.shape == (512, 512) and report["height_map"].endswith("S.gsf")
     head = out.read_text(encoding="ascii").splitlines()[:12]
-    assert "element vertex 65536" in head
+    assert "element vertex 262144" in head
     # the height map goes into forward3d as it is
     f3 = tmp_path / "f3.csv"
     assert main(["forward3d", str(tmp_path / "S.gsf"), "--theta-deg", "90",
