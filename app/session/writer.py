@@ -240,9 +240,9 @@ class SessionWriter(DocumentRouter):
                 pass
             tmp.unlink(missing_ok=True)
             raise
-        f = h5py.File(p, "r+", libver=LIBVER)
+        f = _open_swmr_write(p)  # a kill from here on leaves a file every reader opens
         w = cls(f, p, set(), 0, lock)
-        w.start_swmr()  # at once: a kill from here on leaves a file every reader opens
+        w.start_swmr()
         return w
 
     @classmethod
@@ -281,9 +281,9 @@ class SessionWriter(DocumentRouter):
         tmp = p.with_name(p.name + ".resume-tmp")
         write_session(s, tmp, exit_status="running", exit_reason="")
         os.replace(tmp, p)
-        f = h5py.File(p, "r+", libver=LIBVER)
+        f = _open_swmr_write(p)  # a kill from here on leaves a file every reader opens
         w = cls(f, p, set(int(i) for i in s.points["plan_index"]), len(s.points), lock)
-        w.start_swmr()  # at once: a kill from here on leaves a file every reader opens
+        w.start_swmr()
         w._resumed_from = s
         return w
 
@@ -538,6 +538,22 @@ class SessionWriter(DocumentRouter):
         finally:
             if self.lock is not None:
                 self.lock.release()
+
+
+def _open_swmr_write(path: Path) -> h5py.File:
+    """Open a complete, closed session for appending directly in SWMR-write mode
+    (``H5F_ACC_RDWR | H5F_ACC_SWMR_WRITE``): an ``r+`` open followed by ``swmr_mode = True``
+    left a moment (longer on a loaded machine: seen at 30 ms) in which a kill left the file
+    flagged open without SWMR, which readers refuse. With h5py's own file-access list, so that
+    readers in this process (the GUI) open it too; the two-step way if that is unavailable."""
+    try:
+        from h5py._hl.files import make_fapl
+
+        fapl = make_fapl(None, libver=LIBVER)
+        flags = h5py.h5f.ACC_RDWR | h5py.h5f.ACC_SWMR_WRITE
+    except (ImportError, AttributeError, TypeError):
+        return h5py.File(path, "r+", libver=LIBVER)
+    return h5py.File(h5py.h5f.open(os.fsencode(path), flags, fapl))
 
 
 def _publish(tmp: Path, final: Path, overwrite: bool, exists_message: str) -> None:
