@@ -85,8 +85,8 @@ def test_the_writer_routes_by_kind_and_writes_the_same_session(tmp_path):
 
 
 def test_a_decision_document_reaches_the_adaptive_table(tmp_path):
-    from app.plans.model import adaptive_plan
     from app.plans.adaptive import Decision
+    from app.plans.model import adaptive_plan
 
     plan = adaptive_plan(10.0)
     w = SessionWriter.create(tmp_path / "s.h5", plan)
