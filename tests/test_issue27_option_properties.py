@@ -38,6 +38,10 @@ def _number_options() -> list[tuple[tuple[str, ...], str, str, object]]:
             elif a.type in (ascii_float, ascii_int) and a.option_strings:
                 kind = "float" if a.type is ascii_float else "int"
                 found.append((words, a.option_strings[-1], kind, a.nargs))
+            elif a.option_strings and getattr(a.type, "__module__", "") == "common.numbers":
+                # common.numbers.float_arg / int_arg: the one parser, with a range
+                kind = "float" if a.type.__name__ == "float" else "int"
+                found.append((words, a.option_strings[-1], kind, a.nargs))
 
     walk((), build_parser())
     return found
@@ -122,24 +126,7 @@ def inputs(tmp_path_factory) -> dict[str, str]:
 #: what these tests found and the commands (not this test's files) do not do yet: (command,
 #: option) -> (how it fails, for which values); strict: once fixed, the entry must go
 NI = ("nan", "inf")
-KNOWN = {
-    ("acquire", "--step-deg"): ("refused (2, one line) as the plan 'adaptive@nan': plan file "
-                                "not found, not naming --step-deg", NI),
-    ("acquire", "--zero-error"): ("refused as '[simulator] zero_error_deg: ...', not naming "
-                                  "--zero-error", NI),
-    ("calibrate", "--zero-error"): ("refused as '[simulator] zero_error_deg: ...', not naming "
-                                    "--zero-error", NI),
-    ("calibrate", "--u-rho"): ("inf accepted by `calibrate dark` (not checked before the "
-                               "work)", ("inf",)),
-    ("batch estimate", "--time-budget"): ("not checked before the batch: each input fails, "
-                                          "the batch exits 1", NI),
-    ("batch estimate", "--wall-guard"): ("not checked before the batch: each input fails, "
-                                         "the batch exits 1", NI),
-    ("sim serve", "--noise"): ("nan refused as '[simulator] noise_rel', not naming --noise; "
-                               "inf accepted (it serves)", NI),
-    ("sim serve", "--acceptance-deg"): ("nan refused as '[simulator] acceptance_deg', not "
-                                        "naming the option; inf accepted (it serves)", NI),
-}  # fmt: skip
+KNOWN: dict = {}  # every gap these tests found is closed (session 12)
 
 
 def _case(words, name, value, nargs):

@@ -33,6 +33,7 @@ from app.plans import dry_run, resolve_plan
 from app.plans.loader import parse_plan
 from app.plans.model import Plan
 from app.progress import ProgressConsumer
+from common.numbers import float_arg
 from drivers.errors import DeviceError
 from estimation.errors import InputError
 
@@ -86,7 +87,12 @@ def register(sub: argparse._SubParsersAction) -> None:
     p.add_argument(
         "--max-minutes", type=float, default=None, help="adaptive: instrument-time budget (min)"
     )
-    p.add_argument("--step-deg", type=float, default=None, help="grid step of 'paper' (deg; 1)")
+    p.add_argument(
+        "--step-deg",
+        type=float_arg(0.0, 90.0, lo_open=True),
+        default=None,
+        help="grid step of 'paper' (deg; 1)",
+    )
     p.add_argument("--sample", type=Path, default=None, help="profile CSV of the simulated sample")
     p.add_argument(
         "--speed",
@@ -99,7 +105,7 @@ def register(sub: argparse._SubParsersAction) -> None:
     p.add_argument(
         "--zero-error",
         nargs=2,
-        type=float,
+        type=float_arg(-180.0, 180.0),
         metavar=("LIGHT", "DETECTOR"),
         default=None,
         help="simulated true zero error of the arms (deg)",

@@ -26,6 +26,7 @@ from collections.abc import Callable
 from pathlib import Path
 from typing import Any
 
+from common.numbers import float_arg
 from estimation.errors import InputError
 
 WHAT = ("dark", "reference", "mirror-zero", "detector-range", "direct-beam", "all")
@@ -49,13 +50,16 @@ def register(sub: argparse._SubParsersAction) -> None:
     p.add_argument("--seed", type=int, default=None, help="simulated noise seed")
     p.add_argument("--noise", type=float, default=None, help="simulated relative noise")
     p.add_argument(
-        "--zero-error", nargs=2, type=float, metavar=("LIGHT", "DETECTOR"), default=None,
+        "--zero-error", nargs=2, type=float_arg(-180.0, 180.0), metavar=("LIGHT", "DETECTOR"),
+        default=None,
         help="simulated: true minus configured zero of the light and detector arms (deg)",
     )  # fmt: skip
     p.add_argument("--acceptance-deg", type=float, default=None,
                    help="detector acceptance (deg; simulated default 1)")  # fmt: skip
     p.add_argument("--rho", type=float, default=0.99, help="albedo of the diffuse standard")
-    p.add_argument("--u-rho", type=float, default=0.0, help="standard uncertainty of --rho")
+    p.add_argument(
+        "--u-rho", type=float_arg(0.0), default=0.0, help="standard uncertainty of --rho"
+    )
     p.add_argument("--light-zero", choices=("home", "amplitude"), default="home",
                    help="mirror zero: light arm's zero from its home (default) or the peak "
                    "heights")  # fmt: skip

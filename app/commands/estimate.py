@@ -100,14 +100,14 @@ def register(sub: argparse._SubParsersAction) -> None:
     )
     p.add_argument(
         "--time-budget",
-        type=float,
+        type=float_arg(0.0, 3600.0, lo_open=True),
         default=20.0,
         help="seconds of work (counted, so the result is the same on any machine; the wall "
         "clock is only an outer guard that the report names when it fires) (20)",
     )
     p.add_argument(
         "--wall-guard",
-        type=float,
+        type=float_arg(0.0, 86400.0, lo_open=True),
         default=None,
         metavar="SECONDS",
         help="the wall-clock outer guard (default: the time budget); raise it on a loaded "

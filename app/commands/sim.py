@@ -13,6 +13,8 @@ from __future__ import annotations
 import argparse
 from pathlib import Path
 
+from common.numbers import float_arg
+
 
 def register(sub: argparse._SubParsersAction) -> None:
     p = sub.add_parser(
@@ -30,8 +32,15 @@ def register(sub: argparse._SubParsersAction) -> None:
     s.add_argument("--sample", type=Path, default=None, help="profile CSV (default: bundled)")
     s.add_argument("--speed", choices=("real", "fast"), default="real", help="device clock")
     s.add_argument("--ready-file", type=Path, default=None, help="write the JSON here")
-    s.add_argument("--acceptance-deg", type=float, default=None, help="detector acceptance (1)")
-    s.add_argument("--noise", type=float, default=None, help="relative photocurrent noise")
+    s.add_argument(
+        "--acceptance-deg",
+        type=float_arg(0.0, 90.0, lo_open=True),
+        default=None,
+        help="detector acceptance (1)",
+    )
+    s.add_argument(
+        "--noise", type=float_arg(0.0, 1.0), default=None, help="relative photocurrent noise"
+    )
     s.set_defaults(func=run)
 
 
