@@ -373,22 +373,26 @@ def run_structure(args: argparse.Namespace, table) -> int:
 
 def store_structure(path, structure) -> None:
     """Write the structure's arrays into ``/entry/structure3d`` of a closed session file
-    (replacing an earlier one); the points are not touched."""
+    (replacing an earlier one), atomically (app.session.inplace); the points are not touched."""
     from app.session_estimate import is_session_path
 
     if not is_session_path(path):
         raise InputError(f"--save-to-session: {path} is not a session file")
-    import h5py
+    from app.session.inplace import edit_session
+
+    def edit(f) -> None:
+        entry = f["entry"]
+        if "structure3d" in entry:
+            del entry["structure3d"]
+        g = entry.create_group("structure3d")
+        g.attrs["NX_class"] = "NXcollection"
+        for key, value in structure.to_arrays().items():
+            g.create_dataset(key, data=value)
 
     try:
-        with h5py.File(path, "r+") as f:
-            entry = f["entry"]
-            if "structure3d" in entry:
-                del entry["structure3d"]
-            g = entry.create_group("structure3d")
-            g.attrs["NX_class"] = "NXcollection"
-            for key, value in structure.to_arrays().items():
-                g.create_dataset(key, data=value)
+        # a copy made in memory, fsynced and renamed into place under the session's lock: a
+        # failure leaves the session byte for byte as it was
+        edit_session(path, edit, "store the structure")
     except OSError as exc:
         raise InputError(f"{path}: cannot store the structure ({exc})") from None
 
