@@ -62,7 +62,9 @@ def test_a_kill_in_the_first_half_second_leaves_a_session_that_opens_and_resumes
     assert _kill_after_birth(tmp_path, session, delay), "the session never appeared"
     info = cli(tmp_path, "info", str(session), "--json")
     assert info.returncode == 0, f"delay {delay:.3f} s: {info.stderr}"
-    r = cli(tmp_path, "acquire", "--resume", str(session), "--yes", "--no-progress")
+    # the kill needed the real clock (a fast run could end first); the resume need not
+    r = cli(tmp_path, "acquire", "--resume", str(session), "--yes", "--speed", "fast",
+            "--no-progress")  # fmt: skip
     assert r.returncode == 0, f"delay {delay:.3f} s: {r.stderr}"
     done = json.loads(cli(tmp_path, "info", str(session), "--json").stdout)
     assert done["completed"] == done["planned"] and done["duplicates"] == 0, done
