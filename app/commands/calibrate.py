@@ -57,9 +57,7 @@ def register(sub: argparse._SubParsersAction) -> None:
     p.add_argument("--acceptance-deg", type=float, default=None,
                    help="detector acceptance (deg; simulated default 1)")  # fmt: skip
     p.add_argument("--rho", type=float, default=0.99, help="albedo of the diffuse standard")
-    p.add_argument(
-        "--u-rho", type=float_arg(0.0), default=0.0, help="standard uncertainty of --rho"
-    )
+    p.add_argument("--u-rho", type=float, default=0.0, help="standard uncertainty of --rho")
     p.add_argument("--light-zero", choices=("home", "amplitude"), default="home",
                    help="mirror zero: light arm's zero from its home (default) or the peak "
                    "heights")  # fmt: skip
@@ -189,8 +187,8 @@ def run(args: argparse.Namespace) -> int:
 
     if not 0 < args.rho <= 1:
         raise InputError(f"--rho: must be in (0, 1], not {args.rho}")
-    if not args.u_rho >= 0:
-        raise InputError(f"--u-rho: must be >= 0, not {args.u_rho}")
+    if not (math.isfinite(args.u_rho) and args.u_rho >= 0):
+        raise InputError(f"--u-rho: must be finite and >= 0, not {args.u_rho}")
     if not 0 < args.mirror_reflectance <= 1:
         raise InputError(f"--mirror-reflectance: must be in (0, 1], not {args.mirror_reflectance}")
     acc = args.acceptance_deg

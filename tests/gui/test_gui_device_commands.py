@@ -107,6 +107,9 @@ def test_during_a_run_the_status_comes_from_its_documents(qtbot, window, message
     w.plan_panel.select_builtin("paper@2")
     w.start_run()
     qtbot.waitUntil(lambda: w.run is not None and w.points_seen >= 5, timeout=15_000)
+    # the status command of the connection may have reached the subscriber after it was
+    # added; the run holds the devices now, so from here on any command would be during it
+    docs.clear()
     w.tabs.setCurrentIndex(0)  # the Instrument tab: status every 3 s when idle
     panel = w.instrument_panel
     qtbot.waitUntil(lambda: "(from the run's documents)" in panel.updated.text(), timeout=5_000)
