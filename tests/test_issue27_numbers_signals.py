@@ -239,7 +239,12 @@ def test_ctrl_c_during_start_up_is_one_line_and_130(tmp_path, delay):
             proc.kill()
             proc.communicate()
     assert proc.returncode == 130, err
-    assert err.strip().splitlines() == ["microbrdf: interrupted"], err
+    lines = err.strip().splitlines()
+    assert lines[-1] == "microbrdf: interrupted", err
+    # CPython loses an interrupt raised inside an import lock's weakref callback and reports it
+    # as "Exception ignored" (tests/test_issue27_sigint_early.py); the next one is the clean line
+    lost = err.startswith("Exception ignored in: <function _get_module_lock")
+    assert len(lines) == 1 or lost, err
 
 
 def test_an_interrupt_after_the_last_point_is_not_reported_as_success(tmp_path, capsys):

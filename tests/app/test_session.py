@@ -251,9 +251,9 @@ def test_full_disk_is_a_safe_stop_and_the_points_survive(tmp_path):
     path = tmp_path / "full.h5"
     proc = _child(path, "new", 2.0, 0.0, str(650_000))  # ~2000 of 3403 points fit
     out = proc.communicate(timeout=60)[0]
-    # 1: clean exit. HDF5 2.0 may crash (SIGSEGV) when Python frees the objects of a file whose
-    # write failed — after the run has stopped safely and reported it (known gap).
-    assert proc.returncode in (1, -signal.SIGSEGV)
+    # 1: clean exit. HDF5 2.0 may crash (SIGSEGV, or SIGBUS) when Python frees the objects of a
+    # file whose write failed — after the run has stopped safely and reported it (known gap).
+    assert proc.returncode in (1, -signal.SIGSEGV, -signal.SIGBUS)
     last = out.splitlines()[-1]
     assert last.startswith("stop failed session writer failed") and "File too large" in last
     stored = [int(x.split()[1]) for x in out.splitlines() if x.startswith("stored")]
