@@ -599,15 +599,8 @@ def match_points(A, B, tol: float, method: str = "auto") -> Match:
         pairs = [(int(i), int(j)) for i, j in zip(ri, ci, strict=True) if cost[i, j] <= tol]
         if not pairs:
             break
-        ii = np.array([p[0] for p in pairs])
-        jj = np.array([p[1] for p in pairs])
-        offset = np.mean(B[jj] - A[ii], axis=0)
-    if pairs:
-        ii = np.array([p[0] for p in pairs])
-        jj = np.array([p[1] for p in pairs])
-        rms = float(np.sqrt(np.mean(np.sum((A[ii] + offset - B[jj]) ** 2, axis=1))))
-    else:
-        rms = float("nan")
+        offset = _pairs_offset(A, B, pairs)
+    rms = _pairs_rms(A, B, pairs, offset)
     far = np.linalg.norm(hyp - offset, axis=1) > 2 * tol
     ambiguous = bool(pairs) and bool(np.any(far & (inl >= len(pairs))))
     return Match(offset, pairs, rms, ambiguous)
@@ -665,15 +658,8 @@ def _match_kdtree(A: np.ndarray, B: np.ndarray, tol: float) -> Match:
         pairs = _one_to_one(A, B, tb, offset, tol)
         if not pairs:
             break
-        ii = np.array([p[0] for p in pairs])
-        jj = np.array([p[1] for p in pairs])
-        offset = np.mean(B[jj] - A[ii], axis=0)
-    if pairs:
-        ii = np.array([p[0] for p in pairs])
-        jj = np.array([p[1] for p in pairs])
-        rms = float(np.sqrt(np.mean(np.sum((A[ii] + offset - B[jj]) ** 2, axis=1))))
-    else:
-        rms = float("nan")
+        offset = _pairs_offset(A, B, pairs)
+    rms = _pairs_rms(A, B, pairs, offset)
     far = np.hypot(*(hyp - offset).T) > 2 * tol
     ambiguous = bool(pairs) and bool(np.any(far & (inl >= len(pairs))))
     return Match(offset, pairs, rms, ambiguous)
@@ -1084,3 +1070,19 @@ def realise_planes(
             "surface's of this kind)"
         )
     return HeightFieldStructure(r.z, r.dx, r.dy, th, r.report(), notes)
+
+
+def _pairs_offset(A: np.ndarray, B: np.ndarray, pairs: list[tuple[int, int]]) -> np.ndarray:
+    """The mean offset B[j] − A[i] over the matched pairs (i, j)."""
+    ii = np.array([p[0] for p in pairs])
+    jj = np.array([p[1] for p in pairs])
+    return np.mean(B[jj] - A[ii], axis=0)
+
+
+def _pairs_rms(A: np.ndarray, B: np.ndarray, pairs: list[tuple[int, int]], offset) -> float:
+    """The rms distance of the matched pairs after ``offset`` (NaN without pairs)."""
+    if not pairs:
+        return float("nan")
+    ii = np.array([p[0] for p in pairs])
+    jj = np.array([p[1] for p in pairs])
+    return float(np.sqrt(np.mean(np.sum((A[ii] + offset - B[jj]) ** 2, axis=1))))
